@@ -1,0 +1,1 @@
+"""Demonstration datasets: HDF5 in the robomimic layout, normalization, windowed sampling."""
