@@ -1,0 +1,85 @@
+"""Reverse-process samplers driven by any noise predictor eps(a^k, k).
+
+DDPM (Ho et al.), fixed_small variance:
+    a0_hat = (a^k - sqrt(1 - abar_k) eps) / sqrt(abar_k)                      (clipped to [-1, 1])
+    mean   = sqrt(abar_{k-1}) beta_k / (1 - abar_k) a0_hat + sqrt(alpha_k) (1 - abar_{k-1}) / (1 - abar_k) a^k
+    a^{k-1} = mean + sqrt(beta_k (1 - abar_{k-1}) / (1 - abar_k)) z,  z ~ N(0, I),  no noise at k = 0
+DDIM (Song et al.), eta = 0, on S evenly spaced steps k_s = s * (K // S):
+    a^{prev} = sqrt(abar_prev) a0_hat + sqrt(1 - abar_prev) eps_hat,   abar_prev = 1 after the last step
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Callable
+
+import torch
+
+from consensus_cli.diffusion.schedule import NoiseSchedule
+
+SAMPLERS = ("ddpm", "ddim")
+NoisePredictor = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class SamplerConfig:
+    kind: str = "ddpm"
+    steps: int = 100  # ddpm always runs the schedule's num_train_steps
+
+    def __post_init__(self):
+        if self.kind not in SAMPLERS:
+            raise ValueError(f"sampler must be one of {SAMPLERS}, got '{self.kind}'")
+        if self.steps < 1:
+            raise ValueError(f"sampler steps must be >= 1, got {self.steps}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def ddim_timesteps(num_train_steps: int, steps: int) -> list[int]:
+    steps = min(steps, num_train_steps)
+    ratio = num_train_steps // steps
+    return [s * ratio for s in range(steps)][::-1]
+
+
+def _a0_hat(sched: NoiseSchedule, a_k, eps, abar_k):
+    a0 = (a_k - (1 - abar_k).sqrt() * eps) / abar_k.sqrt()
+    if sched.clip_sample:
+        a0 = a0.clamp(-sched.clip_range, sched.clip_range)
+    return a0
+
+
+@torch.no_grad()
+def sample(eps_fn: NoisePredictor, shape: tuple[int, ...], schedule: NoiseSchedule, sampler: SamplerConfig,
+           generator: torch.Generator | None = None, device: str | torch.device = "cpu",
+           noise: torch.Tensor | None = None) -> torch.Tensor:
+    """Draw a^0 by running the reverse process from a^K ~ N(0, I) (or the given `noise`)."""
+    a = torch.randn(shape, generator=generator, device=device) if noise is None else noise.to(device).clone()
+    abar = schedule.alphas_cumprod.to(device, torch.float32)
+    betas = schedule.betas.to(device, torch.float32)
+    B = shape[0]
+    if sampler.kind == "ddpm":
+        for k in range(schedule.num_train_steps - 1, -1, -1):
+            eps = eps_fn(a, torch.full((B,), k, device=device, dtype=torch.long))
+            ab_k = abar[k]
+            ab_prev = abar[k - 1] if k > 0 else torch.ones((), device=device)
+            a0 = _a0_hat(schedule, a, eps, ab_k)
+            mean = (ab_prev.sqrt() * betas[k] / (1 - ab_k)) * a0 + ((1 - betas[k]).sqrt() * (1 - ab_prev) / (1 - ab_k)) * a
+            if k > 0:
+                var = (betas[k] * (1 - ab_prev) / (1 - ab_k)).clamp_min(1e-20)
+                z = torch.randn(shape, generator=generator, device=device)
+                a = mean + var.sqrt() * z
+            else:
+                a = mean
+        return a
+    ts = ddim_timesteps(schedule.num_train_steps, sampler.steps)
+    ratio = schedule.num_train_steps // len(ts)
+    for k in ts:
+        eps = eps_fn(a, torch.full((B,), k, device=device, dtype=torch.long))
+        ab_k = abar[k]
+        prev = k - ratio
+        ab_prev = abar[prev] if prev >= 0 else torch.ones((), device=device)
+        a0 = _a0_hat(schedule, a, eps, ab_k)
+        eps_hat = (a - ab_k.sqrt() * a0) / (1 - ab_k).sqrt()  # consistent with the clipped a0_hat
+        a = ab_prev.sqrt() * a0 + (1 - ab_prev).sqrt() * eps_hat
+    return a
