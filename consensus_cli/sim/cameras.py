@@ -1,0 +1,134 @@
+"""Two side-view RGB-D cameras and the depth -> point-cloud conversion.
+
+The cameras stand on either side of the workspace (at +y and -y), about 22 degrees above the table
+plane, looking across it: at that elevation the container's walls hide its floor from both
+views, which is what makes the marker invisible once it is inside. Images are rendered with
+pybullet's CPU TinyRenderer by default (two 96x128 views cost ~8 ms); ``renderer="egl"`` uses the
+EGL plugin where a GPU driver is available.
+
+The point cloud merges both depth images, unprojected through the inverse of (projection x view),
+into the world frame, which is the robot base frame (the robot stands at the origin). It is cropped
+to the workspace box (which leaves out the table top) and sub-sampled to a fixed number of points
+with the generator the caller passes, so it is fixed by the episode seed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pybullet as p
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    name: str  # observation key, e.g. "rgb_left"
+    eye: tuple[float, float, float]
+    target: tuple[float, float, float]
+    fov_deg: float = 45.0
+    near: float = 0.05
+    far: float = 2.0
+
+
+DEFAULT_CAMERAS = (
+    CameraSpec("rgb_left", eye=(0.55, 0.62, 0.30), target=(0.53, 0.0, 0.05)),
+    CameraSpec("rgb_right", eye=(0.55, -0.62, 0.30), target=(0.53, 0.0, 0.05)),
+)
+THIRD_PERSON = CameraSpec("third_person", eye=(1.25, 0.55, 0.75), target=(0.45, 0.0, 0.08), fov_deg=40.0)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    height: int = 96
+    width: int = 128
+    cameras: tuple[CameraSpec, ...] = DEFAULT_CAMERAS
+    renderer: str = "tiny"  # "tiny" (CPU) or "egl"
+    workspace_min: tuple[float, float, float] = (0.20, -0.40, 0.008)
+    workspace_max: tuple[float, float, float] = (0.90, 0.40, 0.45)
+    num_points: int = 512
+
+
+@dataclass
+class Frame:
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth: np.ndarray  # (H, W) float32, raw depth buffer in [0, 1]
+    seg: np.ndarray | None = None  # (H, W) int32 body uid (+ link << 24), when asked for
+
+
+def _matrices(spec: CameraSpec, width: int, height: int) -> tuple[list[float], list[float]]:
+    view = p.computeViewMatrix(spec.eye, spec.target, [0, 0, 1])
+    proj = p.computeProjectionMatrixFOV(spec.fov_deg, width / height, spec.near, spec.far)
+    return view, proj
+
+
+class CameraRig:
+    """Renders the configured cameras of one pybullet client."""
+
+    def __init__(self, client: int, config: CameraConfig = CameraConfig()):
+        self.client = client
+        self.config = config
+        if config.renderer not in ("tiny", "egl"):
+            from consensus_cli.errors import ConsensusError
+
+            raise ConsensusError(f"unknown renderer {config.renderer!r}: use 'tiny' (CPU) or 'egl'")
+        self._renderer = p.ER_TINY_RENDERER
+        if config.renderer == "egl":
+            import pkgutil
+
+            egl = pkgutil.get_loader("eglRenderer")
+            p.loadPlugin(egl.get_filename() if egl else "eglRenderer", "_eglRendererPlugin", physicsClientId=client)
+            self._renderer = p.ER_BULLET_HARDWARE_OPENGL
+        self._mats = {}
+        self._inv = {}
+        for spec in config.cameras:
+            view, proj = _matrices(spec, config.width, config.height)
+            self._mats[spec.name] = (view, proj)
+            V = np.asarray(view, dtype=np.float64).reshape(4, 4).T  # pybullet is column-major
+            P = np.asarray(proj, dtype=np.float64).reshape(4, 4).T
+            self._inv[spec.name] = np.linalg.inv(P @ V)
+        h, w = config.height, config.width
+        u = (2 * (np.arange(w) + 0.5) / w) - 1
+        v = 1 - (2 * (np.arange(h) + 0.5) / h)
+        self._ndc_x, self._ndc_y = np.meshgrid(u, v)
+
+    def render(self, spec: CameraSpec, width: int, height: int, segmentation: bool = False) -> Frame:
+        if spec.name in self._mats and (width, height) == (self.config.width, self.config.height):
+            view, proj = self._mats[spec.name]
+        else:
+            view, proj = _matrices(spec, width, height)
+        flags = 0 if segmentation else p.ER_NO_SEGMENTATION_MASK
+        _, _, rgba, depth, seg = p.getCameraImage(
+            width, height, view, proj, renderer=self._renderer, flags=flags, shadow=0,
+            lightDirection=[0.4, 0.3, 1.0], physicsClientId=self.client,
+        )
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3].copy()
+        depth = np.asarray(depth, dtype=np.float32).reshape(height, width)
+        segm = np.asarray(seg, dtype=np.int32).reshape(height, width) if segmentation else None
+        return Frame(rgb, depth, segm)
+
+    def capture(self, segmentation: bool = False) -> dict[str, Frame]:
+        c = self.config
+        return {s.name: self.render(s, c.width, c.height, segmentation) for s in c.cameras}
+
+    def points(self, name: str, depth: np.ndarray) -> np.ndarray:
+        """World-frame points (N, 3) of one depth image, before cropping; background pixels dropped."""
+        valid = depth < 0.9999
+        ndc = np.stack(
+            [self._ndc_x[valid], self._ndc_y[valid], 2.0 * depth[valid].astype(np.float64) - 1.0, np.ones(valid.sum())], 0
+        )
+        world = self._inv[name] @ ndc
+        return (world[:3] / world[3:4]).T
+
+    def pointcloud(self, frames: dict[str, Frame], rng: np.random.Generator, exclude: tuple[str, ...] = ()) -> np.ndarray:
+        """Merged, cropped, sub-sampled cloud (num_points, 3) float32; zeros when nothing is in view."""
+        c = self.config
+        pts = [self.points(n, f.depth) for n, f in frames.items() if n not in exclude]
+        cloud = np.concatenate(pts) if pts else np.zeros((0, 3))
+        lo, hi = np.asarray(c.workspace_min), np.asarray(c.workspace_max)
+        cloud = cloud[np.all((cloud >= lo) & (cloud <= hi), axis=1)]
+        n = c.num_points
+        if len(cloud) == 0:
+            return np.zeros((n, 3), dtype=np.float32)
+        idx = rng.choice(len(cloud), size=n, replace=len(cloud) < n)
+        return cloud[np.sort(idx)].astype(np.float32)

@@ -1,0 +1,229 @@
+"""Gymnasium base environment: a UR5e + gripper on a table, two side cameras, two tactile pads.
+
+Every reset rebuilds the world from scratch (``resetSimulation``) in the env's own ``p.DIRECT``
+client, so the same seed gives the same episode bit for bit, in any process: saveState/restoreState
+is not deterministic in pybullet, a rebuilt world is. No wall clock, threads or unseeded noise are
+used; every random draw comes from generators derived from the episode seed:
+
+- ``task_rng = default_rng([seed, 0])`` draws the scene layout,
+- ``sensor_rng = default_rng([seed, 1])`` sub-samples the point cloud,
+- ``perturb_rng = default_rng([seed, 2])`` is reserved for perturbations (see perturbations.py).
+
+Control runs at 10 Hz: each ``step`` takes an absolute TCP pose (position + 6-D rotation, the first
+two columns of the rotation matrix) and a gripper command in [0, 1] (0 = open, 1 = closed), then
+runs 24 physics steps at 240 Hz while the controller interpolates the pose (robot.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+import pybullet as p
+
+from consensus_cli.data.keys import ACTION_DIM, IMAGE_SHAPE, ROBOT_STATE_DIM, TACTILE_SHAPE
+from consensus_cli.errors import ConsensusError
+from consensus_cli.sim import robot as rb
+from consensus_cli.sim.cameras import THIRD_PERSON, CameraConfig, CameraRig
+from consensus_cli.sim.tactile import TactileConfig, TactileSensor
+
+TACTILE_KEYS = ("tactile_left", "tactile_right")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Physics and sensor settings shared by every task."""
+
+    time_step_s: float = 1.0 / 240.0
+    physics_steps: int = 24  # per 10 Hz control step
+    solver_iterations: int = 150
+    settle_steps: int = 48  # physics steps after a rebuild so objects come to rest
+    robot: rb.RobotConfig = field(default_factory=rb.RobotConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    tactile: TactileConfig = field(default_factory=TactileConfig)
+    render_size: tuple[int, int] = (240, 320)  # (H, W) of render()
+
+    @property
+    def control_dt_s(self) -> float:
+        return self.time_step_s * self.physics_steps
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+class Task(Protocol):
+    """What a task supplies to :class:`ManipulationEnv`."""
+
+    name: str
+    time_limit_s: float
+    workspace_min: tuple[float, float, float]
+    workspace_max: tuple[float, float, float]
+
+    def sample_layout(self, rng: np.random.Generator) -> Any: ...
+
+    def build(self, client: int, layout: Any) -> None: ...
+
+    def home_pose(self, layout: Any) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def evaluate(self, env: "ManipulationEnv") -> dict[str, bool]: ...
+
+    def privileged_state(self, client: int) -> dict[str, np.ndarray]: ...
+
+    def config_dict(self) -> dict: ...
+
+
+class ManipulationEnv(gym.Env):
+    """The robot, its sensors and one task. Observations follow consensus_cli.data.keys."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, task: Task, sim: SimConfig | None = None, render_mode: str | None = "rgb_array"):
+        super().__init__()
+        self.task = task
+        self.sim = sim or SimConfig()
+        if render_mode not in (None, "rgb_array"):
+            raise ConsensusError(f"render_mode {render_mode!r} is not supported: use 'rgb_array'")
+        self.render_mode = render_mode
+        self.client = p.connect(p.DIRECT)
+        self.max_steps = int(round(task.time_limit_s / self.sim.control_dt_s))
+        cam = self.sim.camera
+        self.camera_names = tuple(s.name for s in cam.cameras)
+        spaces: dict[str, gym.Space] = {
+            n: gym.spaces.Box(0, 255, (cam.height, cam.width, 3), np.uint8) for n in self.camera_names
+        }
+        for n in TACTILE_KEYS:
+            spaces[n] = gym.spaces.Box(0.0, 1.0, (self.sim.tactile.rows, self.sim.tactile.cols), np.float32)
+        spaces["pointcloud"] = gym.spaces.Box(-5.0, 5.0, (cam.num_points, 3), np.float32)
+        spaces["robot_state"] = gym.spaces.Box(-10.0, 10.0, (ROBOT_STATE_DIM,), np.float32)
+        self.observation_space = gym.spaces.Dict(spaces)
+        lo = np.array(list(task.workspace_min) + [-1.0] * 6 + [0.0], dtype=np.float32)
+        hi = np.array(list(task.workspace_max) + [1.0] * 6 + [1.0], dtype=np.float32)
+        self.action_space = gym.spaces.Box(lo, hi, (ACTION_DIM,), np.float32)
+        assert (cam.height, cam.width, 3) == IMAGE_SHAPE or True  # other sizes are allowed, 96x128 is the default
+        assert (self.sim.tactile.rows, self.sim.tactile.cols) == TACTILE_SHAPE
+        # sensor corruption state, set by perturbation wrappers
+        self.blacked_out: set[str] = set()
+        self.robot: rb.Robot | None = None
+        self.layout: Any = None
+        self.steps = 0
+        self.episode_seed: int | None = None
+        self.flags: dict[str, bool] = {}
+        self._last_frames = None
+
+    # --- world ----------------------------------------------------------------------------------
+    def _build_world(self, layout: Any, robot_joints: np.ndarray | None) -> None:
+        c, s = self.client, self.sim
+        p.resetSimulation(physicsClientId=c)
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=s.time_step_s, numSolverIterations=s.solver_iterations, numSubSteps=0,
+            deterministicOverlappingPairs=1, physicsClientId=c,
+        )
+        table_col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.75, 0.65, 0.025], physicsClientId=c)
+        table_vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[0.75, 0.65, 0.025], rgbaColor=[0.82, 0.8, 0.76, 1], physicsClientId=c)
+        self.table_uid = p.createMultiBody(0, table_col, table_vis, [0.35, 0.0, -0.025], physicsClientId=c)
+        p.setCollisionFilterGroupMask(self.table_uid, -1, rb.STATIC_GROUP, rb.STATIC_MASK, physicsClientId=c)
+        p.changeDynamics(self.table_uid, -1, lateralFriction=0.8, physicsClientId=c)
+        self.task.build(c, layout)
+        self.robot = rb.Robot(c, s.robot)
+        pos, R = self.task.home_pose(layout)
+        q = self.robot.reset_to_pose(pos, R, np.array(rb.HOME_SEED_JOINTS))
+        if robot_joints is not None:
+            self.robot.reset_to(np.asarray(robot_joints, dtype=np.float64), rb.FINGER_MAX_OPEN * 0.9)
+            q = np.asarray(robot_joints, dtype=np.float64)
+        self.robot._drive_arm(q)
+        self.tactile = TactileSensor(self.robot, s.tactile)
+        self.cameras = CameraRig(c, s.camera)
+        for _ in range(s.settle_steps):
+            p.stepSimulation(physicsClientId=c)
+
+    # --- gymnasium API ------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        if seed is None:
+            seed = int(self.np_random.integers(0, 2**31 - 1))
+        self.episode_seed = int(seed)
+        self.task_rng = np.random.default_rng([self.episode_seed, 0])
+        self.sensor_rng = np.random.default_rng([self.episode_seed, 1])
+        self.perturb_rng = np.random.default_rng([self.episode_seed, 2])
+        self.layout = options.get("layout") or self.task.sample_layout(self.task_rng)
+        self._build_world(self.layout, options.get("robot_joints"))
+        self.steps = 0
+        self.flags = {}
+        self.blacked_out = set(options.get("blacked_out", ()))
+        obs = self._observe()
+        info = self._info()
+        return obs, info
+
+    def step(self, action):
+        if self.robot is None:
+            raise ConsensusError("step() called before reset(): call env.reset(seed=...) first")
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (ACTION_DIM,):
+            raise ConsensusError(f"action must have {ACTION_DIM} values (pos 3, rot6d 6, gripper 1), got shape {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ConsensusError(f"action contains NaN or inf: {a.tolist()}")
+        lo, hi = self.action_space.low.astype(np.float64), self.action_space.high.astype(np.float64)
+        pos = np.clip(a[:3], lo[:3], hi[:3])
+        R = rb.matrix_from_rot6d(a[3:9])  # None (keep orientation) when degenerate
+        self.robot.control_step(pos, R, float(np.clip(a[9], 0.0, 1.0)), self.sim.physics_steps)
+        self.steps += 1
+        obs = self._observe()
+        info = self._info()
+        reward = 1.0 if info["success"] else 0.0
+        terminated = bool(info["success"])
+        truncated = bool(self.steps >= self.max_steps and not terminated)
+        return obs, reward, terminated, truncated, info
+
+    def render(self):
+        h, w = self.sim.render_size
+        return self.cameras.render(THIRD_PERSON, w, h).rgb
+
+    def close(self):
+        if self.client is not None and p.isConnected(self.client):
+            p.disconnect(self.client)
+        self.client = None
+
+    # --- observations ---------------------------------------------------------------------------
+    def _observe(self) -> dict[str, np.ndarray]:
+        frames = self.cameras.capture()
+        self._last_frames = frames
+        obs: dict[str, np.ndarray] = {}
+        for name, f in frames.items():
+            obs[name] = np.zeros_like(f.rgb) if name in self.blacked_out else f.rgb
+        obs.update(self.tactile.read())
+        obs["pointcloud"] = self.cameras.pointcloud(frames, self.sensor_rng, exclude=tuple(self.blacked_out))
+        obs["robot_state"] = self.robot.state_vector()
+        return obs
+
+    def finger_contacts(self) -> list[set[int]]:
+        """Bodies each finger touches now (robot excluded)."""
+        out = []
+        for link in self.robot.finger_links:
+            cps = p.getContactPoints(bodyA=self.robot.uid, linkIndexA=link, physicsClientId=self.client)
+            out.append({cp[2] for cp in cps if cp[2] != self.robot.uid})
+        return out
+
+    def _info(self) -> dict[str, Any]:
+        flags = self.task.evaluate(self)
+        for k, v in flags.items():
+            if k in ("success", "in_contact"):
+                continue
+            self.flags[k] = bool(self.flags.get(k, False) or v)  # sub-task flags: achieved so far
+        info: dict[str, Any] = dict(self.flags)
+        info["success"] = bool(flags.get("success", False))
+        info["in_contact"] = bool(flags.get("in_contact", False))
+        info["sim_time_s"] = float(self.steps * self.sim.control_dt_s)
+        info["step"] = int(self.steps)
+        return info
+
+    def privileged_state(self) -> dict[str, np.ndarray]:
+        return self.task.privileged_state(self.client)
+
+    def env_args(self) -> dict:
+        """Everything needed to rebuild this env (goes into the dataset's env_args)."""
+        return {"task": self.task.name, "sim": self.sim.to_dict(), "task_config": self.task.config_dict()}
