@@ -273,18 +273,19 @@ def slerp_matrix(R0: np.ndarray, R1: np.ndarray, t: float) -> np.ndarray:
 
 
 def rotation_angle_axis(R: np.ndarray) -> tuple[float, np.ndarray]:
+    """Angle and unit axis of a rotation matrix (robust near 0 and pi)."""
     c = float(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))
     angle = math.acos(c)
-    if angle < 1e-9:
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    nw = float(np.linalg.norm(w))
+    if angle < 1e-6 or (nw < 1e-9 and angle < 1.0):
         return 0.0, np.array([0.0, 0.0, 1.0])
-    if abs(math.pi - angle) < 1e-6:
-        # 180 degrees: axis from the largest diagonal of (R + I)/2
+    if nw < 1e-6:  # near 180 degrees: axis from the largest diagonal of (R + I) / 2
         M = (R + np.eye(3)) / 2
         i = int(np.argmax(np.diag(M)))
         axis = M[:, i] / math.sqrt(max(M[i, i], 1e-12))
         return angle, axis / np.linalg.norm(axis)
-    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * math.sin(angle))
-    return angle, axis / np.linalg.norm(axis)
+    return angle, w / nw
 
 
 def axis_angle_matrix(axis: np.ndarray, angle: float) -> np.ndarray:

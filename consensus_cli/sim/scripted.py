@@ -1,0 +1,155 @@
+"""Scripted expert for the occluded-marker task: a fixed probing search that ends when touch says "marker".
+
+The expert uses privileged state only in ways a sensing policy can imitate:
+
+- it knows the container pose (the cameras see the container);
+- it probes the container's slots in a fixed cyclic order (0, 1, 2, 0, ...), never going straight to
+  the hidden marker: descend with the gripper open, close, feel;
+- the "feel" decision is whether both fingers hold the marker, which is exactly what the tactile
+  image shows (thin line = marker, full band = distractor, nothing = empty slot; the gripper width
+  is the same for marker and distractor). If yes it lifts, otherwise it opens, rises just enough to
+  clear the objects and moves to the next slot.
+
+Per-seed variation (from ``default_rng([seed, 3])``): travel speed, approach height and how long
+it waits after closing, so demonstrations are not all identical in time.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from consensus_cli.sim import robot as rb
+from consensus_cli.sim.tasks.occluded_marker import OccludedMarkerEnv
+
+PROBE_TCP_Z = 0.019  # pad centre height when probing: fingertips 1 mm above the container floor
+CLEAR_TCP_Z = 0.048  # fingertips clear the 16 mm objects when travelling between slots
+
+
+class ScriptedExpert:
+    """Policy-like object: ``attach_env(env)``, ``reset()``, ``act(obs) -> (10,)`` float32."""
+
+    obs_keys = ["robot_state"]
+    task = "occluded_marker"
+
+    def __init__(self, env: OccludedMarkerEnv | None = None):
+        self.env = env
+        self.last_info: dict = {}
+
+    def attach_env(self, env) -> None:
+        self.env = env.unwrapped
+
+    def reset(self) -> None:
+        env = self.env
+        if env is None:
+            raise RuntimeError("ScriptedExpert needs the env: call attach_env(env) before reset()")
+        seed = env.episode_seed if env.episode_seed is not None else 0
+        rng = np.random.default_rng([seed, 3])
+        self.speed = float(rng.uniform(0.022, 0.029))  # m per control step (max 0.03)
+        self.approach_z = float(env.task.rim_z + rng.uniform(0.05, 0.08))
+        self.hold_steps = int(rng.integers(1, 3))
+        self.phase = "approach"
+        self.slot = 0
+        self.timer = 0
+        self.probes = 0
+        self.cmd_pos = env.robot.target_pos.copy()
+        self.gripper = 0.0
+        self.yaw = self._grip_yaw()
+
+    def _grip_yaw(self) -> float:
+        return float(self.env.layout.container_yaw)
+
+    def _slot_xy(self, slot: int) -> np.ndarray:
+        task = self.env.task
+        return task.to_world(self.env.layout, (task.slot_centers()[slot], 0.0))
+
+    def _move_towards(self, goal: np.ndarray, speed: float) -> bool:
+        d = goal - self.cmd_pos
+        n = float(np.linalg.norm(d))
+        if n <= speed:
+            self.cmd_pos = goal.copy()
+            return True
+        self.cmd_pos = self.cmd_pos + d * (speed / n)
+        return False
+
+    def _holding_marker(self) -> bool:
+        contacts = self.env.finger_contacts()
+        return all(self.env.task.marker_uid in s for s in contacts)
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        env, task = self.env, self.env.task
+        width = float(obs["robot_state"][9])
+        sxy = self._slot_xy(self.slot)
+        if self.phase == "approach":
+            if self._move_towards(np.array([sxy[0], sxy[1], self.approach_z]), self.speed):
+                self.phase = "descend"
+        elif self.phase == "descend":
+            goal = np.array([sxy[0], sxy[1], PROBE_TCP_Z])
+            slow = 0.6 * self.speed if self.cmd_pos[2] < task.rim_z else self.speed
+            if self._move_towards(goal, slow):
+                self.phase, self.timer = "close", 0
+        elif self.phase == "close":
+            self.gripper = 1.0
+            self.timer += 1
+            if self.timer >= 4 + self.hold_steps:
+                if self._holding_marker():
+                    self.phase = "lift"
+                else:
+                    self.phase, self.timer = "open", 0
+                    self.probes += 1
+        elif self.phase == "lift":
+            if not self._holding_marker() and self.cmd_pos[2] > PROBE_TCP_Z + 0.01:
+                # slipped: feel again where it fell
+                self.phase, self.timer = "open", 0
+            else:
+                self._move_towards(np.array([sxy[0], sxy[1], task.rim_z + 0.12]), 0.8 * self.speed)
+        elif self.phase == "open":
+            self.gripper = 0.0
+            self.timer += 1
+            if self.timer >= 3 and width > 0.07:
+                self.phase = "raise"
+        elif self.phase == "raise":
+            if self._move_towards(np.array([self.cmd_pos[0], self.cmd_pos[1], CLEAR_TCP_Z]), self.speed):
+                self.slot = (self.slot + 1) % task.config.n_slots
+                self.phase = "traverse"
+        elif self.phase == "traverse":
+            if self._move_towards(np.array([sxy[0], sxy[1], CLEAR_TCP_Z]), self.speed):
+                self.phase = "descend"
+        R = rb.top_down_rotation(self.yaw)
+        self.last_info = {"phase": self.phase, "slot": self.slot}
+        return np.concatenate([self.cmd_pos, rb.rot6d_from_matrix(R), [self.gripper]]).astype(np.float32)
+
+
+def run_expert_episode(env, seed: int, record: bool = False, options: dict | None = None) -> dict:
+    """Run the scripted expert on one seed; with ``record`` keep obs/actions/states for a dataset."""
+    expert = ScriptedExpert()
+    expert.attach_env(env)
+    obs, info = env.reset(seed=seed, options=options)
+    expert.reset()
+    keys = list(obs)
+    buf = {k: [] for k in keys} if record else None
+    actions, rewards, dones, states = [], [], [], {}
+    u = env.unwrapped
+    while True:
+        a = expert.act(obs)
+        if record:
+            for k in keys:
+                buf[k].append(obs[k])
+            for k, v in u.privileged_state().items():
+                states.setdefault(k, []).append(v)
+        obs, r, term, trunc, info = env.step(a)
+        actions.append(a)
+        rewards.append(r)
+        dones.append(term or trunc)
+        if term or trunc:
+            break
+    out = {"seed": seed, "success": bool(info["success"]), "steps": len(actions), "info": info,
+           "completion_time_s": float(info["sim_time_s"]), "probes": expert.probes}
+    if record:
+        out["obs"] = {k: np.stack(v) for k, v in buf.items()}
+        out["actions"] = np.stack(actions).astype(np.float32)
+        out["rewards"] = np.asarray(rewards, dtype=np.float32)
+        out["dones"] = np.asarray(dones, dtype=bool)
+        out["states"] = {k: np.stack(v) for k, v in states.items()}
+    return out
