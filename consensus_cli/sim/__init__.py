@@ -1,0 +1,19 @@
+"""Simulation: a UR5e with tactile pads and side cameras in pybullet, tasks, scripted experts.
+
+Public entry points: :func:`make_env`, :func:`canonical_task`, :func:`benchmark_env`;
+``gymnasium.make("consensus/OccludedMarker-v0")`` after importing this package.
+"""
+
+from consensus_cli.sim.registry import ALIASES, TASKS, canonical_task, make_env, register_all
+
+register_all()
+
+
+def benchmark_env(steps: int = 200, task: str = "occluded_marker", seed: int = 0) -> dict:
+    """Env steps per second with all sensors on (this process, one core); see bench.py."""
+    from consensus_cli.sim.bench import benchmark_env as _bench
+
+    return _bench(steps=steps, task=task, seed=seed)
+
+
+__all__ = ["ALIASES", "TASKS", "benchmark_env", "canonical_task", "make_env", "register_all"]

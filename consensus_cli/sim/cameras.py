@@ -35,7 +35,7 @@ DEFAULT_CAMERAS = (
     CameraSpec("rgb_left", eye=(0.55, 0.62, 0.30), target=(0.53, 0.0, 0.05)),
     CameraSpec("rgb_right", eye=(0.55, -0.62, 0.30), target=(0.53, 0.0, 0.05)),
 )
-THIRD_PERSON = CameraSpec("third_person", eye=(1.25, 0.55, 0.75), target=(0.45, 0.0, 0.08), fov_deg=40.0)
+THIRD_PERSON = CameraSpec("third_person", eye=(1.30, -0.75, 0.85), target=(0.35, 0.0, 0.10), fov_deg=45.0)
 
 
 @dataclass(frozen=True)

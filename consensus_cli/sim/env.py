@@ -114,7 +114,7 @@ class ManipulationEnv(gym.Env):
         self._last_frames = None
 
     # --- world ----------------------------------------------------------------------------------
-    def _build_world(self, layout: Any, robot_joints: np.ndarray | None) -> None:
+    def _build_world(self, layout: Any, start_tcp: tuple | None) -> None:
         c, s = self.client, self.sim
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
@@ -130,10 +130,13 @@ class ManipulationEnv(gym.Env):
         self.task.build(c, layout)
         self.robot = rb.Robot(c, s.robot)
         pos, R = self.task.home_pose(layout)
-        q = self.robot.reset_to_pose(pos, R, np.array(rb.HOME_SEED_JOINTS))
-        if robot_joints is not None:
-            self.robot.reset_to(np.asarray(robot_joints, dtype=np.float64), rb.FINGER_MAX_OPEN * 0.9)
-            q = np.asarray(robot_joints, dtype=np.float64)
+        seed_q = np.array(rb.HOME_SEED_JOINTS)
+        if start_tcp is not None:  # (pos, rot6d[, seed joints]): start where a previous execution ended
+            pos = np.asarray(start_tcp[0], dtype=np.float64)
+            R = rb.matrix_from_rot6d(np.asarray(start_tcp[1])) if rb.matrix_from_rot6d(np.asarray(start_tcp[1])) is not None else R
+            if len(start_tcp) > 2:
+                seed_q = np.asarray(start_tcp[2], dtype=np.float64)
+        q = self.robot.reset_to_pose(pos, R, seed_q)
         self.robot._drive_arm(q)
         self.tactile = TactileSensor(self.robot, s.tactile)
         self.cameras = CameraRig(c, s.camera)
@@ -142,6 +145,9 @@ class ManipulationEnv(gym.Env):
 
     # --- gymnasium API ------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Rebuild the world for `seed`. Options: ``layout`` (a task Layout to use instead of sampling),
+        ``start_tcp`` ((pos, rot6d[, seed joints]) to start from instead of home), ``blacked_out``
+        (camera names that return black images)."""
         super().reset(seed=seed)
         options = dict(options or {})
         if seed is None:
@@ -151,7 +157,7 @@ class ManipulationEnv(gym.Env):
         self.sensor_rng = np.random.default_rng([self.episode_seed, 1])
         self.perturb_rng = np.random.default_rng([self.episode_seed, 2])
         self.layout = options.get("layout") or self.task.sample_layout(self.task_rng)
-        self._build_world(self.layout, options.get("robot_joints"))
+        self._build_world(self.layout, options.get("start_tcp"))
         self.steps = 0
         self.flags = {}
         self.blacked_out = set(options.get("blacked_out", ()))

@@ -100,7 +100,8 @@ def _inertial(m: float, com: tuple[float, float, float], inertia: tuple[float, f
 
 def _shape(geom: str, xyz, rpy=(0.0, 0.0, 0.0), rgba="0.6 0.65 0.7 1", collide: bool = True) -> str:
     origin = f'<origin xyz="{xyz[0]:.6f} {xyz[1]:.6f} {xyz[2]:.6f}" rpy="{rpy[0]:.6f} {rpy[1]:.6f} {rpy[2]:.6f}"/>'
-    out = f'<visual>{origin}<geometry>{geom}</geometry><material name="m"><color rgba="{rgba}"/></material></visual>'
+    mat = "c" + rgba.replace(" ", "_")  # one material per colour: URDF materials are shared by name
+    out = f'<visual>{origin}<geometry>{geom}</geometry><material name="{mat}"><color rgba="{rgba}"/></material></visual>'
     if collide:
         out += f"<collision>{origin}<geometry>{geom}</geometry></collision>"
     return out

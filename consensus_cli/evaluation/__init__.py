@@ -1,0 +1,1 @@
+"""Evaluation: rollouts of policies in simulation and their metrics."""

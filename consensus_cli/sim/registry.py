@@ -1,0 +1,56 @@
+"""Task names, aliases and the gymnasium registration of the simulated tasks.
+
+``make_env("occluded-marker", **kwargs)`` builds the env directly (no gymnasium wrappers, so the
+env is exactly as deterministic as its seed). ``gymnasium.make("consensus/OccludedMarker-v0")``
+works too once ``consensus_cli.sim`` is imported. Keyword arguments override fields of the task's
+config (e.g. ``time_limit_s=20``) or of :class:`~consensus_cli.sim.env.SimConfig`.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from consensus_cli.errors import ConsensusError
+
+# canonical task name -> (gymnasium id, entry point)
+TASKS: dict[str, tuple[str, str]] = {
+    "occluded_marker": ("consensus/OccludedMarker-v0", "consensus_cli.sim.tasks.occluded_marker:OccludedMarkerEnv"),
+}
+ALIASES: dict[str, str] = {
+    "occluded-marker": "occluded_marker",
+    "occludedmarker": "occluded_marker",
+    "marker": "occluded_marker",
+    "consensus/occludedmarker-v0": "occluded_marker",
+}
+
+
+def canonical_task(name: str) -> str:
+    """The canonical name of a task given any of its aliases (case-insensitive)."""
+    if not isinstance(name, str) or not name.strip():
+        raise ConsensusError(f"no task given: use one of {sorted(TASKS)} (aliases: {sorted(ALIASES)})")
+    key = name.strip().lower()
+    if key in TASKS:
+        return key
+    if key in ALIASES:
+        return ALIASES[key]
+    raise ConsensusError(f"unknown task {name!r}: available tasks are {sorted(TASKS)} (aliases: {sorted(ALIASES)})")
+
+
+def make_env(task_name: str, **kwargs):
+    """Construct the env of a task (any alias) with config overrides as keyword arguments."""
+    gym_id, entry = TASKS[canonical_task(task_name)]
+    module, cls = entry.split(":")
+    env_cls = getattr(importlib.import_module(module), cls)
+    try:
+        return env_cls(**kwargs)
+    except TypeError as e:
+        raise ConsensusError(f"bad options for task {task_name!r}: {e}") from e
+
+
+def register_all() -> None:
+    """Register every task with gymnasium (idempotent)."""
+    import gymnasium
+
+    for gym_id, entry in TASKS.values():
+        if gym_id not in gymnasium.registry:
+            gymnasium.register(id=gym_id, entry_point=entry)
