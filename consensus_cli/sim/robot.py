@@ -390,7 +390,7 @@ class Robot:
         for k, j in enumerate(self.arm_joints):
             p.setJointMotorControl2(
                 self.uid, j, p.POSITION_CONTROL, targetPosition=float(q[k]), force=JOINT_TORQUES[k],
-                maxVelocity=JOINT_SPEED, positionGain=0.3, velocityGain=1.0, physicsClientId=self.client,
+                maxVelocity=JOINT_SPEED, positionGain=1.0, velocityGain=1.0, physicsClientId=self.client,
             )
 
     def _drive_fingers(self, cmd: float) -> None:

@@ -1,0 +1,169 @@
+"""Simulation commands: ``collect``, ``render``, ``rollout``. The main app calls :func:`register`."""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from consensus_cli.errors import ConsensusError
+
+DEFAULT_COLLECT_EPISODES = 10  # small, for a quick first dataset; the paper's marker task used 80
+
+
+def _fail(e: Exception) -> None:
+    typer.echo(f"error: {e}", err=True)
+    raise typer.Exit(code=2)
+
+
+def collect(
+    task: str = typer.Option("occluded-marker", "--task", help="task name (alias: occluded-marker)"),
+    episodes: int = typer.Option(DEFAULT_COLLECT_EPISODES, "--episodes", "-n",
+                                 help=f"successful demonstrations to keep (default {DEFAULT_COLLECT_EPISODES}; the paper used 80)"),
+    out: Path = typer.Option(Path("demos.h5"), "--out", "-o", help="dataset to write (HDF5, robomimic layout)"),
+    seed: int = typer.Option(0, "--seed", help="first seed; seeds seed, seed+1, ... are tried in order"),
+    workers: int = typer.Option(1, "--workers", "-j", help="parallel processes (same result as serial)"),
+    valid_fraction: float = typer.Option(0.1, "--valid-fraction", help="fraction of demos in the validation split"),
+) -> None:
+    """Run the scripted expert and write its successful episodes as a dataset."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    try:
+        from consensus_cli.data.dataset import write_dataset
+        from consensus_cli.sim import canonical_task
+        from consensus_cli.sim.collect import collect_demos
+
+        name = canonical_task(task)
+        console = Console(stderr=True)
+        with Progress(TextColumn("collect"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[note]}"),
+                      TimeElapsedColumn(), console=console, transient=True) as prog:
+            bar = prog.add_task("collect", total=episodes, note="")
+            stats = {"ok": 0, "fail": 0}
+
+            def tick(s: int, ok: bool) -> None:
+                stats["ok" if ok else "fail"] += 1
+                prog.update(bar, completed=min(stats["ok"], episodes), note=f"seed {s}, {stats['fail']} failed")
+
+            res = collect_demos(name, episodes, seed, workers=workers, progress=tick)
+        write_dataset(out, res.episodes, task=name, env_args=res.env_args, valid_fraction=valid_fraction, seed=seed)
+    except ConsensusError as e:
+        _fail(e)
+    steps = sum(len(e) for e in res.episodes)
+    times = [e.attrs["completion_time_s"] for e in res.episodes]
+    typer.echo(
+        f"wrote {out}: {len(res.episodes)} demonstrations, {steps} steps, task {name}, seeds "
+        f"{res.tried[0]}..{res.tried[-1]} ({len(res.failed)} failed and skipped), "
+        f"mean completion {sum(times) / len(times):.1f} s simulated"
+    )
+    typer.echo(f"next: consensus train-expert {out} --modality rgb --out rgb.st")
+
+
+def render(
+    task: str = typer.Option("occluded-marker", "--task"),
+    seed: int = typer.Option(3, "--seed"),
+    out: Path = typer.Option(Path("frame.png"), "--out", "-o", help="PNG to write"),
+    steps: int = typer.Option(0, "--steps", help="scripted-expert steps to run before rendering"),
+) -> None:
+    """Write one composite frame: third-person view, both cameras, both tactile images."""
+    try:
+        from consensus_cli.sim.render import render_task_frame
+
+        frame = render_task_frame(task, seed, out, steps=steps)
+    except ConsensusError as e:
+        _fail(e)
+    typer.echo(f"wrote {out} ({frame.shape[1]}x{frame.shape[0]})")
+
+
+def _scripted_policy():
+    from consensus_cli.sim.scripted import ScriptedExpert
+
+    return ScriptedExpert()
+
+
+def rollout(
+    policy: str = typer.Argument("policy.json", help="manifest (.json) or expert file (.st); 'scripted' for the scripted expert"),
+    task: Optional[str] = typer.Option(None, "--task", help="task; defaults to the task the policy was trained on"),
+    episodes: int = typer.Option(50, "--episodes", "-n"),
+    seed: int = typer.Option(1000, "--seed", help="first evaluation seed (must not overlap the training data's seeds)"),
+    perturb: List[str] = typer.Option([], "--perturb", "-p",
+                                      help="perturbation spec, repeatable: snatch[@N], occlude-camera:rgb_left@20, "
+                                           "reposition, tactile-noise:0.1, camera-noise:0.05"),
+    video: Optional[Path] = typer.Option(None, "--video", help="write an mp4 of the first --video-episodes episodes"),
+    video_episodes: int = typer.Option(1, "--video-episodes"),
+    workers: int = typer.Option(1, "--workers", "-j"),
+    out: Path = typer.Option(Path("results.json"), "--out", "-o", help="results JSON (summary and per episode)"),
+) -> None:
+    """Evaluate a policy in simulation: success rate (95% Wilson CI), completion time, sub-task rates."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.table import Table
+
+    from consensus_cli.fileio import write_json_atomic
+
+    try:
+        from consensus_cli.evaluation.rollout import run_rollouts, write_video
+        from consensus_cli.sim.perturbations import parse_perturbations
+
+        parse_perturbations(perturb)  # fail fast on a bad spec, before loading anything
+        if policy == "scripted":
+            factory = _scripted_policy
+            pol_task, train_seeds = "occluded_marker", None
+        else:
+            if not Path(policy).exists():
+                raise ConsensusError(f"policy file {policy} not found: pass a manifest (.json) or expert file (.st)")
+            from consensus_cli.policy.loading import load_policy
+
+            loaded = load_policy(policy, device="cpu")
+            pol_task, train_seeds = getattr(loaded, "task", None), getattr(loaded, "train_seeds", None)
+            factory = functools.partial(load_policy, policy, device="cpu")
+        use_task = task or pol_task
+        if not use_task:
+            raise ConsensusError("the policy does not say which task it was trained on: pass --task occluded-marker")
+        console = Console(stderr=True)
+        with Progress(TextColumn("rollout"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[note]}"),
+                      TimeElapsedColumn(), console=console, transient=True) as prog:
+            bar = prog.add_task("rollout", total=episodes, note="")
+            done = {"n": 0, "ok": 0}
+
+            def tick(r) -> None:
+                done["n"] += 1
+                done["ok"] += int(r.success)
+                prog.update(bar, completed=done["n"], note=f"{done['ok']}/{done['n']} succeeded")
+
+            if policy != "scripted" and workers == 1:
+                summary, frames = run_rollouts(loaded, task=use_task, episodes=episodes, seed=seed, perturbations=perturb,
+                                               workers=1, train_seeds=train_seeds,
+                                               video_episodes=video_episodes if video else 0, progress=tick)
+            else:
+                summary, frames = run_rollouts(policy_factory=factory, task=use_task, episodes=episodes, seed=seed,
+                                               perturbations=perturb, workers=workers, train_seeds=train_seeds,
+                                               video_episodes=video_episodes if video else 0, progress=tick)
+        result = summary.to_dict()
+        result["policy"] = str(policy)
+        write_json_atomic(out, result)
+        if video:
+            write_video(video, frames)
+    except ConsensusError as e:
+        _fail(e)
+    table = Table(title=f"{policy} on {result['task']} ({result['episodes']} episodes, seeds {seed}..{seed + episodes - 1})")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    lo, hi = result["success_ci95"]
+    table.add_row("success rate", f"{result['success_rate']:.2f}  [{lo:.2f}, {hi:.2f}] 95% Wilson")
+    table.add_row("mean completion time", f"{result['mean_completion_time_s']:.1f} s (failures = {result['time_limit_s']:.0f} s)")
+    for k, v in result["subtask_rates"].items():
+        table.add_row(f"  {k}", f"{v:.2f}")
+    if result["perturbations"]:
+        table.add_row("perturbations", ", ".join(result["perturbations"]))
+    Console().print(table)
+    typer.echo(f"wrote {out}" + (f" and {video}" if video else ""))
+
+
+def register(app: typer.Typer) -> None:
+    """Add the simulation commands to `app`."""
+    app.command("collect")(collect)
+    app.command("render")(render)
+    app.command("rollout")(rollout)

@@ -1,0 +1,88 @@
+"""Gymnasium API, registration and determinism of the simulated env."""
+
+import hashlib
+import subprocess
+import sys
+import textwrap
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import consensus_cli.sim as sim
+from consensus_cli.errors import ConsensusError
+
+SNIPPET = textwrap.dedent(
+    """
+    import hashlib, numpy as np
+    from consensus_cli.sim import make_env
+    from consensus_cli.sim.scripted import ScriptedExpert
+    env = make_env("occluded-marker")
+    obs, _ = env.reset(seed=11)
+    ex = ScriptedExpert(); ex.attach_env(env); ex.reset()
+    h = hashlib.sha256()
+    for _ in range(6):
+        obs, *_ = env.step(ex.act(obs))
+    for k in sorted(obs):
+        h.update(k.encode()); h.update(np.ascontiguousarray(obs[k]).tobytes())
+    print("HASH", h.hexdigest())
+    """
+)
+
+
+def _hash_in_subprocess():
+    out = subprocess.run([sys.executable, "-c", SNIPPET], capture_output=True, text=True, check=True)
+    return [line for line in out.stdout.splitlines() if line.startswith("HASH")][0]
+
+
+def test_determinism_across_processes():
+    assert _hash_in_subprocess() == _hash_in_subprocess()
+
+
+def test_same_seed_same_obs_in_process_and_keys():
+    env = sim.make_env("occluded_marker")
+    a, info = env.reset(seed=4)
+    b, _ = env.reset(seed=4)
+    c, _ = env.reset(seed=5)
+    assert set(a) == {"rgb_left", "rgb_right", "tactile_left", "tactile_right", "pointcloud", "robot_state"}
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+    assert not np.array_equal(a["pointcloud"], c["pointcloud"])
+    assert a["rgb_left"].shape == (96, 128, 3) and a["rgb_left"].dtype == np.uint8
+    assert a["robot_state"].shape == (16,) and a["robot_state"].dtype == np.float32
+    for k in ("success", "reached", "touched", "grasped", "lifted", "in_contact", "sim_time_s"):
+        assert k in info
+    env.close()
+
+
+def test_check_env_passes():
+    from gymnasium.utils.env_checker import check_env
+
+    env = sim.make_env("occluded-marker")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(env)
+    env.close()
+
+
+def test_registration_and_aliases():
+    env = gym.make("consensus/OccludedMarker-v0")
+    assert env.unwrapped.task.name == "occluded_marker"
+    env.close()
+    assert sim.canonical_task("Occluded-Marker") == "occluded_marker"
+    with pytest.raises(ConsensusError, match="unknown task"):
+        sim.make_env("open-drawer")
+    with pytest.raises(ConsensusError, match="unknown occluded-marker option"):
+        sim.make_env("occluded-marker", wall_hieght=0.1)
+
+
+def test_bad_actions_are_refused():
+    env = sim.make_env("occluded-marker")
+    env.reset(seed=0)
+    with pytest.raises(ConsensusError):
+        env.step(np.zeros(7))
+    with pytest.raises(ConsensusError):
+        env.step(np.full(10, np.nan))
+    env.step(np.zeros(10))  # degenerate rotation: keeps the current orientation
+    env.close()
