@@ -192,6 +192,8 @@ class PerturbedEnv(gym.Wrapper):
         for pz in self._by_kind.get("camera-noise", []):
             if base.steps >= pz.start_step:
                 for k in base.camera_names:
+                    if k in base.blacked_out:  # a covered camera stays black
+                        continue
                     noisy = out[k].astype(np.float64) + rng.normal(0.0, 255.0 * pz.sigma, out[k].shape)
                     out[k] = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
         return out
