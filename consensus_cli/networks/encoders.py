@@ -55,7 +55,7 @@ class ConvTrunk(nn.Module):
     """Small ResNet-style trunk from scratch with GroupNorm (never BatchNorm: EMA + BatchNorm hurts)."""
 
     def __init__(self, in_channels: int, widths: Sequence[int] = (32, 64, 128), n_groups: int = 8,
-                 stem_stride: int = 1):
+                 stem_stride: int = 1, stem_pool: int = 1):
         super().__init__()
         widths = [int(w) for w in widths]
         if not widths:
@@ -64,6 +64,7 @@ class ConvTrunk(nn.Module):
             nn.Conv2d(in_channels, widths[0], 3, stride=stem_stride, padding=1, bias=False),
             _gn(n_groups, widths[0]),
             nn.ReLU(),
+            nn.MaxPool2d(stem_pool, ceil_mode=True) if stem_pool > 1 else nn.Identity(),
         )
         blocks = []
         prev = widths[0]
@@ -122,11 +123,12 @@ class ImageEncoder(nn.Module):
     """
 
     def __init__(self, in_channels: int = 3, out_dim: int = 64, crop_shape: tuple[int, int] | None = None,
-                 widths: Sequence[int] = (32, 64, 128), num_keypoints: int = 32, stem_stride: int = 2):
+                 widths: Sequence[int] = (32, 64, 128), num_keypoints: int = 32, stem_stride: int = 2,
+                 stem_pool: int = 2):
         super().__init__()
         self.in_channels = int(in_channels)
         self.crop_shape = None if crop_shape is None else (int(crop_shape[0]), int(crop_shape[1]))
-        self.trunk = ConvTrunk(in_channels, widths, stem_stride=stem_stride)
+        self.trunk = ConvTrunk(in_channels, widths, stem_stride=stem_stride, stem_pool=stem_pool)  # ResNet stem: /4
         self.keypoints = SpatialSoftmax(self.trunk.out_channels, num_keypoints)
         self.head = nn.Linear(2 * num_keypoints, out_dim)
         self.out_dim = int(out_dim)

@@ -1,0 +1,57 @@
+"""`train-expert` and `inspect`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from consensus_cli.cli.common import console, guarded, next_step, out, parse_csv
+from consensus_cli.training.trainer import TrainConfig
+
+
+def register(app: typer.Typer) -> None:
+    app.command("train-expert", help="Train one modality expert (K diffusion sub-policies) into a .st file.")(guarded(train_expert_cmd))
+    app.command("inspect", help="Show an expert file, router file, manifest or dataset as a table.")(guarded(inspect_cmd))
+
+
+def train_expert_cmd(
+    modality: str = typer.Option(..., "--modality", "-m", help="rgb, tactile, pointcloud, features, or e.g. rgb+tactile with --fusion."),
+    data: Path = typer.Option(Path("demos.h5"), "--data", help="Demonstration dataset (HDF5)."),
+    out_path: Optional[Path] = typer.Option(None, "--out", help="Expert file to write [default: <modality>.st]."),
+    size: str = typer.Option("small", help="Network size: tiny, small, paper, paper-baseline."),
+    subpolicies: int = typer.Option(2, "--subpolicies", "-K", help="Sub-policies K per expert (fusion baselines: 1)."),
+    views: str = typer.Option("modality", help="'modality': each sub-policy its own view; 'init': same input, other init."),
+    fusion: str = typer.Option("none", help="Baselines over joined modalities: concat or moe."),
+    obs_keys: Optional[str] = typer.Option(None, "--obs-keys", help="Comma-separated subset of the modality's keys."),
+    steps: Optional[int] = typer.Option(None, help="Optimizer steps [default: 600 unless --epochs]."),
+    epochs: Optional[int] = typer.Option(None, help="Passes over the training windows (instead of --steps)."),
+    batch_size: int = typer.Option(32, "--batch-size"),
+    lr: float = typer.Option(3e-4, help="AdamW learning rate (cosine schedule with warm-up)."),
+    seed: int = typer.Option(0),
+    device: str = typer.Option("cpu", help="cpu or cuda."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from <out>.state (saved during training)."),
+    action_stats: Optional[Path] = typer.Option(None, "--action-stats", help="Dataset or expert whose action normalization to use (to compose experts trained on different data)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+):
+    from consensus_cli.training.train_expert import train_expert
+
+    out_path = out_path or Path(f"{modality.replace('+', '_')}.st")
+    if steps is None and epochs is None:
+        steps = 600
+    tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device)
+    expert, result = train_expert(data, modality, out_path, size=size, num_subpolicies=subpolicies, views=views,
+                                  fusion=fusion, obs_keys=parse_csv(obs_keys) or None, train_cfg=tcfg,
+                                  action_stats=action_stats, resume=resume, console=console, show_progress=not quiet)
+    from consensus_cli.networks import count_parameters
+    val = "-" if result.val_loss is None else f"{result.val_loss:.4f}"
+    out.print(f"wrote {out_path}: {modality} expert, K={len(expert.subpolicies)}, {count_parameters(expert):,} parameters, "
+              f"{result.steps} steps, train loss {result.train_loss:.4f}, val loss {val}, {result.samples_per_s:.0f} samples/s")
+    next_step(f"consensus compose {out_path} <other>.st --weights 0.5,0.5   (or: consensus rollout {out_path})")
+
+
+def inspect_cmd(path: Path = typer.Argument(..., help="A .st expert/router file, a manifest .json or a dataset .h5.")):
+    from consensus_cli.inspect import inspect_path
+
+    out.print(inspect_path(path))

@@ -1,0 +1,1 @@
+"""Policies: modality experts with K sub-policies, the router, and the composed (consensus) policy."""

@@ -1,0 +1,213 @@
+"""The composed policy: at every denoising step k
+
+    eps(a^k, s, k) = sum_i w_i(s) eps_i(a^k, m_i, k),   eps_i = (1/K_i) sum_j eps_ij
+
+or, with a sub-policy router, sum_ij w_ij eps_ij. The consensus weights come from a manifest: manual
+values or a learned router, computed once per chunk from the observation history (per step k for the
+`timestep` router). A single expert file is the N = 1 case.
+
+Experts whose modality is missing at run time (key absent, or flagged failed) are dropped and the
+remaining weights renormalized.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from consensus_cli.diffusion import SamplerConfig, sample
+from consensus_cli.errors import ConsensusError
+from consensus_cli.policy.expert import ModalityExpert, to_tensors
+from consensus_cli.policy.expert_file import ExpertFile, load_expert
+
+# perturbation hook used by the importance analysis: (obs key, normalized input) -> perturbed input
+InputTransform = Callable[[str, Tensor], Tensor]
+
+
+@dataclass
+class ChunkResult:
+    actions: np.ndarray  # (B, horizon, action_dim), unnormalized
+    weights: np.ndarray  # (B, N) consensus weight per expert (summed over sub-policies), first step
+    subpolicy_weights: list[np.ndarray]  # per expert (B, K_i)
+    dropped: list[str] = field(default_factory=list)
+    info: dict = field(default_factory=dict)
+
+
+def manual_subpolicy_weights(w: Sequence[float], experts: Sequence[ModalityExpert]) -> list[Tensor]:
+    """Manual w_i spread evenly over the expert's sub-policies: w_ij = w_i / K_i."""
+    return [torch.full((len(e.subpolicies),), float(wi) / len(e.subpolicies)) for wi, e in zip(w, experts)]
+
+
+def renormalize(weights: list[Tensor], keep: Sequence[bool]) -> list[Tensor]:
+    """Zero the dropped experts' weights and rescale the rest to sum to one (over experts and sub-policies)."""
+    w = [wi * float(k) for wi, k in zip(weights, keep)]
+    total = sum(wi.sum(-1) for wi in w)
+    if torch.any(total <= 0):
+        raise ConsensusError("every expert with non-zero weight is missing its modality: nothing left to compose")
+    return [wi / total.unsqueeze(-1) for wi in w]
+
+
+class ComposedPolicy:
+    """Sampling from the product of modality experts, with the queues a robot loop needs."""
+
+    def __init__(self, experts: Sequence[ExpertFile], weights: Sequence[float] | None = None, router=None,
+                 sampler: SamplerConfig = SamplerConfig("ddim", 16), n_action_steps: int | None = None,
+                 device: str = "cpu", manifest_path: Path | None = None):
+        if not experts:
+            raise ConsensusError("a composed policy needs at least one expert")
+        if (weights is None) == (router is None):
+            raise ConsensusError("give either manual weights or a router, not both or neither")
+        self.expert_files = list(experts)
+        self.experts = [ef.expert for ef in experts]
+        ref = self.experts[0].cfg
+        self.horizon, self.action_dim, self.n_obs_steps = ref.horizon, ref.action_dim, ref.n_obs_steps
+        self.n_action_steps = n_action_steps or ref.n_action_steps
+        if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
+            raise ConsensusError(f"n_action_steps {self.n_action_steps} exceeds horizon - n_obs_steps + 1 = "
+                                 f"{self.horizon - self.n_obs_steps + 1}")
+        self.schedule = self.experts[0].schedule
+        self.weights = None if weights is None else [float(w) for w in weights]
+        if self.weights is not None and len(self.weights) != len(self.experts):
+            raise ConsensusError(f"{len(self.weights)} weights for {len(self.experts)} experts: give one per expert")
+        self.router = router
+        self.sampler = sampler
+        self.device = device
+        self.manifest_path = manifest_path
+        self.action_normalizer = self.experts[0].normalizers["actions"]
+        self.obs_keys = sorted({k for e in self.experts for k in e.obs_keys})
+        self.modalities = [e.cfg.modality for e in self.experts]
+        prov = experts[0].provenance
+        self.task = prov.get("task")
+        self.train_seeds = sorted({s for ef in experts for s in ef.provenance.get("collection_seeds", [])})
+        self.failed: set[str] = set()
+        self.last_info: dict = {}
+        self.reset()
+
+    # --- construction -------------------------------------------------------------------------------
+    @classmethod
+    def from_expert_file(cls, path: str | os.PathLike, device: str = "cpu", **kw) -> "ComposedPolicy":
+        return cls([load_expert(path, device)], weights=[1.0], device=device, **kw)
+
+    @classmethod
+    def from_manifest(cls, path: str | os.PathLike, device: str = "cpu") -> "ComposedPolicy":
+        from consensus_cli.policy.manifest import load_manifest_policy
+        return load_manifest_policy(path, device)
+
+    # --- consensus weights --------------------------------------------------------------------------
+    def available(self, obs_keys: set[str]) -> list[bool]:
+        """Expert i is usable when all its keys are present and its modality is not flagged failed."""
+        return [all(k in obs_keys for k in e.obs_keys) and not (set(e.cfg.modalities) & self.failed)
+                for e in self.experts]
+
+    def _subpolicy_weights(self, embeddings: list[Tensor | None], keep: list[bool], k: Tensor | None, B: int):
+        if self.router is None:
+            w = [wi.to(self.device).expand(B, -1) for wi in manual_subpolicy_weights(self.weights, self.experts)]
+            return renormalize(w, keep)
+        return self.router(embeddings, k=k, available=keep)
+
+    # --- sampling -----------------------------------------------------------------------------------
+    @torch.no_grad()
+    def predict_chunk(self, obs_history: dict[str, np.ndarray], generator: torch.Generator | None = None,
+                      noise: Tensor | None = None, transform: InputTransform | None = None) -> ChunkResult:
+        """Sample one action chunk from {key: (n_obs, ...)} or batched {key: (B, n_obs, ...)} history."""
+        batched = self._is_batched(obs_history)
+        obs = {k: (v if batched else v[None]) for k, v in obs_history.items()}
+        keep = self.available(set(obs))
+        dropped = [m for m, kp in zip(self.modalities, keep) if not kp]
+        if not any(keep):
+            raise ConsensusError(f"no expert can run: observations {sorted(obs)} lack every expert's keys "
+                                 f"({[e.obs_keys for e in self.experts]}) or all modalities are flagged failed")
+        tens = to_tensors({k: v for k, v in obs.items() if k in self.obs_keys}, self.device)
+        B = next(iter(tens.values())).shape[0]
+        conds: list[list[Tensor] | None] = []
+        for e, kp in zip(self.experts, keep):
+            if not kp:
+                conds.append(None)
+                continue
+            nobs = e.normalize_obs(tens)
+            if transform is not None:
+                nobs = {key: transform(key, x) for key, x in nobs.items()}
+            conds.append(e.conditions(nobs))
+        embeddings = [None if c is None else ModalityExpert.embedding(c) for c in conds]
+        timestep_router = self.router is not None and self.router.per_step
+        fixed = None if timestep_router else self._subpolicy_weights(embeddings, keep, None, B)
+        first: list = []
+
+        def eps_fn(a_k: Tensor, k: Tensor) -> Tensor:
+            w = fixed if fixed is not None else self._subpolicy_weights(embeddings, keep, k, B)
+            if not first:
+                first.append(w)
+            out = torch.zeros_like(a_k)
+            for e, c, wi in zip(self.experts, conds, w):
+                if c is None:
+                    continue
+                eps_ij = e.eps_subpolicies(a_k, k, c)  # (K, B, T, A)
+                out = out + torch.einsum("bk,kbta->bta", wi, eps_ij)  # sum_ij w_ij eps_ij
+            return out
+
+        a0 = sample(eps_fn, (B, self.horizon, self.action_dim), self.schedule, self.sampler,
+                    generator=generator, device=self.device, noise=noise)
+        actions = self.action_normalizer.unnormalize(a0).cpu().numpy()
+        w0 = first[0]
+        sub = [wi.cpu().numpy() for wi in w0]
+        per_expert = np.stack([s.sum(-1) for s in sub], -1)
+        info = {"weights": dict(zip(self.modalities, per_expert[0].round(4).tolist()))}
+        if dropped:
+            info["dropped"] = dropped
+            info["note"] = f"dropped {', '.join(dropped)} (missing or failed); remaining weights renormalized"
+        return ChunkResult(actions=actions, weights=per_expert, subpolicy_weights=sub,
+                           dropped=dropped, info=info)
+
+    def _is_batched(self, obs: dict[str, np.ndarray]) -> bool:
+        for e in self.experts:
+            for k in e.obs_keys:
+                if k in obs:
+                    return obs[k].ndim == len(e.obs_shapes[k]) + 2
+        return False
+
+    # --- the robot loop -----------------------------------------------------------------------------
+    def reset(self, seed: int = 0) -> None:
+        """Clear the queues and reseed the sampler noise: the same seed gives the same rollout."""
+        self._obs: deque = deque(maxlen=self.n_obs_steps)
+        self._actions: deque = deque()
+        self.generator = torch.Generator(device=self.device).manual_seed(int(seed))
+        self.last_info = {}
+
+    def set_failed(self, modalities: Sequence[str]) -> None:
+        """Flag modalities as failed sensors: their experts are dropped from the next chunk on."""
+        self.failed = set(modalities)
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """One action; a new chunk is sampled when the action queue is empty."""
+        obs = {k: np.asarray(v) for k, v in obs.items()}
+        if not self._obs:
+            for _ in range(self.n_obs_steps - 1):
+                self._obs.append(obs)  # pad the history by repeating the first frame
+        self._obs.append(obs)
+        if not self._actions:
+            keys = set.intersection(*(set(o) for o in self._obs))
+            history = {k: np.stack([o[k] for o in self._obs]) for k in keys if k in self.obs_keys}
+            res = self.predict_chunk(history, generator=self.generator)
+            start = self.n_obs_steps - 1
+            self._actions.extend(res.actions[0, start:start + self.n_action_steps])
+            self.last_info = {**res.info, "new_chunk": True}
+        else:
+            self.last_info = {**self.last_info, "new_chunk": False}
+        return self._actions.popleft().astype(np.float32)
+
+
+def load_policy(path: str | os.PathLike, device: str = "cpu") -> ComposedPolicy:
+    """A manifest (.json) or a single expert file (.st) as a runnable policy."""
+    path = Path(path)
+    if not path.exists():
+        raise ConsensusError(f"policy '{path}' does not exist: compose one with `consensus compose` or pass an expert .st")
+    if path.suffix == ".json":
+        return ComposedPolicy.from_manifest(path, device)
+    return ComposedPolicy.from_expert_file(path, device)

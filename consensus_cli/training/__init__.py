@@ -1,0 +1,1 @@
+"""Training: single experts, routers on frozen experts, and joint (end-to-end) consensus training."""

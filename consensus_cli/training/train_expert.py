@@ -1,0 +1,122 @@
+"""`train-expert`: one modality expert, each sub-policy on its own noise-prediction loss."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from rich.console import Console
+
+from consensus_cli.data.dataset import DemoDataset
+from consensus_cli.data.keys import ROBOT_STATE_KEY
+from consensus_cli.data.sampler import WindowSampler
+from consensus_cli.diffusion import NoiseSchedule
+from consensus_cli.errors import ConsensusError
+from consensus_cli.policy.checkpoint import EXPERT_KIND, file_kind, load_tensors
+from consensus_cli.policy.config import ExpertConfig
+from consensus_cli.policy.expert import ModalityExpert
+from consensus_cli.policy.expert_file import save_expert
+from consensus_cli.policy.modalities import get_modality
+from consensus_cli.training.trainer import TrainConfig, Trainer, TrainResult
+
+
+def select_obs_keys(modality: str, available: Sequence[str], data_name: str, obs_keys: Sequence[str] | None = None) -> list[str]:
+    """The dataset keys a (possibly '+'-joined) modality reads, or a user's explicit subset of them."""
+    keys: list[str] = []
+    for m in modality.split("+"):
+        mod = get_modality(m)
+        found = mod.select_keys(available)
+        if not found:
+            raise ConsensusError(f"dataset '{data_name}' has no '{m}' observation (it has {sorted(available)}); "
+                                 f"pick a modality the data carries")
+        keys += found
+    if obs_keys:
+        bad = [k for k in obs_keys if k not in keys]
+        if bad:
+            raise ConsensusError(f"--obs-keys {bad} are not '{modality}' keys of the dataset (those are {keys})")
+        keys = [k for k in keys if k in obs_keys]
+    if ROBOT_STATE_KEY not in available:
+        raise ConsensusError(f"dataset '{data_name}' has no '{ROBOT_STATE_KEY}' observation, which every expert reads")
+    return keys
+
+
+def read_action_stats(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Action normalization stats from a dataset (.h5) or an expert file (.st)."""
+    path = Path(path)
+    if file_kind(path) == EXPERT_KIND:
+        tensors, _ = load_tensors(path, EXPERT_KIND, "expert file")
+        return {k: tensors[f"normalizers.actions.{k}"].numpy() for k in ("min", "max", "mean", "std")}
+    with DemoDataset(path) as ds:
+        return ds.stats["actions"]
+
+
+@dataclass
+class DataSplits:
+    train: WindowSampler
+    valid: WindowSampler | None
+    obs_shapes: dict
+    stats: dict
+    provenance: dict
+
+
+def load_splits(data: str | os.PathLike, keys: Sequence[str], cfg: ExpertConfig) -> DataSplits:
+    with DemoDataset(data) as ds:
+        read = list(keys) + [ROBOT_STATE_KEY]
+        for k in read:
+            if k not in ds.obs_shapes:
+                raise ConsensusError(f"dataset '{data}' has no observation '{k}'")
+        if ds.action_dim != cfg.action_dim:
+            cfg.action_dim = ds.action_dim
+        train_eps = ds.read_episodes("train", read)
+        valid_names = ds.split("valid")
+        valid_eps = [ds.read_episode(n, read) for n in valid_names]
+        mk = lambda eps: WindowSampler(eps, read, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps)
+        prov = {"dataset": Path(data).name, "dataset_sha256": ds.sha256(), "task": ds.task, "env_args": ds.env_args,
+                "n_demos": len(ds.demo_names), "collection_seeds": ds.collection_seeds}
+        return DataSplits(train=mk(train_eps), valid=mk(valid_eps) if valid_eps else None,
+                          obs_shapes=dict(ds.obs_shapes), stats=dict(ds.stats), provenance=prov)
+
+
+def expert_loss(model: ModalityExpert, batch: dict, gen):
+    total, per = model.loss(batch["obs"], batch["action"], gen)
+    return total, {"subpolicy_losses": [round(float(x), 5) for x in per]}
+
+
+def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike, *, cfg: ExpertConfig | None = None,
+                 size: str = "small", num_subpolicies: int = 2, views: str = "modality", fusion: str = "none",
+                 obs_keys: Sequence[str] | None = None, train_cfg: TrainConfig | None = None,
+                 action_stats: str | os.PathLike | None = None, resume: bool = False,
+                 schedule: NoiseSchedule | None = None, console: Console | None = None,
+                 show_progress: bool = True) -> tuple[ModalityExpert, TrainResult]:
+    """Train one expert on `data` and write it to `out` (atomically). Returns the EMA expert."""
+    train_cfg = train_cfg or TrainConfig()
+    if fusion == "none" and "+" in modality:
+        raise ConsensusError(f"modality '{modality}' joins several modalities: pass --fusion concat or --fusion moe")
+    if fusion != "none" and len(modality.split("+")) < 2:
+        raise ConsensusError(f"--fusion {fusion} fuses several modalities: join them with '+', e.g. rgb+tactile")
+    with DemoDataset(data) as ds:
+        keys = select_obs_keys(modality, ds.obs_keys, str(data), obs_keys)
+    if cfg is None:
+        k = 1 if fusion != "none" and num_subpolicies == 2 else num_subpolicies  # baselines: one policy
+        cfg = ExpertConfig.with_size(size, modality=modality, obs_keys=keys, num_subpolicies=k, views=views, fusion=fusion)
+    else:
+        cfg.obs_keys = keys
+    splits = load_splits(data, keys, cfg)
+    stats = splits.stats
+    if action_stats is not None:
+        stats = {**stats, "actions": read_action_stats(action_stats)}
+        splits.provenance["action_stats_from"] = Path(action_stats).name
+    expert = ModalityExpert(cfg, splits.obs_shapes, stats, schedule or NoiseSchedule())
+    trainer = Trainer(expert, expert_loss, splits.train, splits.valid, train_cfg, label=f"expert {modality}",
+                      console=console, show_progress=show_progress)
+    state_path = Path(str(out) + ".state")
+    ema_expert, result = trainer.fit(state_path=state_path, resume=resume)
+    provenance = {**splits.provenance, "steps": result.steps, "batch_size": train_cfg.batch_size,
+                  "seed": train_cfg.seed, "lr": train_cfg.lr, "train_loss": round(result.train_loss, 6),
+                  "val_loss": None if result.val_loss is None else round(result.val_loss, 6),
+                  "epochs": round(result.steps * train_cfg.batch_size / max(1, len(splits.train)), 2)}
+    save_expert(out, ema_expert, provenance)
+    return ema_expert, result

@@ -1,0 +1,48 @@
+"""Shared fixtures: small synthetic datasets and tiny experts trained once per test session."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from consensus_cli.data.synthetic import SyntheticConfig, write_synthetic
+from consensus_cli.training.train_expert import train_expert
+from consensus_cli.training.trainer import TrainConfig
+
+torch.set_num_threads(2)
+
+
+@pytest.fixture(scope="session")
+def split_data(tmp_path_factory):
+    """features_a knows action[:5], features_b knows action[5:]."""
+    path = tmp_path_factory.mktemp("data") / "split.h5"
+    write_synthetic(path, SyntheticConfig(sources={"features_a": "a", "features_b": "b"}, mode="split",
+                                          n_demos=48, length=32), seed=0)
+    return path
+
+
+@pytest.fixture(scope="session")
+def trained_split_experts(split_data, tmp_path_factory):
+    """Tiny experts on features_a and features_b, trained a few hundred steps."""
+    d = tmp_path_factory.mktemp("experts")
+    out = {}
+    for name in ("a", "b"):
+        path = d / f"{name}.st"
+        expert, result = train_expert(split_data, "features", path, size="tiny", obs_keys=[f"features_{name}"],
+                                      train_cfg=TrainConfig(steps=400, batch_size=64, lr=2e-3, seed=0),
+                                      show_progress=False)
+        out[name] = (path, expert, result)
+    return out
+
+
+def latent_batch(data_path, n: int = 64, seed: int = 0):
+    """A batch of observation histories with the true actions, from the valid split."""
+    from consensus_cli.data.dataset import DemoDataset
+    from consensus_cli.data.sampler import WindowSampler
+
+    with DemoDataset(data_path) as ds:
+        eps = ds.read_episodes("valid") + ds.read_episodes("train")[:4]
+        s = WindowSampler(eps, ds.obs_keys)
+    idx = np.random.default_rng(seed).choice(len(s), n, replace=False)
+    return s.batch(idx)
