@@ -144,6 +144,12 @@ def run_episode(env, policy, seed: int, *, record_frames: bool = False, options:
     obs, info = env.reset(seed=seed, options=options)
     policy.reset()
     keys = getattr(policy, "obs_keys", None)
+    missing = [k for k in (keys or ()) if k not in obs]
+    if missing:
+        raise ConsensusError(
+            f"the policy needs observation keys {missing} that this env does not provide (it has {sorted(obs)}): "
+            "evaluate it on the task it was trained on"
+        )
     frames = [compose_video_frame(env, obs)] if record_frames else None
     policy_info: dict[str, list] = {}
     base = env.unwrapped

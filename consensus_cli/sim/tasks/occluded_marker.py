@@ -254,8 +254,12 @@ class OccludedMarkerEnv(ManipulationEnv):
     """``consensus/OccludedMarker-v0``. Keyword arguments override OccludedMarkerConfig / SimConfig fields."""
 
     def __init__(self, render_mode: str | None = "rgb_array", sim: SimConfig | None = None,
-                 config: OccludedMarkerConfig | None = None, **overrides):
+                 config: OccludedMarkerConfig | None = None, renderer: str | None = None, **overrides):
+        """``renderer="egl"`` renders the cameras with the EGL plugin instead of TinyRenderer (CPU)."""
         cfg = config or OccludedMarkerConfig()
+        if renderer is not None:
+            base = sim or SimConfig()
+            sim = dataclasses.replace(base, camera=dataclasses.replace(base.camera, renderer=renderer))
         task_fields = {f.name for f in dataclasses.fields(OccludedMarkerConfig)}
         sim_fields = {f.name for f in dataclasses.fields(SimConfig)}
         unknown = set(overrides) - task_fields - sim_fields
