@@ -186,6 +186,8 @@ class ManipulationEnv(gym.Env):
         return obs, reward, terminated, truncated, info
 
     def render(self):
+        if self.robot is None:
+            raise ConsensusError("render() called before reset(): call env.reset(seed=...) first")
         h, w = self.sim.render_size
         return self.cameras.render(THIRD_PERSON, w, h).rgb
 
