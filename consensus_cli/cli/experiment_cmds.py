@@ -1,0 +1,81 @@
+"""`run` (execute a recipe end to end) and `bench` (env speed, cost of composition)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from consensus_cli.cli.common import console, guarded, next_step, out, parse_csv
+
+
+def register(app: typer.Typer) -> None:
+    app.command("run", help="Execute a recipe (recipes/*.toml) end to end; up-to-date steps are skipped.")(guarded(run_cmd))
+    app.command("bench", help="Env steps/s with all sensors, and time per chunk of a composed policy vs a single expert.")(guarded(bench_cmd))
+
+
+def run_cmd(
+    recipe: Path = typer.Argument(..., help="Recipe file, e.g. recipes/occluded_marker.toml."),
+    out_dir: Path = typer.Option(..., "--out", "-o", help="Run folder (data, experts, policies, results, report.md)."),
+    only: Optional[str] = typer.Option(None, "--only", help="Comma-separated steps or kinds to run, e.g. train:rgb,eval."),
+    force: bool = typer.Option(False, "--force", help="Re-run the (selected) steps even when up to date."),
+    progress: bool = typer.Option(False, "--progress", help="Show training progress bars (serial trainings only)."),
+):
+    from consensus_cli.experiments.pipeline import run_recipe
+    from consensus_cli.experiments.recipe import load_recipe
+
+    r = load_recipe(recipe)
+    t0 = time.perf_counter()
+    outcomes = run_recipe(r, out_dir, only=parse_csv(only), force=force,
+                          log=lambda msg: console.print(msg, highlight=False), show_progress=progress)
+    wall = time.perf_counter() - t0
+    from rich.table import Table
+
+    table = Table(title=f"{r.name}: {out_dir}")
+    table.add_column("step")
+    table.add_column("status")
+    table.add_column("seconds", justify="right")
+    for o in outcomes:
+        table.add_row(o.id, o.status, f"{o.seconds:.1f}" if o.status == "ran" else "")
+    out.print(table)
+    ran = sum(o.status == "ran" for o in outcomes)
+    skipped = sum(o.status == "skipped" for o in outcomes)
+    out.print(f"{ran} steps ran, {skipped} skipped (up to date), in {wall:.1f} s; report: {out_dir / 'report.md'}")
+    next_step(f"open {out_dir / 'report.md'}   |   consensus run {recipe} --out {out_dir} --only eval --force")
+
+
+def bench_cmd(
+    task: str = typer.Option("occluded-marker", "--task"),
+    policy: Optional[Path] = typer.Option(None, "--policy", help="Composed policy manifest (.json)."),
+    single: Optional[Path] = typer.Option(None, "--single", help="Single expert file (.st) to compare against."),
+    env_steps: int = typer.Option(200, "--env-steps", help="Env steps to time."),
+    repeats: int = typer.Option(5, "--repeats", help="Timed chunks per policy (median reported)."),
+    out_path: Optional[Path] = typer.Option(None, "--out", help="Write the numbers as JSON."),
+):
+    from rich.table import Table
+
+    from consensus_cli.experiments.bench import run_bench
+    from consensus_cli.fileio import write_json_atomic
+
+    res = run_bench(task, policy=policy, single=single, env_steps=env_steps, repeats=repeats)
+    t = Table(title=f"bench on {res['task']} ({res['cpu_count']} cores, {res['torch_threads']} torch threads)")
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+    env = res["env"]
+    t.add_row("env steps/s (all sensors)", f"{env['steps_per_s']:.1f}  ({env['ms_per_step']:.1f} ms/step)")
+    t.add_row("env reset", f"{env['ms_per_reset']:.0f} ms")
+    for n in ("composed", "single"):
+        p = res["policies"][n]
+        t.add_row(f"{n}: {'+'.join(p['experts'])} ({p['subpolicies']} sub-policies, {p['sampler']})",
+                  f"{p['median_s_per_chunk'] * 1000:.1f} ms/chunk (median of {res['repeats']})")
+    t.add_row("ratio composed / single (time per chunk)", f"{res['ratio_composed_vs_single']:.2f}x")
+    t.add_row("ratio of sub-policy forward passes", f"{res['subpolicy_ratio']:.2f}x")
+    t.add_row("peak RSS", f"{res['peak_rss_mb']:.0f} MB")
+    out.print(t)
+    out.print(f"policies: {res['policies_source']}")
+    if out_path is not None:
+        write_json_atomic(out_path, res)
+        out.print(f"wrote {out_path}")

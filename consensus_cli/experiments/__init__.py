@@ -1,0 +1,29 @@
+"""Experiment pipeline: TOML recipes, their end-to-end execution with a resumable ledger, the report,
+and the composition benchmark.
+
+    from consensus_cli.experiments import load_recipe, run_recipe
+    outcomes = run_recipe(load_recipe("recipes/quickstart.toml"), "runs/quickstart")
+"""
+
+from consensus_cli.experiments.recipe import Recipe, load_recipe, parse_recipe
+
+
+def run_recipe(*args, **kwargs):
+    from consensus_cli.experiments.pipeline import run_recipe as _run
+
+    return _run(*args, **kwargs)
+
+
+def write_report(*args, **kwargs):
+    from consensus_cli.experiments.report import write_report as _write
+
+    return _write(*args, **kwargs)
+
+
+def run_bench(*args, **kwargs):
+    from consensus_cli.experiments.bench import run_bench as _bench
+
+    return _bench(*args, **kwargs)
+
+
+__all__ = ["Recipe", "load_recipe", "parse_recipe", "run_bench", "run_recipe", "write_report"]

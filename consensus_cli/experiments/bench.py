@@ -1,0 +1,119 @@
+"""`consensus bench`: env throughput with all sensors, and the cost of composition.
+
+The composed policy samples with N experts x K sub-policies per denoising step, so one chunk costs
+about sum_i K_i forward passes where a single expert costs K_1. Both are timed in the same process,
+interleaved (so background load hits both alike), on the same observation history; the report is the
+ratio composed / single, plus the absolute medians and the process's peak RSS.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from consensus_cli.errors import ConsensusError
+
+
+def zero_history(policy) -> dict[str, np.ndarray]:
+    """A (n_obs_steps, ...) observation history of zeros for every key the policy reads."""
+    from consensus_cli.data.keys import is_image_key
+
+    hist = {}
+    for e in policy.experts:
+        for k, shape in e.obs_shapes.items():
+            if k in policy.obs_keys or k == "robot_state":
+                dtype = np.uint8 if is_image_key(k) else np.float32
+                hist[k] = np.zeros((policy.n_obs_steps, *shape), dtype)
+    return hist
+
+
+def build_random_policies(workdir: Path) -> tuple[Path, Path]:
+    """Tiny rgb and tactile experts (one training step on synthetic data) composed 0.5/0.5, and the rgb one alone."""
+    from consensus_cli.data.synthetic import SyntheticConfig, write_synthetic
+    from consensus_cli.policy.expert_file import load_expert
+    from consensus_cli.policy.manifest import write_manifest
+    from consensus_cli.training.train_expert import train_expert
+    from consensus_cli.training.trainer import TrainConfig
+
+    data = workdir / "synthetic.h5"
+    write_synthetic(data, SyntheticConfig(sources={"rgb_left": "a", "rgb_right": "a", "tactile_left": "b",
+                                                   "tactile_right": "b"}, n_demos=4, length=20), seed=0)
+    files = []
+    for m in ("rgb", "tactile"):
+        p = workdir / f"{m}.st"
+        train_expert(data, m, p, size="tiny", train_cfg=TrainConfig(steps=1, batch_size=4, seed=0), show_progress=False)
+        Path(str(p) + ".state").unlink(missing_ok=True)
+        files.append(load_expert(p))
+    manifest = workdir / "policy.json"
+    write_manifest(manifest, files, weights=[0.5, 0.5])
+    return manifest, workdir / "rgb.st"
+
+
+def time_chunks(policies: dict, repeats: int, seed: int = 0) -> dict[str, list[float]]:
+    """Seconds per predict_chunk for each policy, interleaved, after one warm-up call each."""
+    hists = {n: zero_history(p) for n, p in policies.items()}
+    times: dict[str, list[float]] = {n: [] for n in policies}
+    for n, p in policies.items():
+        p.predict_chunk(hists[n], generator=torch.Generator().manual_seed(seed))
+    for r in range(repeats):
+        for n, p in policies.items():
+            g = torch.Generator().manual_seed(seed + r)
+            t0 = time.perf_counter()
+            p.predict_chunk(hists[n], generator=g)
+            times[n].append(time.perf_counter() - t0)
+    return times
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kB on Linux
+
+
+def run_bench(task: str = "occluded_marker", policy: str | os.PathLike | None = None,
+              single: str | os.PathLike | None = None, env_steps: int = 200, repeats: int = 5,
+              seed: int = 0) -> dict:
+    """Env steps/s, time per chunk of `policy` (manifest) vs `single` (expert file), their ratio, peak RSS."""
+    from consensus_cli.networks import count_parameters
+    from consensus_cli.policy.composed import load_policy
+    from consensus_cli.sim import benchmark_env, canonical_task
+
+    if (policy is None) != (single is None):
+        raise ConsensusError("give both --policy (a manifest) and --single (an expert file), or neither to bench tiny random ones")
+    if repeats < 1:
+        raise ConsensusError(f"--repeats must be >= 1, got {repeats}")
+    if env_steps < 1:
+        raise ConsensusError(f"--env-steps must be >= 1, got {env_steps}")
+    task = canonical_task(task)
+    result: dict = {"task": task, "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count()}
+    env = benchmark_env(steps=env_steps, task=task, seed=seed)
+    result["env"] = {k: round(v, 4) if isinstance(v, float) else v for k, v in env.items()}
+    with tempfile.TemporaryDirectory(prefix="consensus-bench-") as tmp:
+        source = "given"
+        if policy is None:
+            policy, single = build_random_policies(Path(tmp))
+            source = "tiny random experts on synthetic data (1 training step)"
+        composed, alone = load_policy(policy), load_policy(single)
+        times = time_chunks({"composed": composed, "single": alone}, repeats, seed)
+    med = {n: statistics.median(v) for n, v in times.items()}
+    info = {}
+    for n, p in (("composed", composed), ("single", alone)):
+        info[n] = {"path": str(policy if n == "composed" else single), "experts": list(p.modalities),
+                   "subpolicies": sum(len(e.subpolicies) for e in p.experts),
+                   "parameters": int(sum(count_parameters(e) for e in p.experts)
+                                     + (count_parameters(p.router) if p.router is not None else 0)),
+                   "sampler": f"{p.sampler.kind} {p.sampler.steps}",
+                   "median_s_per_chunk": round(med[n], 5), "min_s_per_chunk": round(min(times[n]), 5),
+                   "s_per_chunk": [round(t, 5) for t in times[n]]}
+    result.update({
+        "policies_source": source, "repeats": repeats, "policies": info,
+        "ratio_composed_vs_single": round(med["composed"] / med["single"], 3),
+        "subpolicy_ratio": round(info["composed"]["subpolicies"] / info["single"]["subpolicies"], 3),
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+    })
+    return result

@@ -1,0 +1,421 @@
+"""Execute a recipe end to end: collect -> train experts and baselines -> routers / joint training ->
+compose manifests -> evaluate -> robustness -> importance -> report.
+
+Every step writes its outputs under the run folder. ``steps.json`` is the ledger: per step, the hash
+of its recipe section, the SHA-256 of every input and output, and its measured wall time. A step is
+skipped when its entry matches (same section, same inputs, outputs present and unchanged); otherwise
+it runs, its outputs change, and every step that reads them runs in turn. The ledger is rewritten
+after each step, so an interrupted run resumes where it stopped.
+
+Layout of the run folder:
+
+    data/demos.h5                     collect
+    experts/<train>.st                train:<train>
+    policies/<policy>.router.st       router:<policy>
+    policies/<policy>/                joint:<policy>   (its experts, router and own manifest)
+    policies/<policy>.json            compose:<policy> (the manifest every evaluation loads)
+    results/<policy>.json             eval:<policy>
+    results/robustness/<policy>__<condition>.json     robust:<policy>:<condition>
+    importance/importance.{json,csv,png}             importance
+    report.md, plots/*.png            report
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import functools
+import multiprocessing as mp
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+from consensus_cli.errors import ConsensusError
+from consensus_cli.experiments.recipe import PolicySpec, Recipe, section_hash
+from consensus_cli.fileio import sha256_file, write_json_atomic
+
+LEDGER = "steps.json"
+LEDGER_VERSION = 1
+DATA = "data/demos.h5"
+KIND_ORDER = ("collect", "train", "joint", "router", "compose", "eval", "robust", "importance", "report")
+PARALLEL_KINDS = ("train", "joint", "router")  # trainings, run in processes when recipe.workers >= 2
+
+
+@dataclass
+class Step:
+    id: str  # e.g. train:rgb
+    kind: str
+    section: object  # what of the recipe this step depends on (hashed)
+    inputs: list[str]  # paths relative to the run folder
+    outputs: list[str]
+    action: Callable  # module-level function (picklable), called as action(out_dir, **kwargs) -> dict | None
+    kwargs: dict = field(default_factory=dict)
+
+
+@dataclass
+class StepOutcome:
+    id: str
+    status: str  # ran | skipped | unavailable | not-selected
+    seconds: float
+    note: str = ""
+
+
+# --- the steps, as pure functions of (run folder, arguments) ------------------------------------
+def _collect(out: Path, *, task: str, episodes: int, seed: int, workers: int, env: dict, valid_fraction: float) -> dict:
+    from consensus_cli.data.dataset import write_dataset
+    from consensus_cli.sim.collect import collect_demos
+
+    res = collect_demos(task, episodes, seed, workers=workers, env_kwargs=env)
+    write_dataset(out / DATA, res.episodes, task=task, env_args=res.env_args, valid_fraction=valid_fraction, seed=seed)
+    return {"demos": len(res.episodes), "failed_seeds": len(res.failed), "seeds": [res.tried[0], res.tried[-1]]}
+
+
+def _train_cfg(steps: int, batch_size: int, lr: float, seed: int):
+    from consensus_cli.training.trainer import TrainConfig
+
+    return TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device="cpu")
+
+
+def _train(out: Path, *, name: str, modality: str, steps: int, K: int, size: str, batch_size: int, lr: float,
+           fusion: str, views: str, seed: int, show_progress: bool = False) -> dict:
+    from consensus_cli.training.train_expert import train_expert
+
+    path = out / "experts" / f"{name}.st"
+    _, res = train_expert(out / DATA, modality, path, size=size, num_subpolicies=K, views=views, fusion=fusion,
+                          train_cfg=_train_cfg(steps, batch_size, lr, seed), show_progress=show_progress)
+    Path(str(path) + ".state").unlink(missing_ok=True)  # the run is complete: no resume state to keep
+    return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss}
+
+
+def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: int, batch_size: int, lr: float,
+            seed: int, show_progress: bool = False) -> dict:
+    from consensus_cli.training.train_composed import train_router
+
+    paths = [out / "experts" / f"{e}.st" for e in experts]
+    _, _, res = train_router(paths, out / DATA, out / "policies" / f"{name}.router.st", variant=variant,
+                             train_cfg=_train_cfg(steps, batch_size, lr, seed), show_progress=show_progress)
+    return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss,
+            "weights": res.history[-1].get("weights") if res.history else None}
+
+
+def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant: str, expert_loss_weight: float,
+           size: str, K: int, steps: int, batch_size: int, lr: float, seed: int, sampler: str, sampler_steps: int,
+           show_progress: bool = False) -> dict:
+    from consensus_cli.diffusion import SamplerConfig
+    from consensus_cli.training.train_composed import train_joint
+
+    d = out / "policies" / name
+    _, res = train_joint(out / DATA, modalities, d, router=router, variant=variant,
+                         expert_loss_weight=expert_loss_weight, size=size, num_subpolicies=K,
+                         train_cfg=_train_cfg(steps, batch_size, lr, seed),
+                         sampler=SamplerConfig(sampler, sampler_steps), show_progress=show_progress)
+    (d / "train.state").unlink(missing_ok=True)
+    return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss}
+
+
+def _compose(out: Path, *, name: str, experts: list[str], weights: list[float] | None, router: str | None,
+             variant: str | None, sampler: str, sampler_steps: int, n_action_steps: int) -> dict:
+    from consensus_cli.diffusion import SamplerConfig
+    from consensus_cli.policy.expert_file import load_expert
+    from consensus_cli.policy.manifest import check_compatible, normalize_weights, write_manifest
+
+    files = [load_expert(out / p) for p in experts]
+    check_compatible(files)
+    smp = SamplerConfig(sampler, sampler_steps)
+    path = out / "policies" / f"{name}.json"
+    if router is None:
+        values, _ = normalize_weights(weights, len(files))
+        write_manifest(path, files, weights=values, sampler=smp, n_action_steps=n_action_steps)
+    else:
+        write_manifest(path, files, router_path=out / router, router_variant=variant, sampler=smp,
+                       n_action_steps=n_action_steps)
+    return {"experts": [f.modality for f in files]}
+
+
+def policy_parameters(policy) -> int:
+    """Parameters of a composed policy: every expert plus the router, if any."""
+    from consensus_cli.networks import count_parameters
+
+    n = sum(count_parameters(e) for e in policy.experts)
+    if getattr(policy, "router", None) is not None:
+        n += count_parameters(policy.router)
+    return int(n)
+
+
+def _rollouts(out: Path, *, name: str, result: str, task: str, episodes: int, seed: int, workers: int, env: dict,
+              perturbations: list[str], condition: str | None = None) -> dict:
+    from consensus_cli.evaluation.rollout import run_rollouts
+    from consensus_cli.policy.composed import load_policy
+
+    manifest = out / "policies" / f"{name}.json"
+    policy = load_policy(manifest)
+    t0 = time.perf_counter()
+    if workers > 1:
+        summary, _ = run_rollouts(policy_factory=functools.partial(load_policy, str(manifest)), task=task,
+                                  episodes=episodes, seed=seed, perturbations=perturbations, workers=workers,
+                                  env_kwargs=env, train_seeds=policy.train_seeds)
+    else:
+        summary, _ = run_rollouts(policy, task=task, episodes=episodes, seed=seed, perturbations=perturbations,
+                                  workers=1, env_kwargs=env, train_seeds=policy.train_seeds)
+    d = summary.to_dict()
+    d = {"policy": name, "condition": condition or "unperturbed", "manifest": f"policies/{name}.json",
+         "parameters": policy_parameters(policy), "experts": list(policy.modalities),
+         "sampler": dict(dataclasses.asdict(policy.sampler)), "env_overrides": env,
+         "rollout_wall_s": round(time.perf_counter() - t0, 2), **d}
+    write_json_atomic(out / result, d)
+    return {"success_rate": d["success_rate"]}
+
+
+def _importance(out: Path, *, policy: str, task: str, sigma: float, episodes: int, seed: int, draws: int,
+                ema_alpha: float) -> dict:
+    from consensus_cli.evaluation.importance import run_importance  # ImportError: handled by the runner
+
+    summary = run_importance(out / "policies" / f"{policy}.json", task=task, noise_sigma=sigma, episodes=episodes,
+                             seed=seed, draws=draws, ema_alpha=ema_alpha, out_dir=out / "importance")
+    if not (out / "importance" / "importance.json").is_file():  # keep the summary the report reads
+        write_json_atomic(out / "importance" / "importance.json", summary)
+    return {"pre_contact": summary.get("pre_contact"), "post_contact": summary.get("post_contact")}
+
+
+def _report(out: Path, *, recipe_path: str) -> dict:
+    from consensus_cli.experiments.recipe import load_recipe
+    from consensus_cli.experiments.report import write_report
+
+    write_report(load_recipe(recipe_path), out)
+    return {}
+
+
+# --- building the step graph ----------------------------------------------------------------------
+def _policy_files(p: PolicySpec) -> tuple[list[str], str | None]:
+    """(expert files, router file or None) a policy's manifest binds, relative to the run folder."""
+    if p.kind == "expert":
+        return [f"experts/{p.expert}.st"], None
+    if p.kind == "manual":
+        return [f"experts/{e}.st" for e in p.experts], None
+    if p.kind == "router":
+        return [f"experts/{e}.st" for e in p.experts], f"policies/{p.name}.router.st"
+    from consensus_cli.training.train_expert import split_modality_spec
+
+    stems = [m if ":" not in m else "_".join(split_modality_spec(m)[1]) for m in p.modalities]
+    files = [f"policies/{p.name}/{s}.st" for s in stems]
+    return files, (f"policies/{p.name}/policy.router.st" if p.router == "learned" else None)
+
+
+def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
+    steps: list[Step] = []
+    c = recipe.collect
+    steps.append(Step("collect", "collect", {"task": recipe.task, **dataclasses.asdict(c), "workers": None}, [], [DATA],
+                      _collect, dict(task=recipe.task, episodes=c.episodes, seed=c.seed, workers=c.workers,
+                                     env=c.env, valid_fraction=c.valid_fraction)))
+    for t in recipe.train:
+        steps.append(Step(f"train:{t.name}", "train", t, [DATA], [f"experts/{t.name}.st"], _train,
+                          dict(**dataclasses.asdict(t), show_progress=show_progress)))
+    ev = recipe.evaluate
+    sampler = dict(sampler=ev.sampler, sampler_steps=ev.sampler_steps)
+    for p in recipe.policies:
+        files, router = _policy_files(p)
+        if p.kind == "joint":
+            outs = files + ([router] if router else []) + [f"policies/{p.name}/policy.json"]
+            sec = {k: getattr(p, k) for k in ("modalities", "router", "variant", "expert_loss_weight", "size", "K",
+                                              "steps", "batch_size", "lr", "seed")}
+            steps.append(Step(f"joint:{p.name}", "joint", {**sec, **sampler}, [DATA], outs, _joint,
+                              dict(name=p.name, **sec, **sampler, show_progress=show_progress)))
+        if p.kind == "router":
+            sec = {k: getattr(p, k) for k in ("experts", "variant", "steps", "batch_size", "lr", "seed")}
+            steps.append(Step(f"router:{p.name}", "router", sec, [DATA] + files, [router], _router,
+                              dict(name=p.name, **sec, show_progress=show_progress)))
+        weights = [1.0] if p.kind == "expert" else (list(p.weights) if p.kind == "manual" else None)
+        if p.kind == "joint" and router is None:
+            weights = [1.0 / len(files)] * len(files)
+        comp = dict(name=p.name, experts=files, weights=weights, router=router,
+                    variant=p.variant if router else None, **sampler, n_action_steps=ev.n_action_steps)
+        steps.append(Step(f"compose:{p.name}", "compose", comp, files + ([router] if router else []),
+                          [f"policies/{p.name}.json"], _compose, comp))
+    ev_sec = {"task": recipe.task, "episodes": ev.episodes, "seed": ev.seed, "env": ev.env}
+    for name in recipe.eval_policies():
+        steps.append(Step(f"eval:{name}", "eval", ev_sec, [f"policies/{name}.json"], [f"results/{name}.json"],
+                          _rollouts, dict(name=name, result=f"results/{name}.json", task=recipe.task,
+                                          episodes=ev.episodes, seed=ev.seed, workers=ev.workers, env=ev.env,
+                                          perturbations=[])))
+    rob = recipe.robustness
+    for name in recipe.robust_policies():
+        for cond, specs in rob.conditions.items():
+            res = f"results/robustness/{name}__{cond}.json"
+            sec = {"task": recipe.task, "episodes": rob.episodes, "seed": rob.seed, "env": ev.env, "perturb": specs}
+            steps.append(Step(f"robust:{name}:{cond}", "robust", sec, [f"policies/{name}.json"], [res], _rollouts,
+                              dict(name=name, result=res, task=recipe.task, episodes=rob.episodes, seed=rob.seed,
+                                   workers=ev.workers, env=ev.env, perturbations=specs, condition=cond)))
+    if recipe.importance is not None:
+        imp = recipe.importance
+        steps.append(Step("importance", "importance", {"task": recipe.task, **dataclasses.asdict(imp)},
+                          [f"policies/{imp.policy}.json"], ["importance/importance.json"], _importance,
+                          dict(task=recipe.task, **dataclasses.asdict(imp))))
+    return steps
+
+
+def report_step(recipe: Recipe, ledger: dict, steps: Sequence[Step]) -> Step:
+    """The report reads every result and the measured step times, so both are part of its section."""
+    from consensus_cli.experiments.report import report_inputs
+
+    timings = {s.id: ledger.data["steps"].get(s.id, {}).get("seconds") for s in steps}
+    return Step("report", "report", {"recipe": recipe.raw, "timings": timings}, report_inputs(recipe),
+                ["report.md", "plots/success.png"], _report, dict(recipe_path=str(Path(recipe.path).resolve())))
+
+
+# --- the ledger -------------------------------------------------------------------------------------
+class Ledger:
+    def __init__(self, out: Path, recipe: Recipe):
+        self.path = out / LEDGER
+        self.out = out
+        import json
+
+        data = {}
+        if self.path.is_file():
+            try:
+                data = json.loads(self.path.read_text())
+            except ValueError:
+                data = {}
+        if data.get("version") != LEDGER_VERSION:
+            data = {}
+        self.data = {"version": LEDGER_VERSION, "recipe": recipe.name, "recipe_path": recipe.path,
+                     "steps": data.get("steps", {}), "files": data.get("files", {}), "last_run": {}}
+
+    def file_hash(self, rel: str) -> str | None:
+        """SHA-256 of a run-folder file, cached by (size, mtime) so big files are hashed once."""
+        p = self.out / rel
+        if not p.is_file():
+            return None
+        st = p.stat()
+        cached = self.data["files"].get(rel)
+        if cached and cached["size"] == st.st_size and cached["mtime_ns"] == st.st_mtime_ns:
+            return cached["sha256"]
+        h = sha256_file(p)
+        self.data["files"][rel] = {"sha256": h, "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+        return h
+
+    def hashes(self, rels: Sequence[str]) -> dict[str, str | None]:
+        return {r: self.file_hash(r) for r in rels}
+
+    def up_to_date(self, step: Step) -> bool:
+        e = self.data["steps"].get(step.id)
+        if not e or e.get("section") != section_hash(step.section):
+            return False
+        if e.get("inputs") != self.hashes(step.inputs):
+            return False
+        outs = self.hashes(step.outputs)
+        return all(outs.values()) and e.get("outputs") == outs
+
+    def record(self, step: Step, seconds: float, info: dict | None) -> None:
+        self.data["steps"][step.id] = {
+            "section": section_hash(step.section), "inputs": self.hashes(step.inputs),
+            "outputs": self.hashes(step.outputs), "seconds": round(seconds, 3),
+            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"), "info": _jsonable(info or {}),
+        }
+
+    def save(self) -> None:
+        write_json_atomic(self.path, self.data)
+
+
+def _jsonable(x):
+    import json
+
+    try:
+        json.dumps(x)
+        return x
+    except TypeError:
+        return json.loads(json.dumps(x, default=str))
+
+
+def _in_process(action: Callable, out: str, kwargs: dict, threads: int):
+    """Worker entry point for parallel trainings: few threads each, so processes share the cores."""
+    import torch
+
+    torch.set_num_threads(threads)
+    t0 = time.perf_counter()
+    info = action(Path(out), **kwargs)
+    return info, time.perf_counter() - t0
+
+
+# --- the runner ---------------------------------------------------------------------------------
+def _selected(step: Step, only: Sequence[str]) -> bool:
+    return not only or step.id in only or step.kind in only
+
+
+def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = (), force: bool = False,
+               log: Callable[[str], None] = print, show_progress: bool = False) -> list[StepOutcome]:
+    """Run (or resume) a recipe into `out`; returns what each step did."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    steps = build_steps(recipe, show_progress=show_progress and recipe.workers == 1)
+    known = {s.id for s in steps} | set(KIND_ORDER)
+    for o in only:
+        if o not in known:
+            raise ConsensusError(f"--only {o!r} names no step of this recipe; steps are: "
+                                 f"{', '.join(s.id for s in steps)}, report (or a kind: {', '.join(KIND_ORDER)})")
+    ledger = Ledger(out, recipe)
+    outcomes: list[StepOutcome] = []
+    t_all = time.perf_counter()
+
+    def run_one(step: Step) -> None:
+        missing = [i for i in step.inputs if not (out / i).is_file()]
+        if missing and step.kind != "report":  # the report marks missing results as not run
+            raise ConsensusError(f"step {step.id} needs {', '.join(missing)} in {out}, which an earlier step writes: "
+                                 "run the recipe without --only (or include that step)")
+        log(f"run   {step.id} ...")
+        t0 = time.perf_counter()
+        try:
+            info = step.action(out, **step.kwargs)
+        except ImportError as e:
+            if step.kind != "importance":
+                raise
+            log(f"skip  {step.id}: {e} (the importance analysis is not installed yet)")
+            outcomes.append(StepOutcome(step.id, "unavailable", 0.0, str(e)))
+            return
+        finish(step, time.perf_counter() - t0, info)
+
+    def finish(step: Step, seconds: float, info) -> None:
+        ledger.record(step, seconds, info)
+        ledger.data["last_run"][step.id] = "ran"
+        ledger.save()
+        outcomes.append(StepOutcome(step.id, "ran", seconds))
+        log(f"done  {step.id} in {seconds:.1f} s")
+
+    def pending(step: Step) -> bool:
+        if not _selected(step, only):
+            outcomes.append(StepOutcome(step.id, "not-selected", 0.0))
+            ledger.data["last_run"][step.id] = "not-selected"
+            return False
+        if not force and ledger.up_to_date(step):
+            e = ledger.data["steps"][step.id]
+            outcomes.append(StepOutcome(step.id, "skipped", 0.0, f"up to date (took {e['seconds']:.1f} s)"))
+            ledger.data["last_run"][step.id] = "skipped"
+            log(f"skip  {step.id} (up to date; took {e['seconds']:.1f} s when it ran)")
+            return False
+        return True
+
+    for kind in KIND_ORDER[:-1]:
+        todo = [s for s in steps if s.kind == kind and pending(s)]
+        if kind in PARALLEL_KINDS and recipe.workers >= 2 and len(todo) >= 2:
+            n = min(recipe.workers, len(todo))
+            threads = max(1, (os.cpu_count() or 1) // n)
+            for s in todo:
+                missing = [i for i in s.inputs if not (out / i).is_file()]
+                if missing:
+                    raise ConsensusError(f"step {s.id} needs {', '.join(missing)} in {out}: run the recipe without --only")
+            log(f"run   {', '.join(s.id for s in todo)} in {n} processes ...")
+            with cf.ProcessPoolExecutor(n, mp_context=mp.get_context("spawn")) as pool:
+                futs = {pool.submit(_in_process, s.action, str(out), s.kwargs, threads): s for s in todo}
+                for f in cf.as_completed(futs):
+                    info, secs = f.result()
+                    finish(futs[f], secs, info)
+        else:
+            for s in todo:
+                run_one(s)
+    rep = report_step(recipe, ledger, steps)
+    if pending(rep):
+        run_one(rep)
+    ledger.data["last_invocation_s"] = round(time.perf_counter() - t_all, 2)
+    ledger.save()
+    return outcomes

@@ -1,0 +1,372 @@
+"""Experiment recipes: one TOML file names the task, the demonstrations, the experts and baselines to
+train, how to compose them into named policies, and how to evaluate them.
+
+    name = "occluded_marker"
+    task = "occluded-marker"
+    workers = 2                       # parallel processes for independent trainings
+
+    [collect]       episodes, seed, workers, valid_fraction, env = {...}
+    [[train]]       name, modality, K, size, steps, batch_size, lr, fusion, views, seed
+    [[policy]]      name, kind = "expert" | "manual" | "router" | "joint", ...
+    [evaluate]      episodes, seed, workers, sampler, sampler_steps, n_action_steps, policies, env
+    [robustness]    policies, episodes, seed, [robustness.conditions] name = ["spec", ...]
+    [importance]    policy, sigma, episodes, seed, draws, ema_alpha
+
+Every key is checked: an unknown key, a missing section or an impossible value raises a
+ConsensusError that names the field (e.g. ``train[1].steps``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from consensus_cli.errors import ConsensusError
+
+POLICY_KINDS = ("expert", "manual", "router", "joint")
+ROUTER_VARIANTS = ("modality", "subpolicy", "timestep")
+
+
+# --- the typed sections -------------------------------------------------------------------------
+@dataclass
+class CollectSpec:
+    episodes: int  # successful scripted demonstrations to keep
+    seed: int = 0  # seeds seed, seed+1, ... are tried (at most 2*episodes+10 of them)
+    workers: int = 1
+    valid_fraction: float = 0.1
+    env: dict = field(default_factory=dict)  # env config overrides
+
+    def seed_range(self) -> range:
+        """Every seed the collector may try (its worst case), so evaluation can stay clear of them."""
+        return range(self.seed, self.seed + 2 * self.episodes + 10)
+
+
+@dataclass
+class TrainSpec:
+    name: str  # file stem: experts/<name>.st
+    modality: str  # rgb, tactile, ... or rgb+tactile for the fusion baselines
+    steps: int
+    K: int = 2  # sub-policies (the fusion baselines use one policy)
+    size: str = "small"
+    batch_size: int = 32
+    lr: float = 3e-4
+    fusion: str = "none"  # none | concat | moe
+    views: str = "modality"
+    seed: int = 0
+
+
+@dataclass
+class PolicySpec:
+    name: str
+    kind: str  # expert | manual | router | joint
+    expert: str = ""  # kind expert: the train entry to run alone
+    experts: list[str] = field(default_factory=list)  # kinds manual, router: train entries to compose
+    weights: list[float] = field(default_factory=list)  # kind manual
+    variant: str = "modality"  # router variant (router, joint)
+    steps: int = 0  # router / joint training steps
+    batch_size: int = 32
+    lr: float = 1e-3
+    seed: int = 0
+    modalities: list[str] = field(default_factory=list)  # kind joint
+    router: str = "learned"  # kind joint: learned | equal
+    expert_loss_weight: float = 1.0
+    size: str = "small"
+    K: int = 2
+
+
+@dataclass
+class EvalSpec:
+    episodes: int
+    seed: int  # first evaluation seed; must not overlap the collection seeds
+    workers: int = 1
+    sampler: str = "ddim"
+    sampler_steps: int = 16
+    n_action_steps: int = 8
+    policies: list[str] = field(default_factory=list)  # empty: every policy
+    env: dict = field(default_factory=dict)  # env config overrides at evaluation (e.g. time_limit_s)
+
+
+@dataclass
+class RobustnessSpec:
+    policies: list[str] = field(default_factory=list)  # empty: every evaluated policy
+    episodes: int = 0  # 0: as many as [evaluate]
+    seed: int = -1  # -1: the [evaluate] seed (so deltas compare the same configurations)
+    conditions: dict = field(default_factory=dict)  # name -> list of perturbation specs
+
+
+@dataclass
+class ImportanceSpec:
+    policy: str
+    sigma: float = 0.1
+    episodes: int = 5
+    seed: int = 5000
+    draws: int = 4
+    ema_alpha: float = 0.1
+
+
+@dataclass
+class Recipe:
+    name: str
+    task: str
+    collect: CollectSpec
+    train: list[TrainSpec]
+    policies: list[PolicySpec]
+    evaluate: EvalSpec
+    robustness: RobustnessSpec | None = None
+    importance: ImportanceSpec | None = None
+    description: str = ""
+    workers: int = 1  # parallel processes for independent trainings
+    path: str = ""
+    raw: dict = field(default_factory=dict, repr=False)
+
+    def trained(self, name: str) -> TrainSpec:
+        return next(t for t in self.train if t.name == name)
+
+    def policy(self, name: str) -> PolicySpec:
+        return next(p for p in self.policies if p.name == name)
+
+    def eval_policies(self) -> list[str]:
+        return list(self.evaluate.policies) or [p.name for p in self.policies]
+
+    def robust_policies(self) -> list[str]:
+        if self.robustness is None or not self.robustness.conditions:
+            return []
+        return list(self.robustness.policies) or self.eval_policies()
+
+
+def section_hash(obj: Any) -> str:
+    """A stable hash of a recipe section (dataclass, dict or list)."""
+    if dataclasses.is_dataclass(obj):
+        obj = dataclasses.asdict(obj)
+    text = json.dumps(obj, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+# --- generic typed parsing ----------------------------------------------------------------------
+def _type_name(tp) -> str:
+    origin = typing.get_origin(tp)
+    if origin is list:
+        return f"a list of {typing.get_args(tp)[0].__name__}"
+    return {int: "an integer", float: "a number", str: "a string", bool: "true/false", dict: "a table"}.get(tp, str(tp))
+
+
+def _coerce(value, tp, where: str):
+    origin = typing.get_origin(tp)
+    if origin is list:
+        (inner,) = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise ConsensusError(f"{where} must be {_type_name(tp)}, got {value!r}")
+        return [_coerce(v, inner, f"{where}[{i}]") for i, v in enumerate(value)]
+    if tp is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    if tp is int and isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if tp in (str, bool, dict) and isinstance(value, tp):
+        return value
+    raise ConsensusError(f"{where} must be {_type_name(tp)}, got {value!r}")
+
+
+def _build(cls, table, where: str):
+    """Build dataclass `cls` from a TOML table, refusing unknown keys and missing required ones."""
+    if not isinstance(table, dict):
+        raise ConsensusError(f"{where} must be a table, got {table!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in ("path", "raw")}
+    unknown = sorted(set(table) - set(fields))
+    if unknown:
+        raise ConsensusError(f"{where}: unknown key '{unknown[0]}' (allowed: {', '.join(fields)})")
+    kwargs = {}
+    for name, f in fields.items():
+        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        if name not in table:
+            if required:
+                raise ConsensusError(f"{where}.{name} is missing: it is required")
+            continue
+        kwargs[name] = _coerce(table[name], hints[name], f"{where}.{name}")
+    return cls(**kwargs)
+
+
+def _check(cond: bool, where: str, msg: str) -> None:
+    if not cond:
+        raise ConsensusError(f"{where} {msg}")
+
+
+# --- the recipe ---------------------------------------------------------------------------------
+def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
+    """Validate a parsed TOML document and return the typed recipe."""
+    from consensus_cli.diffusion import SamplerConfig
+    from consensus_cli.policy.config import FUSIONS, NETWORK_SIZES, VIEWS
+    from consensus_cli.policy.modalities import get_modality
+    from consensus_cli.sim import canonical_task
+    from consensus_cli.sim.perturbations import parse_perturbations
+    from consensus_cli.training.train_expert import split_modality_spec
+
+    top_allowed = {"name", "task", "description", "workers", "collect", "train", "policy", "evaluate",
+                   "robustness", "importance"}
+    unknown = sorted(set(doc) - top_allowed)
+    if unknown:
+        raise ConsensusError(f"{source}: unknown key '{unknown[0]}' (allowed: {', '.join(sorted(top_allowed))})")
+    for sec in ("name", "task", "collect", "train", "policy", "evaluate"):
+        if sec not in doc:
+            kind = "section" if sec in ("collect", "evaluate") else ("array of tables" if sec in ("train", "policy") else "key")
+            raise ConsensusError(f"{source}: missing {kind} '{sec}'" + (f" ([[{sec}]] entries)" if sec in ("train", "policy") else ""))
+    name = _coerce(doc["name"], str, "name")
+    try:
+        task = canonical_task(_coerce(doc["task"], str, "task"))
+    except ConsensusError as e:
+        raise ConsensusError(f"task: {e}") from None
+    workers = _coerce(doc.get("workers", 1), int, "workers")
+    _check(workers >= 1, "workers", f"must be >= 1, got {workers}")
+
+    collect = _build(CollectSpec, doc["collect"], "collect")
+    _check(collect.episodes >= 1, "collect.episodes", f"must be >= 1, got {collect.episodes}")
+    _check(collect.seed >= 0, "collect.seed", f"must be >= 0, got {collect.seed}")
+    _check(collect.workers >= 1, "collect.workers", f"must be >= 1, got {collect.workers}")
+    _check(0.0 <= collect.valid_fraction < 1.0, "collect.valid_fraction", f"must be in [0, 1), got {collect.valid_fraction}")
+
+    if not isinstance(doc["train"], list) or not doc["train"]:
+        raise ConsensusError("train: give at least one [[train]] entry")
+    train = [_build(TrainSpec, t, f"train[{i}]") for i, t in enumerate(doc["train"])]
+    seen: set[str] = set()
+    for i, t in enumerate(train):
+        w = f"train[{i}]"
+        _check(t.name.replace("_", "").replace("-", "").isalnum(), f"{w}.name", f"must be letters, digits, '_' or '-', got {t.name!r}")
+        _check(t.name not in seen, f"{w}.name", f"'{t.name}' is used twice")
+        seen.add(t.name)
+        for m in split_modality_spec(t.modality)[0].split("+"):
+            try:
+                get_modality(m)
+            except ConsensusError as e:
+                raise ConsensusError(f"{w}.modality: {e}") from None
+        _check(t.steps >= 1, f"{w}.steps", f"must be >= 1, got {t.steps}")
+        _check(t.K >= 1, f"{w}.K", f"must be >= 1, got {t.K}")
+        _check(t.batch_size >= 1, f"{w}.batch_size", f"must be >= 1, got {t.batch_size}")
+        _check(t.lr > 0, f"{w}.lr", f"must be > 0, got {t.lr}")
+        _check(t.size in NETWORK_SIZES, f"{w}.size", f"must be one of {', '.join(NETWORK_SIZES)}, got {t.size!r}")
+        _check(t.fusion in FUSIONS, f"{w}.fusion", f"must be one of {', '.join(FUSIONS)}, got {t.fusion!r}")
+        _check(t.views in VIEWS, f"{w}.views", f"must be one of {', '.join(VIEWS)}, got {t.views!r}")
+        joined = "+" in t.modality
+        _check(joined == (t.fusion != "none"), f"{w}.fusion",
+               "must be concat or moe exactly when modality joins several with '+'" +
+               f" (modality {t.modality!r}, fusion {t.fusion!r})")
+
+    if not isinstance(doc["policy"], list) or not doc["policy"]:
+        raise ConsensusError("policy: give at least one [[policy]] entry")
+    policies = [_build(PolicySpec, p, f"policy[{i}]") for i, p in enumerate(doc["policy"])]
+    pnames: set[str] = set()
+    for i, p in enumerate(policies):
+        w = f"policy[{i}]"
+        _check(p.name.replace("_", "").replace("-", "").isalnum(), f"{w}.name", f"must be letters, digits, '_' or '-', got {p.name!r}")
+        _check(p.name not in pnames, f"{w}.name", f"'{p.name}' is used twice")
+        pnames.add(p.name)
+        _check(p.kind in POLICY_KINDS, f"{w}.kind", f"must be one of {', '.join(POLICY_KINDS)}, got {p.kind!r}")
+        if p.kind == "expert":
+            _check(p.expert in seen, f"{w}.expert", f"must name a [[train]] entry ({', '.join(sorted(seen))}), got {p.expert!r}")
+        if p.kind in ("manual", "router"):
+            _check(len(p.experts) >= 1, f"{w}.experts", "must name at least one [[train]] entry")
+            for e in p.experts:
+                _check(e in seen, f"{w}.experts", f"names {e!r}, which is no [[train]] entry ({', '.join(sorted(seen))})")
+                _check(next(t for t in train if t.name == e).fusion == "none", f"{w}.experts",
+                       f"names the fusion baseline {e!r}: compose modality experts only")
+            _check(len(set(p.experts)) == len(p.experts), f"{w}.experts", "names an expert twice")
+        if p.kind == "manual":
+            _check(len(p.weights) == len(p.experts), f"{w}.weights",
+                   f"needs one weight per expert ({len(p.experts)}), got {len(p.weights)}")
+            _check(all(x >= 0 for x in p.weights) and sum(p.weights) > 0, f"{w}.weights",
+                   f"must be non-negative and not all zero, got {p.weights}")
+        if p.kind in ("router", "joint"):
+            _check(p.steps >= 1, f"{w}.steps", f"must be >= 1 for a {p.kind} policy, got {p.steps}")
+            _check(p.batch_size >= 1, f"{w}.batch_size", f"must be >= 1, got {p.batch_size}")
+            _check(p.lr > 0, f"{w}.lr", f"must be > 0, got {p.lr}")
+            _check(p.variant in ROUTER_VARIANTS, f"{w}.variant", f"must be one of {', '.join(ROUTER_VARIANTS)}, got {p.variant!r}")
+        if p.kind == "joint":
+            _check(len(p.modalities) >= 1, f"{w}.modalities", "must name at least one modality, e.g. [\"rgb\", \"tactile\"]")
+            for m in p.modalities:
+                try:
+                    get_modality(split_modality_spec(m)[0])
+                except ConsensusError as e:
+                    raise ConsensusError(f"{w}.modalities: {e}") from None
+            _check(p.router in ("learned", "equal"), f"{w}.router", f"must be learned or equal, got {p.router!r}")
+            _check(p.expert_loss_weight >= 0, f"{w}.expert_loss_weight", f"must be >= 0, got {p.expert_loss_weight}")
+            _check(p.size in NETWORK_SIZES, f"{w}.size", f"must be one of {', '.join(NETWORK_SIZES)}, got {p.size!r}")
+            _check(p.K >= 1, f"{w}.K", f"must be >= 1, got {p.K}")
+
+    ev = _build(EvalSpec, doc["evaluate"], "evaluate")
+    _check(ev.episodes >= 1, "evaluate.episodes", f"must be >= 1, got {ev.episodes}")
+    _check(ev.workers >= 1, "evaluate.workers", f"must be >= 1, got {ev.workers}")
+    try:
+        SamplerConfig(ev.sampler, ev.sampler_steps)
+    except ValueError as e:
+        raise ConsensusError(f"evaluate.sampler: {e}") from None
+    _check(ev.n_action_steps >= 1, "evaluate.n_action_steps", f"must be >= 1, got {ev.n_action_steps}")
+    for pn in ev.policies:
+        _check(pn in pnames, "evaluate.policies", f"names {pn!r}, which is no [[policy]] ({', '.join(sorted(pnames))})")
+    _no_overlap(range(ev.seed, ev.seed + ev.episodes), collect, "evaluate.seed")
+
+    rob = None
+    if "robustness" in doc:
+        rob = _build(RobustnessSpec, doc["robustness"], "robustness")
+        evaluated = set(ev.policies) or pnames
+        for pn in rob.policies:
+            _check(pn in evaluated, "robustness.policies", f"names {pn!r}, which is not evaluated ({', '.join(sorted(evaluated))})")
+        _check(rob.episodes >= 0, "robustness.episodes", f"must be >= 0 (0: as many as [evaluate]), got {rob.episodes}")
+        for cname, specs in rob.conditions.items():
+            w = f"robustness.conditions.{cname}"
+            _check(cname.replace("_", "").replace("-", "").isalnum(), w, "name must be letters, digits, '_' or '-'")
+            specs = [specs] if isinstance(specs, str) else specs
+            specs = _coerce(specs, list[str], w)
+            _check(len(specs) >= 1, w, "needs at least one perturbation spec")
+            try:
+                parse_perturbations(specs)
+            except ConsensusError as e:
+                raise ConsensusError(f"{w}: {e}") from None
+            rob.conditions[cname] = specs
+        if rob.seed < 0:
+            rob.seed = ev.seed
+        if rob.episodes == 0:
+            rob.episodes = ev.episodes
+        _no_overlap(range(rob.seed, rob.seed + rob.episodes), collect, "robustness.seed")
+
+    imp = None
+    if "importance" in doc:
+        imp = _build(ImportanceSpec, doc["importance"], "importance")
+        _check(imp.policy in pnames, "importance.policy", f"names {imp.policy!r}, which is no [[policy]] ({', '.join(sorted(pnames))})")
+        _check(imp.sigma > 0, "importance.sigma", f"must be > 0, got {imp.sigma}")
+        _check(imp.episodes >= 1, "importance.episodes", f"must be >= 1, got {imp.episodes}")
+        _check(imp.draws >= 1, "importance.draws", f"must be >= 1, got {imp.draws}")
+        _check(0 < imp.ema_alpha <= 1, "importance.ema_alpha", f"must be in (0, 1], got {imp.ema_alpha}")
+        _no_overlap(range(imp.seed, imp.seed + imp.episodes), collect, "importance.seed")
+
+    return Recipe(name=name, task=task, collect=collect, train=train, policies=policies, evaluate=ev,
+                  robustness=rob, importance=imp, description=_coerce(doc.get("description", ""), str, "description"),
+                  workers=workers, path=source, raw=doc)
+
+
+def _no_overlap(seeds: range, collect: CollectSpec, where: str) -> None:
+    tried = collect.seed_range()
+    if seeds.start < tried.stop and tried.start < seeds.stop:
+        raise ConsensusError(
+            f"{where} = {seeds.start} overlaps the seeds collection may try ({tried.start}..{tried.stop - 1}): "
+            f"evaluate on unseen configurations, e.g. {where} = {max(1000, tried.stop)}")
+
+
+def load_recipe(path: str | os.PathLike) -> Recipe:
+    """Read and validate a recipe file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConsensusError(f"recipe '{path}' does not exist: see recipes/*.toml for examples")
+    try:
+        doc = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConsensusError(f"recipe '{path}' is not valid TOML: {e}") from None
+    try:
+        return parse_recipe(doc, str(path))
+    except ConsensusError as e:
+        raise ConsensusError(f"recipe '{path}': {e}") from None

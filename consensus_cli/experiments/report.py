@@ -1,0 +1,243 @@
+"""`report.md` for a run folder: results, robustness and importance tables, plots, measured wall times.
+
+Everything in the report is read from the run folder (results/*.json, importance/importance.json,
+steps.json); every number links to the JSON it came from. Tables are built from whatever policies,
+conditions and modalities the recipe names, for any task.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+from consensus_cli.experiments.recipe import PolicySpec, Recipe
+from consensus_cli.fileio import atomic_path, write_text_atomic
+
+
+def result_path(policy: str, condition: str | None = None) -> str:
+    return f"results/{policy}.json" if condition is None else f"results/robustness/{policy}__{condition}.json"
+
+
+def report_inputs(recipe: Recipe) -> list[str]:
+    files = [result_path(p) for p in recipe.eval_policies()]
+    if recipe.robustness is not None:
+        files += [result_path(p, c) for p in recipe.robust_policies() for c in recipe.robustness.conditions]
+    if recipe.importance is not None:
+        files.append("importance/importance.json")
+    return files
+
+
+def describe(p: PolicySpec, recipe: Recipe) -> str:
+    """What a named policy is, in the paper's vocabulary."""
+    def tr(name: str) -> str:
+        t = recipe.trained(name)
+        if t.fusion != "none":
+            return f"{t.modality} {t.fusion} baseline"
+        return f"{t.modality} expert (K={t.K})"
+
+    if p.kind == "expert":
+        return tr(p.expert) + " alone"
+    if p.kind == "manual":
+        tot = sum(p.weights)
+        return "fixed weights " + ", ".join(f"{recipe.trained(e).modality} {w / tot:.2g}" for e, w in zip(p.experts, p.weights))
+    if p.kind == "router":
+        return f"learned router ({p.variant}) on frozen " + " + ".join(recipe.trained(e).modality for e in p.experts)
+    return (f"joint training of {' + '.join(p.modalities)} with "
+            + (f"learned router ({p.variant})" if p.router == "learned" else "equal weights"))
+
+
+def _load(out: Path, rel: str) -> dict | None:
+    p = out / rel
+    if not p.is_file():
+        return None
+    try:
+        return json.loads(p.read_text())
+    except ValueError:
+        return None
+
+
+def _fmt_params(n: int | None) -> str:
+    if n is None:
+        return "–"
+    return f"{n / 1e6:.2f} M" if n >= 1e6 else f"{n / 1e3:.1f} k"
+
+
+def _success(r: dict) -> str:
+    lo, hi = r["success_ci95"]
+    n = r["episodes"]
+    k = round(r["success_rate"] * n)
+    return f"{r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] ({k}/{n})"
+
+
+def _bar_plot(path: Path, labels: list[str], rates: list[float], cis: list[tuple[float, float]], title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(4.0, 1.1 * len(labels) + 1.5), 3.4), dpi=110)
+    x = range(len(labels))
+    err = [[r - lo for r, (lo, _) in zip(rates, cis)], [hi - r for r, (_, hi) in zip(rates, cis)]]
+    ax.bar(x, rates, yerr=err, capsize=4, color="#4c72b0", edgecolor="black", linewidth=0.5)
+    for i, r in enumerate(rates):
+        ax.text(i, r + 0.02, f"{r:.2f}", ha="center", va="bottom", fontsize=8)
+    ax.set_xticks(list(x))
+    ax.set_xticklabels(labels, rotation=20, ha="right", fontsize=8)
+    ax.set_ylim(0, 1.08)
+    ax.set_ylabel("success rate (95% CI)")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+
+def _grouped_plot(path: Path, policies: list[str], conditions: list[str], rate) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(max(4.5, 1.3 * len(conditions) + 2), 3.4), dpi=110)
+    width = 0.8 / max(1, len(policies))
+    x = np.arange(len(conditions))
+    for i, p in enumerate(policies):
+        vals = [rate(p, c) for c in conditions]
+        ax.bar(x + (i - (len(policies) - 1) / 2) * width, [v if v is not None else 0 for v in vals], width, label=p,
+               edgecolor="black", linewidth=0.4)
+    ax.set_xticks(x)
+    ax.set_xticklabels(conditions, rotation=20, ha="right", fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate")
+    ax.legend(fontsize=7)
+    ax.set_title("robustness", fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+
+def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
+    """Write report.md and plots/*.png into the run folder `out`; returns the report's path."""
+    out = Path(out)
+    ledger = _load(out, "steps.json") or {"steps": {}}
+    ev = recipe.evaluate
+    lines = [f"# {recipe.name}: results on `{recipe.task}`", ""]
+    if recipe.description:
+        lines += [recipe.description.strip(), ""]
+    lines += [f"Recipe `{os.path.basename(recipe.path)}`; {recipe.collect.episodes} demonstrations collected from seed "
+              f"{recipe.collect.seed}; evaluation on {ev.episodes} episodes, seeds {ev.seed}..{ev.seed + ev.episodes - 1} "
+              f"(never collection seeds); sampler {ev.sampler} with {ev.sampler_steps} steps, "
+              f"{ev.n_action_steps} actions executed per chunk"
+              + (f"; evaluation env overrides {ev.env}" if ev.env else "") + ".", ""]
+
+    # results
+    lines += ["## Results", "",
+              "| method | what | success (95% CI) | avg time (s) | parameters | source |",
+              "|---|---|---|---|---|---|"]
+    labels, rates, cis = [], [], []
+    base: dict[str, dict] = {}
+    limit = None
+    for name in recipe.eval_policies():
+        rel = result_path(name)
+        r = _load(out, rel)
+        what = describe(recipe.policy(name), recipe)
+        if r is None:
+            lines.append(f"| {name} | {what} | not run | – | – | – |")
+            continue
+        base[name] = r
+        limit = r.get("time_limit_s", limit)
+        labels.append(name)
+        rates.append(r["success_rate"])
+        cis.append(tuple(r["success_ci95"]))
+        lines.append(f"| {name} | {what} | {_success(r)} | {r['mean_completion_time_s']:.1f} | "
+                     f"{_fmt_params(r.get('parameters'))} | [{rel}]({rel}) |")
+    lines += ["", "Success: Wilson 95% interval. Avg time: mean completion time in simulated seconds, "
+              f"failures counted as the time limit ({limit if limit is not None else '?'} s). "
+              "Parameters: all experts plus the router.", ""]
+    if labels:
+        _bar_plot(out / "plots" / "success.png", labels, rates, cis,
+                  f"{recipe.task}: success per method ({ev.episodes} episodes)")
+        lines += ["![success per method](plots/success.png)", ""]
+
+    # robustness
+    rob = recipe.robustness
+    if rob is not None and rob.conditions:
+        lines += ["## Robustness", "",
+                  f"{rob.episodes} episodes per condition from seed {rob.seed}; delta against the same policy unperturbed"
+                  + (" (same seeds)." if rob.seed == ev.seed and rob.episodes == ev.episodes else
+                     " (note: the unperturbed run used other seeds or episode counts)."), "",
+                  "| condition | perturbations | policy | success (95% CI) | delta vs unperturbed | source |",
+                  "|---|---|---|---|---|---|"]
+        rates_rc: dict[tuple[str, str], float] = {}
+        pols = recipe.robust_policies()
+        for cond, specs in rob.conditions.items():
+            for name in pols:
+                rel = result_path(name, cond)
+                r = _load(out, rel)
+                if r is None:
+                    lines.append(f"| {cond} | `{' '.join(specs)}` | {name} | not run | – | – |")
+                    continue
+                rates_rc[(name, cond)] = r["success_rate"]
+                b = base.get(name)
+                delta = f"{r['success_rate'] - b['success_rate']:+.2f}" if b else "–"
+                lines.append(f"| {cond} | `{' '.join(specs)}` | {name} | {_success(r)} | {delta} | [{rel}]({rel}) |")
+        for name in pols:
+            if name in base:
+                rates_rc[(name, "unperturbed")] = base[name]["success_rate"]
+        conds = ["unperturbed"] + list(rob.conditions)
+        _grouped_plot(out / "plots" / "robustness.png", pols, conds, lambda p, c: rates_rc.get((p, c)))
+        lines += ["", "![robustness](plots/robustness.png)", ""]
+
+    # importance
+    imp = recipe.importance
+    if imp is not None:
+        lines += ["## Perturbation importance", ""]
+        s = _load(out, "importance/importance.json")
+        if s is None:
+            lines += ["Not available: the importance step has not produced importance/importance.json "
+                      "(see the run's log: the analysis module may not be installed yet).", ""]
+        else:
+            pre, post = s.get("pre_contact") or {}, s.get("post_contact") or {}
+            mods = list(dict.fromkeys(list(pre) + list(post)))
+            lines += [f"Policy `{imp.policy}`; Gaussian noise sigma {imp.sigma} on one modality's normalized input at a "
+                      f"time; normalized L2 change of the action, EMA alpha {imp.ema_alpha}; {imp.episodes} episodes from "
+                      f"seed {imp.seed}, {imp.draws} draws. Source: [importance/importance.json](importance/importance.json)"
+                      + (", per step: [importance/importance.csv](importance/importance.csv)"
+                         if (out / "importance" / "importance.csv").is_file() else "") + ".", "",
+                      "| modality | pre-contact | post-contact | change |", "|---|---|---|---|"]
+            for m in mods:
+                a, b = pre.get(m), post.get(m)
+                ch = f"{b - a:+.3f}" if isinstance(a, (int, float)) and isinstance(b, (int, float)) else "–"
+                fa = f"{a:.3f}" if isinstance(a, (int, float)) else "–"
+                fb = f"{b:.3f}" if isinstance(b, (int, float)) else "–"
+                lines.append(f"| {m} | {fa} | {fb} | {ch} |")
+            lines.append("")
+            if (out / "importance" / "importance.png").is_file():
+                lines += ["![perturbation importance](importance/importance.png)", ""]
+
+    # wall time
+    lines += ["## Wall time", "",
+              f"Measured on this machine ({os.cpu_count()} CPU cores visible, OMP_NUM_THREADS="
+              f"{os.environ.get('OMP_NUM_THREADS', 'unset')}, {recipe.workers} training process(es)); "
+              "source: [steps.json](steps.json). The report step itself is not counted.", "",
+              "| step | wall time (s) | finished |", "|---|---|---|"]
+    from consensus_cli.experiments.pipeline import build_steps
+
+    total = 0.0
+    for step in build_steps(recipe):
+        sid, e = step.id, ledger.get("steps", {}).get(step.id)
+        if e is None:
+            lines.append(f"| {sid} | not run | |")
+            continue
+        total += float(e.get("seconds") or 0.0)
+        lines.append(f"| {sid} | {e.get('seconds', 0):.1f} | {e.get('finished_at', '')} |")
+    lines += [f"| **total** | **{total:.1f}** ({total / 60:.1f} min) | |", "",
+              f"_Generated {time.strftime('%Y-%m-%d %H:%M:%S')}._", ""]
+    path = out / "report.md"
+    write_text_atomic(path, "\n".join(lines))
+    return path
