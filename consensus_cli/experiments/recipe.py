@@ -10,7 +10,7 @@ train, how to compose them into named policies, and how to evaluate them.
     [[policy]]      name, kind = "expert" | "manual" | "router" | "joint", ...
     [evaluate]      episodes, seed, workers, sampler, sampler_steps, n_action_steps, policies, env
     [robustness]    policies, episodes, seed, [robustness.conditions] name = ["spec", ...]
-    [importance]    policy, sigma, episodes, seed, draws, ema_alpha
+    [importance]    policy, sigma, episodes, seed, draws, ema_alpha, stride, max_steps
 
 Every key is checked: an unknown key, a missing section or an impossible value raises a
 ConsensusError that names the field (e.g. ``train[1].steps``).
@@ -109,6 +109,8 @@ class ImportanceSpec:
     seed: int = 5000
     draws: int = 4
     ema_alpha: float = 0.1
+    stride: int = 1  # analyse every `stride` control steps
+    max_steps: int = 0  # 0: whole episodes; else stop each episode after this many control steps
 
 
 @dataclass
@@ -341,6 +343,8 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         _check(imp.sigma > 0, "importance.sigma", f"must be > 0, got {imp.sigma}")
         _check(imp.episodes >= 1, "importance.episodes", f"must be >= 1, got {imp.episodes}")
         _check(imp.draws >= 1, "importance.draws", f"must be >= 1, got {imp.draws}")
+        _check(imp.stride >= 1, "importance.stride", f"must be >= 1, got {imp.stride}")
+        _check(imp.max_steps >= 0, "importance.max_steps", f"must be >= 0 (0: whole episodes), got {imp.max_steps}")
         _check(0 < imp.ema_alpha <= 1, "importance.ema_alpha", f"must be in (0, 1], got {imp.ema_alpha}")
         _no_overlap(range(imp.seed, imp.seed + imp.episodes), collect, "importance.seed")
 

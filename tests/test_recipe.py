@@ -1,0 +1,140 @@
+"""Recipes: validation names the bad field; `consensus run` executes the miniature end to end, skips
+up-to-date steps on a re-run, and re-runs only what depends on a changed section."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from consensus_cli.cli.app import app
+from consensus_cli.errors import ConsensusError
+from consensus_cli.experiments.recipe import load_recipe, parse_recipe
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+MINI = RECIPES / "mini.toml"
+
+
+def mini_doc() -> dict:
+    return tomllib.loads(MINI.read_text())
+
+
+@pytest.mark.parametrize("name", ["mini", "quickstart", "occluded_marker"])
+def test_shipped_recipes_parse(name):
+    r = load_recipe(RECIPES / f"{name}.toml")
+    assert r.task == "occluded_marker"
+    assert r.eval_policies(), "every recipe evaluates something"
+    tried = r.collect.seed_range()
+    assert not set(range(r.evaluate.seed, r.evaluate.seed + r.evaluate.episodes)) & set(tried)
+
+
+def test_occluded_marker_recipe_follows_the_paper():
+    r = load_recipe(RECIPES / "occluded_marker.toml")
+    assert r.collect.episodes == 80 and r.evaluate.episodes == 50
+    kinds = {p.kind for p in r.policies}
+    assert {"expert", "manual", "router"} <= kinds
+    assert {t.fusion for t in r.train} >= {"none", "concat", "moe"}
+
+
+def _err(doc: dict) -> str:
+    with pytest.raises(ConsensusError) as e:
+        parse_recipe(doc, "mini.toml")
+    return str(e.value)
+
+
+def test_unknown_key_is_named():
+    doc = mini_doc()
+    doc["train"][1]["stpes"] = 10
+    msg = _err(doc)
+    assert "train[1]" in msg and "stpes" in msg
+    doc = mini_doc()
+    doc["evaluation"] = {}
+    assert "evaluation" in _err(doc)
+
+
+def test_missing_section_is_named():
+    doc = mini_doc()
+    del doc["collect"]
+    assert "collect" in _err(doc)
+    doc = mini_doc()
+    del doc["evaluate"]["episodes"]
+    assert "evaluate.episodes" in _err(doc)
+
+
+@pytest.mark.parametrize("edit, field", [
+    (lambda d: d["train"][0].update(steps=0), "train[0].steps"),
+    (lambda d: d["train"][0].update(size="huge"), "train[0].size"),
+    (lambda d: d["train"][0].update(lr="fast"), "train[0].lr"),
+    (lambda d: d["train"][0].update(modality="sonar"), "train[0].modality"),
+    (lambda d: d["train"][1].update(fusion="concat"), "train[1].fusion"),
+    (lambda d: d["policy"][1].update(weights=[1.0]), "policy[1].weights"),
+    (lambda d: d["policy"][2].update(experts=["rgb", "lidar"]), "policy[2].experts"),
+    (lambda d: d["policy"][0].update(kind="magic"), "policy[0].kind"),
+    (lambda d: d["evaluate"].update(seed=5), "evaluate.seed"),
+    (lambda d: d["evaluate"].update(sampler="euler"), "evaluate.sampler"),
+    (lambda d: d["robustness"]["conditions"].update(bad=["occlude-camera:rgb_top"]), "robustness.conditions.bad"),
+    (lambda d: d["importance"].update(policy="nobody"), "importance.policy"),
+    (lambda d: d.update(task="open-drawer"), "task"),
+])
+def test_impossible_values_name_the_field(edit, field):
+    doc = mini_doc()
+    edit(doc)
+    assert field in _err(doc)
+
+
+def _statuses(out: Path) -> dict[str, str]:
+    return json.loads((out / "steps.json").read_text())["last_run"]
+
+
+@pytest.fixture
+def one_thread():
+    """Training and rollouts single-threaded: the 2 shared cores are busy enough."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_mini_recipe_end_to_end_resumes_and_reruns_only_dependents(tmp_path, one_thread):
+    runner = CliRunner()
+    out = tmp_path / "run"
+    res = runner.invoke(app, ["run", str(MINI), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    report = (out / "report.md").read_text()
+    for name in ("rgb_only", "equal", "learned"):
+        r = json.loads((out / "results" / f"{name}.json").read_text())
+        assert r["episodes"] == 2 and r["seeds"] == [1000, 1002] and r["parameters"] > 0
+        assert f"results/{name}.json" in report
+    assert (out / "results" / "robustness" / "equal__occluded.json").is_file()
+    assert (out / "plots" / "success.png").read_bytes()[:4] == b"\x89PNG"
+    assert "| method |" in report and "| condition |" in report and "**total**" in report
+    first = _statuses(out)
+    assert first["collect"] == "ran" and first["report"] == "ran"
+
+    # unchanged: every step is skipped (importance may be 'unavailable' while its module is missing)
+    res = runner.invoke(app, ["run", str(MINI), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    again = _statuses(out)
+    assert {s for k, s in again.items() if k != "importance"} == {"skipped"}, again
+
+    # change one policy's weights: that policy's manifest, its evaluations and the report re-run
+    changed = tmp_path / "mini.toml"
+    changed.write_text(MINI.read_text().replace("weights = [0.5, 0.5]", "weights = [0.7, 0.3]"))
+    res = runner.invoke(app, ["run", str(changed), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    st = _statuses(out)
+    ran = {k for k, s in st.items() if s == "ran"}
+    dependents = {"compose:equal", "eval:equal", "robust:equal:occluded", "report"}
+    assert dependents <= ran <= dependents | {"importance"}, st
+    assert st["collect"] == st["train:rgb"] == st["router:learned"] == "skipped"
+    m = json.loads((out / "policies" / "equal.json").read_text())
+    assert m["weights"]["values"] == pytest.approx([0.7, 0.3])
+
+    # a step name that does not exist is a one-line error
+    res = runner.invoke(app, ["run", str(MINI), "--out", str(out), "--only", "train:lidar"])
+    assert res.exit_code == 2 and "train:lidar" in res.output
