@@ -76,6 +76,8 @@ def bench_cmd(
     t.add_row("peak RSS", f"{res['peak_rss_mb']:.0f} MB")
     out.print(t)
     out.print(f"policies: {res['policies_source']}")
+    if res.get("note"):
+        out.print(f"note: {res['note']}")
     if out_path is not None:
         write_json_atomic(out_path, res)
         out.print(f"wrote {out_path}")

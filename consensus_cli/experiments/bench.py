@@ -99,6 +99,10 @@ def run_bench(task: str = "occluded_marker", policy: str | os.PathLike | None = 
             policy, single = build_random_policies(Path(tmp))
             source = "tiny random experts on synthetic data (1 training step)"
         composed, alone = load_policy(policy), load_policy(single)
+        if alone.sampler != composed.sampler:  # compare composition, not sampler settings
+            result["note"] = (f"single expert sampled with the composed policy's sampler ({composed.sampler.kind} "
+                              f"{composed.sampler.steps}) instead of its default ({alone.sampler.kind} {alone.sampler.steps})")
+            alone.sampler = composed.sampler
         times = time_chunks({"composed": composed, "single": alone}, repeats, seed)
     med = {n: statistics.median(v) for n, v in times.items()}
     info = {}

@@ -407,11 +407,18 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
                 if missing:
                     raise ConsensusError(f"step {s.id} needs {', '.join(missing)} in {out}: run the recipe without --only")
             log(f"run   {', '.join(s.id for s in todo)} in {n} processes ...")
+            t_group = time.perf_counter()
             with cf.ProcessPoolExecutor(n, mp_context=mp.get_context("spawn")) as pool:
                 futs = {pool.submit(_in_process, s.action, str(out), s.kwargs, threads): s for s in todo}
                 for f in cf.as_completed(futs):
                     info, secs = f.result()
                     finish(futs[f], secs, info)
+            # the steps overlapped: the report counts the group's wall time once, not the sum of its steps
+            group = {"group": f"{kind} x{len(todo)} @ {time.strftime('%H:%M:%S')}",
+                     "group_wall_s": round(time.perf_counter() - t_group, 3)}
+            for s in todo:
+                ledger.data["steps"][s.id].update(group)
+            ledger.save()
         else:
             for s in todo:
                 run_one(s)

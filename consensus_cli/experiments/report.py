@@ -228,15 +228,21 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
               "| step | wall time (s) | finished |", "|---|---|---|"]
     from consensus_cli.experiments.pipeline import build_steps
 
-    total = 0.0
+    total, groups = 0.0, {}
     for step in build_steps(recipe):
         sid, e = step.id, ledger.get("steps", {}).get(step.id)
         if e is None:
             lines.append(f"| {sid} | not run | |")
             continue
-        total += float(e.get("seconds") or 0.0)
-        lines.append(f"| {sid} | {e.get('seconds', 0):.1f} | {e.get('finished_at', '')} |")
-    lines += [f"| **total** | **{total:.1f}** ({total / 60:.1f} min) | |", "",
+        if e.get("group"):  # ran in parallel with others: count the group's wall time once
+            groups[e["group"]] = float(e["group_wall_s"])
+            note = f" (in parallel: {e['group']}, {e['group_wall_s']:.1f} s for the group)"
+        else:
+            total += float(e.get("seconds") or 0.0)
+            note = ""
+        lines.append(f"| {sid} | {e.get('seconds', 0):.1f}{note} | {e.get('finished_at', '')} |")
+    total += sum(groups.values())
+    lines += [f"| **total** (wall) | **{total:.1f}** ({total / 60:.1f} min) | |", "",
               f"_Generated {time.strftime('%Y-%m-%d %H:%M:%S')}._", ""]
     path = out / "report.md"
     write_text_atomic(path, "\n".join(lines))
