@@ -30,7 +30,8 @@ def trained_split_experts(split_data, tmp_path_factory):
     for name in ("a", "b"):
         path = d / f"{name}.st"
         expert, result = train_expert(split_data, "features", path, size="tiny", obs_keys=[f"features_{name}"],
-                                      train_cfg=TrainConfig(steps=400, batch_size=64, lr=2e-3, seed=0),
+                                      num_subpolicies=1,
+                                      train_cfg=TrainConfig(steps=600, batch_size=32, lr=1e-3, seed=0),
                                       show_progress=False)
         out[name] = (path, expert, result)
     return out

@@ -40,6 +40,7 @@ class SyntheticConfig:
     n_points: int = 128
     image_shape: tuple[int, int, int] = IMAGE_SHAPE
     noise: float = 0.02
+    drift: float = 0.2  # max amplitude of the latents' slow drift within an episode (0: constant)
 
 
 def action_map(z: np.ndarray, dims: int) -> np.ndarray:
@@ -48,9 +49,9 @@ def action_map(z: np.ndarray, dims: int) -> np.ndarray:
     return 0.6 * np.sin(z[:, None] * (1.0 + 0.3 * j) + 0.5 * j) + 0.2 * z[:, None]
 
 
-def _latent(rng: np.random.Generator, T: int) -> np.ndarray:
+def _latent(rng: np.random.Generator, T: int, drift: float) -> np.ndarray:
     z0 = rng.uniform(-0.7, 0.7)
-    amp, w, ph = rng.uniform(0.05, 0.2), rng.uniform(0.05, 0.2), rng.uniform(0, 2 * np.pi)
+    amp, w, ph = rng.uniform(0.25, 1.0) * drift, rng.uniform(0.05, 0.2), rng.uniform(0, 2 * np.pi)
     return (z0 + amp * np.sin(w * np.arange(T) + ph)).astype(np.float32)
 
 
@@ -94,7 +95,7 @@ def make_synthetic_episodes(cfg: SyntheticConfig, seed: int = 0) -> list[Episode
     episodes = []
     T = cfg.length
     for i in range(cfg.n_demos):
-        z = {"a": _latent(rng, T), "b": _latent(rng, T)}
+        z = {"a": _latent(rng, T, cfg.drift), "b": _latent(rng, T, cfg.drift)}
         regime = i % 2
         if cfg.mode == "split":
             half = ACTION_DIM // 2

@@ -14,7 +14,7 @@ VIEWS = ("modality", "init")
 # (U-Net down dims [256, 512, 1024], ResNet-18-width trunk, 64-d embeddings); "paper-baseline" is the
 # wider U-Net the paper's fusion baselines use.
 NETWORK_SIZES: dict[str, dict] = {
-    "tiny": dict(down_dims=(16, 32), embed_dim=32, state_embed_dim=16, image_widths=(8, 16), tactile_widths=(8, 16),
+    "tiny": dict(down_dims=(32, 64), embed_dim=32, state_embed_dim=16, image_widths=(8, 16), tactile_widths=(8, 16),
                  num_keypoints=8, point_hidden=(32, 64), feature_hidden=(64,)),
     "small": dict(down_dims=(32, 64, 128), embed_dim=64, state_embed_dim=32, image_widths=(16, 32, 64),
                   tactile_widths=(16, 32), num_keypoints=16, point_hidden=(64, 128), feature_hidden=(128,)),

@@ -23,8 +23,18 @@ from consensus_cli.policy.modalities import get_modality
 from consensus_cli.training.trainer import TrainConfig, Trainer, TrainResult
 
 
+def split_modality_spec(spec: str) -> tuple[str, list[str] | None]:
+    """'features:features_a' -> ('features', ['features_a']): a modality restricted to some of its keys."""
+    if ":" not in spec:
+        return spec, None
+    modality, keys = spec.split(":", 1)
+    return modality, [k for k in keys.split(";") if k]
+
+
 def select_obs_keys(modality: str, available: Sequence[str], data_name: str, obs_keys: Sequence[str] | None = None) -> list[str]:
     """The dataset keys a (possibly '+'-joined) modality reads, or a user's explicit subset of them."""
+    modality, from_spec = split_modality_spec(modality)
+    obs_keys = obs_keys or from_spec
     keys: list[str] = []
     for m in modality.split("+"):
         mod = get_modality(m)

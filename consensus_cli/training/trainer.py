@@ -87,8 +87,9 @@ class EMA:
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
         d = self.decay()
-        for pe, p in zip(self.model.parameters(), model.parameters()):
-            pe.mul_(d).add_(p.detach(), alpha=1 - d)
+        ema_p, p = list(self.model.parameters()), [q.detach() for q in model.parameters()]
+        torch._foreach_mul_(ema_p, d)
+        torch._foreach_add_(ema_p, p, alpha=1 - d)  # theta_ema = d theta_ema + (1 - d) theta
         for be, b in zip(self.model.buffers(), model.buffers()):
             be.copy_(b)
         self.step += 1
@@ -158,7 +159,7 @@ class Trainer:
         rng = np.random.default_rng(cfg.seed)
         gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed + 1)
         self.model.to(cfg.device).train()
-        opt = torch.optim.AdamW(self.params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
+        opt = torch.optim.AdamW(self.params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay, foreach=True)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(warmup, total))
         ema = EMA(self.model, cfg.ema_power, cfg.ema_max_decay)
         start, history = 0, []
@@ -172,6 +173,8 @@ class Trainer:
                 TextColumn("loss {task.fields[loss]}"), TextColumn("val {task.fields[val]}"),
                 TextColumn("{task.fields[sps]} samples/s"), TimeRemainingColumn()]
         val = None
+        if not resume:
+            history.append({"step": 0, "train_loss": None, "val_loss": self.validate(ema.model)})
         with Progress(*cols, console=self.console, disable=not self.show_progress, transient=False) as prog:
             task = prog.add_task(self.label, total=total, completed=start, loss="-", val="-", sps="-")
             for step in range(start, total):

@@ -1,0 +1,121 @@
+"""`compose` (bind expert files into a manifest) and `train` (joint consensus training)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from consensus_cli.cli.common import console, guarded, next_step, out, parse_csv
+from consensus_cli.errors import ConsensusError
+from consensus_cli.training.trainer import TrainConfig
+
+
+def register(app: typer.Typer) -> None:
+    app.command("compose", help="Bind expert files into a manifest with manual weights or a (learned) router.")(guarded(compose_cmd))
+    app.command("train", help="Train several modality experts and their router jointly on the composed loss.")(guarded(train_cmd))
+
+
+def _sampler(sampler: str, steps: int):
+    from consensus_cli.diffusion import SamplerConfig
+
+    try:
+        return SamplerConfig(sampler, steps)
+    except ValueError as e:
+        raise ConsensusError(str(e)) from None
+
+
+def compose_cmd(
+    experts: List[Path] = typer.Argument(..., help="Expert files (.st) to compose."),
+    weights: Optional[str] = typer.Option(None, help="Manual consensus weights, e.g. 0.5,0.5, or 'equal'."),
+    router: Optional[str] = typer.Option(None, help="'learned' to train a router on --data, or a router file to bind."),
+    variant: str = typer.Option("modality", help="Router variant: modality (paper), subpolicy (public code), timestep."),
+    data: Path = typer.Option(Path("demos.h5"), help="Dataset for --router learned."),
+    out_path: Path = typer.Option(Path("policy.json"), "--out", help="Manifest to write."),
+    sampler: str = typer.Option("ddim", help="ddpm or ddim."),
+    sampler_steps: int = typer.Option(16, "--sampler-steps", help="Denoising steps for ddim (ddpm runs all)."),
+    n_action_steps: int = typer.Option(8, "--n-action-steps", help="Actions executed per sampled chunk."),
+    action_stats: Optional[Path] = typer.Option(None, "--action-stats", help="Dataset or expert whose action normalization all experts share."),
+    steps: int = typer.Option(300, help="Router training steps (--router learned)."),
+    batch_size: int = typer.Option(32, "--batch-size"),
+    lr: float = typer.Option(1e-3, help="Router learning rate."),
+    seed: int = typer.Option(0),
+    device: str = typer.Option("cpu"),
+    quiet: bool = typer.Option(False, "--quiet"),
+):
+    from consensus_cli.policy.expert_file import load_expert
+    from consensus_cli.policy.manifest import check_compatible, normalize_weights, parse_weights, write_manifest
+    from consensus_cli.training.train_expert import read_action_stats
+
+    if (weights is None) == (router is None):
+        raise ConsensusError("give exactly one of --weights (e.g. 0.5,0.5 or equal) and --router (learned or a file)")
+    smp = _sampler(sampler, sampler_steps)
+    stats = None
+    if action_stats is not None:
+        s = read_action_stats(action_stats)
+        stats = {"source": action_stats.name, "min": s["min"].tolist(), "max": s["max"].tolist()}
+    files = [load_expert(p) for p in experts]
+    for note in check_compatible(files, stats):
+        out.print(f"[yellow]note:[/yellow] {note}")
+    if weights is not None:
+        values, changed = normalize_weights(parse_weights(weights, len(files)), len(files))
+        if changed:
+            out.print(f"weights normalized to sum to one: {', '.join(f'{v:.4g}' for v in values)}")
+        write_manifest(out_path, files, weights=values, sampler=smp, n_action_steps=n_action_steps, action_stats=stats)
+        desc = ", ".join(f"{f.modality} {v:.3g}" for f, v in zip(files, values))
+    elif router == "learned":
+        from consensus_cli.training.train_composed import train_router
+
+        router_path = out_path.with_suffix(".router.st")
+        tcfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device)
+        files, r, result = train_router(experts, data, router_path, variant=variant, train_cfg=tcfg,
+                                        console=console, show_progress=not quiet)
+        write_manifest(out_path, files, router_path=router_path, router_variant=variant, sampler=smp,
+                       n_action_steps=n_action_steps, action_stats=stats)
+        w = result.history[-1].get("weights") if result.history else None
+        desc = f"learned {variant} router {router_path} (val loss {result.val_loss:.4f}; mean weights {w})"
+    else:
+        from consensus_cli.policy.router import load_router
+
+        router_path = Path(router)
+        r, meta = load_router(router_path, files)
+        write_manifest(out_path, files, router_path=router_path, router_variant=meta.get("variant"), sampler=smp,
+                       n_action_steps=n_action_steps, action_stats=stats)
+        desc = f"router {router_path} ({meta.get('variant')})"
+    out.print(f"wrote {out_path}: {len(files)} experts ({', '.join(f.modality for f in files)}), {desc}")
+    next_step(f"consensus rollout {out_path}   |   consensus importance {out_path} --noise-sigma 0.1")
+
+
+def train_cmd(
+    modalities: str = typer.Option(..., "--modalities", help="Comma-separated modalities, e.g. rgb,tactile."),
+    data: Path = typer.Option(Path("demos.h5"), "--data"),
+    out_dir: Path = typer.Option(Path("run"), "--out-dir", help="Folder for the expert files, router and manifest."),
+    router: str = typer.Option("learned", help="learned (router trained jointly) or equal (fixed equal weights)."),
+    variant: str = typer.Option("modality", help="Router variant: modality, subpolicy, timestep."),
+    expert_loss_weight: float = typer.Option(1.0, "--expert-loss-weight", help="Weight of each expert's own loss (0 = public code)."),
+    size: str = typer.Option("small"),
+    subpolicies: int = typer.Option(2, "--subpolicies", "-K"),
+    views: str = typer.Option("modality"),
+    steps: Optional[int] = typer.Option(None, help="Optimizer steps [default: 600 unless --epochs]."),
+    epochs: Optional[int] = typer.Option(None),
+    batch_size: int = typer.Option(32, "--batch-size"),
+    lr: float = typer.Option(3e-4),
+    seed: int = typer.Option(0),
+    device: str = typer.Option("cpu"),
+    sampler: str = typer.Option("ddim"),
+    sampler_steps: int = typer.Option(16, "--sampler-steps"),
+    quiet: bool = typer.Option(False, "--quiet"),
+):
+    from consensus_cli.training.train_composed import train_joint
+
+    if steps is None and epochs is None:
+        steps = 600
+    tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device)
+    manifest, result = train_joint(data, parse_csv(modalities), out_dir, router=router, variant=variant,
+                                   expert_loss_weight=expert_loss_weight, size=size, num_subpolicies=subpolicies,
+                                   views=views, train_cfg=tcfg, sampler=_sampler(sampler, sampler_steps),
+                                   console=console, show_progress=not quiet)
+    out.print(f"wrote {out_dir}/: one .st per expert, {'policy.router.st, ' if router == 'learned' else ''}{manifest.name} "
+              f"({result.steps} steps, val loss {result.val_loss:.4f})")
+    next_step(f"consensus rollout {manifest}")

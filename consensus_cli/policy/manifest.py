@@ -1,0 +1,193 @@
+"""Manifests: JSON files that bind expert files (by relative path and SHA-256) with consensus weights
+(manual values or a router file) and a sampler. Loading verifies every hash.
+
+    {"kind": "consensus-manifest", "format_version": 1,
+     "experts": [{"path": "rgb.st", "sha256": "...", "modality": "rgb"}, ...],
+     "weights": {"mode": "manual", "values": [0.5, 0.5]}
+              | {"mode": "router", "path": "policy.router.st", "sha256": "...", "variant": "modality"},
+     "sampler": {"kind": "ddim", "steps": 16}, "n_action_steps": 8,
+     "action_stats": null | {"source": "demos.h5", "min": [...], "max": [...]}}
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from consensus_cli.diffusion import SamplerConfig
+from consensus_cli.errors import ConsensusError
+from consensus_cli.fileio import sha256_file, write_json_atomic
+from consensus_cli.policy.expert_file import ExpertFile, load_expert
+
+MANIFEST_KIND = "consensus-manifest"
+FORMAT_VERSION = 1
+STATS_TOL = 1e-3  # action stats must agree to this fraction of each dimension's range
+SHARED_STATS_MAX_DEVIATION = 0.25  # with --action-stats: refuse experts whose own stats are this far off
+
+
+def _rel(path: Path, base: Path) -> str:
+    return os.path.relpath(Path(path).resolve(), base.resolve())
+
+
+def check_compatible(experts: Sequence[ExpertFile], action_stats: dict | None = None) -> list[str]:
+    """Refuse experts that cannot share one denoising chain; returns notes for the user."""
+    ref = experts[0]
+    notes = []
+    for ef in experts[1:]:
+        for field, a, b in [
+            ("noise schedule", ref.expert.schedule.to_dict(), ef.expert.schedule.to_dict()),
+            ("action dim", ref.expert.cfg.action_dim, ef.expert.cfg.action_dim),
+            ("horizon", ref.expert.cfg.horizon, ef.expert.cfg.horizon),
+            ("n_obs_steps", ref.expert.cfg.n_obs_steps, ef.expert.cfg.n_obs_steps),
+        ]:
+            if a != b:
+                raise ConsensusError(f"cannot compose: {field} differs between '{ref.path}' ({a}) and '{ef.path}' ({b}); "
+                                     "retrain one so they match")
+    if action_stats is None:
+        rmin, rmax = (ref.expert.normalizers["actions"].min, ref.expert.normalizers["actions"].max)
+        scale = (rmax - rmin).clamp_min(1e-6)
+        for ef in experts[1:]:
+            n = ef.expert.normalizers["actions"]
+            dev = float(torch.max(torch.maximum((n.min - rmin).abs(), (n.max - rmax).abs()) / scale))
+            if dev > STATS_TOL:
+                raise ConsensusError(
+                    f"cannot compose: action normalization differs between '{ref.path}' and '{ef.path}' "
+                    f"(up to {dev:.1%} of the range); pass --action-stats demos.h5 to share one, or train both on the same data")
+    else:
+        smin, smax = torch.as_tensor(action_stats["min"]), torch.as_tensor(action_stats["max"])
+        scale = (smax - smin).clamp_min(1e-6)
+        for ef in experts:
+            n = ef.expert.normalizers["actions"]
+            if n.min.shape != smin.shape:
+                raise ConsensusError(f"--action-stats has {smin.numel()} action dims, '{ef.path}' has {n.min.numel()}")
+            dev = float(torch.max(torch.maximum((n.min - smin).abs(), (n.max - smax).abs()) / scale))
+            if dev > SHARED_STATS_MAX_DEVIATION:
+                raise ConsensusError(f"'{ef.path}' was trained with action stats {dev:.0%} of the range away from --action-stats; "
+                                     "retrain it with `consensus train-expert --action-stats` on the shared file")
+            if dev > STATS_TOL:
+                notes.append(f"{ef.path.name}: own action stats differ from the shared ones by up to {dev:.1%} of the range")
+    return notes
+
+
+def normalize_weights(values: Sequence[float], n: int) -> tuple[list[float], bool]:
+    """Validate manual weights (one per expert, >= 0, not all zero) and scale them to sum to one."""
+    if len(values) != n:
+        raise ConsensusError(f"{len(values)} weights for {n} experts: give one weight per expert (or 'equal')")
+    w = np.asarray(values, dtype=np.float64)
+    if not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise ConsensusError(f"weights must be finite and non-negative, got {list(values)}")
+    if w.sum() <= 0:
+        raise ConsensusError("weights are all zero: at least one expert needs a positive weight")
+    changed = abs(w.sum() - 1.0) > 1e-9
+    return (w / w.sum()).tolist(), changed
+
+
+def parse_weights(text: str, n: int) -> list[float]:
+    if text.strip().lower() == "equal":
+        return [1.0 / n] * n
+    try:
+        return [float(t) for t in text.split(",")]
+    except ValueError:
+        raise ConsensusError(f"--weights '{text}' is not a comma-separated list of numbers (e.g. 0.5,0.5) or 'equal'") from None
+
+
+def write_manifest(path: str | os.PathLike, experts: Sequence[ExpertFile], *, weights: Sequence[float] | None = None,
+                   router_path: str | os.PathLike | None = None, router_variant: str | None = None,
+                   sampler: SamplerConfig = SamplerConfig("ddim", 16), n_action_steps: int = 8,
+                   action_stats: dict | None = None) -> dict:
+    path = Path(path)
+    base = path.parent if str(path.parent) else Path(".")
+    if (weights is None) == (router_path is None):
+        raise ConsensusError("a manifest needs manual weights or a router file")
+    if router_path is not None:
+        w = {"mode": "router", "path": _rel(Path(router_path), base), "sha256": sha256_file(router_path),
+             "variant": router_variant}
+    else:
+        w = {"mode": "manual", "values": [round(float(x), 8) for x in weights]}
+    manifest = {
+        "kind": MANIFEST_KIND, "format_version": FORMAT_VERSION,
+        "experts": [{"path": _rel(ef.path, base), "sha256": ef.sha256, "modality": ef.modality} for ef in experts],
+        "weights": w, "sampler": sampler.to_dict(), "n_action_steps": int(n_action_steps),
+        "action_stats": action_stats,
+    }
+    write_json_atomic(path, manifest)
+    return manifest
+
+
+def read_manifest(path: str | os.PathLike) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConsensusError(f"manifest '{path}' does not exist: make one with `consensus compose`")
+    try:
+        m = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise ConsensusError(f"'{path}' is not valid JSON; recreate it with `consensus compose`") from None
+    if not isinstance(m, dict) or m.get("kind") != MANIFEST_KIND:
+        raise ConsensusError(f"'{path}' is not a consensus manifest (no kind '{MANIFEST_KIND}')")
+    if int(m.get("format_version", 0)) > FORMAT_VERSION:
+        raise ConsensusError(f"manifest '{path}' is format {m.get('format_version')}, newer than this consensus; upgrade")
+    for field in ("experts", "weights", "sampler"):
+        if field not in m:
+            raise ConsensusError(f"manifest '{path}' lacks '{field}'; recreate it with `consensus compose`")
+    if not m["experts"]:
+        raise ConsensusError(f"manifest '{path}' lists no experts")
+    return m
+
+
+def load_manifest_experts(path: str | os.PathLike, m: dict, device: str = "cpu") -> list[ExpertFile]:
+    base = Path(path).parent
+    experts = []
+    for i, e in enumerate(m["experts"]):
+        p = base / e["path"]
+        if not p.is_file():
+            raise ConsensusError(f"manifest '{path}': expert {i} '{e['path']}' not found (looked at {p}); "
+                                 "keep expert files beside the manifest or recompose")
+        ef = load_expert(p, device)
+        if ef.sha256 != e["sha256"]:
+            raise ConsensusError(f"manifest '{path}': expert '{e['path']}' changed since composing (sha256 "
+                                 f"{ef.sha256[:12]}… != {e['sha256'][:12]}…); recompose with `consensus compose`")
+        experts.append(ef)
+    return experts
+
+
+def apply_action_stats(experts: Sequence[ExpertFile], stats: dict) -> None:
+    """Make every expert read and write actions in one shared normalization."""
+    for ef in experts:
+        n = ef.expert.normalizers["actions"]
+        n.min.copy_(torch.as_tensor(stats["min"], dtype=torch.float32))
+        n.max.copy_(torch.as_tensor(stats["max"], dtype=torch.float32))
+
+
+def load_manifest_policy(path: str | os.PathLike, device: str = "cpu"):
+    from consensus_cli.policy.composed import ComposedPolicy
+    from consensus_cli.policy.router import load_router
+
+    m = read_manifest(path)
+    experts = load_manifest_experts(path, m, device)
+    stats = m.get("action_stats")
+    check_compatible(experts, stats)
+    if stats is not None:
+        apply_action_stats(experts, stats)
+    try:
+        sampler = SamplerConfig(**m["sampler"])
+    except (TypeError, ValueError) as e:
+        raise ConsensusError(f"manifest '{path}': bad sampler {m['sampler']} ({e})") from None
+    w = m["weights"]
+    kw = dict(sampler=sampler, n_action_steps=m.get("n_action_steps"), device=device, manifest_path=Path(path))
+    if w.get("mode") == "manual":
+        values, _ = normalize_weights(w["values"], len(experts))
+        return ComposedPolicy(experts, weights=values, **kw)
+    if w.get("mode") == "router":
+        rp = Path(path).parent / w["path"]
+        if not rp.is_file():
+            raise ConsensusError(f"manifest '{path}': router file '{w['path']}' not found")
+        if sha256_file(rp) != w["sha256"]:
+            raise ConsensusError(f"manifest '{path}': router '{w['path']}' changed since composing; recompose")
+        router, _ = load_router(rp, experts, device)
+        return ComposedPolicy(experts, router=router, **kw)
+    raise ConsensusError(f"manifest '{path}': unknown weights mode '{w.get('mode')}' (manual or router)")

@@ -1,0 +1,168 @@
+"""Training with the composed loss (the paper's main mode) and routers on frozen experts.
+
+    L_composed = MSE( sum_ij w_ij(e) eps_ij(a^k, k), eps )
+    L_joint    = L_composed + lambda * sum_i sum_j MSE( eps_ij(a^k, k), eps )     (lambda = --expert-loss-weight)
+
+lambda = 0 reproduces the paper's public code; lambda > 0 keeps every expert a valid standalone policy,
+so the parts stay re-composable with `compose`.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from rich.console import Console
+from torch import nn
+
+from consensus_cli.data.dataset import DemoDataset
+from consensus_cli.data.keys import ROBOT_STATE_KEY
+from consensus_cli.diffusion import NoiseSchedule, SamplerConfig
+from consensus_cli.errors import ConsensusError
+from consensus_cli.fileio import sha256_file
+from consensus_cli.policy.composed import manual_subpolicy_weights
+from consensus_cli.policy.config import ExpertConfig
+from consensus_cli.policy.expert import ModalityExpert
+from consensus_cli.policy.expert_file import ExpertFile, load_expert, save_expert
+from consensus_cli.policy.manifest import check_compatible, write_manifest
+from consensus_cli.policy.router import Router, save_router
+from consensus_cli.training.train_expert import load_splits, select_obs_keys, split_modality_spec
+from consensus_cli.training.trainer import TrainConfig, Trainer, TrainResult
+
+
+class Consensus(nn.Module):
+    """Experts + router (or fixed weights) as one module, for training on the composed loss."""
+
+    def __init__(self, experts: Sequence[ModalityExpert], router: Router | None, fixed_weights: Sequence[float] | None = None):
+        super().__init__()
+        self.experts = nn.ModuleList(experts)
+        self.router = router
+        self.fixed = None if fixed_weights is None else manual_subpolicy_weights(fixed_weights, experts)
+
+    def losses(self, obs: dict, actions: torch.Tensor, gen: torch.Generator):
+        """(L_composed, [sum_j L_ij per expert], mean consensus weight per expert)."""
+        a0 = self.experts[0].normalize_actions(actions)
+        noise = torch.randn(a0.shape, generator=gen, device=a0.device)
+        k = torch.randint(0, self.experts[0].schedule.num_train_steps, (a0.shape[0],), generator=gen, device=a0.device)
+        a_k = self.experts[0].schedule.add_noise(a0, noise, k)
+        eps_ij, embeddings = [], []
+        for e in self.experts:
+            conds = e.conditions(e.normalize_obs(obs))
+            embeddings.append(ModalityExpert.embedding(conds))
+            eps_ij.append(e.eps_subpolicies(a_k, k, conds))  # (K, B, T, A)
+        if self.router is not None:
+            w = self.router(embeddings, k=k)
+        else:
+            w = [wi.to(a0.device).expand(a0.shape[0], -1) for wi in self.fixed]
+        eps = sum(torch.einsum("bk,kbta->bta", wi, ei) for wi, ei in zip(w, eps_ij))  # sum_ij w_ij eps_ij
+        composed = F.mse_loss(eps, noise)
+        own = [sum(F.mse_loss(ei[j], noise) for j in range(ei.shape[0])) for ei in eps_ij]
+        mean_w = torch.stack([wi.sum(-1).mean() for wi in w]).detach()
+        return composed, own, mean_w
+
+
+def _provenance(splits, tcfg: TrainConfig, result: TrainResult, **extra) -> dict:
+    return {**splits.provenance, "steps": result.steps, "batch_size": tcfg.batch_size, "seed": tcfg.seed,
+            "lr": tcfg.lr, "train_loss": round(result.train_loss, 6),
+            "val_loss": None if result.val_loss is None else round(result.val_loss, 6), **extra}
+
+
+def train_router(expert_paths: Sequence[str | os.PathLike], data: str | os.PathLike, router_out: str | os.PathLike,
+                 *, variant: str = "modality", train_cfg: TrainConfig | None = None, console: Console | None = None,
+                 show_progress: bool = True, hidden: int = 128) -> tuple[list[ExpertFile], Router, TrainResult]:
+    """Fit a router on frozen experts by minimizing MSE(sum_i w_i eps_i, noise) over the dataset."""
+    tcfg = train_cfg or TrainConfig(steps=300)
+    experts = [load_expert(p, tcfg.device) for p in expert_paths]
+    check_compatible(experts)
+    keys = sorted({k for ef in experts for k in ef.expert.obs_keys if k != ROBOT_STATE_KEY})
+    cfg0 = experts[0].expert.cfg
+    splits = load_splits(data, keys, ExpertConfig(modality=cfg0.modality, obs_keys=keys, horizon=cfg0.horizon,
+                                                  n_obs_steps=cfg0.n_obs_steps, n_action_steps=cfg0.n_action_steps,
+                                                  action_dim=cfg0.action_dim))
+    for ef in experts:
+        ef.expert.requires_grad_(False).eval()
+    router = Router([ef.expert.embedding_dim for ef in experts], [len(ef.expert.subpolicies) for ef in experts],
+                    variant, hidden=hidden)
+    model = Consensus([ef.expert for ef in experts], router)
+
+    class _RouterOnly(nn.Module):  # the trainer optimizes (and averages) the router alone
+        def __init__(self):
+            super().__init__()
+            self.router = router
+
+    holder = _RouterOnly()
+
+    def loss_fn(m, batch, gen):
+        model.router = m.router
+        for e in model.experts:
+            e.eval()  # frozen experts: centre crops, no dropout of any kind
+        composed, _, w = model.losses(batch["obs"], batch["action"], gen)
+        return composed, {"weights": [round(float(x), 4) for x in w]}
+
+    trainer = Trainer(holder, loss_fn, splits.train, splits.valid, tcfg, label=f"router ({variant})",
+                      console=console, show_progress=show_progress)
+    ema_holder, result = trainer.fit(state_path=None)
+    save_router(router_out, ema_holder.router, experts, _provenance(splits, tcfg, result))
+    return experts, ema_holder.router.eval(), result
+
+
+def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str | os.PathLike, *,
+                router: str = "learned", variant: str = "modality", expert_loss_weight: float = 1.0,
+                size: str = "small", num_subpolicies: int = 2, views: str = "modality",
+                train_cfg: TrainConfig | None = None, sampler: SamplerConfig = SamplerConfig("ddim", 16),
+                console: Console | None = None, show_progress: bool = True) -> tuple[Path, TrainResult]:
+    """Train all experts and the router end to end; write one .st per expert, the router and the manifest."""
+    tcfg = train_cfg or TrainConfig()
+    if router not in ("learned", "equal"):
+        raise ConsensusError(f"--router must be 'learned' or 'equal' for joint training, got '{router}'")
+    if expert_loss_weight < 0:
+        raise ConsensusError(f"--expert-loss-weight must be >= 0, got {expert_loss_weight}")
+    if not modalities:
+        raise ConsensusError("--modalities is empty: name at least one, e.g. rgb,tactile")
+    out_dir = Path(out_dir)
+    with DemoDataset(data) as ds:
+        keys_per = [select_obs_keys(m, ds.obs_keys, str(data)) for m in modalities]
+    names = [m if ":" not in m else "_".join(split_modality_spec(m)[1]) for m in modalities]  # file stems
+    if len(set(names)) != len(names):
+        raise ConsensusError(f"--modalities names a modality twice ({modalities}); give each expert its own keys, "
+                             "e.g. features:features_a,features:features_b")
+    cfgs = [ExpertConfig.with_size(size, modality=split_modality_spec(m)[0], obs_keys=ks,
+                                   num_subpolicies=num_subpolicies, views=views)
+            for m, ks in zip(modalities, keys_per)]
+    splits = load_splits(data, sorted({k for ks in keys_per for k in ks}), cfgs[0])
+    for c in cfgs:
+        c.action_dim = cfgs[0].action_dim
+    schedule = NoiseSchedule()
+    experts = [ModalityExpert(c, splits.obs_shapes, splits.stats, schedule) for c in cfgs]
+    r = (Router([e.embedding_dim for e in experts], [len(e.subpolicies) for e in experts], variant)
+         if router == "learned" else None)
+    model = Consensus(experts, r, fixed_weights=None if r is not None else [1.0 / len(experts)] * len(experts))
+
+    def loss_fn(m, batch, gen):
+        composed, own, w = m.losses(batch["obs"], batch["action"], gen)
+        total = composed + expert_loss_weight * sum(own)
+        return total, {"composed": round(float(composed), 5), "weights": [round(float(x), 4) for x in w]}
+
+    trainer = Trainer(model, loss_fn, splits.train, splits.valid, tcfg, label=f"joint {'+'.join(names)}",
+                      console=console, show_progress=show_progress)
+    ema_model, result = trainer.fit(state_path=out_dir / "train.state", resume=False)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    prov = _provenance(splits, tcfg, result, joint=True, expert_loss_weight=expert_loss_weight, router=router)
+    files = []
+    for m, e in zip(names, ema_model.experts):
+        p = out_dir / f"{m}.st"
+        save_expert(p, e, prov)
+        files.append(ExpertFile(expert=e, path=p, sha256=sha256_file(p), provenance=prov))
+    manifest = out_dir / "policy.json"
+    if r is not None:
+        rp = out_dir / "policy.router.st"
+        save_router(rp, ema_model.router, files, prov)
+        write_manifest(manifest, files, router_path=rp, router_variant=variant, sampler=sampler,
+                       n_action_steps=cfgs[0].n_action_steps)
+    else:
+        write_manifest(manifest, files, weights=[1.0 / len(files)] * len(files), sampler=sampler,
+                       n_action_steps=cfgs[0].n_action_steps)
+    return manifest, result

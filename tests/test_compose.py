@@ -1,0 +1,144 @@
+"""Composition: product of experts, composed vs single accuracy, manifests and their checks."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from conftest import latent_batch
+from consensus_cli.data.normalize import MinMaxNormalizer
+from consensus_cli.diffusion import NoiseSchedule, SamplerConfig
+from consensus_cli.errors import ConsensusError
+from consensus_cli.policy.composed import ComposedPolicy, load_policy
+from consensus_cli.policy.config import ExpertConfig
+from consensus_cli.policy.expert_file import ExpertFile, load_expert
+from consensus_cli.policy.manifest import check_compatible, normalize_weights, write_manifest
+
+
+class GaussianExpert(nn.Module):
+    """An 'expert' whose noise prediction is exact for a^0 ~ N(mu, s^2) in every action dimension."""
+
+    def __init__(self, mu: float, s: float, K: int = 2):
+        super().__init__()
+        self.cfg = ExpertConfig.with_size("tiny", modality="features", obs_keys=["features_x"], num_subpolicies=K)
+        self.schedule = NoiseSchedule()
+        self.obs_keys = ["features_x", "robot_state"]
+        self.obs_shapes = {"features_x": (1,), "robot_state": (16,)}
+        one = lambda d: {"min": -np.ones(d, np.float32), "max": np.ones(d, np.float32),
+                         "mean": np.zeros(d, np.float32), "std": np.ones(d, np.float32)}
+        self.normalizers = nn.ModuleDict({"actions": MinMaxNormalizer(one(10))})  # identity map
+        self.subpolicies = [None] * K
+        self.mu, self.s = mu, s
+
+    def normalize_obs(self, obs):
+        return {k: obs[k].float() for k in self.obs_keys}
+
+    def conditions(self, nobs):
+        return [nobs["features_x"].flatten(1)] * len(self.subpolicies)
+
+    def eps_subpolicies(self, a_k, k, conds):
+        ab = self.schedule.alphas_cumprod.float()[k].view(-1, 1, 1)
+        eps = (1 - ab).sqrt() * (a_k - ab.sqrt() * self.mu) / (ab * self.s ** 2 + 1 - ab)
+        return eps.unsqueeze(0).expand(len(self.subpolicies), *eps.shape)
+
+
+def gaussian_policy(specs, weights, sampler=SamplerConfig("ddpm")):
+    from pathlib import Path
+    files = [ExpertFile(expert=GaussianExpert(mu, s), path=Path(f"g{i}.st"), sha256=str(i)) for i, (mu, s) in enumerate(specs)]
+    return ComposedPolicy(files, weights=weights, sampler=sampler)
+
+
+def obs_for(B):
+    return {"features_x": np.zeros((B, 2, 1), np.float32), "robot_state": np.zeros((B, 2, 16), np.float32)}
+
+
+@pytest.mark.parametrize("w", [(0.5, 0.5), (0.8, 0.2)])
+def test_composed_sampling_of_two_gaussian_experts_recovers_their_product(w):
+    (m1, s1), (m2, s2) = (-0.2, 0.2), (0.3, 0.3)
+    policy = gaussian_policy([(m1, s1), (m2, s2)], list(w))
+    x = policy.predict_chunk(obs_for(400), generator=torch.Generator().manual_seed(0)).actions.ravel()
+    precision = w[0] / s1 ** 2 + w[1] / s2 ** 2  # p ∝ p1^w1 p2^w2
+    mu = (w[0] * m1 / s1 ** 2 + w[1] * m2 / s2 ** 2) / precision
+    assert abs(x.mean() - mu) < 0.01
+    assert abs(x.std() - precision ** -0.5) < 0.1 * precision ** -0.5
+    # and not either expert alone
+    assert abs(x.mean() - m1) > 0.05 and abs(x.mean() - m2) > 0.1
+
+
+def test_dropping_a_missing_modality_renormalizes_the_weights():
+    policy = gaussian_policy([(-0.2, 0.2), (0.3, 0.3)], [0.25, 0.75])
+    policy.set_failed(["features"])  # both are 'features' experts: nothing left
+    with pytest.raises(ConsensusError, match="no expert can run"):
+        policy.predict_chunk(obs_for(4))
+    policy.set_failed([])
+    policy.experts[1].obs_keys = ["features_y", "robot_state"]  # its sensor is absent from the observation
+    res = policy.predict_chunk(obs_for(2000), generator=torch.Generator().manual_seed(0))
+    assert res.dropped == ["features"] and "renormalized" in res.info["note"]
+    np.testing.assert_allclose(res.weights[0], [1.0, 0.0])
+    assert abs(res.actions.mean() - (-0.2)) < 0.01  # expert 0 alone, at full weight
+
+
+def test_manual_weights_are_validated_and_normalized():
+    assert normalize_weights([1, 3], 2) == ([0.25, 0.75], True)
+    assert normalize_weights([0.5, 0.5], 2) == ([0.5, 0.5], False)
+    for bad, msg in [([1.0], "one weight per expert"), ([-1, 2], "non-negative"), ([0, 0], "all zero"),
+                     ([float("nan"), 1], "finite")]:
+        with pytest.raises(ConsensusError, match=msg):
+            normalize_weights(bad, 2)
+
+
+def test_composed_policy_beats_each_expert_when_each_modality_knows_half(trained_split_experts, split_data):
+    b = latent_batch(split_data, 96, seed=2)
+    (pa, _, _), (pb, _, _) = trained_split_experts["a"], trained_split_experts["b"]
+    files = [load_expert(pa), load_expert(pb)]
+    errors = {}
+    ddpm = SamplerConfig("ddpm")
+    for name, policy in [("a", ComposedPolicy(files[:1], weights=[1.0], sampler=ddpm)),
+                         ("b", ComposedPolicy(files[1:], weights=[1.0], sampler=ddpm)),
+                         ("composed", ComposedPolicy(files, weights=[0.5, 0.5], sampler=ddpm))]:
+        res = policy.predict_chunk(b["obs"], generator=torch.Generator().manual_seed(0))
+        errors[name] = float(((res.actions - b["action"]) ** 2).mean())
+    assert errors["composed"] < errors["a"] and errors["composed"] < errors["b"], errors
+
+
+def test_composed_chunk_is_identical_for_the_same_seed(trained_split_experts, split_data, tmp_path):
+    (pa, _, _), (pb, _, _) = trained_split_experts["a"], trained_split_experts["b"]
+    m = tmp_path / "policy.json"
+    write_manifest(m, [load_expert(pa), load_expert(pb)], weights=[0.5, 0.5])
+    b = latent_batch(split_data, 4)
+    c1 = load_policy(m).predict_chunk(b["obs"], generator=torch.Generator().manual_seed(9)).actions
+    c2 = load_policy(m).predict_chunk(b["obs"], generator=torch.Generator().manual_seed(9)).actions
+    assert np.array_equal(c1, c2)
+
+
+def test_manifest_refuses_an_expert_file_that_changed(trained_split_experts, tmp_path):
+    import shutil
+    (pa, _, _), (pb, _, _) = trained_split_experts["a"], trained_split_experts["b"]
+    a, b = tmp_path / "a.st", tmp_path / "b.st"
+    shutil.copy(pa, a), shutil.copy(pb, b)
+    m = tmp_path / "policy.json"
+    write_manifest(m, [load_expert(a), load_expert(b)], weights=[0.5, 0.5])
+    manifest = json.loads(m.read_text())
+    assert manifest["experts"][0]["path"] == "a.st" and len(manifest["experts"][0]["sha256"]) == 64
+    shutil.copy(pa, b)  # b.st replaced by another expert
+    with pytest.raises(ConsensusError, match="changed since composing"):
+        load_policy(m)
+
+
+def test_mismatched_experts_are_refused(trained_split_experts, tmp_path, split_data):
+    from consensus_cli.training.train_expert import train_expert
+    from consensus_cli.training.trainer import TrainConfig
+
+    (pa, _, _) = trained_split_experts["a"]
+    other = tmp_path / "h8.st"
+    cfg = ExpertConfig.with_size("tiny", modality="features", horizon=8, num_subpolicies=1)
+    train_expert(split_data, "features", other, cfg=cfg, obs_keys=["features_a"],
+                 train_cfg=TrainConfig(steps=2, batch_size=8), show_progress=False)
+    with pytest.raises(ConsensusError, match="horizon differs"):
+        check_compatible([load_expert(pa), load_expert(other)])
+    shifted = load_expert(pa)
+    shifted.expert.normalizers["actions"].max.add_(0.5)
+    with pytest.raises(ConsensusError, match="action normalization differs.*--action-stats"):
+        check_compatible([load_expert(pa), shifted])

@@ -1,0 +1,85 @@
+"""A tiny expert learns from synthetic data, saves, loads and samples reproducibly."""
+
+import numpy as np
+import torch
+
+from consensus_cli.diffusion import SamplerConfig
+
+from conftest import latent_batch
+from consensus_cli.policy.composed import ComposedPolicy
+from consensus_cli.policy.expert_file import load_expert
+
+
+def test_tiny_expert_lowers_validation_loss(trained_split_experts):
+    _, _, result = trained_split_experts["a"]
+    untrained, last = result.history[0]["val_loss"], result.history[-1]["val_loss"]
+    assert result.history[0]["step"] == 0
+    assert last < 0.6 * untrained, result.history
+
+
+def test_expert_actions_depend_on_the_observation_as_the_data_says(trained_split_experts, split_data):
+    """features_a reveals z_a, which sets action[:5]; action[5:] is beyond what it sees."""
+    path, _, _ = trained_split_experts["a"]
+    policy = ComposedPolicy.from_expert_file(path, sampler=SamplerConfig("ddpm"))
+    b = latent_batch(split_data, 96)
+    res = policy.predict_chunk(b["obs"], generator=torch.Generator().manual_seed(0))
+    err = ((res.actions - b["action"]) ** 2).mean((0, 1))
+    assert err[:5].mean() < 0.6 * err[5:].mean()  # it predicts what its modality knows, and only that
+    corr_known = np.mean([np.corrcoef(res.actions[:, 0, d], b["action"][:, 0, d])[0, 1] for d in range(5)])
+    corr_unknown = np.mean([np.corrcoef(res.actions[:, 0, d], b["action"][:, 0, d])[0, 1] for d in range(5, 10)])
+    assert corr_known > 0.4 and abs(corr_unknown) < 0.25, (corr_known, corr_unknown)
+    # the same expert, fed another episode's observation, predicts that episode's action
+    b = latent_batch(split_data, 32, seed=1)
+    shuffled = {k: v[::-1].copy() for k, v in b["obs"].items()}
+    res = policy.predict_chunk(shuffled, generator=torch.Generator().manual_seed(0))
+    assert ((res.actions[:, :, :5] - b["action"][::-1, :, :5]) ** 2).mean() < ((res.actions[:, :, :5] - b["action"][:, :, :5]) ** 2).mean()
+
+
+def test_saved_expert_reloads_and_samples_the_same_chunk_bit_for_bit(trained_split_experts, split_data):
+    path, expert, _ = trained_split_experts["a"]
+    again = load_expert(path).expert
+    for (k1, v1), (k2, v2) in zip(expert.state_dict().items(), again.state_dict().items()):
+        assert k1 == k2 and torch.equal(v1, v2)
+    b = latent_batch(split_data, 8)
+    p1, p2 = ComposedPolicy.from_expert_file(path), ComposedPolicy.from_expert_file(path)
+    a1 = p1.predict_chunk(b["obs"], generator=torch.Generator().manual_seed(3)).actions
+    a2 = p2.predict_chunk(b["obs"], generator=torch.Generator().manual_seed(3)).actions
+    a3 = p2.predict_chunk(b["obs"], generator=torch.Generator().manual_seed(4)).actions
+    assert np.array_equal(a1, a2) and not np.array_equal(a1, a3)
+
+
+def test_single_expert_is_a_complete_policy_with_queues(trained_split_experts, split_data):
+    path, _, _ = trained_split_experts["a"]
+    policy = ComposedPolicy.from_expert_file(path)
+    b = latent_batch(split_data, 1)
+    step_obs = {k: v[0, -1] for k, v in b["obs"].items()}
+    policy.reset(seed=0)
+    actions = [policy.act(step_obs) for _ in range(10)]
+    assert all(a.shape == (10,) for a in actions)
+    assert policy.last_info["new_chunk"] is True  # step 9 starts the second chunk (n_action_steps = 8)
+    policy.reset(seed=0)
+    assert np.array_equal(np.stack(actions), np.stack([policy.act(step_obs) for _ in range(10)]))
+
+
+def test_training_is_deterministic_on_cpu(split_data, tmp_path):
+    from consensus_cli.training.train_expert import train_expert
+    from consensus_cli.training.trainer import TrainConfig
+
+    for name in ("x", "y"):
+        train_expert(split_data, "features", tmp_path / f"{name}.st", size="tiny", obs_keys=["features_a"],
+                     train_cfg=TrainConfig(steps=15, batch_size=16, seed=5), show_progress=False)
+    assert (tmp_path / "x.st").read_bytes() == (tmp_path / "y.st").read_bytes()
+
+
+def test_resume_continues_to_the_same_weights(split_data, tmp_path):
+    from consensus_cli.training.train_expert import train_expert
+    from consensus_cli.training.trainer import TrainConfig
+
+    kw = dict(size="tiny", obs_keys=["features_a"], show_progress=False)
+    train_expert(split_data, "features", tmp_path / "full.st", train_cfg=TrainConfig(steps=20, batch_size=16, val_every=10), **kw)
+    train_expert(split_data, "features", tmp_path / "part.st", train_cfg=TrainConfig(steps=10, batch_size=16, val_every=10), **kw)
+    train_expert(split_data, "features", tmp_path / "part.st", train_cfg=TrainConfig(steps=20, batch_size=16, val_every=10),
+                 resume=True, **kw)
+    a, b = load_expert(tmp_path / "full.st").expert, load_expert(tmp_path / "part.st").expert
+    for v1, v2 in zip(a.state_dict().values(), b.state_dict().values()):
+        assert torch.allclose(v1, v2, atol=1e-6)
