@@ -96,4 +96,5 @@ def inspect_path(path: str | Path):
     if kind == TRAIN_STATE_KIND:
         _, meta = load_tensors(path, TRAIN_STATE_KIND, "training state")
         return _table(f"{path}", [("kind", "training state"), ("step", str(meta.get("step"))), ("config", meta.get("config"))])
+    load_tensors(path, EXPERT_KIND, "file")  # raises the precise reason: unreadable, or foreign metadata
     raise ConsensusError(f"'{path}' is not an expert file, router file, manifest or dataset of consensus")

@@ -31,7 +31,7 @@ def trained_split_experts(split_data, tmp_path_factory):
         path = d / f"{name}.st"
         expert, result = train_expert(split_data, "features", path, size="tiny", obs_keys=[f"features_{name}"],
                                       num_subpolicies=1,
-                                      train_cfg=TrainConfig(steps=600, batch_size=32, lr=1e-3, seed=0),
+                                      train_cfg=TrainConfig(steps=800, batch_size=32, lr=1e-3, seed=0),
                                       show_progress=False)
         out[name] = (path, expert, result)
     return out

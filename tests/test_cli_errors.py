@@ -1,0 +1,101 @@
+"""Bad input gets one clear line and a non-zero exit, never a traceback; nothing written is damaged."""
+
+import numpy as np
+import pytest
+from safetensors.numpy import save_file
+from typer.testing import CliRunner
+
+from consensus_cli.cli.app import app
+from consensus_cli.data.dataset import Episode, write_dataset
+from consensus_cli.data.synthetic import SyntheticConfig, write_synthetic
+
+runner = CliRunner()
+
+
+def run(*args):
+    res = runner.invoke(app, [str(a) for a in args])
+    assert res.exception is None or isinstance(res.exception, SystemExit), res.exception
+    return res
+
+
+def one_line_error(res, pattern):
+    assert res.exit_code != 0
+    lines = [l for l in res.output.strip().splitlines() if l.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:"), res.output
+    assert pattern in lines[0], lines[0]
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    p = tmp_path_factory.mktemp("cli") / "demos.h5"
+    write_synthetic(p, SyntheticConfig(sources={"features_a": "a", "tactile_left": "b"}, n_demos=6, length=20))
+    return p
+
+
+@pytest.fixture(scope="module")
+def tiny_expert(tiny_data):
+    out = tiny_data.parent / "feat.st"
+    res = run("train-expert", "--modality", "features", "--data", tiny_data, "--out", out, "--size", "tiny",
+              "--steps", "2", "--batch-size", "4", "-K", "1", "--quiet")
+    assert res.exit_code == 0, res.output
+    return out
+
+
+def test_help_lists_every_command_and_version():
+    res = run("--help")
+    for cmd in ("train-expert", "inspect", "compose", "train", "collect", "render", "rollout", "importance", "run", "bench"):
+        assert cmd in res.output
+    assert run("--version").output.strip().startswith("consensus ")
+
+
+def test_unknown_modality(tiny_data):
+    one_line_error(run("train-expert", "--modality", "audio", "--data", tiny_data), "unknown modality 'audio'")
+
+
+def test_dataset_missing_the_modality_key(tiny_data):
+    one_line_error(run("train-expert", "--modality", "rgb", "--data", tiny_data), "has no 'rgb' observation")
+
+
+def test_missing_and_foreign_dataset(tmp_path):
+    one_line_error(run("train-expert", "--modality", "tactile", "--data", tmp_path / "nope.h5"), "does not exist")
+    (tmp_path / "junk.h5").write_bytes(b"not hdf5 at all")
+    one_line_error(run("train-expert", "--modality", "tactile", "--data", tmp_path / "junk.h5"), "not a readable HDF5")
+
+
+def test_observation_of_the_wrong_shape(tiny_expert, tmp_path):
+    """An expert fed a dataset whose features have another size is refused, not silently broadcast."""
+    from consensus_cli.errors import ConsensusError
+    from consensus_cli.policy.composed import load_policy
+
+    policy = load_policy(tiny_expert)
+    bad = {"features_a": np.zeros((2, 7), np.float32), "robot_state": np.zeros((2, 16), np.float32)}
+    with pytest.raises(ConsensusError, match="has shape \\(7,\\) per step, expected \\(16,\\)"):
+        policy.predict_chunk(bad)
+
+
+def test_truncated_and_foreign_expert_files(tiny_expert, tmp_path):
+    data = tiny_expert.read_bytes()
+    cut = tmp_path / "cut.st"
+    cut.write_bytes(data[: len(data) // 2])
+    one_line_error(run("inspect", cut), "not a readable safetensors")
+    one_line_error(run("compose", cut, tiny_expert, "--weights", "0.5,0.5", "--out", tmp_path / "p.json"),
+                   "not a readable safetensors")
+    foreign = tmp_path / "foreign.st"
+    save_file({"w": np.zeros(3, np.float32)}, str(foreign))
+    one_line_error(run("compose", foreign, "--weights", "1", "--out", tmp_path / "p.json"), "no consensus metadata")
+    assert not (tmp_path / "p.json").exists()
+
+
+def test_impossible_options(tiny_expert, tmp_path):
+    one_line_error(run("compose", tiny_expert, "--weights", "0.5,0.5", "--out", tmp_path / "p.json"), "2 weights for 1 experts")
+    one_line_error(run("compose", tiny_expert, "--weights", "-1", "--out", tmp_path / "p.json"), "non-negative")
+    one_line_error(run("compose", tiny_expert, "--out", tmp_path / "p.json"), "exactly one of --weights")
+    one_line_error(run("compose", tiny_expert, "--weights", "1", "--sampler", "euler", "--out", tmp_path / "p.json"),
+                   "sampler must be one of")
+
+
+def test_failed_training_leaves_the_existing_expert_untouched(tiny_expert, tiny_data):
+    before = tiny_expert.read_bytes()
+    one_line_error(run("train-expert", "--modality", "features", "--data", tiny_data, "--out", tiny_expert,
+                       "--steps", "0"), "--steps must be >= 1")
+    assert tiny_expert.read_bytes() == before
