@@ -99,3 +99,24 @@ def test_failed_training_leaves_the_existing_expert_untouched(tiny_expert, tiny_
     one_line_error(run("train-expert", "--modality", "features", "--data", tiny_data, "--out", tiny_expert,
                        "--steps", "0"), "--steps must be >= 1")
     assert tiny_expert.read_bytes() == before
+
+
+@pytest.mark.parametrize("fusion", ["concat", "moe"])
+def test_fusion_baselines_are_ordinary_expert_files(tiny_data, tmp_path, fusion):
+    from consensus_cli.policy.composed import load_policy
+
+    out = tmp_path / f"{fusion}.st"
+    res = run("train-expert", "--modality", "features+tactile", "--fusion", fusion, "--data", tiny_data, "--out", out,
+              "--size", "tiny", "--steps", "2", "--batch-size", "4", "--quiet")
+    assert res.exit_code == 0, res.output
+    policy = load_policy(out)
+    assert policy.experts[0].cfg.fusion == fusion and len(policy.experts[0].subpolicies) == 1
+    assert set(policy.obs_keys) == {"features_a", "tactile_left", "robot_state"}
+    obs = {"features_a": np.zeros((2, 16), np.float32), "tactile_left": np.zeros((2, 12, 32), np.float32),
+           "robot_state": np.zeros((2, 16), np.float32)}
+    assert policy.predict_chunk(obs).actions.shape == (1, 16, 10)
+    if fusion == "moe":  # a soft gate over the two modality features
+        gate = policy.experts[0].subpolicies[0].last_gate
+        assert gate.shape == (1, 2) and abs(float(gate.sum()) - 1) < 1e-5
+    one_line_error(run("train-expert", "--modality", "features+tactile", "--data", tiny_data, "--out", out),
+                   "--fusion concat or --fusion moe")
