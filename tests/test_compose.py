@@ -139,7 +139,7 @@ def test_mismatched_experts_are_refused(trained_split_experts, tmp_path, split_d
 
     (pa, _, _) = trained_split_experts["a"]
     other = tmp_path / "h8.st"
-    cfg = ExpertConfig.with_size("tiny", modality="features", horizon=8, num_subpolicies=1)
+    cfg = ExpertConfig.with_size("tiny", modality="features", horizon=8, n_action_steps=4, num_subpolicies=1)
     train_expert(split_data, "features", other, cfg=cfg, obs_keys=["features_a"],
                  train_cfg=TrainConfig(steps=2, batch_size=8), show_progress=False)
     with pytest.raises(ConsensusError, match="horizon differs"):

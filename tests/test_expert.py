@@ -54,9 +54,12 @@ def test_single_expert_is_a_complete_policy_with_queues(trained_split_experts, s
     b = latent_batch(split_data, 1)
     step_obs = {k: v[0, -1] for k, v in b["obs"].items()}
     policy.reset(seed=0)
-    actions = [policy.act(step_obs) for _ in range(10)]
+    actions, new_chunk = [], []
+    for _ in range(10):
+        actions.append(policy.act(step_obs))
+        new_chunk.append(policy.last_info["new_chunk"])
     assert all(a.shape == (10,) for a in actions)
-    assert policy.last_info["new_chunk"] is True  # step 9 starts the second chunk (n_action_steps = 8)
+    assert [i for i, n in enumerate(new_chunk) if n] == [0, 8]  # a chunk every n_action_steps = 8 actions
     policy.reset(seed=0)
     assert np.array_equal(np.stack(actions), np.stack([policy.act(step_obs) for _ in range(10)]))
 
@@ -77,7 +80,9 @@ def test_resume_continues_to_the_same_weights(split_data, tmp_path):
 
     kw = dict(size="tiny", obs_keys=["features_a"], show_progress=False)
     train_expert(split_data, "features", tmp_path / "full.st", train_cfg=TrainConfig(steps=20, batch_size=16, val_every=10), **kw)
-    train_expert(split_data, "features", tmp_path / "part.st", train_cfg=TrainConfig(steps=10, batch_size=16, val_every=10), **kw)
+    # an interrupted run: the same 20-step plan, stopped after 10 steps
+    train_expert(split_data, "features", tmp_path / "part.st",
+                 train_cfg=TrainConfig(steps=20, batch_size=16, val_every=10, stop_after=10), **kw)
     train_expert(split_data, "features", tmp_path / "part.st", train_cfg=TrainConfig(steps=20, batch_size=16, val_every=10),
                  resume=True, **kw)
     a, b = load_expert(tmp_path / "full.st").expert, load_expert(tmp_path / "part.st").expert

@@ -23,10 +23,12 @@ ROUTER_KIND = "consensus-router"
 TRAIN_STATE_KIND = "consensus-train-state"
 
 
+META_KEY = "consensus"  # one metadata entry: safetensors stores a hash map, whose order varies between saves
+
+
 def save_tensors(path: str | os.PathLike, tensors: dict[str, torch.Tensor], kind: str, meta: dict) -> None:
-    """Write tensors + {'kind', 'format_version', each meta field as JSON} atomically."""
-    metadata = {"kind": kind, "format_version": str(FORMAT_VERSION)}
-    metadata.update({k: json.dumps(v, sort_keys=True) for k, v in meta.items()})
+    """Write tensors + one JSON metadata entry {kind, format_version, **meta} atomically; same input, same bytes."""
+    metadata = {META_KEY: json.dumps({"kind": kind, "format_version": FORMAT_VERSION, **meta}, sort_keys=True)}
     tensors = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
     with atomic_path(path) as tmp:
         save_file(tensors, str(tmp), metadata=metadata)
@@ -44,24 +46,33 @@ def load_tensors(path: str | os.PathLike, kind: str, what: str = "file") -> tupl
     except (SafetensorError, OSError, ValueError, RuntimeError) as e:
         raise ConsensusError(f"'{path}' is not a readable safetensors {what} (truncated or foreign: {str(e).splitlines()[0][:80]}); "
                              "re-create it") from None
-    found = raw_meta.get("kind")
+    meta = _parse_meta(raw_meta)
+    if meta is None:
+        raise ConsensusError(f"'{path}' has corrupt consensus metadata; re-create it")
+    found = meta.pop("kind", None)
     if found != kind:
         hint = f"it is a {found}" if found else "it has no consensus metadata"
         raise ConsensusError(f"'{path}' is not a {kind} file ({hint}); pass the right file")
-    version = int(raw_meta.get("format_version", "0"))
+    version = int(meta.pop("format_version", 0))
     if version > FORMAT_VERSION:
         raise ConsensusError(f"'{path}' has format version {version}, newer than this consensus ({FORMAT_VERSION}); upgrade")
-    try:
-        meta = {k: json.loads(v) for k, v in raw_meta.items() if k not in ("kind", "format_version")}
-    except json.JSONDecodeError:
-        raise ConsensusError(f"'{path}' has corrupt metadata JSON; re-create it") from None
     return tensors, meta
+
+
+def _parse_meta(raw_meta: dict) -> dict | None:
+    if META_KEY not in raw_meta:
+        return {}
+    try:
+        meta = json.loads(raw_meta[META_KEY])
+    except json.JSONDecodeError:
+        return None
+    return meta if isinstance(meta, dict) else None
 
 
 def file_kind(path: str | os.PathLike) -> str | None:
     """The consensus kind of a safetensors file, or None if it is not one."""
     try:
         with safe_open(str(path), framework="pt") as f:
-            return (f.metadata() or {}).get("kind")
+            return (_parse_meta(f.metadata() or {}) or {}).get("kind")
     except Exception:
         return None

@@ -30,7 +30,7 @@ from consensus_cli.policy.expert_file import ExpertFile, load_expert, save_exper
 from consensus_cli.policy.manifest import check_compatible, write_manifest
 from consensus_cli.policy.router import Router, save_router
 from consensus_cli.training.train_expert import load_splits, select_obs_keys, split_modality_spec
-from consensus_cli.training.trainer import TrainConfig, Trainer, TrainResult
+from consensus_cli.training.trainer import TrainConfig, Trainer, TrainResult, seeded_init
 
 
 class Consensus(nn.Module):
@@ -84,8 +84,8 @@ def train_router(expert_paths: Sequence[str | os.PathLike], data: str | os.PathL
                                                   action_dim=cfg0.action_dim))
     for ef in experts:
         ef.expert.requires_grad_(False).eval()
-    router = Router([ef.expert.embedding_dim for ef in experts], [len(ef.expert.subpolicies) for ef in experts],
-                    variant, hidden=hidden)
+    router = seeded_init(tcfg.seed, lambda: Router([ef.expert.embedding_dim for ef in experts],
+                                                   [len(ef.expert.subpolicies) for ef in experts], variant, hidden=hidden))
     model = Consensus([ef.expert for ef in experts], router)
 
     class _RouterOnly(nn.Module):  # the trainer optimizes (and averages) the router alone
@@ -136,8 +136,10 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     for c in cfgs:
         c.action_dim = cfgs[0].action_dim
     schedule = NoiseSchedule()
-    experts = [ModalityExpert(c, splits.obs_shapes, splits.stats, schedule) for c in cfgs]
-    r = (Router([e.embedding_dim for e in experts], [len(e.subpolicies) for e in experts], variant)
+    experts = [seeded_init(tcfg.seed + i, lambda c=c: ModalityExpert(c, splits.obs_shapes, splits.stats, schedule))
+               for i, c in enumerate(cfgs)]
+    r = (seeded_init(tcfg.seed, lambda: Router([e.embedding_dim for e in experts], [len(e.subpolicies) for e in experts],
+                                               variant))
          if router == "learned" else None)
     model = Consensus(experts, r, fixed_weights=None if r is not None else [1.0 / len(experts)] * len(experts))
 

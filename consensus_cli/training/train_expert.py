@@ -20,7 +20,7 @@ from consensus_cli.policy.config import ExpertConfig
 from consensus_cli.policy.expert import ModalityExpert
 from consensus_cli.policy.expert_file import save_expert
 from consensus_cli.policy.modalities import get_modality
-from consensus_cli.training.trainer import TrainConfig, Trainer, TrainResult
+from consensus_cli.training.trainer import TrainConfig, Trainer, TrainResult, seeded_init
 
 
 def split_modality_spec(spec: str) -> tuple[str, list[str] | None]:
@@ -119,7 +119,7 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
     if action_stats is not None:
         stats = {**stats, "actions": read_action_stats(action_stats)}
         splits.provenance["action_stats_from"] = Path(action_stats).name
-    expert = ModalityExpert(cfg, splits.obs_shapes, stats, schedule or NoiseSchedule())
+    expert = seeded_init(train_cfg.seed, lambda: ModalityExpert(cfg, splits.obs_shapes, stats, schedule or NoiseSchedule()))
     trainer = Trainer(expert, expert_loss, splits.train, splits.valid, train_cfg, label=f"expert {modality}",
                       console=console, show_progress=show_progress)
     state_path = Path(str(out) + ".state")

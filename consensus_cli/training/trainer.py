@@ -45,6 +45,7 @@ class TrainConfig:
     val_every: int = 0  # steps between validations (0: five times per run)
     val_max_samples: int = 256
     grad_clip: float = 1.0
+    stop_after: int | None = None  # stop after this many steps in this invocation; continue later with resume
 
     def total_steps(self, n_samples: int) -> int:
         if self.steps is not None:
@@ -72,6 +73,13 @@ class TrainResult:
     val_loss: float | None
     history: list[dict] = field(default_factory=list)
     samples_per_s: float = 0.0
+
+
+def seeded_init(seed: int, build: Callable[[], nn.Module]) -> nn.Module:
+    """Build a model with its initial weights drawn from `seed`, leaving torch's global RNG as it was."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return build()
 
 
 class EMA:
@@ -177,7 +185,8 @@ class Trainer:
             history.append({"step": 0, "train_loss": None, "val_loss": self.validate(ema.model)})
         with Progress(*cols, console=self.console, disable=not self.show_progress, transient=False) as prog:
             task = prog.add_task(self.label, total=total, completed=start, loss="-", val="-", sps="-")
-            for step in range(start, total):
+            end = total if cfg.stop_after is None else min(total, start + cfg.stop_after)
+            for step in range(start, end):
                 t0 = time.perf_counter()
                 idx = rng.choice(len(self.train), size=min(cfg.batch_size, len(self.train)), replace=False)
                 b = self._batch(self.train.batch(idx))
@@ -195,7 +204,7 @@ class Trainer:
                 train_time += time.perf_counter() - t0
                 lv = float(loss.detach())
                 loss_ema = lv if loss_ema is None else 0.95 * loss_ema + 0.05 * lv
-                if (step + 1) % val_every == 0 or step + 1 == total:
+                if (step + 1) % val_every == 0 or step + 1 in (total, end):
                     val = self.validate(ema.model)
                     history.append({"step": step + 1, "train_loss": loss_ema, "val_loss": val, **logs})
                     if state_path is not None:
@@ -204,7 +213,7 @@ class Trainer:
                 prog.update(task, advance=1, loss=f"{loss_ema:.4f}", val="-" if val is None else f"{val:.4f}",
                             sps=f"{sps:.0f}")
         elapsed = max(train_time, 1e-9)  # optimisation only, validation excluded
-        result = TrainResult(steps=total, train_loss=float(loss_ema), val_loss=val, history=history,
+        result = TrainResult(steps=end, train_loss=float(loss_ema), val_loss=val, history=history,
                              samples_per_s=seen / elapsed)
         return ema.model, result
 
@@ -232,6 +241,8 @@ class Trainer:
             raise ConsensusError(f"--resume: the state in '{path}' is for a different model; train from scratch") from None
         _load_optimizer_state(opt, self.params, tensors)
         sched.load_state_dict(meta["sched"])
+        for group, lr in zip(opt.param_groups, sched.get_last_lr()):
+            group["lr"] = lr  # the optimizer resumes at the scheduled rate, not the initial one
         ema.step = int(meta["ema_step"])
         rng.bit_generator.state = meta["numpy_rng"]
         torch.set_rng_state(tensors["rng.torch_global"])
