@@ -4,52 +4,95 @@ and router files behave."""
 import numpy as np
 import pytest
 import torch
+from torch import nn
 
 from conftest import latent_batch
-from consensus_cli.data.synthetic import SyntheticConfig, write_synthetic
+from consensus_cli.data.dataset import Episode, write_dataset
+from consensus_cli.data.normalize import MinMaxNormalizer
+from consensus_cli.diffusion import NoiseSchedule, SamplerConfig
+from consensus_cli.policy.config import ExpertConfig
+from consensus_cli.policy.expert_file import ExpertFile
 from consensus_cli.errors import ConsensusError
 from consensus_cli.policy.composed import load_policy
 from consensus_cli.policy.expert_file import load_expert
 from consensus_cli.policy.router import Router, load_router
-from consensus_cli.training.train_composed import train_router
-from consensus_cli.training.train_expert import train_expert
+from consensus_cli.training.train_composed import fit_router
 from consensus_cli.training.trainer import TrainConfig
+
+
+class LatentExpert(nn.Module):
+    """An exact expert for one latent: it reads z from its feature key and predicts the noise of
+    a^0 ~ N(z, 0.05^2) in every action dimension; its embedding carries robot_state (the regime)."""
+
+    def __init__(self, key: str):
+        super().__init__()
+        self.cfg = ExpertConfig.with_size("tiny", modality="features", obs_keys=[key], num_subpolicies=1)
+        self.schedule, self.key = NoiseSchedule(), key
+        self.obs_keys, self.obs_shapes = [key, "robot_state"], {key: (1,), "robot_state": (16,)}
+        one = {"min": -np.ones(10, np.float32), "max": np.ones(10, np.float32), "mean": np.zeros(10, np.float32),
+               "std": np.ones(10, np.float32)}
+        self.normalizers = nn.ModuleDict({"actions": MinMaxNormalizer(one)})
+        self.subpolicies = [None]
+        self.embedding_dim = 2 * 16
+
+    def normalize_actions(self, a):
+        return self.normalizers["actions"].normalize(a)
+
+    def normalize_obs(self, obs):
+        return {k: obs[k].float() for k in self.obs_keys}
+
+    def conditions(self, nobs):
+        self._z = nobs[self.key][:, -1]  # (B, 1)
+        return [nobs["robot_state"].flatten(1)]
+
+    def eps_subpolicies(self, a_k, k, conds):
+        ab = self.schedule.alphas_cumprod.float()[k].view(-1, 1, 1)
+        mu = self._z.view(-1, 1, 1)
+        return ((1 - ab).sqrt() * (a_k - ab.sqrt() * mu) / (ab * 0.05 ** 2 + 1 - ab)).unsqueeze(0)
 
 
 @pytest.fixture(scope="module")
 def regime_setup(tmp_path_factory):
-    """features_a is informative when robot_state[0] < 0 (regime 0), features_b when it is > 0."""
+    """Regime 0 (robot_state[0] = -1): the action is z_a, which features_a shows; regime 1: it is z_b."""
     d = tmp_path_factory.mktemp("regime")
+    rng = np.random.default_rng(0)
+    episodes = []
+    for i in range(40):
+        regime, T = i % 2, 20
+        za, zb = rng.uniform(-0.8, 0.8, 2)
+        state = np.zeros((T, 16), np.float32)
+        state[:, 0] = -1.0 if regime == 0 else 1.0
+        episodes.append(Episode(obs={"features_a": np.full((T, 1), za, np.float32), "features_b": np.full((T, 1), zb, np.float32),
+                                     "robot_state": state},
+                                actions=np.full((T, 10), za if regime == 0 else zb, np.float32),
+                                rewards=np.zeros(T, np.float32), dones=np.arange(T) == T - 1))
     data = d / "regime.h5"
-    write_synthetic(data, SyntheticConfig(sources={"features_a": "a", "features_b": "b"}, mode="regime",
-                                          n_demos=48, length=32), seed=1)
-    paths = []
-    for name in ("a", "b"):
-        p = d / f"{name}.st"
-        train_expert(data, "features", p, size="tiny", obs_keys=[f"features_{name}"], num_subpolicies=1,
-                     train_cfg=TrainConfig(steps=300, batch_size=32, lr=2e-3, seed=0), show_progress=False)
-        paths.append(p)
+    write_dataset(data, episodes, task="synthetic-regime", env_args={}, seed=0)
+    experts = [ExpertFile(expert=LatentExpert(f"features_{n}"), path=d / f"{n}.st", sha256=n * 64) for n in "ab"]
     router_path = d / "router.st"
-    experts, router, result = train_router(paths, data, router_path, train_cfg=TrainConfig(steps=200, batch_size=32, lr=3e-3),
-                                           show_progress=False)
-    return data, paths, router_path, experts, router
+    router, result = fit_router(experts, data, router_path, train_cfg=TrainConfig(steps=150, batch_size=32, lr=3e-3),
+                                show_progress=False)
+    return data, router_path, experts, router
 
 
 def test_learned_router_weights_the_informative_modality_in_each_regime(regime_setup):
-    data, paths, router_path, experts, router = regime_setup
+    data, router_path, experts, router = regime_setup
     from consensus_cli.policy.composed import ComposedPolicy
-    policy = ComposedPolicy(experts, router=router)
-    b = latent_batch(data, 96, seed=3)
+    policy = ComposedPolicy(experts, router=router, sampler=SamplerConfig("ddpm"))
+    b = latent_batch(data, 64, seed=3)
     res = policy.predict_chunk(b["obs"], generator=torch.Generator().manual_seed(0))
     regime1 = b["obs"]["robot_state"][:, -1, 0] > 0
     w_a = res.weights[:, 0]
-    assert w_a[~regime1].mean() > 0.6, w_a[~regime1].mean()  # regime 0: A informative
-    assert w_a[regime1].mean() < 0.4, w_a[regime1].mean()  # regime 1: B informative
+    assert w_a[~regime1].mean() > 0.8, w_a[~regime1].mean()  # regime 0: A informative
+    assert w_a[regime1].mean() < 0.2, w_a[regime1].mean()  # regime 1: B informative
     np.testing.assert_allclose(res.weights.sum(1), 1.0, atol=1e-5)
+    # and the composed actions follow the informative latent
+    err = np.abs(res.actions[:, 0, 0] - b["action"][:, 0, 0]).mean()
+    assert err < 0.1, err
 
 
 def test_router_file_binds_only_the_experts_it_was_trained_for(regime_setup, split_data, trained_split_experts):
-    data, paths, router_path, experts, _ = regime_setup
+    data, router_path, experts, _ = regime_setup
     router, meta = load_router(router_path, experts)
     assert meta["variant"] == "modality" and [e["sha256"] for e in meta["experts"]] == [e.sha256 for e in experts]
     with pytest.raises(ConsensusError, match="was trained for expert 0"):

@@ -76,6 +76,16 @@ def train_router(expert_paths: Sequence[str | os.PathLike], data: str | os.PathL
     """Fit a router on frozen experts by minimizing MSE(sum_i w_i eps_i, noise) over the dataset."""
     tcfg = train_cfg or TrainConfig(steps=300)
     experts = [load_expert(p, tcfg.device) for p in expert_paths]
+    router, result = fit_router(experts, data, router_out, variant=variant, train_cfg=tcfg, console=console,
+                                show_progress=show_progress, hidden=hidden)
+    return experts, router, result
+
+
+def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_out: str | os.PathLike, *,
+               variant: str = "modality", train_cfg: TrainConfig | None = None, console: Console | None = None,
+               show_progress: bool = True, hidden: int = 128) -> tuple[Router, TrainResult]:
+    """`train_router` on experts already loaded."""
+    tcfg = train_cfg or TrainConfig(steps=300)
     check_compatible(experts)
     keys = sorted({k for ef in experts for k in ef.expert.obs_keys if k != ROBOT_STATE_KEY})
     cfg0 = experts[0].expert.cfg
@@ -106,7 +116,7 @@ def train_router(expert_paths: Sequence[str | os.PathLike], data: str | os.PathL
                       console=console, show_progress=show_progress)
     ema_holder, result = trainer.fit(state_path=None)
     save_router(router_out, ema_holder.router, experts, _provenance(splits, tcfg, result))
-    return experts, ema_holder.router.eval(), result
+    return ema_holder.router.eval(), result
 
 
 def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str | os.PathLike, *,
