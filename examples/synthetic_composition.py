@@ -4,7 +4,7 @@
   alone and of the 0.5/0.5 composition;
 - the learned router's weights on regime data (A informative in regime 0, B in regime 1).
 
-    python examples/synthetic_composition.py [--steps 800] [--out /tmp/synth]
+    python examples/synthetic_composition.py [--steps 800] [--out synth]
 """
 
 import argparse
