@@ -156,7 +156,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     def loss_fn(m, batch, gen):
         composed, own, w = m.losses(batch["obs"], batch["action"], gen)
         total = composed + expert_loss_weight * sum(own)
-        return total, {"composed": round(float(composed), 5), "weights": [round(float(x), 4) for x in w]}
+        return total, {"composed": round(float(composed.detach()), 5), "weights": [round(float(x), 4) for x in w]}
 
     trainer = Trainer(model, loss_fn, splits.train, splits.valid, tcfg, label=f"joint {'+'.join(names)}",
                       console=console, show_progress=show_progress)
