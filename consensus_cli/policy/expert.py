@@ -10,8 +10,6 @@ several modalities; `moe` gates the modality features softly and conditions on t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -158,10 +156,3 @@ def to_tensors(batch_obs: dict[str, np.ndarray], device: str | torch.device = "c
     """Numpy history (images stay uint8 until the expert converts them) -> torch tensors."""
     return {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in batch_obs.items()}
 
-
-@dataclass
-class ExpertSpec:
-    """The data-dependent facts an expert is built from (stored in its file)."""
-
-    obs_shapes: dict[str, tuple]
-    action_dim: int
