@@ -8,14 +8,10 @@ from typing import List, Optional
 
 import typer
 
+from consensus_cli.cli.common import guarded
 from consensus_cli.errors import ConsensusError
 
 DEFAULT_COLLECT_EPISODES = 10  # small, for a quick first dataset; the paper's marker task used 80
-
-
-def _fail(e: Exception) -> None:
-    typer.echo(f"error: {e}", err=True)
-    raise typer.Exit(code=2)
 
 
 def collect(
@@ -31,26 +27,23 @@ def collect(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    try:
-        from consensus_cli.data.dataset import write_dataset
-        from consensus_cli.sim import canonical_task
-        from consensus_cli.sim.collect import collect_demos
+    from consensus_cli.data.dataset import write_dataset
+    from consensus_cli.sim import canonical_task
+    from consensus_cli.sim.collect import collect_demos
 
-        name = canonical_task(task)
-        console = Console(stderr=True)
-        with Progress(TextColumn("collect"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[note]}"),
-                      TimeElapsedColumn(), console=console, transient=True) as prog:
-            bar = prog.add_task("collect", total=episodes, note="")
-            stats = {"ok": 0, "fail": 0}
+    name = canonical_task(task)
+    console = Console(stderr=True)
+    with Progress(TextColumn("collect"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[note]}"),
+                  TimeElapsedColumn(), console=console, transient=True) as prog:
+        bar = prog.add_task("collect", total=episodes, note="")
+        stats = {"ok": 0, "fail": 0}
 
-            def tick(s: int, ok: bool) -> None:
-                stats["ok" if ok else "fail"] += 1
-                prog.update(bar, completed=min(stats["ok"], episodes), note=f"seed {s}, {stats['fail']} failed")
+        def tick(s: int, ok: bool) -> None:
+            stats["ok" if ok else "fail"] += 1
+            prog.update(bar, completed=min(stats["ok"], episodes), note=f"seed {s}, {stats['fail']} failed")
 
-            res = collect_demos(name, episodes, seed, workers=workers, progress=tick)
-        write_dataset(out, res.episodes, task=name, env_args=res.env_args, valid_fraction=valid_fraction, seed=seed)
-    except ConsensusError as e:
-        _fail(e)
+        res = collect_demos(name, episodes, seed, workers=workers, progress=tick)
+    write_dataset(out, res.episodes, task=name, env_args=res.env_args, valid_fraction=valid_fraction, seed=seed)
     steps = sum(len(e) for e in res.episodes)
     times = [e.attrs["completion_time_s"] for e in res.episodes]
     typer.echo(
@@ -68,12 +61,9 @@ def render(
     steps: int = typer.Option(0, "--steps", help="scripted-expert steps to run before rendering"),
 ) -> None:
     """Write one composite frame: third-person view, both cameras, both tactile images."""
-    try:
-        from consensus_cli.sim.render import render_task_frame
+    from consensus_cli.sim.render import render_task_frame
 
-        frame = render_task_frame(task, seed, out, steps=steps)
-    except ConsensusError as e:
-        _fail(e)
+    frame = render_task_frame(task, seed, out, steps=steps)
     typer.echo(f"wrote {out} ({frame.shape[1]}x{frame.shape[0]})")
 
 
@@ -103,51 +93,48 @@ def rollout(
 
     from consensus_cli.fileio import write_json_atomic
 
-    try:
-        from consensus_cli.evaluation.rollout import run_rollouts, write_video
-        from consensus_cli.sim.perturbations import parse_perturbations
+    from consensus_cli.evaluation.rollout import run_rollouts, write_video
+    from consensus_cli.sim.perturbations import parse_perturbations
 
-        parse_perturbations(perturb)  # fail fast on a bad spec, before loading anything
-        if policy == "scripted":
-            factory = _scripted_policy
-            pol_task, train_seeds = "occluded_marker", None
+    parse_perturbations(perturb)  # fail fast on a bad spec, before loading anything
+    if policy == "scripted":
+        factory = _scripted_policy
+        pol_task, train_seeds = "occluded_marker", None
+    else:
+        if not Path(policy).exists():
+            raise ConsensusError(f"policy file {policy} not found: pass a manifest (.json) or expert file (.st)")
+        from consensus_cli.policy.loading import load_policy
+
+        loaded = load_policy(policy, device="cpu")
+        pol_task, train_seeds = getattr(loaded, "task", None), getattr(loaded, "train_seeds", None)
+        factory = functools.partial(load_policy, policy, device="cpu")
+    use_task = task or pol_task
+    if not use_task:
+        raise ConsensusError("the policy does not say which task it was trained on: pass --task occluded-marker")
+    console = Console(stderr=True)
+    with Progress(TextColumn("rollout"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[note]}"),
+                  TimeElapsedColumn(), console=console, transient=True) as prog:
+        bar = prog.add_task("rollout", total=episodes, note="")
+        done = {"n": 0, "ok": 0}
+
+        def tick(r) -> None:
+            done["n"] += 1
+            done["ok"] += int(r.success)
+            prog.update(bar, completed=done["n"], note=f"{done['ok']}/{done['n']} succeeded")
+
+        if policy != "scripted" and workers == 1:
+            summary, frames = run_rollouts(loaded, task=use_task, episodes=episodes, seed=seed, perturbations=perturb,
+                                           workers=1, train_seeds=train_seeds,
+                                           video_episodes=video_episodes if video else 0, progress=tick)
         else:
-            if not Path(policy).exists():
-                raise ConsensusError(f"policy file {policy} not found: pass a manifest (.json) or expert file (.st)")
-            from consensus_cli.policy.loading import load_policy
-
-            loaded = load_policy(policy, device="cpu")
-            pol_task, train_seeds = getattr(loaded, "task", None), getattr(loaded, "train_seeds", None)
-            factory = functools.partial(load_policy, policy, device="cpu")
-        use_task = task or pol_task
-        if not use_task:
-            raise ConsensusError("the policy does not say which task it was trained on: pass --task occluded-marker")
-        console = Console(stderr=True)
-        with Progress(TextColumn("rollout"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[note]}"),
-                      TimeElapsedColumn(), console=console, transient=True) as prog:
-            bar = prog.add_task("rollout", total=episodes, note="")
-            done = {"n": 0, "ok": 0}
-
-            def tick(r) -> None:
-                done["n"] += 1
-                done["ok"] += int(r.success)
-                prog.update(bar, completed=done["n"], note=f"{done['ok']}/{done['n']} succeeded")
-
-            if policy != "scripted" and workers == 1:
-                summary, frames = run_rollouts(loaded, task=use_task, episodes=episodes, seed=seed, perturbations=perturb,
-                                               workers=1, train_seeds=train_seeds,
-                                               video_episodes=video_episodes if video else 0, progress=tick)
-            else:
-                summary, frames = run_rollouts(policy_factory=factory, task=use_task, episodes=episodes, seed=seed,
-                                               perturbations=perturb, workers=workers, train_seeds=train_seeds,
-                                               video_episodes=video_episodes if video else 0, progress=tick)
-        result = summary.to_dict()
-        result["policy"] = str(policy)
-        write_json_atomic(out, result)
-        if video:
-            write_video(video, frames)
-    except ConsensusError as e:
-        _fail(e)
+            summary, frames = run_rollouts(policy_factory=factory, task=use_task, episodes=episodes, seed=seed,
+                                           perturbations=perturb, workers=workers, train_seeds=train_seeds,
+                                           video_episodes=video_episodes if video else 0, progress=tick)
+    result = summary.to_dict()
+    result["policy"] = str(policy)
+    write_json_atomic(out, result)
+    if video:
+        write_video(video, frames)
     table = Table(title=f"{policy} on {result['task']} ({result['episodes']} episodes, seeds {seed}..{seed + episodes - 1})")
     table.add_column("metric")
     table.add_column("value", justify="right")
@@ -164,6 +151,6 @@ def rollout(
 
 def register(app: typer.Typer) -> None:
     """Add the simulation commands to `app`."""
-    app.command("collect")(collect)
-    app.command("render")(render)
-    app.command("rollout")(rollout)
+    app.command("collect")(guarded(collect))
+    app.command("render")(guarded(render))
+    app.command("rollout")(guarded(rollout))
