@@ -29,7 +29,7 @@ from consensus_cli.policy.expert import ModalityExpert
 from consensus_cli.policy.expert_file import ExpertFile, load_expert, save_expert
 from consensus_cli.policy.manifest import check_compatible, write_manifest
 from consensus_cli.policy.router import Router, save_router
-from consensus_cli.training.train_expert import load_splits, select_obs_keys, split_modality_spec
+from consensus_cli.training.train_expert import load_splits, select_obs_keys, split_modality_spec, training_provenance
 from consensus_cli.training.trainer import TrainConfig, Trainer, TrainResult, seeded_init
 
 
@@ -62,12 +62,6 @@ class Consensus(nn.Module):
         own = [sum(F.mse_loss(ei[j], noise) for j in range(ei.shape[0])) for ei in eps_ij]
         mean_w = torch.stack([wi.sum(-1).mean() for wi in w]).detach()
         return composed, own, mean_w
-
-
-def _provenance(splits, tcfg: TrainConfig, result: TrainResult, **extra) -> dict:
-    return {**splits.provenance, "steps": result.steps, "batch_size": tcfg.batch_size, "seed": tcfg.seed,
-            "lr": tcfg.lr, "train_loss": round(result.train_loss, 6),
-            "val_loss": None if result.val_loss is None else round(result.val_loss, 6), **extra}
 
 
 def train_router(expert_paths: Sequence[str | os.PathLike], data: str | os.PathLike, router_out: str | os.PathLike,
@@ -115,7 +109,7 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
     trainer = Trainer(holder, loss_fn, splits.train, splits.valid, tcfg, label=f"router ({variant})",
                       console=console, show_progress=show_progress)
     ema_holder, result = trainer.fit(state_path=None)
-    save_router(router_out, ema_holder.router, experts, _provenance(splits, tcfg, result))
+    save_router(router_out, ema_holder.router, experts, training_provenance(splits, tcfg, result))
     return ema_holder.router.eval(), result
 
 
@@ -162,7 +156,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
                       console=console, show_progress=show_progress)
     ema_model, result = trainer.fit(state_path=out_dir / "train.state", resume=False)
     out_dir.mkdir(parents=True, exist_ok=True)
-    prov = _provenance(splits, tcfg, result, joint=True, expert_loss_weight=expert_loss_weight, router=router)
+    prov = training_provenance(splits, tcfg, result, joint=True, expert_loss_weight=expert_loss_weight, router=router)
     files = []
     for m, e in zip(names, ema_model.experts):
         p = out_dir / f"{m}.st"

@@ -90,6 +90,13 @@ def load_splits(data: str | os.PathLike, keys: Sequence[str], cfg: ExpertConfig)
                           obs_shapes=dict(ds.obs_shapes), stats=dict(ds.stats), provenance=prov)
 
 
+def training_provenance(splits: DataSplits, tcfg: TrainConfig, result: TrainResult, **extra) -> dict:
+    """What a trained file records about its run: the data, the schedule of the run and its final losses."""
+    return {**splits.provenance, "steps": result.steps, "batch_size": tcfg.batch_size, "seed": tcfg.seed,
+            "lr": tcfg.lr, "train_loss": round(result.train_loss, 6),
+            "val_loss": None if result.val_loss is None else round(result.val_loss, 6), **extra}
+
+
 def expert_loss(model: ModalityExpert, batch: dict, gen):
     total, per = model.loss(batch["obs"], batch["action"], gen)
     return total, {"subpolicy_losses": [round(float(x), 5) for x in per]}
@@ -124,9 +131,7 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
                       console=console, show_progress=show_progress)
     state_path = Path(str(out) + ".state")
     ema_expert, result = trainer.fit(state_path=state_path, resume=resume)
-    provenance = {**splits.provenance, "steps": result.steps, "batch_size": train_cfg.batch_size,
-                  "seed": train_cfg.seed, "lr": train_cfg.lr, "train_loss": round(result.train_loss, 6),
-                  "val_loss": None if result.val_loss is None else round(result.val_loss, 6),
-                  "epochs": round(result.steps * train_cfg.batch_size / max(1, len(splits.train)), 2)}
+    provenance = training_provenance(splits, train_cfg, result,
+                                     epochs=round(result.steps * train_cfg.batch_size / max(1, len(splits.train)), 2))
     save_expert(out, ema_expert, provenance)
     return ema_expert, result
