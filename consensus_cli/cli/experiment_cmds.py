@@ -53,6 +53,11 @@ def bench_cmd(
     single: Optional[Path] = typer.Option(None, "--single", help="Single expert file (.st) to compare against."),
     env_steps: int = typer.Option(200, "--env-steps", help="Env steps to time."),
     repeats: int = typer.Option(5, "--repeats", help="Timed chunks per policy (median reported)."),
+    train_modalities: str = typer.Option("rgb,tactile", "--train-modalities",
+                                         help="Modalities whose training step to time (comma-separated)."),
+    train_size: str = typer.Option("small", "--train-size", help="Network size for the training timing."),
+    train_batch_size: int = typer.Option(32, "--train-batch-size"),
+    train_steps: int = typer.Option(3, "--train-steps", help="Timed training steps per modality (0: skip)."),
     out_path: Optional[Path] = typer.Option(None, "--out", help="Write the numbers as JSON."),
 ):
     from rich.table import Table
@@ -60,7 +65,9 @@ def bench_cmd(
     from consensus_cli.experiments.bench import run_bench
     from consensus_cli.fileio import write_json_atomic
 
-    res = run_bench(task, policy=policy, single=single, env_steps=env_steps, repeats=repeats)
+    mods = tuple(m.strip() for m in train_modalities.split(",") if m.strip())
+    res = run_bench(task, policy=policy, single=single, env_steps=env_steps, repeats=repeats, train_modalities=mods,
+                    train_size=train_size, train_batch_size=train_batch_size, train_steps=train_steps)
     t = Table(title=f"bench on {res['task']} ({res['cpu_count']} cores, {res['torch_threads']} torch threads)")
     t.add_column("metric")
     t.add_column("value", justify="right")
@@ -73,6 +80,9 @@ def bench_cmd(
                   f"{p['median_s_per_chunk'] * 1000:.1f} ms/chunk (median of {res['repeats']})")
     t.add_row("ratio composed / single (time per chunk)", f"{res['ratio_composed_vs_single']:.2f}x")
     t.add_row("ratio of sub-policy forward passes", f"{res['subpolicy_ratio']:.2f}x")
+    for m, tr in res.get("training", {}).items():
+        t.add_row(f"training {m} ({tr['size']}, K={tr['K']}, batch {tr['batch_size']})",
+                  f"{tr['samples_per_s']:.0f} samples/s  ({tr['median_s_per_step'] * 1000:.0f} ms/step)")
     t.add_row("peak RSS", f"{res['peak_rss_mb']:.0f} MB")
     out.print(t)
     out.print(f"policies: {res['policies_source']}")

@@ -4,6 +4,10 @@ The composed policy samples with N experts x K sub-policies per denoising step, 
 about sum_i K_i forward passes where a single expert costs K_1. Both are timed in the same process,
 interleaved (so background load hits both alike), on the same observation history; the report is the
 ratio composed / single, plus the absolute medians and the process's peak RSS.
+
+Training throughput (samples/s of one optimizer step: loss, backward, AdamW) is timed per modality on
+random observations of the simulator's shapes, for the network size and batch the recipes use, so a
+recipe's step counts can be sized to a CPU budget before it is run.
 """
 
 from __future__ import annotations
@@ -71,14 +75,73 @@ def time_chunks(policies: dict, repeats: int, seed: int = 0) -> dict[str, list[f
     return times
 
 
+TRAIN_MODALITIES = {  # modality -> (obs keys, shapes) as the simulator records them
+    "rgb": {"rgb_left": (96, 128, 3), "rgb_right": (96, 128, 3)},
+    "tactile": {"tactile_left": (12, 32), "tactile_right": (12, 32)},
+    "pointcloud": {"pointcloud": (512, 3)},
+}
+
+
+def random_batch(shapes: dict[str, tuple], cfg, batch_size: int, rng: np.random.Generator) -> dict:
+    """A batch of random observations (uint8 images, [0, 1] floats elsewhere) and actions in [-1, 1]."""
+    from consensus_cli.data.keys import is_image_key
+
+    obs = {}
+    for k, shape in shapes.items():
+        full = (batch_size, cfg.n_obs_steps, *shape)
+        obs[k] = (rng.integers(0, 256, full, dtype=np.uint8) if is_image_key(k)
+                  else rng.random(full, dtype=np.float32))
+    act = rng.uniform(-1, 1, (batch_size, cfg.horizon, cfg.action_dim)).astype(np.float32)
+    return {"obs": {k: torch.from_numpy(v) for k, v in obs.items()}, "action": torch.from_numpy(act)}
+
+
+def time_training(modalities=("rgb", "tactile"), size: str = "small", batch_size: int = 32, steps: int = 3,
+                  K: int = 2, seed: int = 0) -> dict[str, dict]:
+    """Samples/s of expert training steps per modality (one warm-up step, then `steps` timed ones)."""
+    from consensus_cli.data.keys import ROBOT_STATE_DIM, ROBOT_STATE_KEY
+    from consensus_cli.diffusion import NoiseSchedule
+    from consensus_cli.policy.config import ExpertConfig
+    from consensus_cli.policy.expert import ModalityExpert
+
+    unknown = [m for m in modalities if m not in TRAIN_MODALITIES]
+    if unknown:
+        raise ConsensusError(f"--train-modalities: {unknown} not benchmarked; choose from {sorted(TRAIN_MODALITIES)}")
+    if steps < 1 or batch_size < 1:
+        raise ConsensusError(f"--train-steps and --train-batch-size must be >= 1, got {steps} and {batch_size}")
+    rng = np.random.default_rng(seed)
+    out = {}
+    for m in modalities:
+        shapes = {**TRAIN_MODALITIES[m], ROBOT_STATE_KEY: (ROBOT_STATE_DIM,)}
+        cfg = ExpertConfig.with_size(size, modality=m, obs_keys=list(TRAIN_MODALITIES[m]), num_subpolicies=K)
+        torch.manual_seed(seed)
+        expert = ModalityExpert(cfg, shapes, None, NoiseSchedule())
+        opt = torch.optim.AdamW(expert.parameters(), lr=1e-4)
+        batch = random_batch(shapes, cfg, batch_size, rng)
+        times = []
+        for i in range(steps + 1):
+            t0 = time.perf_counter()
+            opt.zero_grad(set_to_none=True)
+            loss, _ = expert.loss(batch["obs"], batch["action"])
+            loss.backward()
+            opt.step()
+            if i > 0:  # the first step warms up allocators
+                times.append(time.perf_counter() - t0)
+        med = statistics.median(times)
+        out[m] = {"size": size, "K": K, "batch_size": batch_size, "median_s_per_step": round(med, 4),
+                  "samples_per_s": round(batch_size / med, 1)}
+    return out
+
+
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kB on Linux
 
 
 def run_bench(task: str = "occluded_marker", policy: str | os.PathLike | None = None,
               single: str | os.PathLike | None = None, env_steps: int = 200, repeats: int = 5,
-              seed: int = 0) -> dict:
-    """Env steps/s, time per chunk of `policy` (manifest) vs `single` (expert file), their ratio, peak RSS."""
+              seed: int = 0, train_modalities=("rgb", "tactile"), train_size: str = "small",
+              train_batch_size: int = 32, train_steps: int = 3) -> dict:
+    """Env steps/s, time per chunk of `policy` (manifest) vs `single` (expert file), their ratio, training
+    samples/s per modality (``train_steps = 0`` skips it), peak RSS."""
     from consensus_cli.networks import count_parameters
     from consensus_cli.policy.composed import load_policy
     from consensus_cli.sim import benchmark_env, canonical_task
@@ -104,6 +167,8 @@ def run_bench(task: str = "occluded_marker", policy: str | os.PathLike | None = 
                               f"{composed.sampler.steps}) instead of its default ({alone.sampler.kind} {alone.sampler.steps})")
             alone.sampler = composed.sampler
         times = time_chunks({"composed": composed, "single": alone}, repeats, seed)
+    if train_steps > 0 and train_modalities:
+        result["training"] = time_training(train_modalities, train_size, train_batch_size, train_steps, seed=seed)
     med = {n: statistics.median(v) for n, v in times.items()}
     info = {}
     for n, p in (("composed", composed), ("single", alone)):
