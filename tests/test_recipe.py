@@ -77,6 +77,9 @@ def test_missing_section_is_named():
     (lambda d: d["evaluate"].update(sampler="euler"), "evaluate.sampler"),
     (lambda d: d["robustness"]["conditions"].update(bad=["occlude-camera:rgb_top"]), "robustness.conditions.bad"),
     (lambda d: d["importance"].update(policy="nobody"), "importance.policy"),
+    (lambda d: d["importance"].update(noise_sigma=0.0), "noise_sigma"),
+    (lambda d: d["importance"].update(max_steps=-1), "max_steps"),
+    (lambda d: d["importance"].update(sigma=0.1), "unknown key 'sigma'"),
     (lambda d: d.update(task="open-drawer"), "task"),
 ])
 def test_impossible_values_name_the_field(edit, field):

@@ -23,6 +23,7 @@ def importance_cmd(
     draws: int = typer.Option(2, help="Noise draws per step and modality."),
     ema_alpha: float = typer.Option(0.1, "--ema-alpha", help="EMA smoothing of the importance over time."),
     stride: int = typer.Option(1, help="Evaluate every N control steps."),
+    max_steps: int = typer.Option(0, "--max-steps", help="Stop each episode after N control steps (0: whole episodes)."),
     out_dir: Path = typer.Option(Path("imp"), "--out", help="Folder for importance.csv, .png and .json."),
 ):
     from rich.progress import Progress
@@ -31,7 +32,7 @@ def importance_cmd(
     from consensus_cli.evaluation.importance import ImportanceConfig, run_importance
 
     cfg = ImportanceConfig(noise_sigma=noise_sigma, episodes=episodes, seed=seed, draws=draws, ema_alpha=ema_alpha,
-                           stride=stride)
+                           stride=stride, max_steps=max_steps)
     with Progress(console=console, transient=True) as prog:
         bar = prog.add_task("importance", total=episodes)
         summary = run_importance(policy, task=task, cfg=cfg, out_dir=out_dir,

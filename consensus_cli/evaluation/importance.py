@@ -35,7 +35,7 @@ class ImportanceConfig:
     draws: int = 2
     ema_alpha: float = 0.1
     stride: int = 1  # evaluate every `stride` control steps
-    max_steps: int | None = None
+    max_steps: int = 0  # 0: whole episodes; else stop each episode after this many control steps
 
     def check(self) -> None:
         if not self.noise_sigma > 0:
@@ -44,6 +44,8 @@ class ImportanceConfig:
             raise ConsensusError(f"--ema-alpha must be in (0, 1], got {self.ema_alpha}")
         if self.episodes < 1 or self.draws < 1 or self.stride < 1:
             raise ConsensusError("--episodes, --draws and --stride must be >= 1")
+        if self.max_steps < 0:
+            raise ConsensusError(f"--max-steps must be >= 0 (0: whole episodes), got {self.max_steps}")
 
 
 def perturbed_modalities(policy: ComposedPolicy) -> list[str]:
@@ -94,7 +96,7 @@ def run_importance(policy_path: str | os.PathLike, *, task: str | None = None, c
         hist: list[dict] = []
         ema = {m: None for m in mods}
         t, done = 0, False
-        while not done and (cfg.max_steps is None or t < cfg.max_steps):
+        while not done and (cfg.max_steps == 0 or t < cfg.max_steps):
             o = {k: obs[k] for k in policy.obs_keys if k in obs}
             hist = (hist or [o] * (n_obs - 1))[-(n_obs - 1):] + [o] if n_obs > 1 else [o]
             if t % cfg.stride == 0:

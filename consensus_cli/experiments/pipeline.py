@@ -168,13 +168,10 @@ def _rollouts(out: Path, *, name: str, result: str, task: str, episodes: int, se
     return {"success_rate": d["success_rate"]}
 
 
-def _importance(out: Path, *, policy: str, task: str, sigma: float, episodes: int, seed: int, draws: int,
-                ema_alpha: float, stride: int, max_steps: int) -> dict:
-    # ImportError (the analysis not installed) is handled by the runner
+def _importance(out: Path, *, policy: str, task: str, **fields) -> dict:
     from consensus_cli.evaluation.importance import ImportanceConfig, run_importance
 
-    cfg = ImportanceConfig(noise_sigma=sigma, episodes=episodes, seed=seed, draws=draws, ema_alpha=ema_alpha,
-                           stride=stride, max_steps=max_steps or None)
+    cfg = ImportanceConfig(**fields)
     summary = run_importance(out / "policies" / f"{policy}.json", task=task, cfg=cfg, out_dir=out / "importance")
     if not (out / "importance" / "importance.json").is_file():  # keep the summary the report reads
         write_json_atomic(out / "importance" / "importance.json", summary)

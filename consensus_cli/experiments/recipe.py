@@ -10,7 +10,7 @@ train, how to compose them into named policies, and how to evaluate them.
     [[policy]]      name, kind = "expert" | "manual" | "router" | "joint", ...
     [evaluate]      episodes, seed, workers, sampler, sampler_steps, n_action_steps, policies, env
     [robustness]    policies, episodes, seed, [robustness.conditions] name = ["spec", ...]
-    [importance]    policy, sigma, episodes, seed, draws, ema_alpha, stride, max_steps
+    [importance]    policy, noise_sigma, episodes, seed, draws, ema_alpha, stride, max_steps
 
 Every key is checked: an unknown key, a missing section or an impossible value raises a
 ConsensusError that names the field (e.g. ``train[1].steps``).
@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from consensus_cli.errors import ConsensusError
+from consensus_cli.evaluation.importance import ImportanceConfig
 
 POLICY_KINDS = ("expert", "manual", "router", "joint")
 ROUTER_VARIANTS = ("modality", "subpolicy", "timestep")
@@ -102,15 +103,10 @@ class RobustnessSpec:
 
 
 @dataclass
-class ImportanceSpec:
-    policy: str
-    sigma: float = 0.1
-    episodes: int = 5
-    seed: int = 5000
-    draws: int = 4
-    ema_alpha: float = 0.1
-    stride: int = 1  # analyse every `stride` control steps
-    max_steps: int = 0  # 0: whole episodes; else stop each episode after this many control steps
+class ImportanceSpec(ImportanceConfig):
+    """[importance]: the policy to analyse plus the fields of ImportanceConfig (noise_sigma, episodes, ...)."""
+
+    policy: str = ""
 
 
 @dataclass
@@ -339,13 +335,12 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     imp = None
     if "importance" in doc:
         imp = _build(ImportanceSpec, doc["importance"], "importance")
+        _check(bool(imp.policy), "importance.policy", "is missing: name the [[policy]] to analyse")
         _check(imp.policy in pnames, "importance.policy", f"names {imp.policy!r}, which is no [[policy]] ({', '.join(sorted(pnames))})")
-        _check(imp.sigma > 0, "importance.sigma", f"must be > 0, got {imp.sigma}")
-        _check(imp.episodes >= 1, "importance.episodes", f"must be >= 1, got {imp.episodes}")
-        _check(imp.draws >= 1, "importance.draws", f"must be >= 1, got {imp.draws}")
-        _check(imp.stride >= 1, "importance.stride", f"must be >= 1, got {imp.stride}")
-        _check(imp.max_steps >= 0, "importance.max_steps", f"must be >= 0 (0: whole episodes), got {imp.max_steps}")
-        _check(0 < imp.ema_alpha <= 1, "importance.ema_alpha", f"must be in (0, 1], got {imp.ema_alpha}")
+        try:
+            ImportanceConfig.check(imp)
+        except ConsensusError as e:  # the CLI's option names -> the recipe's field names
+            raise ConsensusError("importance: " + str(e).replace("--", "").replace("-", "_")) from None
         _no_overlap(range(imp.seed, imp.seed + imp.episodes), collect, "importance.seed")
 
     return Recipe(name=name, task=task, collect=collect, train=train, policies=policies, evaluate=ev,

@@ -204,7 +204,7 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
         else:
             pre, post = s.get("pre_contact") or {}, s.get("post_contact") or {}
             mods = list(dict.fromkeys(list(pre) + list(post)))
-            lines += [f"Policy `{imp.policy}`; Gaussian noise sigma {imp.sigma} on one modality's normalized input at a "
+            lines += [f"Policy `{imp.policy}`; Gaussian noise sigma {imp.noise_sigma} on one modality's normalized input at a "
                       f"time; normalized L2 change of the action, EMA alpha {imp.ema_alpha}; {imp.episodes} episodes from "
                       f"seed {imp.seed}, {imp.draws} draws. Source: [importance/importance.json](importance/importance.json)"
                       + (", per step: [importance/importance.csv](importance/importance.csv)"
