@@ -116,6 +116,7 @@ def test_mini_recipe_end_to_end_resumes_and_reruns_only_dependents(tmp_path, one
     assert (out / "results" / "robustness" / "equal__occluded.json").is_file()
     assert (out / "plots" / "success.png").read_bytes()[:4] == b"\x89PNG"
     assert "| method |" in report and "| condition |" in report and "**total**" in report
+    assert "## Targets" in report and "equal weights above RGB only" in report
     first = _statuses(out)
     assert first["collect"] == "ran" and first["report"] == "ran"
 

@@ -11,6 +11,14 @@ train, how to compose them into named policies, and how to evaluate them.
     [evaluate]      episodes, seed, workers, sampler, sampler_steps, n_action_steps, policies, env
     [robustness]    policies, episodes, seed, [robustness.conditions] name = ["spec", ...]
     [importance]    policy, noise_sigma, episodes, seed, draws, ema_alpha, stride, max_steps
+    [[target]]      claim, kind = "success" | "importance", value, over, at_least
+
+A target states one of the paper's claims so the report can say, from the measured numbers, whether it
+holds. ``kind = "success"``: ``value`` and ``over`` are ``policy`` or ``policy@condition`` (a robustness
+condition), and the claim is success(value) - success(over) >= at_least (``over`` empty: success(value)
+>= at_least); a condition is compared with the unperturbed run on the same seeds. ``kind =
+"importance"``: ``value`` and ``over`` are ``modality@pre`` or ``modality@post`` (before / after first
+contact), and the claim is importance(value) / importance(over) >= at_least.
 
 Every key is checked: an unknown key, a missing section or an impossible value raises a
 ConsensusError that names the field (e.g. ``train[1].steps``).
@@ -109,6 +117,18 @@ class ImportanceSpec(ImportanceConfig):
     policy: str = ""
 
 
+TARGET_KINDS = ("success", "importance")
+
+
+@dataclass
+class TargetSpec:
+    claim: str  # the paper's claim in words, e.g. "learned router above concatenation by >= 15 points"
+    kind: str  # success | importance
+    value: str  # success: policy[@condition]; importance: modality@pre|post
+    at_least: float
+    over: str = ""  # the reference it is compared with (difference for success, ratio for importance)
+
+
 @dataclass
 class Recipe:
     name: str
@@ -119,6 +139,7 @@ class Recipe:
     evaluate: EvalSpec
     robustness: RobustnessSpec | None = None
     importance: ImportanceSpec | None = None
+    targets: list[TargetSpec] = field(default_factory=list)
     description: str = ""
     workers: int = 1  # parallel processes for independent trainings
     path: str = ""
@@ -197,6 +218,10 @@ def _check(cond: bool, where: str, msg: str) -> None:
 
 
 # --- the recipe ---------------------------------------------------------------------------------
+def recipe_robust(rob: RobustnessSpec, evaluated: set[str]) -> list[str]:
+    return list(rob.policies) or sorted(evaluated)
+
+
 def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     """Validate a parsed TOML document and return the typed recipe."""
     from consensus_cli.diffusion import SamplerConfig
@@ -207,7 +232,7 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     from consensus_cli.training.train_expert import split_modality_spec
 
     top_allowed = {"name", "task", "description", "workers", "collect", "train", "policy", "evaluate",
-                   "robustness", "importance"}
+                   "robustness", "importance", "target"}
     unknown = sorted(set(doc) - top_allowed)
     if unknown:
         raise ConsensusError(f"{source}: unknown key '{unknown[0]}' (allowed: {', '.join(sorted(top_allowed))})")
@@ -343,8 +368,35 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
             raise ConsensusError("importance: " + str(e).replace("--", "").replace("-", "_")) from None
         _no_overlap(range(imp.seed, imp.seed + imp.episodes), collect, "importance.seed")
 
+    targets = []
+    raw_targets = doc.get("target", [])
+    if not isinstance(raw_targets, list):
+        raise ConsensusError("target: write each claim as a [[target]] entry")
+    evaluated = set(ev.policies) or pnames
+    conditions = set(rob.conditions) if rob is not None else set()
+    for i, t in enumerate(raw_targets):
+        w = f"target[{i}]"
+        tg = _build(TargetSpec, t, w)
+        _check(tg.kind in TARGET_KINDS, f"{w}.kind", f"must be one of {', '.join(TARGET_KINDS)}, got {tg.kind!r}")
+        for fld in ("value", "over"):
+            ref = getattr(tg, fld)
+            if not ref and fld == "over":
+                continue
+            head, _, tail = ref.partition("@")
+            if tg.kind == "success":
+                _check(head in evaluated, f"{w}.{fld}", f"names {head!r}, which is not evaluated ({', '.join(sorted(evaluated))})")
+                _check(not tail or tail in conditions, f"{w}.{fld}",
+                       f"names the condition {tail!r}, which is no [robustness.conditions] entry ({', '.join(sorted(conditions)) or 'none'})")
+                _check(not tail or rob is None or head in recipe_robust(rob, evaluated), f"{w}.{fld}",
+                       f"names {head!r} under a condition, but [robustness] does not run it")
+            else:
+                _check(imp is not None, f"{w}.kind", "is importance, but the recipe has no [importance] section")
+                _check(tail in ("pre", "post") and bool(head), f"{w}.{fld}", f"must be modality@pre or modality@post, got {ref!r}")
+        _check(tg.kind == "success" or bool(tg.over), f"{w}.over", "is required for an importance target (the ratio's reference)")
+        targets.append(tg)
+
     return Recipe(name=name, task=task, collect=collect, train=train, policies=policies, evaluate=ev,
-                  robustness=rob, importance=imp, description=_coerce(doc.get("description", ""), str, "description"),
+                  robustness=rob, importance=imp, targets=targets, description=_coerce(doc.get("description", ""), str, "description"),
                   workers=workers, path=source, raw=doc)
 
 

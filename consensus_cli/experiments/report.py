@@ -12,7 +12,7 @@ import os
 import time
 from pathlib import Path
 
-from consensus_cli.experiments.recipe import PolicySpec, Recipe
+from consensus_cli.experiments.recipe import PolicySpec, Recipe, TargetSpec
 from consensus_cli.fileio import atomic_path, write_text_atomic
 
 
@@ -121,6 +121,64 @@ def _grouped_plot(path: Path, policies: list[str], conditions: list[str], rate) 
     plt.close(fig)
 
 
+def _per_seed(r: dict) -> dict[int, bool]:
+    return {int(e["seed"]): bool(e["success"]) for e in r.get("per_episode", [])}
+
+
+def _success_ref(out: Path, ref: str) -> tuple[str, dict | None]:
+    name, _, cond = ref.partition("@")
+    rel = result_path(name, cond or None)
+    return rel, _load(out, rel)
+
+
+def evaluate_target(t: TargetSpec, out: Path) -> dict:
+    """{'value': measured number or None, 'met': bool or None, 'detail': how it was computed, 'sources': [...]}."""
+    if t.kind == "success":
+        rel_v, rv = _success_ref(out, t.value)
+        if rv is None:
+            return {"value": None, "met": None, "detail": f"{t.value} not run", "sources": [rel_v]}
+        if not t.over:
+            v = float(rv["success_rate"])
+            return {"value": v, "met": v >= t.at_least, "detail": f"success({t.value}) = {v:.2f} over {rv['episodes']} episodes",
+                    "sources": [rel_v]}
+        rel_o, ro = _success_ref(out, t.over)
+        if ro is None:
+            return {"value": None, "met": None, "detail": f"{t.over} not run", "sources": [rel_v, rel_o]}
+        sv, so = _per_seed(rv), _per_seed(ro)
+        common = sorted(set(sv) & set(so))
+        if common:  # compare on the same configurations (e.g. a 10-episode condition vs the 50-episode run)
+            a, b = (sum(d[k] for k in common) / len(common) for d in (sv, so))
+            n = f"the {len(common)} seeds both ran"
+        else:
+            a, b = float(rv["success_rate"]), float(ro["success_rate"])
+            n = "different seeds"
+        v = a - b
+        return {"value": v, "met": v >= t.at_least - 1e-9,
+                "detail": f"success({t.value}) {a:.2f} - success({t.over}) {b:.2f} = {v:+.2f} on {n}",
+                "sources": [rel_v, rel_o]}
+    rel = "importance/importance.json"
+    s = _load(out, rel)
+    if s is None:
+        return {"value": None, "met": None, "detail": "importance not run", "sources": [rel]}
+
+    def imp(ref: str):
+        m, _, phase = ref.partition("@")
+        return (s.get("pre_contact" if phase == "pre" else "post_contact") or {}).get(m)
+
+    a, b = imp(t.value), imp(t.over)
+    if not isinstance(a, (int, float)) or not isinstance(b, (int, float)) or b <= 0:
+        return {"value": None, "met": None, "sources": [rel],
+                "detail": f"importance {t.value} = {a}, {t.over} = {b}: no ratio (no contact in the analysed episodes?)"}
+    v = a / b
+    return {"value": v, "met": v >= t.at_least, "detail": f"importance {t.value} {a:.4f} / {t.over} {b:.4f} = {v:.2f}",
+            "sources": [rel]}
+
+
+def _subtasks(r: dict) -> str:
+    st = r.get("subtask_rates") or {}
+    return ", ".join(f"{k} {v:.2f}" for k, v in st.items()) or "–"
+
+
 def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
     """Write report.md and plots/*.png into the run folder `out`; returns the report's path."""
     out = Path(out)
@@ -137,8 +195,8 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
 
     # results
     lines += ["## Results", "",
-              "| method | what | success (95% CI) | avg time (s) | parameters | source |",
-              "|---|---|---|---|---|---|"]
+              "| method | what | success (95% CI) | avg time (s) | parameters | sub-tasks reached | source |",
+              "|---|---|---|---|---|---|---|"]
     labels, rates, cis = [], [], []
     base: dict[str, dict] = {}
     limit = None
@@ -147,7 +205,7 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
         r = _load(out, rel)
         what = describe(recipe.policy(name), recipe)
         if r is None:
-            lines.append(f"| {name} | {what} | not run | – | – | – |")
+            lines.append(f"| {name} | {what} | not run | – | – | – | – |")
             continue
         base[name] = r
         limit = r.get("time_limit_s", limit)
@@ -155,10 +213,10 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
         rates.append(r["success_rate"])
         cis.append(tuple(r["success_ci95"]))
         lines.append(f"| {name} | {what} | {_success(r)} | {r['mean_completion_time_s']:.1f} | "
-                     f"{_fmt_params(r.get('parameters'))} | [{rel}]({rel}) |")
+                     f"{_fmt_params(r.get('parameters'))} | {_subtasks(r)} | [{rel}]({rel}) |")
     lines += ["", "Success: Wilson 95% interval. Avg time: mean completion time in simulated seconds, "
               f"failures counted as the time limit ({limit if limit is not None else '?'} s). "
-              "Parameters: all experts plus the router.", ""]
+              "Parameters: all experts plus the router. Sub-tasks: fraction of episodes that achieved each stage.", ""]
     if labels:
         _bar_plot(out / "plots" / "success.png", labels, rates, cis,
                   f"{recipe.task}: success per method ({ev.episodes} episodes)")
@@ -219,6 +277,19 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
             lines.append("")
             if (out / "importance" / "importance.png").is_file():
                 lines += ["![perturbation importance](importance/importance.png)", ""]
+
+    # the paper's claims
+    if recipe.targets:
+        lines += ["## Targets (the paper's claims, as measured here)", "",
+                  "| claim | measured | threshold | met | how | source |", "|---|---|---|---|---|---|"]
+        for t in recipe.targets:
+            e = evaluate_target(t, out)
+            val = "–" if e["value"] is None else (f"{e['value']:+.2f}" if t.kind == "success" and t.over else f"{e['value']:.2f}")
+            op = ("ratio >=" if t.kind == "importance" else "difference >=" if t.over else ">=")
+            met = {True: "yes", False: "**no**", None: "not run"}[e["met"]]
+            src = ", ".join(f"[{x}]({x})" for x in e["sources"])
+            lines.append(f"| {t.claim} | {val} | {op} {t.at_least:g} | {met} | {e['detail']} | {src} |")
+        lines.append("")
 
     # wall time
     lines += ["## Wall time", "",

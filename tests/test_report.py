@@ -1,0 +1,66 @@
+"""report.md's targets: each claim is computed from the result files named in the recipe, on the seeds
+both runs share, and a claim whose inputs were not produced says so instead of passing."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from consensus_cli.errors import ConsensusError
+from consensus_cli.experiments.recipe import TargetSpec, parse_recipe
+from consensus_cli.experiments.report import evaluate_target
+
+MINI = Path(__file__).resolve().parents[1] / "recipes" / "mini.toml"
+
+
+def _result(path: Path, successes: dict[int, bool]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    eps = [{"seed": s, "success": ok} for s, ok in successes.items()]
+    path.write_text(json.dumps({"episodes": len(eps), "success_rate": sum(successes.values()) / len(eps),
+                                "per_episode": eps}))
+
+
+def test_success_difference_uses_the_seeds_both_runs_share(tmp_path):
+    # unperturbed: 4 episodes, 3 successes; perturbed: only the first 2 seeds, 1 success
+    _result(tmp_path / "results" / "learned.json", {1000: True, 1001: True, 1002: False, 1003: True})
+    _result(tmp_path / "results" / "robustness" / "learned__snatch.json", {1000: True, 1001: False})
+    t = TargetSpec("snatch costs <= 15 points", "success", "learned@snatch", -0.15, over="learned")
+    e = evaluate_target(t, tmp_path)
+    assert e["value"] == pytest.approx(0.5 - 1.0)  # 1/2 vs 2/2 on seeds 1000, 1001 (not 3/4)
+    assert e["met"] is False
+    alone = evaluate_target(TargetSpec("learned >= 0.7", "success", "learned", 0.7), tmp_path)
+    assert alone["value"] == pytest.approx(0.75) and alone["met"] is True
+
+
+def test_missing_inputs_are_not_run_rather_than_met(tmp_path):
+    e = evaluate_target(TargetSpec("x", "success", "learned", 0.0), tmp_path)
+    assert e["met"] is None and e["value"] is None
+    e = evaluate_target(TargetSpec("y", "importance", "tactile@post", 2.0, over="tactile@pre"), tmp_path)
+    assert e["met"] is None
+
+
+def test_importance_ratio(tmp_path):
+    (tmp_path / "importance").mkdir()
+    (tmp_path / "importance" / "importance.json").write_text(json.dumps(
+        {"pre_contact": {"rgb": 0.2, "tactile": 0.05}, "post_contact": {"rgb": 0.1, "tactile": 0.15}}))
+    e = evaluate_target(TargetSpec("tactile post >= 2x pre", "importance", "tactile@post", 2.0, over="tactile@pre"), tmp_path)
+    assert e["value"] == pytest.approx(3.0) and e["met"] is True
+    e = evaluate_target(TargetSpec("rgb > tactile pre", "importance", "tactile@pre", 1.0, over="rgb@pre"), tmp_path)
+    assert e["value"] == pytest.approx(0.25) and e["met"] is False
+
+
+@pytest.mark.parametrize("edit, words", [
+    ({"value": "nobody"}, "target[0].value"),
+    ({"value": "equal@rain"}, "condition 'rain'"),
+    ({"kind": "vibes"}, "target[0].kind"),
+    ({"kind": "importance", "value": "rgb@during", "over": "tactile@pre"}, "modality@pre"),
+    ({"kind": "importance", "value": "rgb@pre", "over": ""}, "target[0].over"),
+])
+def test_bad_targets_name_the_field(edit, words):
+    doc = tomllib.loads(MINI.read_text())
+    doc["target"][0].update(edit)
+    with pytest.raises(ConsensusError, match=words.replace("[", r"\[").replace("]", r"\]")):
+        parse_recipe(doc)
