@@ -34,15 +34,33 @@ def gaussian_eps(mu: float, s: float, sched: NoiseSchedule):
 
 
 @pytest.mark.parametrize("sampler,std_tol", [(SamplerConfig("ddpm"), 0.02), (SamplerConfig("ddim", 100), 0.02),
-                                             (SamplerConfig("ddim", 16), 0.035)])
+                                             (SamplerConfig("ddim", 16), 0.035), (SamplerConfig("ddim", 16, eta=1.0), 0.06)])
 def test_sampling_the_exact_noise_of_a_gaussian_reproduces_it(sampler, std_tol):
     sched = NoiseSchedule()
     mu, s = 0.3, 0.15
     g = torch.Generator().manual_seed(0)
     x = sample(gaussian_eps(mu, s, sched), (20000, 1), sched, sampler, generator=g)
     assert abs(x.mean().item() - mu) < 0.01
-    # both samplers under-disperse by a discretisation error that shrinks with more steps
+    # every sampler under-disperses by a discretisation error that shrinks with more steps (the ancestral
+    # ddim most: std 0.104 for 0.15 at 16 steps)
     assert abs(x.std().item() - s) < std_tol
+
+
+def test_ddim_with_eta_1_on_every_step_is_ddpm():
+    """eta = 1 on the full schedule has DDPM's posterior mean and fixed_small variance, draw for draw."""
+    sched = NoiseSchedule()
+    fn = gaussian_eps(0.2, 0.4, sched)
+    a = sample(fn, (64, 16, 3), sched, SamplerConfig("ddpm"), generator=torch.Generator().manual_seed(3))
+    b = sample(fn, (64, 16, 3), sched, SamplerConfig("ddim", 100, eta=1.0), generator=torch.Generator().manual_seed(3))
+    assert torch.allclose(a, b, atol=1e-4)
+    c = sample(fn, (64, 16, 3), sched, SamplerConfig("ddim", 100, eta=0.0), generator=torch.Generator().manual_seed(3))
+    assert not torch.allclose(a, c, atol=1e-2)
+
+
+@pytest.mark.parametrize("eta", [-0.1, 1.5])
+def test_impossible_eta_is_refused(eta):
+    with pytest.raises(ValueError, match="eta"):
+        SamplerConfig("ddim", 8, eta=eta)
 
 
 def test_ddpm_discretisation_error_shrinks_with_more_train_steps():

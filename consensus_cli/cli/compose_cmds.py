@@ -17,11 +17,11 @@ def register(app: typer.Typer) -> None:
     app.command("train", help="Train several modality experts and their router jointly on the composed loss.")(guarded(train_cmd))
 
 
-def _sampler(sampler: str, steps: int):
+def _sampler(sampler: str, steps: int, eta: float):
     from consensus_cli.diffusion import SamplerConfig
 
     try:
-        return SamplerConfig(sampler, steps)
+        return SamplerConfig(sampler, steps, eta if sampler == "ddim" else 0.0)
     except ValueError as e:
         raise ConsensusError(str(e)) from None
 
@@ -35,6 +35,7 @@ def compose_cmd(
     out_path: Path = typer.Option(Path("policy.json"), "--out", help="Manifest to write."),
     sampler: str = typer.Option("ddim", help="ddpm or ddim."),
     sampler_steps: int = typer.Option(16, "--sampler-steps", help="Denoising steps for ddim (ddpm runs all)."),
+    eta: float = typer.Option(0.0, "--eta", help="ddim stochasticity: 0 deterministic, 1 ancestral (see diffusion/samplers.py)."),
     n_action_steps: int = typer.Option(8, "--n-action-steps", help="Actions executed per sampled chunk."),
     action_stats: Optional[Path] = typer.Option(None, "--action-stats", help="Dataset or expert whose action normalization all experts share."),
     steps: int = typer.Option(300, help="Router training steps (--router learned)."),
@@ -50,7 +51,7 @@ def compose_cmd(
 
     if (weights is None) == (router is None):
         raise ConsensusError("give exactly one of --weights (e.g. 0.5,0.5 or equal) and --router (learned or a file)")
-    smp = _sampler(sampler, sampler_steps)
+    smp = _sampler(sampler, sampler_steps, eta)
     stats = None
     if action_stats is not None:
         s = read_action_stats(action_stats)
@@ -105,6 +106,7 @@ def train_cmd(
     device: str = typer.Option("cpu"),
     sampler: str = typer.Option("ddim"),
     sampler_steps: int = typer.Option(16, "--sampler-steps"),
+    eta: float = typer.Option(0.0, "--eta", help="ddim stochasticity: 0 deterministic, 1 ancestral."),
     quiet: bool = typer.Option(False, "--quiet"),
 ):
     from consensus_cli.training.train_composed import train_joint
@@ -114,7 +116,7 @@ def train_cmd(
     tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device)
     manifest, result = train_joint(data, parse_csv(modalities), out_dir, router=router, variant=variant,
                                    expert_loss_weight=expert_loss_weight, size=size, num_subpolicies=subpolicies,
-                                   views=views, train_cfg=tcfg, sampler=_sampler(sampler, sampler_steps),
+                                   views=views, train_cfg=tcfg, sampler=_sampler(sampler, sampler_steps, eta),
                                    console=console, show_progress=not quiet)
     out.print(f"wrote {out_dir}/: one .st per expert, {'policy.router.st, ' if router == 'learned' else ''}{manifest.name} "
               f"({result.steps} steps, val loss {result.val_loss:.4f})")

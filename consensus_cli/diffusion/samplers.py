@@ -4,8 +4,15 @@ DDPM (Ho et al.), fixed_small variance:
     a0_hat = (a^k - sqrt(1 - abar_k) eps) / sqrt(abar_k)                      (clipped to [-1, 1])
     mean   = sqrt(abar_{k-1}) beta_k / (1 - abar_k) a0_hat + sqrt(alpha_k) (1 - abar_{k-1}) / (1 - abar_k) a^k
     a^{k-1} = mean + sqrt(beta_k (1 - abar_{k-1}) / (1 - abar_k)) z,  z ~ N(0, I),  no noise at k = 0
-DDIM (Song et al.), eta = 0, on S evenly spaced steps k_s = s * (K // S):
-    a^{prev} = sqrt(abar_prev) a0_hat + sqrt(1 - abar_prev) eps_hat,   abar_prev = 1 after the last step
+DDIM (Song et al.) on S evenly spaced steps k_s = s * (K // S), with stochasticity eta in [0, 1]:
+    sigma    = eta sqrt((1 - abar_prev) / (1 - abar_k)) sqrt(1 - abar_k / abar_prev)
+    a^{prev} = sqrt(abar_prev) a0_hat + sqrt(1 - abar_prev - sigma^2) eps_hat + sigma z,   abar_prev = 1 after the last step
+eta = 0 is the deterministic sampler; eta = 1 is ancestral (DDPM-like) sampling on the S-step sub-sequence
+(on the full schedule it is DDPM draw for draw). With few steps the ancestral sampler under-disperses:
+for an exact Gaussian N(0.3, 0.15^2) it gives std 0.081 at 8 steps and 0.104 at 16, against 0.122 for
+eta = 0 at 16 and 0.137 for DDPM-100. On the CPU-trained marker experts that concentration brings the
+sampled chunks closer to the demonstrations (tactile expert, 8 steps, mean position error of the executed
+actions 3.4 cm with eta = 1 against 5.1 cm with eta = 0 and 3.4 cm with DDPM-100).
 """
 
 from __future__ import annotations
@@ -25,12 +32,15 @@ NoisePredictor = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 class SamplerConfig:
     kind: str = "ddpm"
     steps: int = 100  # ddpm always runs the schedule's num_train_steps
+    eta: float = 0.0  # ddim only: 0 deterministic, 1 ancestral
 
     def __post_init__(self):
         if self.kind not in SAMPLERS:
             raise ValueError(f"sampler must be one of {SAMPLERS}, got '{self.kind}'")
         if self.steps < 1:
             raise ValueError(f"sampler steps must be >= 1, got {self.steps}")
+        if not 0.0 <= self.eta <= 1.0:
+            raise ValueError(f"sampler eta must be in [0, 1] (0: deterministic ddim, 1: ancestral), got {self.eta}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -81,5 +91,10 @@ def sample(eps_fn: NoisePredictor, shape: tuple[int, ...], schedule: NoiseSchedu
         ab_prev = abar[prev] if prev >= 0 else torch.ones((), device=device)
         a0 = _a0_hat(schedule, a, eps, ab_k)
         eps_hat = (a - ab_k.sqrt() * a0) / (1 - ab_k).sqrt()  # consistent with the clipped a0_hat
-        a = ab_prev.sqrt() * a0 + (1 - ab_prev).sqrt() * eps_hat
+        if sampler.eta > 0 and prev >= 0:
+            sigma = sampler.eta * ((1 - ab_prev) / (1 - ab_k)).sqrt() * (1 - ab_k / ab_prev).sqrt()
+            z = torch.randn(shape, generator=generator, device=device)
+            a = ab_prev.sqrt() * a0 + (1 - ab_prev - sigma ** 2).clamp_min(0).sqrt() * eps_hat + sigma * z
+        else:
+            a = ab_prev.sqrt() * a0 + (1 - ab_prev).sqrt() * eps_hat
     return a

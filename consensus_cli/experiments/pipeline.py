@@ -102,7 +102,7 @@ def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: in
 
 def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant: str, expert_loss_weight: float,
            size: str, K: int, steps: int, batch_size: int, lr: float, seed: int, sampler: str, sampler_steps: int,
-           show_progress: bool = False) -> dict:
+           eta: float = 0.0, show_progress: bool = False) -> dict:
     from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.training.train_composed import train_joint
 
@@ -110,20 +110,20 @@ def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant:
     _, res = train_joint(out / DATA, modalities, d, router=router, variant=variant,
                          expert_loss_weight=expert_loss_weight, size=size, num_subpolicies=K,
                          train_cfg=_train_cfg(steps, batch_size, lr, seed),
-                         sampler=SamplerConfig(sampler, sampler_steps), show_progress=show_progress)
+                         sampler=SamplerConfig(sampler, sampler_steps, eta), show_progress=show_progress)
     (d / "train.state").unlink(missing_ok=True)
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss}
 
 
 def _compose(out: Path, *, name: str, experts: list[str], weights: list[float] | None, router: str | None,
-             variant: str | None, sampler: str, sampler_steps: int, n_action_steps: int) -> dict:
+             variant: str | None, sampler: str, sampler_steps: int, n_action_steps: int, eta: float = 0.0) -> dict:
     from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.policy.manifest import check_compatible, normalize_weights, write_manifest
 
     files = [load_expert(out / p) for p in experts]
     check_compatible(files)
-    smp = SamplerConfig(sampler, sampler_steps)
+    smp = SamplerConfig(sampler, sampler_steps, eta)
     path = out / "policies" / f"{name}.json"
     if router is None:
         values, _ = normalize_weights(weights, len(files))
@@ -212,7 +212,7 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
         steps.append(Step(f"train:{t.name}", "train", t, [DATA], [f"experts/{t.name}.st"], _train,
                           dict(**dataclasses.asdict(t), show_progress=show_progress)))
     ev = recipe.evaluate
-    sampler = dict(sampler=ev.sampler, sampler_steps=ev.sampler_steps)
+    sampler = dict(sampler=ev.sampler, sampler_steps=ev.sampler_steps, eta=ev.eta if ev.sampler == "ddim" else 0.0)
     for p in recipe.policies:
         files, router = _policy_files(p)
         if p.kind == "joint":

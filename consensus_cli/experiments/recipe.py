@@ -8,7 +8,7 @@ train, how to compose them into named policies, and how to evaluate them.
     [collect]       episodes, seed, workers, valid_fraction, env = {...}
     [[train]]       name, modality, K, size, steps, batch_size, lr, fusion, views, seed
     [[policy]]      name, kind = "expert" | "manual" | "router" | "joint", ...
-    [evaluate]      episodes, seed, workers, sampler, sampler_steps, n_action_steps, policies, env
+    [evaluate]      episodes, seed, workers, sampler, sampler_steps, eta, n_action_steps, policies, env
     [robustness]    policies, episodes, seed, [robustness.conditions] name = ["spec", ...]
     [importance]    policy, noise_sigma, episodes, seed, draws, ema_alpha, stride, max_steps
     [[target]]      claim, kind = "success" | "importance", value, over, at_least
@@ -97,6 +97,7 @@ class EvalSpec:
     workers: int = 1
     sampler: str = "ddim"
     sampler_steps: int = 16
+    eta: float = 0.0  # ddim stochasticity (0 deterministic, 1 ancestral); see diffusion/samplers.py
     n_action_steps: int = 8
     policies: list[str] = field(default_factory=list)  # empty: every policy
     env: dict = field(default_factory=dict)  # env config overrides at evaluation (e.g. time_limit_s)
@@ -325,7 +326,7 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     _check(ev.episodes >= 1, "evaluate.episodes", f"must be >= 1, got {ev.episodes}")
     _check(ev.workers >= 1, "evaluate.workers", f"must be >= 1, got {ev.workers}")
     try:
-        SamplerConfig(ev.sampler, ev.sampler_steps)
+        SamplerConfig(ev.sampler, ev.sampler_steps, ev.eta)
     except ValueError as e:
         raise ConsensusError(f"evaluate.sampler: {e}") from None
     _check(ev.n_action_steps >= 1, "evaluate.n_action_steps", f"must be >= 1, got {ev.n_action_steps}")

@@ -189,7 +189,8 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
         lines += [recipe.description.strip(), ""]
     lines += [f"Recipe `{os.path.basename(recipe.path)}`; {recipe.collect.episodes} demonstrations collected from seed "
               f"{recipe.collect.seed}; evaluation on {ev.episodes} episodes, seeds {ev.seed}..{ev.seed + ev.episodes - 1} "
-              f"(never collection seeds); sampler {ev.sampler} with {ev.sampler_steps} steps, "
+              f"(never collection seeds); sampler {ev.sampler} with {ev.sampler_steps} steps"
+              + (f" (eta {ev.eta:g})" if ev.sampler == "ddim" else "") + ", "
               f"{ev.n_action_steps} actions executed per chunk"
               + (f"; evaluation env overrides {ev.env}" if ev.env else "") + ".", ""]
 
