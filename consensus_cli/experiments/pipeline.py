@@ -212,7 +212,9 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
         steps.append(Step(f"train:{t.name}", "train", t, [DATA], [f"experts/{t.name}.st"], _train,
                           dict(**dataclasses.asdict(t), show_progress=show_progress)))
     ev = recipe.evaluate
-    sampler = dict(sampler=ev.sampler, sampler_steps=ev.sampler_steps, eta=ev.eta if ev.sampler == "ddim" else 0.0)
+    sampler = dict(sampler=ev.sampler, sampler_steps=ev.sampler_steps)
+    if ev.sampler == "ddim" and ev.eta > 0:  # only when set, so run folders from before eta existed stay up to date
+        sampler["eta"] = ev.eta
     for p in recipe.policies:
         files, router = _policy_files(p)
         if p.kind == "joint":
