@@ -1,4 +1,5 @@
-"""`importance`: perturbation importance of each modality along rollouts."""
+"""`importance`: perturbation importance of each modality along rollouts; `offline-eval`: action error
+against the demonstrations."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from consensus_cli.cli.common import guarded, next_step, out
 
 def register(app: typer.Typer) -> None:
     app.command("importance", help="Perturbation importance of each modality along rollouts (CSV + plot).")(guarded(importance_cmd))
+    app.command("offline-eval", help="Action error of a policy's sampled chunks against held-out demonstrations (no simulator).")(guarded(offline_eval_cmd))
 
 
 def importance_cmd(
@@ -42,3 +44,33 @@ def importance_cmd(
     out.print(f"mean importance before first contact: {fmt(summary['pre_contact'])}")
     out.print(f"mean importance after first contact:  {fmt(summary['post_contact'])}")
     next_step(f"open {out_dir}/importance.png")
+
+
+def offline_eval_cmd(
+    policy: Path = typer.Argument(Path("policy.json"), help="Manifest (.json) or expert file (.st)."),
+    data: Path = typer.Option(Path("demos.h5"), help="Dataset with the demonstrations to compare against."),
+    split: str = typer.Option("valid", help="valid or train."),
+    windows: int = typer.Option(64, help="Observation windows to sample (seeded)."),
+    seed: int = typer.Option(0),
+    sampler: Optional[str] = typer.Option(None, help="Override the policy's sampler: ddpm or ddim."),
+    sampler_steps: int = typer.Option(8, "--sampler-steps", help="With --sampler ddim."),
+    eta: float = typer.Option(0.0, "--eta", help="With --sampler ddim: 0 deterministic, 1 ancestral."),
+    out_path: Optional[Path] = typer.Option(None, "--out", help="Write the numbers as JSON."),
+):
+    from consensus_cli.cli.compose_cmds import _sampler
+    from consensus_cli.evaluation.offline import offline_action_error
+    from consensus_cli.fileio import write_json_atomic
+
+    smp = _sampler(sampler, sampler_steps, eta) if sampler is not None else None
+    r = offline_action_error(policy, data, split=split, windows=windows, seed=seed, sampler=smp)
+    pe = r["position_error_m"]
+    s = r["sampler"]
+    out.print(f"{policy} on {r['windows']} {split} windows of {data} ({s['kind']} {s['steps']}"
+              + (f", eta {s['eta']:g}" if s["kind"] == "ddim" else "") + f", {r['n_action_steps']} executed actions):")
+    out.print(f"  position error mean {pe['mean'] * 100:.2f} cm, median {pe['median'] * 100:.2f} cm, p90 {pe['p90'] * 100:.2f} cm"
+              f"  (holding still: {r['hold_baseline_m'] * 100:.2f} cm)")
+    out.print(f"  gripper command error {r['gripper_error']:.3f}")
+    if out_path is not None:
+        write_json_atomic(out_path, r)
+        out.print(f"wrote {out_path}")
+    next_step(f"consensus rollout {policy}")
