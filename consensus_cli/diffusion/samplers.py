@@ -11,8 +11,9 @@ eta = 0 is the deterministic sampler; eta = 1 is ancestral (DDPM-like) sampling 
 (on the full schedule it is DDPM draw for draw). With few steps the ancestral sampler under-disperses:
 for an exact Gaussian N(0.3, 0.15^2) it gives std 0.081 at 8 steps and 0.104 at 16, against 0.122 for
 eta = 0 at 16 and 0.137 for DDPM-100. On the CPU-trained marker experts that concentration brings the
-sampled chunks closer to the demonstrations (tactile expert, 8 steps, mean position error of the executed
-actions 3.4 cm with eta = 1 against 5.1 cm with eta = 0 and 3.4 cm with DDPM-100).
+sampled chunks closer to the demonstrations: tactile expert (3500 steps), 8 steps, mean position error of
+the executed actions 2.2 cm with eta = 1 against 3.1 cm with eta = 0 and 2.4 cm with DDPM-100
+(`consensus offline-eval tactile.st --data demos.h5 --sampler ddim --sampler-steps 8 --eta 1`).
 """
 
 from __future__ import annotations
