@@ -201,7 +201,11 @@ _W: dict = {}
 
 
 def _worker_init(task: str, env_kwargs: dict, perturbations: list[str], policy, policy_factory) -> None:
+    import torch
+
     from consensus_cli.sim import make_env
+
+    torch.set_num_threads(1)  # one episode per process at batch 1: threads would only oversubscribe the cores
     from consensus_cli.sim.perturbations import apply_perturbations
 
     _W["env"] = apply_perturbations(make_env(task, **env_kwargs), perturbations)
