@@ -75,11 +75,14 @@ def time_chunks(policies: dict, repeats: int, seed: int = 0) -> dict[str, list[f
     return times
 
 
-TRAIN_MODALITIES = {  # modality -> (obs keys, shapes) as the simulator records them
-    "rgb": {"rgb_left": (96, 128, 3), "rgb_right": (96, 128, 3)},
-    "tactile": {"tactile_left": (12, 32), "tactile_right": (12, 32)},
-    "pointcloud": {"pointcloud": (512, 3)},
-}
+def _train_shapes() -> dict[str, dict[str, tuple]]:
+    """modality -> {obs key: shape} as the simulator records them."""
+    from consensus_cli.data.keys import IMAGE_SHAPE, TACTILE_SHAPE
+    from consensus_cli.sim.cameras import CameraConfig
+
+    return {"rgb": {"rgb_left": IMAGE_SHAPE, "rgb_right": IMAGE_SHAPE},
+            "tactile": {"tactile_left": TACTILE_SHAPE, "tactile_right": TACTILE_SHAPE},
+            "pointcloud": {"pointcloud": (CameraConfig().num_points, 3)}}
 
 
 def random_batch(shapes: dict[str, tuple], cfg, batch_size: int, rng: np.random.Generator) -> dict:
@@ -103,16 +106,17 @@ def time_training(modalities=("rgb", "tactile"), size: str = "small", batch_size
     from consensus_cli.policy.config import ExpertConfig
     from consensus_cli.policy.expert import ModalityExpert
 
-    unknown = [m for m in modalities if m not in TRAIN_MODALITIES]
+    known = _train_shapes()
+    unknown = [m for m in modalities if m not in known]
     if unknown:
-        raise ConsensusError(f"--train-modalities: {unknown} not benchmarked; choose from {sorted(TRAIN_MODALITIES)}")
+        raise ConsensusError(f"--train-modalities: {unknown} not benchmarked; choose from {sorted(known)}")
     if steps < 1 or batch_size < 1:
         raise ConsensusError(f"--train-steps and --train-batch-size must be >= 1, got {steps} and {batch_size}")
     rng = np.random.default_rng(seed)
     out = {}
     for m in modalities:
-        shapes = {**TRAIN_MODALITIES[m], ROBOT_STATE_KEY: (ROBOT_STATE_DIM,)}
-        cfg = ExpertConfig.with_size(size, modality=m, obs_keys=list(TRAIN_MODALITIES[m]), num_subpolicies=K)
+        shapes = {**known[m], ROBOT_STATE_KEY: (ROBOT_STATE_DIM,)}
+        cfg = ExpertConfig.with_size(size, modality=m, obs_keys=list(known[m]), num_subpolicies=K)
         torch.manual_seed(seed)
         expert = ModalityExpert(cfg, shapes, None, NoiseSchedule())
         opt = torch.optim.AdamW(expert.parameters(), lr=1e-4)
