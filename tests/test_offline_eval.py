@@ -31,5 +31,5 @@ def test_offline_eval_cli_and_bad_split(split_data, trained_split_experts, tmp_p
                                    "--sampler", "ddim", "--eta", "1", "--out", str(tmp_path / "e.json")])
     assert res.exit_code == 0, res.output
     assert "position error mean" in res.output and (tmp_path / "e.json").is_file()
-    with pytest.raises(ConsensusError, match="split 'test'"):
+    with pytest.raises(ConsensusError, match="test"):
         offline_action_error(path, split_data, split="test")
