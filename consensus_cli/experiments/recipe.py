@@ -219,10 +219,6 @@ def _check(cond: bool, where: str, msg: str) -> None:
 
 
 # --- the recipe ---------------------------------------------------------------------------------
-def recipe_robust(rob: RobustnessSpec, evaluated: set[str]) -> list[str]:
-    return list(rob.policies) or sorted(evaluated)
-
-
 def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     """Validate a parsed TOML document and return the typed recipe."""
     from consensus_cli.diffusion import SamplerConfig
@@ -369,12 +365,21 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
             raise ConsensusError("importance: " + str(e).replace("--", "").replace("-", "_")) from None
         _no_overlap(range(imp.seed, imp.seed + imp.episodes), collect, "importance.seed")
 
-    targets = []
-    raw_targets = doc.get("target", [])
+    recipe = Recipe(name=name, task=task, collect=collect, train=train, policies=policies, evaluate=ev,
+                    robustness=rob, importance=imp, description=_coerce(doc.get("description", ""), str, "description"),
+                    workers=workers, path=source, raw=doc)
+    recipe.targets = _parse_targets(doc.get("target", []), recipe)
+    return recipe
+
+
+def _parse_targets(raw_targets, recipe: Recipe) -> list[TargetSpec]:
+    """[[target]] entries, checked against the policies, conditions and analyses the recipe runs."""
     if not isinstance(raw_targets, list):
         raise ConsensusError("target: write each claim as a [[target]] entry")
-    evaluated = set(ev.policies) or pnames
-    conditions = set(rob.conditions) if rob is not None else set()
+    evaluated = recipe.eval_policies()
+    robust = recipe.robust_policies()
+    conditions = set(recipe.robustness.conditions) if recipe.robustness is not None else set()
+    targets = []
     for i, t in enumerate(raw_targets):
         w = f"target[{i}]"
         tg = _build(TargetSpec, t, w)
@@ -388,17 +393,14 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
                 _check(head in evaluated, f"{w}.{fld}", f"names {head!r}, which is not evaluated ({', '.join(sorted(evaluated))})")
                 _check(not tail or tail in conditions, f"{w}.{fld}",
                        f"names the condition {tail!r}, which is no [robustness.conditions] entry ({', '.join(sorted(conditions)) or 'none'})")
-                _check(not tail or rob is None or head in recipe_robust(rob, evaluated), f"{w}.{fld}",
+                _check(not tail or head in robust, f"{w}.{fld}",
                        f"names {head!r} under a condition, but [robustness] does not run it")
             else:
-                _check(imp is not None, f"{w}.kind", "is importance, but the recipe has no [importance] section")
+                _check(recipe.importance is not None, f"{w}.kind", "is importance, but the recipe has no [importance] section")
                 _check(tail in ("pre", "post") and bool(head), f"{w}.{fld}", f"must be modality@pre or modality@post, got {ref!r}")
         _check(tg.kind == "success" or bool(tg.over), f"{w}.over", "is required for an importance target (the ratio's reference)")
         targets.append(tg)
-
-    return Recipe(name=name, task=task, collect=collect, train=train, policies=policies, evaluate=ev,
-                  robustness=rob, importance=imp, targets=targets, description=_coerce(doc.get("description", ""), str, "description"),
-                  workers=workers, path=source, raw=doc)
+    return targets
 
 
 def _no_overlap(seeds: range, collect: CollectSpec, where: str) -> None:
