@@ -80,14 +80,31 @@ def test_window_sampler_pads_by_repeating_edge_frames():
                  actions=np.arange(T, dtype=np.float32)[:, None].repeat(10, 1),
                  rewards=np.zeros(T, np.float32), dones=np.zeros(T, bool))
     s = WindowSampler([ep], ["robot_state"], horizon=4, n_obs_steps=2, n_action_steps=2)
-    starts = s.sample_start.tolist()
-    assert starts[0] == -1 and starts[-1] == T - 4 + 1
     b = s.batch(np.array([0, len(s) - 1]))
     assert b["obs"]["robot_state"][0, :, 0].tolist() == [0, 0]  # history padded with the first frame
     assert b["action"][0, :, 0].tolist() == [0, 0, 1, 2]
-    assert b["action"][1, :, 0].tolist() == [1, 2, 3, 4] or b["action"][1, -1, 0] == 4  # last frame repeated
+    # by default the last frame is a current step too: its future is the last action repeated
+    assert b["obs"]["robot_state"][1, :, 0].tolist() == [3, 4]
+    assert b["action"][1, :, 0].tolist() == [3, 4, 4, 4]
+    dp = WindowSampler([ep], ["robot_state"], horizon=4, n_obs_steps=2, n_action_steps=2, pad_after=1)
+    assert dp.sample_start.tolist()[-1] == T - 4 + 1  # Diffusion Policy's padding: n_action_steps - 1
+    assert dp.batch(np.array([len(dp) - 1]))["action"][0, :, 0].tolist() == [2, 3, 4, 4]
     with pytest.raises(ConsensusError, match="impossible window"):
         WindowSampler([ep], ["robot_state"], horizon=4, n_obs_steps=5)
+    with pytest.raises(ConsensusError, match="pad_after"):
+        WindowSampler([ep], ["robot_state"], horizon=4, n_obs_steps=2, n_action_steps=2, pad_after=3)
+
+
+def test_window_sampler_makes_every_frame_a_current_step_once():
+    """Demos that end at success must still teach what follows the last decision (e.g. lift once the marker is felt)."""
+    lengths = [3, 9, 20]
+    eps = [Episode(obs={"robot_state": np.arange(T, dtype=np.float32)[:, None].repeat(16, 1)},
+                   actions=np.zeros((T, 10), np.float32), rewards=np.zeros(T, np.float32), dones=np.zeros(T, bool))
+           for T in lengths]
+    s = WindowSampler(eps, ["robot_state"], horizon=16, n_obs_steps=2, n_action_steps=8)
+    current = s.batch(np.arange(len(s)))["obs"]["robot_state"][:, -1, 0]
+    expected = np.concatenate([np.arange(T) for T in lengths])
+    assert len(s) == sum(lengths) and current.tolist() == expected.tolist()
 
 
 def test_window_sampler_keeps_images_uint8():
