@@ -11,7 +11,14 @@ The expert uses privileged state only in ways a sensing policy can imitate:
   clear the objects and moves to the next slot.
 
 Per-seed variation (from ``default_rng([seed, 3])``): travel speed, approach height and how long
-it waits after closing, so demonstrations are not all identical in time.
+it squeezes after closing, so demonstrations are not all identical in time.
+
+The squeeze is long on purpose: 4 closing steps, then 7-9 steps closed before the lift-or-open decision.
+The fingers touch at the 4th step. A policy that executes 8 actions per chunk must never commit to the
+decision in a chunk planned before the touch was sensible. The chunk planned just before the touch
+covers steps 3..10 after the close begins, so the decision has to come at step 11 or later. With a
+shorter squeeze the demonstrations teach "after closing, open" (most probes hit the distractor or an
+empty slot), and the policy drops the marker it has just grasped.
 """
 
 from __future__ import annotations
@@ -48,7 +55,7 @@ class ScriptedExpert:
         rng = np.random.default_rng([seed, 3])
         self.speed = float(rng.uniform(0.022, 0.029))  # m per control step (max 0.03)
         self.approach_z = float(env.task.rim_z + rng.uniform(0.05, 0.08))
-        self.hold_steps = int(rng.integers(1, 3))
+        self.hold_steps = int(rng.integers(7, 10))  # see the module docstring
         self.phase = "approach"
         self.slot = 0
         self.timer = 0

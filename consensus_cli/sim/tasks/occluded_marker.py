@@ -65,7 +65,7 @@ class OccludedMarkerConfig:
     block_length: float = 0.07
     block_mass: float = 0.02
     distractor: bool = True
-    time_limit_s: float = 10.0  # scripted expert: mean ~4.5 s, max ~6.5 s -> ~2x margin
+    time_limit_s: float = 14.0  # scripted expert: mean 5.8 s, max 8.5 s on seeds 0..59 -> ~2.4x the mean
     approach_height: float = 0.22  # TCP height of the home pose
 
 
