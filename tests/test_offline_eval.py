@@ -1,5 +1,6 @@
 """offline-eval: the action error of sampled chunks against held-out demonstrations."""
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -33,3 +34,51 @@ def test_offline_eval_cli_and_bad_split(split_data, trained_split_experts, tmp_p
     assert "position error mean" in res.output and (tmp_path / "e.json").is_file()
     with pytest.raises(ConsensusError, match="test"):
         offline_action_error(path, split_data, split="test")
+
+
+def _gripper_episodes():
+    """Two demos: probe (close, release), then close and hold to the end; robot_state[0] is the global frame."""
+    from consensus_cli.data.dataset import Episode
+
+    grips = [np.array([0] * 3 + [1] * 6 + [0] * 4 + [1] * 7, np.float32), np.array([0] * 5 + [1] * 9, np.float32)]
+    eps, n = [], 0
+    for g in grips:
+        T = len(g)
+        act = np.zeros((T, 10), np.float32)
+        act[:, 9] = g
+        state = np.zeros((T, 16), np.float32)
+        state[:, 0] = n + np.arange(T)
+        n += T
+        eps.append(Episode(obs={"robot_state": state}, actions=act, rewards=np.zeros(T, np.float32),
+                           dones=np.zeros(T, bool)))
+    return eps
+
+
+def test_closed_runs_are_released_or_held_and_decide_at_the_first_move():
+    from consensus_cli.evaluation.offline import closed_runs
+
+    act = np.zeros((8, 10), np.float32)
+    act[:, 9] = [0, 1, 1, 0, 0, 1, 1, 1]
+    assert closed_runs(act) == [(1, 3, 3, "released"), (5, 8, 8, "held")]
+    act[7, 2] = 0.01  # the held grasp lifts at step 7
+    assert closed_runs(act)[1] == (5, 7, 8, "held")
+    act[:, 9] = 0
+    assert closed_runs(act) == []
+
+
+def test_grasp_decisions_score_the_gripper_where_a_grasp_is_kept_or_dropped():
+    from consensus_cli.data.sampler import WindowSampler
+    from consensus_cli.evaluation.offline import grasp_decisions
+
+    eps = _gripper_episodes()
+    ws = WindowSampler(eps, ["robot_state"], 16, 2, 8)
+    oracle = lambda obs: ws.batch(obs["robot_state"][:, -1, 0].astype(int))["action"]
+    always_open = lambda obs: np.zeros((len(obs["robot_state"]), 16, 10), np.float32)
+    args = (eps, ["robot_state"], 16, 2, 8)
+    good, bad = grasp_decisions(oracle, *args), grasp_decisions(always_open, *args)
+    assert good["held"]["runs"] == 2 and good["released"]["runs"] == 1
+    assert good["released"]["windows"] == 6 and good["held"]["windows"] == 7 + 8
+    assert good["held"]["demonstrated_open"] == 0.0 and good["held"]["predicted_open"] == 0.0
+    assert good["released"]["predicted_open"] == pytest.approx(good["released"]["demonstrated_open"])
+    assert 0 < good["released"]["demonstrated_open"] < 1
+    assert bad["held"]["predicted_open"] == 1.0 and bad["released"]["predicted_open"] == 1.0

@@ -13,6 +13,7 @@ from consensus_cli.cli.common import guarded, next_step, out
 
 def register(app: typer.Typer) -> None:
     app.command("importance", help="Perturbation importance of each modality along rollouts (CSV + plot).")(guarded(importance_cmd))
+    app.command("modality-probe", help="Design check on demos: which modality predicts the next gripper command, where.")(guarded(modality_probe_cmd))
     app.command("offline-eval", help="Action error of a policy's sampled chunks against held-out demonstrations (no simulator).")(guarded(offline_eval_cmd))
 
 
@@ -70,7 +71,39 @@ def offline_eval_cmd(
     out.print(f"  position error mean {pe['mean'] * 100:.2f} cm, median {pe['median'] * 100:.2f} cm, p90 {pe['p90'] * 100:.2f} cm"
               f"  (holding still: {r['hold_baseline_m'] * 100:.2f} cm)")
     out.print(f"  gripper command error {r['gripper_error']:.3f}")
+    for kind, d in r.get("grasp_decisions", {}).items():
+        if d["windows"]:
+            out.print(f"  grasps {kind} ({d['runs']} runs, {d['windows']} windows): commands open "
+                      f"{d['predicted_open']:.2f} of the executed actions (demonstrations {d['demonstrated_open']:.2f})")
     if out_path is not None:
         write_json_atomic(out_path, r)
         out.print(f"wrote {out_path}")
     next_step(f"consensus rollout {policy}")
+
+
+def modality_probe_cmd(
+    data: Path = typer.Argument(Path("demos.h5"), help="Dataset with train and valid splits."),
+    lookahead: int = typer.Option(8, help="Predict the gripper command this many steps ahead."),
+    steps: int = typer.Option(400, help="Full-batch Adam steps per classifier."),
+    hidden: int = typer.Option(64, help="Hidden units of each classifier."),
+    seed: int = typer.Option(0),
+    out_path: Optional[Path] = typer.Option(None, "--out", help="Write the numbers as JSON."),
+):
+    from rich.table import Table
+
+    from consensus_cli.evaluation.modality_probe import ProbeConfig, modality_probe
+    from consensus_cli.fileio import write_json_atomic
+
+    r = modality_probe(data, ProbeConfig(lookahead=lookahead, steps=steps, hidden=hidden, seed=seed))
+    fmt = lambda v: "-" if v is None else f"{v:.2f}"
+    table = Table(title=f"next gripper command (+{lookahead} steps), balanced accuracy on {r['valid_frames']} valid frames")
+    for col in ("inputs", f"grasp decisions ({r['decision_windows']})", "other", "all"):
+        table.add_column(col, justify="left" if col == "inputs" else "right")
+    for name, row in r["probes"].items():
+        table.add_row(name, fmt(row["grasp_decisions"]), fmt(row["other"]), fmt(row["all"]))
+    out.print(table)
+    out.print("chance is 0.50; a modality the task needs should stand out at grasp decisions")
+    if out_path is not None:
+        write_json_atomic(out_path, r)
+        out.print(f"wrote {out_path}")
+    next_step(f"consensus train-expert --data {data} --modality tactile")

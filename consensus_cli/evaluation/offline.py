@@ -6,17 +6,27 @@ with the demonstrated actions: mean / median / 90th percentile end-effector posi
 and mean absolute gripper-command error. A policy that holds still scores the "hold" baseline, printed
 alongside: the distance from the current commanded position to the demonstrated ones. This is the cheap
 check to run before spending rollouts (e.g. to compare samplers), not a substitute for them.
+
+Grasp decisions. Position error averages over every window, and the few windows where a grasp is kept or
+dropped barely move it. Yet those windows decide manipulation tasks. So the gripper command is also scored
+on the windows around the end of each closed run in the demonstrations (command > 0.5). That is every
+current step from the first one whose executed actions reach the decision (the release, or the first move
+while closed, e.g. the lift) to the run's end. Runs are *released* when the demonstration opens again, and
+*held* when it stays closed to the end of the episode (the final grasp). For each kind the report gives the fraction of executed actions the policy
+commands open, next to the demonstrations' fraction. A policy that drops what it should lift shows a high
+predicted-open fraction on held runs.
 """
 
 from __future__ import annotations
 
 import os
 from dataclasses import asdict
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
 
-from consensus_cli.data.dataset import DemoDataset
+from consensus_cli.data.dataset import DemoDataset, Episode
 from consensus_cli.data.keys import ACTION_LAYOUT
 from consensus_cli.data.sampler import WindowSampler
 from consensus_cli.diffusion import SamplerConfig
@@ -26,7 +36,7 @@ from consensus_cli.policy.composed import load_policy
 
 def offline_action_error(policy_path: str | os.PathLike, data: str | os.PathLike, *, split: str = "valid",
                          windows: int = 64, seed: int = 0, sampler: SamplerConfig | None = None,
-                         batch_size: int = 64) -> dict:
+                         batch_size: int = 64, decisions: bool = True) -> dict:
     if windows < 1 or batch_size < 1:
         raise ConsensusError(f"--windows and --batch-size must be >= 1, got {windows} and {batch_size}")
     policy = load_policy(policy_path)
@@ -57,7 +67,68 @@ def offline_action_error(policy_path: str | os.PathLike, data: str | os.PathLike
         grip_err.append(np.abs(pred[:, sl, g0:g1] - gt[:, sl, g0:g1]).ravel())
         hold_err.append(np.linalg.norm(gt[:, n_obs - 1:n_obs, p0:p1] - gt[:, sl, p0:p1], axis=-1).ravel())
     pe, ge, he = (np.concatenate(x) for x in (pos_err, grip_err, hold_err))
+    extra = {}
+    if decisions:
+        predict = lambda obs: policy.predict_chunk(obs, generator=gen).actions
+        extra["grasp_decisions"] = grasp_decisions(predict, eps, policy.obs_keys, policy.horizon, n_obs, n_act,
+                                                   batch_size=batch_size)
     return {"policy": str(policy_path), "data": str(data), "split": split, "windows": int(len(idx)), "seed": seed,
             "sampler": asdict(policy.sampler), "n_action_steps": n_act,
             "position_error_m": {"mean": float(pe.mean()), "median": float(np.median(pe)), "p90": float(np.quantile(pe, 0.9))},
-            "gripper_error": float(ge.mean()), "hold_baseline_m": float(he.mean())}
+            "gripper_error": float(ge.mean()), "hold_baseline_m": float(he.mean()), **extra}
+
+
+def closed_runs(actions: np.ndarray, threshold: float = 0.5, still_m: float = 1e-4) -> list[tuple[int, int, int, str]]:
+    """Maximal runs of a closed gripper command in an (T, A) action array, as (start, decision, end, kind).
+
+    ``end`` is exclusive. ``kind`` is "held" when the run lasts to the episode's last step, else "released".
+    ``decision`` is where the demonstration acts on what it felt. That is the first step of the run whose
+    commanded position moves by more than ``still_m`` (e.g. the lift), or the release, whichever comes first."""
+    p0, p1 = ACTION_LAYOUT["ee_pos"]
+    g = actions[:, ACTION_LAYOUT["gripper"][0]]
+    closed = np.concatenate([[False], g > threshold, [False]])
+    edges = np.flatnonzero(np.diff(closed.astype(np.int8)))
+    T = len(g)
+    moved = np.concatenate([[False], np.linalg.norm(np.diff(actions[:, p0:p1], axis=0), axis=1) > still_m])
+    runs = []
+    for a, b in zip(edges[::2], edges[1::2]):
+        m = np.flatnonzero(moved[a + 1:b])
+        d = int(a + 1 + m[0]) if m.size else int(b)
+        runs.append((int(a), d, int(b), "held" if b == T else "released"))
+    return runs
+
+
+def grasp_decisions(predict: Callable[[dict], np.ndarray], episodes: Sequence[Episode], obs_keys: Sequence[str],
+                    horizon: int, n_obs: int, n_act: int, batch_size: int = 64) -> dict:
+    """Predicted vs demonstrated open fraction on the windows around each closed run's decision and end.
+
+    ``predict`` maps a batch of observation histories to action chunks (B, horizon, A)."""
+    g0 = ACTION_LAYOUT["gripper"][0]
+    ws = WindowSampler(episodes, obs_keys, horizon, n_obs, n_act)
+    if len(ws) != sum(len(ep) for ep in episodes):
+        raise RuntimeError("grasp_decisions needs one window per frame (WindowSampler's default padding)")
+    idx, kinds, runs = [], [], {"held": 0, "released": 0}
+    first = np.concatenate([[0], np.cumsum([len(ep) for ep in episodes])[:-1]])  # one window per frame
+    for e, ep in enumerate(episodes):
+        for a, d, b, kind in closed_runs(ep.actions):
+            runs[kind] += 1
+            for t in range(max(a, d - n_act), b):  # from the first plan that reaches the decision to the run's end
+                idx.append(first[e] + t)
+                kinds.append(kind)
+    out = {k: {"runs": runs[k], "windows": 0, "predicted_open": None, "demonstrated_open": None} for k in runs}
+    if not idx:
+        return out
+    idx, kinds = np.asarray(idx), np.asarray(kinds)
+    sl = slice(n_obs - 1, n_obs - 1 + n_act)
+    pred_open, demo_open = [], []
+    for start in range(0, len(idx), batch_size):
+        b = ws.batch(idx[start:start + batch_size])
+        pred = np.asarray(predict(b["obs"]))
+        pred_open.append((pred[:, sl, g0] <= 0.5).mean(1))
+        demo_open.append((b["action"][:, sl, g0] <= 0.5).mean(1))
+    po, do = np.concatenate(pred_open), np.concatenate(demo_open)
+    for k in out:
+        m = kinds == k
+        if m.any():
+            out[k].update(windows=int(m.sum()), predicted_open=float(po[m].mean()), demonstrated_open=float(do[m].mean()))
+    return out
