@@ -86,6 +86,11 @@ def test_learned_router_weights_the_informative_modality_in_each_regime(regime_s
     assert w_a[~regime1].mean() > 0.8, w_a[~regime1].mean()  # regime 0: A informative
     assert w_a[regime1].mean() < 0.2, w_a[regime1].mean()  # regime 1: B informative
     np.testing.assert_allclose(res.weights.sum(1), 1.0, atol=1e-5)
+    # the file records how much the weights vary over observations: far from a constant router
+    from consensus_cli.policy.router import load_router
+    from consensus_cli.training.train_composed import DEAD_ROUTER_SPREAD
+    spread = load_router(router_path, experts)[1]["provenance"]["weight_spread"]
+    assert len(spread) == 2 and min(spread) > 100 * DEAD_ROUTER_SPREAD, spread
     # and the composed actions follow the informative latent
     err = np.abs(res.actions[:, 0, 0] - b["action"][:, 0, 0]).mean()
     assert err < 0.1, err
@@ -139,3 +144,22 @@ def test_joint_training_writes_recomposable_experts_router_and_manifest(split_da
     res = CliRunner().invoke(app, ["compose", str(run / "features_a.st"), str(run / "features_b.st"), "--router",
                                    str(run / "policy.router.st"), "--out", str(tmp_path / "bound.json")])
     assert res.exit_code == 0, res.output
+
+
+def test_weight_spread_tells_a_dead_router_from_a_working_one(regime_setup):
+    import copy
+
+    from consensus_cli.data.dataset import DemoDataset
+    from consensus_cli.data.sampler import WindowSampler
+    from consensus_cli.training.train_composed import DEAD_ROUTER_SPREAD, router_weight_spread
+
+    data, _, experts, router = regime_setup
+    with DemoDataset(data) as ds:
+        ws = WindowSampler(ds.read_episodes("train"), ds.obs_keys)
+    models = [ef.expert for ef in experts]
+    assert min(router_weight_spread(models, router, ws)) > DEAD_ROUTER_SPREAD
+    dead = copy.deepcopy(router)
+    with torch.no_grad():  # every hidden unit far in Mish's flat negative tail, as after a too-large step
+        dead.mlp[0].weight.zero_()
+        dead.mlp[0].bias.fill_(-100.0)
+    assert max(router_weight_spread(models, dead, ws)) < DEAD_ROUTER_SPREAD

@@ -74,8 +74,15 @@ def compose_cmd(
                                         console=console, show_progress=not quiet)
         write_manifest(out_path, files, router_path=router_path, router_variant=variant, sampler=smp,
                        n_action_steps=n_action_steps, action_stats=stats)
+        from consensus_cli.training.train_composed import DEAD_ROUTER_SPREAD
+
         w = result.history[-1].get("weights") if result.history else None
-        desc = f"learned {variant} router {router_path} (val loss {result.val_loss:.4f}; mean weights {w})"
+        spread = result.extra.get("weight_spread") or []
+        desc = (f"learned {variant} router {router_path} (val loss {result.val_loss:.4f}; mean weights {w}; "
+                f"spread over observations {spread})")
+        if spread and max(spread) < DEAD_ROUTER_SPREAD:
+            console.print(f"[yellow]warning: the router's weights do not depend on the observation (spread "
+                          f"{max(spread):.1e}): it is a constant weighting: too few --steps, or a hidden layer killed by too high a --lr (try 1e-3).[/]")
     else:
         from consensus_cli.policy.router import load_router
 

@@ -97,7 +97,8 @@ def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: in
     _, _, res = train_router(paths, out / DATA, out / "policies" / f"{name}.router.st", variant=variant,
                              train_cfg=_train_cfg(steps, batch_size, lr, seed), show_progress=show_progress)
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss,
-            "weights": res.history[-1].get("weights") if res.history else None}
+            "weights": res.history[-1].get("weights") if res.history else None,
+            "weight_spread": res.extra.get("weight_spread")}
 
 
 def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant: str, expert_loss_weight: float,

@@ -13,6 +13,7 @@ import os
 from pathlib import Path
 from typing import Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from rich.console import Console
@@ -25,7 +26,7 @@ from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import sha256_file
 from consensus_cli.policy.composed import manual_subpolicy_weights
 from consensus_cli.policy.config import ExpertConfig
-from consensus_cli.policy.expert import ModalityExpert
+from consensus_cli.policy.expert import ModalityExpert, to_tensors
 from consensus_cli.policy.expert_file import ExpertFile, load_expert, save_expert
 from consensus_cli.policy.manifest import check_compatible, write_manifest
 from consensus_cli.policy.router import Router, save_router
@@ -109,8 +110,32 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
     trainer = Trainer(holder, loss_fn, splits.train, splits.valid, tcfg, label=f"router ({variant})",
                       console=console, show_progress=show_progress)
     ema_holder, result = trainer.fit(state_path=None)
-    save_router(router_out, ema_holder.router, experts, training_provenance(splits, tcfg, result))
-    return ema_holder.router.eval(), result
+    spread = router_weight_spread([ef.expert for ef in experts], ema_holder.router.eval(),
+                                  splits.valid or splits.train, seed=tcfg.seed)
+    result.extra["weight_spread"] = spread
+    save_router(router_out, ema_holder.router, experts, training_provenance(splits, tcfg, result, weight_spread=spread))
+    return ema_holder.router, result
+
+
+DEAD_ROUTER_SPREAD = 1e-3
+
+
+def router_weight_spread(experts: Sequence[ModalityExpert], router: Router, sampler, n: int = 128,
+                         seed: int = 0) -> list[float]:
+    """Std over observation windows of each expert's consensus weight. A spread near 0 means the router
+    ignores its input: a constant weighting, e.g. a hidden layer killed by too high a learning rate."""
+    idx = np.random.default_rng(seed).choice(len(sampler), size=min(n, len(sampler)), replace=False)
+    param = next(iter(experts[0].parameters()), None)
+    device = param.device if param is not None else torch.device("cpu")
+    obs = to_tensors(sampler.batch(np.sort(idx))["obs"], device)
+    with torch.no_grad():
+        embs = [ModalityExpert.embedding(e.conditions(e.normalize_obs(obs))) for e in experts]
+        k = None
+        if router.per_step:
+            gen = torch.Generator().manual_seed(seed)
+            k = torch.randint(0, experts[0].schedule.num_train_steps, (len(idx),), generator=gen).to(device)
+        w = router(embs, k=k)
+    return [round(float(wi.sum(-1).std()), 6) for wi in w]
 
 
 def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str | os.PathLike, *,

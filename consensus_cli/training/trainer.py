@@ -73,6 +73,7 @@ class TrainResult:
     val_loss: float | None
     history: list[dict] = field(default_factory=list)
     samples_per_s: float = 0.0
+    extra: dict = field(default_factory=dict)  # what a caller measured after the run (e.g. router weight spread)
 
 
 def seeded_init(seed: int, build: Callable[[], nn.Module]) -> nn.Module:
