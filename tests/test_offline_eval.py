@@ -74,7 +74,7 @@ def test_grasp_decisions_score_the_gripper_where_a_grasp_is_kept_or_dropped():
     ws = WindowSampler(eps, ["robot_state"], 16, 2, 8)
     oracle = lambda obs: ws.batch(obs["robot_state"][:, -1, 0].astype(int))["action"]
     always_open = lambda obs: np.zeros((len(obs["robot_state"]), 16, 10), np.float32)
-    args = (eps, ["robot_state"], 16, 2, 8)
+    args = (ws, eps, 8)
     good, bad = grasp_decisions(oracle, *args), grasp_decisions(always_open, *args)
     assert good["held"]["runs"] == 2 and good["released"]["runs"] == 1
     assert good["released"]["windows"] == 6 and good["held"]["windows"] == 7 + 8

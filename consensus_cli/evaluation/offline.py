@@ -70,8 +70,7 @@ def offline_action_error(policy_path: str | os.PathLike, data: str | os.PathLike
     extra = {}
     if decisions:
         predict = lambda obs: policy.predict_chunk(obs, generator=gen).actions
-        extra["grasp_decisions"] = grasp_decisions(predict, eps, policy.obs_keys, policy.horizon, n_obs, n_act,
-                                                   batch_size=batch_size)
+        extra["grasp_decisions"] = grasp_decisions(predict, ws, eps, n_act, batch_size=batch_size)
     return {"policy": str(policy_path), "data": str(data), "split": split, "windows": int(len(idx)), "seed": seed,
             "sampler": asdict(policy.sampler), "n_action_steps": n_act,
             "position_error_m": {"mean": float(pe.mean()), "median": float(np.median(pe)), "p90": float(np.quantile(pe, 0.9))},
@@ -98,13 +97,14 @@ def closed_runs(actions: np.ndarray, threshold: float = 0.5, still_m: float = 1e
     return runs
 
 
-def grasp_decisions(predict: Callable[[dict], np.ndarray], episodes: Sequence[Episode], obs_keys: Sequence[str],
-                    horizon: int, n_obs: int, n_act: int, batch_size: int = 64) -> dict:
+def grasp_decisions(predict: Callable[[dict], np.ndarray], ws: WindowSampler, episodes: Sequence[Episode],
+                    n_act: int, batch_size: int = 64) -> dict:
     """Predicted vs demonstrated open fraction on the windows around each closed run's decision and end.
 
-    ``predict`` maps a batch of observation histories to action chunks (B, horizon, A)."""
+    ``ws`` samples ``episodes`` (in that order); ``predict`` maps a batch of observation histories to action
+    chunks (B, horizon, A); ``n_act`` actions from the current step count as executed."""
     g0 = ACTION_LAYOUT["gripper"][0]
-    ws = WindowSampler(episodes, obs_keys, horizon, n_obs, n_act)
+    n_obs = ws.n_obs_steps
     if len(ws) != sum(len(ep) for ep in episodes):
         raise RuntimeError("grasp_decisions needs one window per frame (WindowSampler's default padding)")
     idx, kinds, runs = [], [], {"held": 0, "released": 0}
