@@ -125,8 +125,12 @@ def modality_probe(data: str | os.PathLike, cfg: ProbeConfig | None = None) -> d
     if len(by_kind) > 1:
         groups["all"] = keys
 
-    def stack(eps, ks):
-        return np.concatenate([np.concatenate([_features(ep, k) for k in ks], axis=1) for ep in eps]).astype(np.float32)
+    # each key's features once per split (the rgb thumbnails are the costly part), shared by every group
+    feats = {split: {k: np.concatenate([_features(ep, k) for ep in eps]).astype(np.float32) for k in keys}
+             for split, eps in (("train", train), ("valid", valid))}
+
+    def stack(split, ks):
+        return np.concatenate([feats[split][k] for k in ks], axis=1)
 
     lab_tr = [_labels(ep, cfg.lookahead) for ep in train]
     lab_va = [_labels(ep, cfg.lookahead) for ep in valid]
@@ -135,7 +139,7 @@ def modality_probe(data: str | os.PathLike, cfg: ProbeConfig | None = None) -> d
     dva = np.concatenate([d for _, d in lab_va])
     rows = {}
     for name, ks in groups.items():
-        pred = _fit_predict(stack(train, ks), ytr, stack(valid, ks), cfg)
+        pred = _fit_predict(stack("train", ks), ytr, stack("valid", ks), cfg)
         rows[name] = {"keys": ks, "grasp_decisions": _balanced_accuracy(pred[dva], yva[dva]),
                       "other": _balanced_accuracy(pred[~dva], yva[~dva]), "all": _balanced_accuracy(pred, yva)}
     return {"data": str(data), "config": asdict(cfg), "train_frames": int(len(ytr)), "valid_frames": int(len(yva)),
