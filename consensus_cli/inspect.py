@@ -61,6 +61,9 @@ def inspect_manifest(path: Path):
             ("n_action_steps", str(m.get("n_action_steps")))]
     for i, e in enumerate(m["experts"]):
         rows.append((f"expert {i}", f"{e['modality']}  {e['path']}  sha256 {e['sha256'][:16]}…"))
+    if isinstance(m.get("prior"), dict):
+        pr = m["prior"]
+        rows.append(("prior", f"state  {pr.get('path')}  strength {pr.get('strength', 1.0)}  sha256 {str(pr.get('sha256', ''))[:16]}…"))
     if m.get("action_stats"):
         rows.append(("action stats", m["action_stats"]))
     return _table(f"{path}", rows)

@@ -148,3 +148,63 @@ def test_mismatched_experts_are_refused(trained_split_experts, tmp_path, split_d
     shifted.expert.normalizers["actions"].max.add_(0.5)
     with pytest.raises(ConsensusError, match="action normalization differs.*--action-stats"):
         check_compatible([load_expert(pa), shifted])
+
+
+def _gaussian_prior(mu: float, s: float) -> ExpertFile:
+    from pathlib import Path
+    g = GaussianExpert(mu, s)
+    g.cfg = ExpertConfig.with_size("tiny", modality="state", obs_keys=[], num_subpolicies=2)
+    return ExpertFile(expert=g, path=Path("state.st"), sha256="p")
+
+
+@pytest.mark.parametrize("strength,mu", [(1.0, -0.2 + 0.3 - 0.2),  # Bayes: p1 p2 / p0 = N(m1 + m2 - m0, s^2)
+                                         (0.5, 0.75 * -0.2 + 0.75 * 0.3 - 0.5 * 0.2),  # exponents 0.75, 0.75, -0.5
+                                         (0.0, 0.05)])  # the paper's composition
+def test_prior_correction_divides_the_state_prior_out_of_the_product(strength, mu):
+    # equal variances, so summed noised scores are exact and the sampled mean tests the coefficients
+    s = 0.2
+    policy = gaussian_policy([(-0.2, s), (0.3, s)], [0.5, 0.5])
+    policy = ComposedPolicy(policy.expert_files, weights=[0.5, 0.5], sampler=SamplerConfig("ddpm"),
+                            prior=_gaussian_prior(0.2, s), prior_strength=strength)
+    res = policy.predict_chunk(obs_for(400), generator=torch.Generator().manual_seed(0))
+    x = res.actions.ravel()
+    assert abs(x.mean() - mu) < 0.01, (x.mean(), mu)
+    assert abs(x.std() - s) < 0.1 * s
+    assert res.info.get("prior_coefficient", 0.0) == pytest.approx(strength)
+
+
+def test_prior_is_not_applied_to_a_single_remaining_expert():
+    policy = gaussian_policy([(-0.2, 0.2), (0.3, 0.2)], [0.5, 0.5])
+    policy = ComposedPolicy(policy.expert_files, weights=[0.5, 0.5], sampler=SamplerConfig("ddpm"),
+                            prior=_gaussian_prior(0.2, 0.2))
+    policy.experts[1].obs_keys = ["features_y", "robot_state"]  # its sensor is absent: N = 1, c = 0
+    res = policy.predict_chunk(obs_for(400), generator=torch.Generator().manual_seed(0))
+    assert "prior_coefficient" not in res.info
+    assert abs(res.actions.mean() - (-0.2)) < 0.01
+    with pytest.raises(ConsensusError, match="prior strength"):
+        ComposedPolicy(policy.expert_files, weights=[0.5, 0.5], prior=_gaussian_prior(0.2, 0.2), prior_strength=1.5)
+
+
+def test_manifest_with_a_state_prior_round_trips_and_checks_the_prior(trained_split_experts, split_data, tmp_path):
+    import shutil
+    from consensus_cli.training.train_expert import train_expert
+    from consensus_cli.training.trainer import TrainConfig
+
+    (pa, _, _), (pb, _, _) = trained_split_experts["a"], trained_split_experts["b"]
+    state = tmp_path / "state.st"
+    expert, _ = train_expert(split_data, "state", state, size="tiny", num_subpolicies=1,
+                             train_cfg=TrainConfig(steps=5, batch_size=8), show_progress=False)
+    assert expert.cfg.obs_keys == [] and expert.obs_keys == ["robot_state"]
+    m = tmp_path / "policy.json"
+    write_manifest(m, [load_expert(pa), load_expert(pb)], weights=[0.5, 0.5], prior=load_expert(state), prior_strength=0.5)
+    assert json.loads(m.read_text())["prior"]["strength"] == 0.5
+    policy = load_policy(m)
+    assert policy.prior is not None and policy.prior_strength == 0.5
+    b = latent_batch(split_data, 4)
+    res = policy.predict_chunk(b["obs"], generator=torch.Generator().manual_seed(0))
+    assert res.info["prior_coefficient"] == 0.5 and np.isfinite(res.actions).all()
+    shutil.copy(pa, state)  # the prior replaced by another file
+    with pytest.raises(ConsensusError, match="prior 'state.st' changed since composing"):
+        load_policy(m)
+    with pytest.raises(ConsensusError, match="must be a state expert"):
+        ComposedPolicy([load_expert(pa), load_expert(pb)], weights=[0.5, 0.5], prior=load_expert(pa))

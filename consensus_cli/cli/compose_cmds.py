@@ -38,6 +38,9 @@ def compose_cmd(
     eta: float = typer.Option(0.0, "--eta", help="ddim stochasticity: 0 deterministic, 1 ancestral (see diffusion/samplers.py)."),
     n_action_steps: int = typer.Option(8, "--n-action-steps", help="Actions executed per sampled chunk."),
     action_stats: Optional[Path] = typer.Option(None, "--action-stats", help="Dataset or expert whose action normalization all experts share."),
+    prior: Optional[Path] = typer.Option(None, "--prior", help="State expert (train-expert --modality state) divided out of the product: "
+                                         "eps = (1+c) sum_i w_i eps_i - c eps_state, c = strength (N-1). Extension, not the paper's."),
+    prior_strength: float = typer.Option(1.0, "--prior-strength", help="lambda in [0, 1] for --prior (1: Bayes' rule at equal weights)."),
     steps: int = typer.Option(300, help="Router training steps (--router learned)."),
     batch_size: int = typer.Option(32, "--batch-size"),
     lr: float = typer.Option(1e-3, help="Router learning rate."),
@@ -57,13 +60,24 @@ def compose_cmd(
         s = read_action_stats(action_stats)
         stats = {"source": action_stats.name, "min": s["min"].tolist(), "max": s["max"].tolist()}
     files = [load_expert(p) for p in experts]
-    for note in check_compatible(files, stats):
+    prior_file = None
+    if prior is not None:
+        if not 0.0 <= prior_strength <= 1.0:
+            raise ConsensusError(f"--prior-strength must be in [0, 1], got {prior_strength}")
+        prior_file = load_expert(prior)
+        if prior_file.expert.cfg.obs_keys:
+            raise ConsensusError(f"--prior '{prior}' is a {prior_file.modality} expert: the prior must be a state expert "
+                                 "(consensus train-expert --modality state)")
+        if len(files) < 2:
+            out.print("[yellow]note:[/yellow] with one expert the prior has no effect (c = strength x (N - 1) = 0)")
+    for note in check_compatible(files + ([prior_file] if prior_file else []), stats):
         out.print(f"[yellow]note:[/yellow] {note}")
+    pkw = dict(prior=prior_file, prior_strength=prior_strength)
     if weights is not None:
         values, changed = normalize_weights(parse_weights(weights, len(files)), len(files))
         if changed:
             out.print(f"weights normalized to sum to one: {', '.join(f'{v:.4g}' for v in values)}")
-        write_manifest(out_path, files, weights=values, sampler=smp, n_action_steps=n_action_steps, action_stats=stats)
+        write_manifest(out_path, files, weights=values, sampler=smp, n_action_steps=n_action_steps, action_stats=stats, **pkw)
         desc = ", ".join(f"{f.modality} {v:.3g}" for f, v in zip(files, values))
     elif router == "learned":
         from consensus_cli.training.train_composed import train_router
@@ -71,9 +85,9 @@ def compose_cmd(
         router_path = out_path.with_suffix(".router.st")
         tcfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device)
         files, r, result = train_router(experts, data, router_path, variant=variant, train_cfg=tcfg,
-                                        console=console, show_progress=not quiet)
+                                        console=console, show_progress=not quiet, **pkw)
         write_manifest(out_path, files, router_path=router_path, router_variant=variant, sampler=smp,
-                       n_action_steps=n_action_steps, action_stats=stats)
+                       n_action_steps=n_action_steps, action_stats=stats, **pkw)
         from consensus_cli.training.train_composed import DEAD_ROUTER_SPREAD
 
         w = result.history[-1].get("weights") if result.history else None
@@ -89,8 +103,10 @@ def compose_cmd(
         router_path = Path(router)
         r, meta = load_router(router_path, files)
         write_manifest(out_path, files, router_path=router_path, router_variant=meta.get("variant"), sampler=smp,
-                       n_action_steps=n_action_steps, action_stats=stats)
+                       n_action_steps=n_action_steps, action_stats=stats, **pkw)
         desc = f"router {router_path} ({meta.get('variant')})"
+    if prior_file is not None:
+        desc += f"; prior {prior} at strength {prior_strength:g}"
     out.print(f"wrote {out_path}: {len(files)} experts ({', '.join(f.modality for f in files)}), {desc}")
     next_step(f"consensus rollout {out_path}   |   consensus importance {out_path} --noise-sigma 0.1")
 

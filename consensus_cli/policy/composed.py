@@ -8,6 +8,19 @@ values or a learned router, computed once per chunk from the observation history
 
 Experts whose modality is missing at run time (key absent, or flagged failed) are dropped and the
 remaining weights renormalized.
+
+Prior correction (an extension, off unless a manifest names a prior expert). Every modality expert
+also reads the robot state, so the product prod_i p_i(a | m_i, s) counts the state evidence p(a | s)
+once per expert. If the modalities are conditionally independent given (a, s), Bayes' rule gives
+p(a | m_1..m_N, s) proportional to prod_i p(a | m_i, s) / p(a | s)^(N-1). With a state-only expert eps_0
+as the prior and strength lambda in [0, 1] (c = lambda (N - 1), N the experts in use):
+
+    eps = (1 + c) sum_i w_i eps_i - c eps_0
+
+which is Bayes' rule for equal weights and lambda = 1, and the paper's composition for lambda = 0. The
+coefficients sum to one, so the prediction keeps the scale of a noise estimate. Where a modality
+adds nothing to the state (tactile before contact) its expert cancels against the prior instead of
+pulling the product towards the state-only average.
 """
 
 from __future__ import annotations
@@ -59,7 +72,8 @@ class ComposedPolicy:
 
     def __init__(self, experts: Sequence[ExpertFile], weights: Sequence[float] | None = None, router=None,
                  sampler: SamplerConfig = SamplerConfig("ddim", 16), n_action_steps: int | None = None,
-                 device: str = "cpu", manifest_path: Path | None = None):
+                 device: str = "cpu", manifest_path: Path | None = None, prior: ExpertFile | None = None,
+                 prior_strength: float = 1.0):
         if not experts:
             raise ConsensusError("a composed policy needs at least one expert")
         if (weights is None) == (router is None):
@@ -77,11 +91,19 @@ class ComposedPolicy:
         if self.weights is not None and len(self.weights) != len(self.experts):
             raise ConsensusError(f"{len(self.weights)} weights for {len(self.experts)} experts: give one per expert")
         self.router = router
+        if not 0.0 <= float(prior_strength) <= 1.0:
+            raise ConsensusError(f"prior strength must be in [0, 1], got {prior_strength}")
+        if prior is not None and prior.expert.cfg.obs_keys:
+            raise ConsensusError(f"the prior '{prior.path}' reads {prior.expert.cfg.obs_keys}: a prior must be a state "
+                                 "expert (`consensus train-expert --modality state`)")
+        self.prior_file = prior
+        self.prior = None if prior is None else prior.expert
+        self.prior_strength = float(prior_strength)
         self.sampler = sampler
         self.device = device
         self.manifest_path = manifest_path
         self.action_normalizer = self.experts[0].normalizers["actions"]
-        self.obs_keys = sorted({k for e in self.experts for k in e.obs_keys})
+        self.obs_keys = sorted({k for e in self.experts + ([self.prior] if self.prior else []) for k in e.obs_keys})
         self.modalities = [e.cfg.modality for e in self.experts]
         prov = experts[0].provenance
         self.task = prov.get("task")
@@ -139,6 +161,8 @@ class ComposedPolicy:
         timestep_router = self.router is not None and self.router.per_step
         fixed = None if timestep_router else self._subpolicy_weights(embeddings, keep, None, B)
         first: list = []
+        c_prior = self.prior_strength * (sum(keep) - 1) if self.prior is not None else 0.0
+        prior_cond = self.prior.conditions(self.prior.normalize_obs(tens)) if c_prior > 0 else None
 
         def eps_fn(a_k: Tensor, k: Tensor) -> Tensor:
             w = fixed if fixed is not None else self._subpolicy_weights(embeddings, keep, k, B)
@@ -150,6 +174,8 @@ class ComposedPolicy:
                     continue
                 eps_ij = e.eps_subpolicies(a_k, k, c)  # (K, B, T, A)
                 out = out + torch.einsum("bk,kbta->bta", wi, eps_ij)  # sum_ij w_ij eps_ij
+            if prior_cond is not None:  # (1 + c) sum_ij w_ij eps_ij - c eps_0
+                out = (1.0 + c_prior) * out - c_prior * self.prior.eps_subpolicies(a_k, k, prior_cond).mean(0)
             return out
 
         a0 = sample(eps_fn, (B, self.horizon, self.action_dim), self.schedule, self.sampler,
@@ -159,6 +185,8 @@ class ComposedPolicy:
         sub = [wi.cpu().numpy() for wi in w0]
         per_expert = np.stack([s.sum(-1) for s in sub], -1)
         info = {"weights": dict(zip(self.modalities, per_expert[0].round(4).tolist()))}
+        if c_prior > 0:
+            info["prior_coefficient"] = round(c_prior, 4)
         if dropped:
             info["dropped"] = dropped
             info["note"] = f"dropped {', '.join(dropped)} (missing or failed); remaining weights renormalized"

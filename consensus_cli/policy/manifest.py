@@ -6,7 +6,11 @@
      "weights": {"mode": "manual", "values": [0.5, 0.5]}
               | {"mode": "router", "path": "policy.router.st", "sha256": "...", "variant": "modality"},
      "sampler": {"kind": "ddim", "steps": 16}, "n_action_steps": 8,
-     "action_stats": null | {"source": "demos.h5", "min": [...], "max": [...]}}
+     "action_stats": null | {"source": "demos.h5", "min": [...], "max": [...]},
+     "prior": absent | {"path": "state.st", "sha256": "...", "strength": 1.0}}
+
+`prior` (an extension, see composed.py) names a state-only expert whose prediction is divided out of
+the product of the experts.
 """
 
 from __future__ import annotations
@@ -99,7 +103,8 @@ def parse_weights(text: str, n: int) -> list[float]:
 def write_manifest(path: str | os.PathLike, experts: Sequence[ExpertFile], *, weights: Sequence[float] | None = None,
                    router_path: str | os.PathLike | None = None, router_variant: str | None = None,
                    sampler: SamplerConfig = SamplerConfig("ddim", 16), n_action_steps: int = 8,
-                   action_stats: dict | None = None) -> dict:
+                   action_stats: dict | None = None, prior: ExpertFile | None = None,
+                   prior_strength: float = 1.0) -> dict:
     path = Path(path)
     base = path.parent if str(path.parent) else Path(".")
     if (weights is None) == (router_path is None):
@@ -115,6 +120,8 @@ def write_manifest(path: str | os.PathLike, experts: Sequence[ExpertFile], *, we
         "weights": w, "sampler": sampler.to_dict(), "n_action_steps": int(n_action_steps),
         "action_stats": action_stats,
     }
+    if prior is not None:
+        manifest["prior"] = {"path": _rel(prior.path, base), "sha256": prior.sha256, "strength": float(prior_strength)}
     write_json_atomic(path, manifest)
     return manifest
 
@@ -140,19 +147,29 @@ def read_manifest(path: str | os.PathLike) -> dict:
 
 
 def load_manifest_experts(path: str | os.PathLike, m: dict, device: str = "cpu") -> list[ExpertFile]:
-    base = Path(path).parent
-    experts = []
-    for i, e in enumerate(m["experts"]):
-        p = base / e["path"]
-        if not p.is_file():
-            raise ConsensusError(f"manifest '{path}': expert {i} '{e['path']}' not found (looked at {p}); "
-                                 "keep expert files beside the manifest or recompose")
-        ef = load_expert(p, device)
-        if ef.sha256 != e["sha256"]:
-            raise ConsensusError(f"manifest '{path}': expert '{e['path']}' changed since composing (sha256 "
-                                 f"{ef.sha256[:12]}… != {e['sha256'][:12]}…); recompose with `consensus compose`")
-        experts.append(ef)
-    return experts
+    return [_load_listed_expert(path, e, f"expert {i}", device) for i, e in enumerate(m["experts"])]
+
+
+def load_manifest_prior(path: str | os.PathLike, m: dict, device: str = "cpu") -> tuple[ExpertFile | None, float]:
+    """The manifest's prior expert and its strength, or (None, 0.0) when it names none."""
+    pr = m.get("prior")
+    if pr is None:
+        return None, 0.0
+    if not isinstance(pr, dict) or "path" not in pr or "sha256" not in pr:
+        raise ConsensusError(f"manifest '{path}': 'prior' needs a path and a sha256; recompose with `consensus compose --prior`")
+    return _load_listed_expert(path, pr, "prior", device), float(pr.get("strength", 1.0))
+
+
+def _load_listed_expert(path: str | os.PathLike, e: dict, what: str, device: str) -> ExpertFile:
+    p = Path(path).parent / e["path"]
+    if not p.is_file():
+        raise ConsensusError(f"manifest '{path}': {what} '{e['path']}' not found (looked at {p}); "
+                             "keep expert files beside the manifest or recompose")
+    ef = load_expert(p, device)
+    if ef.sha256 != e["sha256"]:
+        raise ConsensusError(f"manifest '{path}': {what} '{e['path']}' changed since composing (sha256 "
+                             f"{ef.sha256[:12]}… != {e['sha256'][:12]}…); recompose with `consensus compose`")
+    return ef
 
 
 def apply_action_stats(experts: Sequence[ExpertFile], stats: dict) -> None:
@@ -169,16 +186,18 @@ def load_manifest_policy(path: str | os.PathLike, device: str = "cpu"):
 
     m = read_manifest(path)
     experts = load_manifest_experts(path, m, device)
+    prior, strength = load_manifest_prior(path, m, device)
     stats = m.get("action_stats")
-    check_compatible(experts, stats)
+    check_compatible(experts + ([prior] if prior else []), stats)
     if stats is not None:
-        apply_action_stats(experts, stats)
+        apply_action_stats(experts + ([prior] if prior else []), stats)
     try:
         sampler = SamplerConfig(**m["sampler"])
     except (TypeError, ValueError) as e:
         raise ConsensusError(f"manifest '{path}': bad sampler {m['sampler']} ({e})") from None
     w = m["weights"]
-    kw = dict(sampler=sampler, n_action_steps=m.get("n_action_steps"), device=device, manifest_path=Path(path))
+    kw = dict(sampler=sampler, n_action_steps=m.get("n_action_steps"), device=device, manifest_path=Path(path),
+              prior=prior, prior_strength=strength if prior is not None else 1.0)
     if w.get("mode") == "manual":
         values, _ = normalize_weights(w["values"], len(experts))
         return ComposedPolicy(experts, weights=values, **kw)

@@ -51,6 +51,7 @@ class Modality:
     name: str = ""
     views: tuple[str, ...] = ("a", "b")
     uses_stats: bool = False  # whether min-max stats of this modality's keys are needed
+    keyless: bool = False  # reads no keys of its own (the robot-state expert)
 
     def owns(self, key: str) -> bool:
         return key_kind(key) == self.name
@@ -184,6 +185,24 @@ class Features(Modality):
         if len(shape) not in (1, 2):
             raise ConsensusError(f"features keys must be (D,) vectors or (P, D) sets, got shape {shape}")
         return _FeatureView(shape, cfg)
+
+
+@register_modality
+class State(Modality):
+    """Robot state alone (proprioception): no observation keys of its own, since robot_state joins every
+    expert anyway. A state expert is the prior p(a | s) the other experts share; composing with it as
+    the prior (`compose --prior`) divides out the state evidence the modality experts would otherwise
+    count once each."""
+
+    name = "state"
+    views = ("full", "full")
+    keyless = True
+
+    def owns(self, key: str) -> bool:
+        return False
+
+    def select_keys(self, available: Sequence[str]) -> list[str]:
+        return []
 
 
 def view_context(nobs: dict[str, Tensor], norms: nn.ModuleDict) -> dict[str, Tensor]:

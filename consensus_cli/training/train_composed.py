@@ -37,11 +37,14 @@ from consensus_cli.training.trainer import TrainConfig, Trainer, TrainResult, se
 class Consensus(nn.Module):
     """Experts + router (or fixed weights) as one module, for training on the composed loss."""
 
-    def __init__(self, experts: Sequence[ModalityExpert], router: Router | None, fixed_weights: Sequence[float] | None = None):
+    def __init__(self, experts: Sequence[ModalityExpert], router: Router | None, fixed_weights: Sequence[float] | None = None,
+                 prior: ModalityExpert | None = None, prior_strength: float = 1.0):
         super().__init__()
         self.experts = nn.ModuleList(experts)
         self.router = router
         self.fixed = None if fixed_weights is None else manual_subpolicy_weights(fixed_weights, experts)
+        self.prior = prior  # frozen state expert divided out of the product (see policy/composed.py)
+        self.prior_c = 0.0 if prior is None else float(prior_strength) * (len(experts) - 1)
 
     def losses(self, obs: dict, actions: torch.Tensor, gen: torch.Generator):
         """(L_composed, [sum_j L_ij per expert], mean consensus weight per expert)."""
@@ -59,6 +62,10 @@ class Consensus(nn.Module):
         else:
             w = [wi.to(a0.device).expand(a0.shape[0], -1) for wi in self.fixed]
         eps = sum(torch.einsum("bk,kbta->bta", wi, ei) for wi, ei in zip(w, eps_ij))  # sum_ij w_ij eps_ij
+        if self.prior is not None and self.prior_c > 0:
+            with torch.no_grad():
+                eps0 = self.prior.eps(a_k, k, self.prior.conditions(self.prior.normalize_obs(obs)))
+            eps = (1.0 + self.prior_c) * eps - self.prior_c * eps0
         composed = F.mse_loss(eps, noise)
         own = [sum(F.mse_loss(ei[j], noise) for j in range(ei.shape[0])) for ei in eps_ij]
         mean_w = torch.stack([wi.sum(-1).mean() for wi in w]).detach()
@@ -67,21 +74,24 @@ class Consensus(nn.Module):
 
 def train_router(expert_paths: Sequence[str | os.PathLike], data: str | os.PathLike, router_out: str | os.PathLike,
                  *, variant: str = "modality", train_cfg: TrainConfig | None = None, console: Console | None = None,
-                 show_progress: bool = True, hidden: int = 128) -> tuple[list[ExpertFile], Router, TrainResult]:
-    """Fit a router on frozen experts by minimizing MSE(sum_i w_i eps_i, noise) over the dataset."""
+                 show_progress: bool = True, hidden: int = 128, prior: ExpertFile | None = None,
+                 prior_strength: float = 1.0) -> tuple[list[ExpertFile], Router, TrainResult]:
+    """Fit a router on frozen experts by minimizing MSE(sum_i w_i eps_i, noise) over the dataset
+    (with a prior: the prior-corrected composition of policy/composed.py)."""
     tcfg = train_cfg or TrainConfig(steps=300)
     experts = [load_expert(p, tcfg.device) for p in expert_paths]
     router, result = fit_router(experts, data, router_out, variant=variant, train_cfg=tcfg, console=console,
-                                show_progress=show_progress, hidden=hidden)
+                                show_progress=show_progress, hidden=hidden, prior=prior, prior_strength=prior_strength)
     return experts, router, result
 
 
 def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_out: str | os.PathLike, *,
                variant: str = "modality", train_cfg: TrainConfig | None = None, console: Console | None = None,
-               show_progress: bool = True, hidden: int = 128) -> tuple[Router, TrainResult]:
+               show_progress: bool = True, hidden: int = 128, prior: ExpertFile | None = None,
+               prior_strength: float = 1.0) -> tuple[Router, TrainResult]:
     """`train_router` on experts already loaded."""
     tcfg = train_cfg or TrainConfig(steps=300)
-    check_compatible(experts)
+    check_compatible(list(experts) + ([prior] if prior is not None else []))
     keys = sorted({k for ef in experts for k in ef.expert.obs_keys if k != ROBOT_STATE_KEY})
     cfg0 = experts[0].expert.cfg
     splits = load_splits(data, keys, ExpertConfig(modality=cfg0.modality, obs_keys=keys, horizon=cfg0.horizon,
@@ -91,7 +101,10 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
         ef.expert.requires_grad_(False).eval()
     router = seeded_init(tcfg.seed, lambda: Router([ef.expert.embedding_dim for ef in experts],
                                                    [len(ef.expert.subpolicies) for ef in experts], variant, hidden=hidden))
-    model = Consensus([ef.expert for ef in experts], router)
+    if prior is not None:
+        prior.expert.requires_grad_(False).eval()
+    model = Consensus([ef.expert for ef in experts], router, prior=None if prior is None else prior.expert,
+                      prior_strength=prior_strength)
 
     class _RouterOnly(nn.Module):  # the trainer optimizes (and averages) the router alone
         def __init__(self):
@@ -113,7 +126,8 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
     spread = router_weight_spread([ef.expert for ef in experts], ema_holder.router.eval(),
                                   splits.valid or splits.train, seed=tcfg.seed)
     result.extra["weight_spread"] = spread
-    save_router(router_out, ema_holder.router, experts, training_provenance(splits, tcfg, result, weight_spread=spread))
+    extra = {} if prior is None else {"prior": prior.path.name, "prior_sha256": prior.sha256, "prior_strength": prior_strength}
+    save_router(router_out, ema_holder.router, experts, training_provenance(splits, tcfg, result, weight_spread=spread, **extra))
     return ema_holder.router, result
 
 

@@ -39,7 +39,7 @@ def select_obs_keys(modality: str, available: Sequence[str], data_name: str, obs
     for m in modality.split("+"):
         mod = get_modality(m)
         found = mod.select_keys(available)
-        if not found:
+        if not found and not mod.keyless:
             raise ConsensusError(f"dataset '{data_name}' has no '{m}' observation (it has {sorted(available)}); "
                                  f"pick a modality the data carries")
         keys += found
