@@ -7,8 +7,8 @@ The expert uses privileged state only in ways a sensing policy can imitate:
   the hidden marker: descend with the gripper open, close, feel;
 - the "feel" decision is whether both fingers hold the marker, which is exactly what the tactile
   image shows (thin line = marker, full band = distractor, nothing = empty slot; the gripper width
-  is the same for marker and distractor). If yes it lifts, otherwise it opens, rises just enough to
-  clear the objects and moves to the next slot.
+  is the same for marker and distractor). If yes it lifts, otherwise it half-opens while rising just
+  enough to clear the objects, moves to the next slot, opens fully and descends.
 
 Per-seed variation (from ``default_rng([seed, 3])``): travel speed, approach height and how long
 it squeezes after closing, so demonstrations are not all identical in time.
@@ -19,6 +19,15 @@ decision in a chunk planned before the touch was sensible. The chunk planned jus
 covers steps 3..10 after the close begins, so the decision has to come at step 11 or later. With a
 shorter squeeze the demonstrations teach "after closing, open" (most probes hit the distractor or an
 empty slot), and the policy drops the marker it has just grasped.
+
+Between probes the fingers stay half open (command 0.45, about 5 cm) and open fully only above the next
+slot. The policies see two frames of history and nothing else, so every moment of the search must say by
+itself what comes next. With fully open fingers, "at the bottom of slot i (or just above it), fingers
+open" happens both before the probe of slot i (close) and after it (leave for slot i + 1); the
+only cue was which way the width and height had moved in the last frame. A policy that paused there
+closed on the same empty slot again, or went back down into it. The half-open width is a one-bit
+memory in robot_state: fully open means "probe here", half open means "this slot is done, go on". The
+release also rises while it opens, so no state at the slot bottom follows a failed probe.
 """
 
 from __future__ import annotations
@@ -32,6 +41,7 @@ from consensus_cli.sim.tasks.occluded_marker import OccludedMarkerEnv
 
 PROBE_TCP_Z = 0.019  # pad centre height when probing: fingertips 1 mm above the container floor
 CLEAR_TCP_Z = 0.048  # fingertips clear the 16 mm objects when travelling between slots
+RELEASE_CMD = 0.45  # gripper command between probes: fingers about 5 cm apart ("this slot is done")
 
 
 class ScriptedExpert:
@@ -111,17 +121,20 @@ class ScriptedExpert:
                 self.phase, self.timer = "open", 0
             else:
                 self._move_towards(np.array([sxy[0], sxy[1], task.rim_z + 0.12]), 0.8 * self.speed)
-        elif self.phase == "open":
-            self.gripper = 0.0
+        elif self.phase == "open":  # release: half open while rising to the travel height
+            self.gripper = RELEASE_CMD
             self.timer += 1
-            if self.timer >= 3 and width > 0.07:
-                self.phase = "raise"
-        elif self.phase == "raise":
-            if self._move_towards(np.array([self.cmd_pos[0], self.cmd_pos[1], CLEAR_TCP_Z]), self.speed):
+            up = self._move_towards(np.array([self.cmd_pos[0], self.cmd_pos[1], CLEAR_TCP_Z]), 0.4 * self.speed)
+            if self.timer >= 3 and width > 0.035 and up:
                 self.slot = (self.slot + 1) % task.config.n_slots
                 self.phase = "traverse"
-        elif self.phase == "traverse":
+        elif self.phase == "traverse":  # half open: nothing to probe until above the next slot
             if self._move_towards(np.array([sxy[0], sxy[1], CLEAR_TCP_Z]), self.speed):
+                self.phase, self.timer = "spread", 0
+        elif self.phase == "spread":  # open fully above the slot, then probe it
+            self.gripper = 0.0
+            self.timer += 1
+            if width > 0.07:
                 self.phase = "descend"
         R = rb.top_down_rotation(self.yaw)
         self.last_info = {"phase": self.phase, "slot": self.slot}
