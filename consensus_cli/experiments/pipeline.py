@@ -90,12 +90,15 @@ def _train(out: Path, *, name: str, modality: str, steps: int, K: int, size: str
 
 
 def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: int, batch_size: int, lr: float,
-            seed: int, show_progress: bool = False) -> dict:
+            seed: int, prior: str = "", prior_strength: float = 1.0, show_progress: bool = False) -> dict:
+    from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.training.train_composed import train_router
 
     paths = [out / "experts" / f"{e}.st" for e in experts]
+    pf = load_expert(out / "experts" / f"{prior}.st") if prior else None
     _, _, res = train_router(paths, out / DATA, out / "policies" / f"{name}.router.st", variant=variant,
-                             train_cfg=_train_cfg(steps, batch_size, lr, seed), show_progress=show_progress)
+                             train_cfg=_train_cfg(steps, batch_size, lr, seed), show_progress=show_progress,
+                             prior=pf, prior_strength=prior_strength)
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss,
             "weights": res.history[-1].get("weights") if res.history else None,
             "weight_spread": res.extra.get("weight_spread")}
@@ -117,21 +120,24 @@ def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant:
 
 
 def _compose(out: Path, *, name: str, experts: list[str], weights: list[float] | None, router: str | None,
-             variant: str | None, sampler: str, sampler_steps: int, n_action_steps: int, eta: float = 0.0) -> dict:
+             variant: str | None, sampler: str, sampler_steps: int, n_action_steps: int, eta: float = 0.0,
+             prior: str | None = None, prior_strength: float = 1.0) -> dict:
     from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.policy.manifest import check_compatible, normalize_weights, write_manifest
 
     files = [load_expert(out / p) for p in experts]
-    check_compatible(files)
+    pf = load_expert(out / prior) if prior else None
+    check_compatible(files + ([pf] if pf else []))
     smp = SamplerConfig(sampler, sampler_steps, eta)
     path = out / "policies" / f"{name}.json"
+    pkw = dict(prior=pf, prior_strength=prior_strength)
     if router is None:
         values, _ = normalize_weights(weights, len(files))
-        write_manifest(path, files, weights=values, sampler=smp, n_action_steps=n_action_steps)
+        write_manifest(path, files, weights=values, sampler=smp, n_action_steps=n_action_steps, **pkw)
     else:
         write_manifest(path, files, router_path=out / router, router_variant=variant, sampler=smp,
-                       n_action_steps=n_action_steps)
+                       n_action_steps=n_action_steps, **pkw)
     return {"experts": [f.modality for f in files]}
 
 
@@ -224,16 +230,21 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
                                               "steps", "batch_size", "lr", "seed")}
             steps.append(Step(f"joint:{p.name}", "joint", {**sec, **sampler}, [DATA], outs, _joint,
                               dict(name=p.name, **sec, **sampler, show_progress=show_progress)))
+        prior = {"prior": p.prior, "prior_strength": p.prior_strength} if p.prior else {}  # only when set, so
+        prior_file = [f"experts/{p.prior}.st"] if p.prior else []                       # older runs stay up to date
         if p.kind == "router":
             sec = {k: getattr(p, k) for k in ("experts", "variant", "steps", "batch_size", "lr", "seed")}
-            steps.append(Step(f"router:{p.name}", "router", sec, [DATA] + files, [router], _router,
+            sec.update(prior)
+            steps.append(Step(f"router:{p.name}", "router", sec, [DATA] + files + prior_file, [router], _router,
                               dict(name=p.name, **sec, show_progress=show_progress)))
         weights = [1.0] if p.kind == "expert" else (list(p.weights) if p.kind == "manual" else None)
         if p.kind == "joint" and router is None:
             weights = [1.0 / len(files)] * len(files)
         comp = dict(name=p.name, experts=files, weights=weights, router=router,
                     variant=p.variant if router else None, **sampler, n_action_steps=ev.n_action_steps)
-        steps.append(Step(f"compose:{p.name}", "compose", comp, files + ([router] if router else []),
+        if p.prior:
+            comp.update(prior=prior_file[0], prior_strength=p.prior_strength)
+        steps.append(Step(f"compose:{p.name}", "compose", comp, files + prior_file + ([router] if router else []),
                           [f"policies/{p.name}.json"], _compose, comp))
     ev_sec = {"task": recipe.task, "episodes": ev.episodes, "seed": ev.seed, "env": ev.env}
     for name in recipe.eval_policies():

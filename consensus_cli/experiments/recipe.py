@@ -78,6 +78,8 @@ class PolicySpec:
     expert: str = ""  # kind expert: the train entry to run alone
     experts: list[str] = field(default_factory=list)  # kinds manual, router: train entries to compose
     weights: list[float] = field(default_factory=list)  # kind manual
+    prior: str = ""  # kinds manual, router: a [[train]] entry with modality "state", divided out of the product
+    prior_strength: float = 1.0
     variant: str = "modality"  # router variant (router, joint)
     steps: int = 0  # router / joint training steps
     batch_size: int = 32
@@ -296,6 +298,12 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
                 _check(next(t for t in train if t.name == e).fusion == "none", f"{w}.experts",
                        f"names the fusion baseline {e!r}: compose modality experts only")
             _check(len(set(p.experts)) == len(p.experts), f"{w}.experts", "names an expert twice")
+        if p.prior:
+            _check(p.kind in ("manual", "router"), f"{w}.prior", f"applies to manual and router policies, not {p.kind!r}")
+            _check(p.prior in seen, f"{w}.prior", f"must name a [[train]] entry ({', '.join(sorted(seen))}), got {p.prior!r}")
+            _check(next(t for t in train if t.name == p.prior).modality == "state", f"{w}.prior",
+                   f"names {p.prior!r}, which is not a state expert (modality = \"state\")")
+            _check(0.0 <= p.prior_strength <= 1.0, f"{w}.prior_strength", f"must be in [0, 1], got {p.prior_strength}")
         if p.kind == "manual":
             _check(len(p.weights) == len(p.experts), f"{w}.weights",
                    f"needs one weight per expert ({len(p.experts)}), got {len(p.weights)}")

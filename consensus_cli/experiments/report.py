@@ -37,13 +37,14 @@ def describe(p: PolicySpec, recipe: Recipe) -> str:
             return f"{t.modality} {t.fusion} baseline"
         return f"{t.modality} expert (K={t.K})"
 
+    prior = f", state prior divided out (strength {p.prior_strength:g})" if p.prior else ""
     if p.kind == "expert":
         return tr(p.expert) + " alone"
     if p.kind == "manual":
         tot = sum(p.weights)
-        return "fixed weights " + ", ".join(f"{recipe.trained(e).modality} {w / tot:.2g}" for e, w in zip(p.experts, p.weights))
+        return "fixed weights " + ", ".join(f"{recipe.trained(e).modality} {w / tot:.2g}" for e, w in zip(p.experts, p.weights)) + prior
     if p.kind == "router":
-        return f"learned router ({p.variant}) on frozen " + " + ".join(recipe.trained(e).modality for e in p.experts)
+        return f"learned router ({p.variant}) on frozen " + " + ".join(recipe.trained(e).modality for e in p.experts) + prior
     return (f"joint training of {' + '.join(p.modalities)} with "
             + (f"learned router ({p.variant})" if p.router == "learned" else "equal weights"))
 
