@@ -92,6 +92,11 @@ def test_impossible_options(tiny_expert, tmp_path):
     one_line_error(run("compose", tiny_expert, "--out", tmp_path / "p.json"), "exactly one of --weights")
     one_line_error(run("compose", tiny_expert, "--weights", "1", "--sampler", "euler", "--out", tmp_path / "p.json"),
                    "sampler must be one of")
+    one_line_error(run("compose", tiny_expert, tiny_expert, "--weights", "0.5,0.5", "--prior", tiny_expert,
+                       "--out", tmp_path / "p.json"), "a prior must be a state expert")
+    one_line_error(run("compose", tiny_expert, "--weights", "1", "--prior", tiny_expert, "--prior-strength", "2",
+                       "--out", tmp_path / "p.json"), "prior strength must be in [0, 1]")
+    assert not (tmp_path / "p.json").exists()
 
 
 def test_failed_training_leaves_the_existing_expert_untouched(tiny_expert, tiny_data):

@@ -43,6 +43,9 @@ class GaussianExpert(nn.Module):
         eps = (1 - ab).sqrt() * (a_k - ab.sqrt() * self.mu) / (ab * self.s ** 2 + 1 - ab)
         return eps.unsqueeze(0).expand(len(self.subpolicies), *eps.shape)
 
+    def eps(self, a_k, k, conds):
+        return self.eps_subpolicies(a_k, k, conds).mean(0)
+
 
 def gaussian_policy(specs, weights, sampler=SamplerConfig("ddpm")):
     from pathlib import Path

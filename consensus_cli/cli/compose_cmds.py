@@ -48,6 +48,7 @@ def compose_cmd(
     device: str = typer.Option("cpu"),
     quiet: bool = typer.Option(False, "--quiet"),
 ):
+    from consensus_cli.policy.composed import check_prior
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.policy.manifest import check_compatible, normalize_weights, parse_weights, write_manifest
     from consensus_cli.training.train_expert import read_action_stats
@@ -60,14 +61,9 @@ def compose_cmd(
         s = read_action_stats(action_stats)
         stats = {"source": action_stats.name, "min": s["min"].tolist(), "max": s["max"].tolist()}
     files = [load_expert(p) for p in experts]
-    prior_file = None
-    if prior is not None:
-        if not 0.0 <= prior_strength <= 1.0:
-            raise ConsensusError(f"--prior-strength must be in [0, 1], got {prior_strength}")
-        prior_file = load_expert(prior)
-        if prior_file.expert.cfg.obs_keys:
-            raise ConsensusError(f"--prior '{prior}' is a {prior_file.modality} expert: the prior must be a state expert "
-                                 "(consensus train-expert --modality state)")
+    prior_file = None if prior is None else load_expert(prior)
+    check_prior(prior_file, prior_strength)  # before any router training
+    if prior_file is not None:
         if len(files) < 2:
             out.print("[yellow]note:[/yellow] with one expert the prior has no effect (c = strength x (N - 1) = 0)")
     for note in check_compatible(files + ([prior_file] if prior_file else []), stats):

@@ -58,6 +58,20 @@ def manual_subpolicy_weights(w: Sequence[float], experts: Sequence[ModalityExper
     return [torch.full((len(e.subpolicies),), float(wi) / len(e.subpolicies)) for wi, e in zip(w, experts)]
 
 
+def check_prior(prior: ExpertFile | None, strength: float) -> None:
+    """Refuse a prior that is not a state expert, or a strength outside [0, 1]."""
+    if not 0.0 <= float(strength) <= 1.0:
+        raise ConsensusError(f"prior strength must be in [0, 1], got {strength}")
+    if prior is not None and prior.expert.cfg.obs_keys:
+        raise ConsensusError(f"the prior '{prior.path}' is a {prior.modality} expert reading {prior.expert.cfg.obs_keys}: "
+                             "a prior must be a state expert (`consensus train-expert --modality state`)")
+
+
+def prior_corrected(eps: Tensor, eps_prior: Tensor, c: float) -> Tensor:
+    """(1 + c) sum_i w_i eps_i - c eps_0, with c = strength x (N - 1): see the module docstring."""
+    return (1.0 + c) * eps - c * eps_prior
+
+
 def renormalize(weights: list[Tensor], keep: Sequence[bool]) -> list[Tensor]:
     """Zero the dropped experts' weights and rescale the rest to sum to one (over experts and sub-policies)."""
     w = [wi * float(k) for wi, k in zip(weights, keep)]
@@ -91,12 +105,7 @@ class ComposedPolicy:
         if self.weights is not None and len(self.weights) != len(self.experts):
             raise ConsensusError(f"{len(self.weights)} weights for {len(self.experts)} experts: give one per expert")
         self.router = router
-        if not 0.0 <= float(prior_strength) <= 1.0:
-            raise ConsensusError(f"prior strength must be in [0, 1], got {prior_strength}")
-        if prior is not None and prior.expert.cfg.obs_keys:
-            raise ConsensusError(f"the prior '{prior.path}' reads {prior.expert.cfg.obs_keys}: a prior must be a state "
-                                 "expert (`consensus train-expert --modality state`)")
-        self.prior_file = prior
+        check_prior(prior, prior_strength)
         self.prior = None if prior is None else prior.expert
         self.prior_strength = float(prior_strength)
         self.sampler = sampler
@@ -175,7 +184,7 @@ class ComposedPolicy:
                 eps_ij = e.eps_subpolicies(a_k, k, c)  # (K, B, T, A)
                 out = out + torch.einsum("bk,kbta->bta", wi, eps_ij)  # sum_ij w_ij eps_ij
             if prior_cond is not None:  # (1 + c) sum_ij w_ij eps_ij - c eps_0
-                out = (1.0 + c_prior) * out - c_prior * self.prior.eps_subpolicies(a_k, k, prior_cond).mean(0)
+                out = prior_corrected(out, self.prior.eps(a_k, k, prior_cond), c_prior)
             return out
 
         a0 = sample(eps_fn, (B, self.horizon, self.action_dim), self.schedule, self.sampler,

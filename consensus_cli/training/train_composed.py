@@ -24,7 +24,7 @@ from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.diffusion import NoiseSchedule, SamplerConfig
 from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import sha256_file
-from consensus_cli.policy.composed import manual_subpolicy_weights
+from consensus_cli.policy.composed import check_prior, manual_subpolicy_weights, prior_corrected
 from consensus_cli.policy.config import ExpertConfig
 from consensus_cli.policy.expert import ModalityExpert, to_tensors
 from consensus_cli.policy.expert_file import ExpertFile, load_expert, save_expert
@@ -65,7 +65,7 @@ class Consensus(nn.Module):
         if self.prior is not None and self.prior_c > 0:
             with torch.no_grad():
                 eps0 = self.prior.eps(a_k, k, self.prior.conditions(self.prior.normalize_obs(obs)))
-            eps = (1.0 + self.prior_c) * eps - self.prior_c * eps0
+            eps = prior_corrected(eps, eps0, self.prior_c)
         composed = F.mse_loss(eps, noise)
         own = [sum(F.mse_loss(ei[j], noise) for j in range(ei.shape[0])) for ei in eps_ij]
         mean_w = torch.stack([wi.sum(-1).mean() for wi in w]).detach()
@@ -91,6 +91,7 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
                prior_strength: float = 1.0) -> tuple[Router, TrainResult]:
     """`train_router` on experts already loaded."""
     tcfg = train_cfg or TrainConfig(steps=300)
+    check_prior(prior, prior_strength)
     check_compatible(list(experts) + ([prior] if prior is not None else []))
     keys = sorted({k for ef in experts for k in ef.expert.obs_keys if k != ROBOT_STATE_KEY})
     cfg0 = experts[0].expert.cfg
