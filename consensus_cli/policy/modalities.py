@@ -198,11 +198,8 @@ class State(Modality):
     views = ("full", "full")
     keyless = True
 
-    def owns(self, key: str) -> bool:
+    def owns(self, key: str) -> bool:  # so select_keys finds none
         return False
-
-    def select_keys(self, available: Sequence[str]) -> list[str]:
-        return []
 
 
 def view_context(nobs: dict[str, Tensor], norms: nn.ModuleDict) -> dict[str, Tensor]:
