@@ -78,6 +78,9 @@ def test_missing_section_is_named():
     (lambda d: d["policy"][1].update(prior="nobody"), "policy[1].prior"),
     (lambda d: d["policy"][0].update(prior="state"), "policy[0].prior"),  # an expert policy has no product
     (lambda d: d["policy"][1].update(prior="state", prior_strength=2.0), "policy[1].prior_strength"),
+    (lambda d: d["policy"][3].update(init=["rgb"]), "policy[3].init"),  # one per modality
+    (lambda d: d["policy"][3].update(init=["tactile", "rgb"]), "policy[3].init"),  # in the modalities' order
+    (lambda d: d["policy"][2].update(init=["rgb", "tactile"]), "policy[2].init"),  # joint policies only
     (lambda d: d["evaluate"].update(seed=5), "evaluate.seed"),
     (lambda d: d["evaluate"].update(sampler="euler"), "evaluate.sampler"),
     (lambda d: d["robustness"]["conditions"].update(bad=["occlude-camera:rgb_top"]), "robustness.conditions.bad"),
@@ -114,13 +117,14 @@ def test_mini_recipe_end_to_end_resumes_and_reruns_only_dependents(tmp_path, one
     res = runner.invoke(app, ["run", str(MINI), "--out", str(out)])
     assert res.exit_code == 0, res.output
     report = (out / "report.md").read_text()
-    for name in ("rgb_only", "equal", "learned"):
+    for name in ("rgb_only", "equal", "learned", "tuned"):
         r = json.loads((out / "results" / f"{name}.json").read_text())
         assert r["episodes"] == 2 and r["seeds"] == [1000, 1002] and r["parameters"] > 0
         assert f"results/{name}.json" in report
     assert (out / "results" / "robustness" / "equal__occluded.json").is_file()
     learned = json.loads((out / "policies" / "learned.json").read_text())
     assert learned["prior"]["path"] == "../experts/state.st" and "state prior divided out" in report
+    assert "fine-tuned from the separately trained rgb + tactile experts" in report
     assert (out / "plots" / "success.png").read_bytes()[:4] == b"\x89PNG"
     assert "| method |" in report and "| condition |" in report and "**total**" in report
     assert "## Targets" in report and "equal weights above RGB only" in report

@@ -163,3 +163,32 @@ def test_weight_spread_tells_a_dead_router_from_a_working_one(regime_setup):
         dead.mlp[0].weight.zero_()
         dead.mlp[0].bias.fill_(-100.0)
     assert max(router_weight_spread(models, dead, ws)) < DEAD_ROUTER_SPREAD
+
+
+def test_joint_training_can_start_from_separately_trained_experts(split_data, trained_split_experts, tmp_path):
+    from typer.testing import CliRunner
+    from consensus_cli.cli.app import app
+
+    def train(out, *extra):
+        return CliRunner().invoke(app, ["train", "--modalities", "features:features_a,features:features_b", "--data",
+                                        str(split_data), "--out-dir", str(out), "--size", "tiny", "-K", "1",
+                                        "--steps", "10", "--batch-size", "16", "--quiet", *extra])
+
+    a, b = trained_split_experts["a"][0], trained_split_experts["b"][0]
+    # a vanishing learning rate: the fine-tuned experts must still be the files they started from
+    res = train(tmp_path / "tuned", "--init", f"{a},{b}", "--lr", "1e-12")
+    assert res.exit_code == 0, res.output
+    for src, stem in ((a, "features_a"), (b, "features_b")):
+        start, tuned = load_expert(src), load_expert(tmp_path / "tuned" / f"{stem}.st")
+        assert [i["path"] for i in tuned.provenance["init"]] == [a.name, b.name]
+        for (name, p0), (_, p1) in zip(start.expert.state_dict().items(), tuned.expert.state_dict().items()):
+            torch.testing.assert_close(p1, p0, atol=1e-6, rtol=0, msg=name)
+    res = train(tmp_path / "trained", "--init", f"{a},{b}", "--lr", "1e-3")
+    assert res.exit_code == 0, res.output
+    moved = load_expert(tmp_path / "trained" / "features_a.st").expert.state_dict()  # not frozen
+    assert any(not torch.allclose(v, load_expert(a).expert.state_dict()[k]) for k, v in moved.items())
+    # the files in the wrong order, or too few: one clear line, nothing written
+    for bad, says in ((f"{b},{a}", "reads ['features_b']"), (str(a), "names 1 expert files for 2")):
+        res = train(tmp_path / "bad", "--init", bad)
+        assert res.exit_code != 0 and says in res.output, res.output
+        assert not (tmp_path / "bad").exists()

@@ -126,6 +126,9 @@ def train_cmd(
     sampler: str = typer.Option("ddim"),
     sampler_steps: int = typer.Option(16, "--sampler-steps"),
     eta: float = typer.Option(0.0, "--eta", help="ddim stochasticity: 0 deterministic, 1 ancestral."),
+    init: Optional[str] = typer.Option(None, "--init", help="Comma-separated expert files, one per modality in the "
+                                       "order of --modalities, to start from (fine-tune separately trained experts "
+                                       "together); --size, -K and --views then come from the files."),
     quiet: bool = typer.Option(False, "--quiet"),
 ):
     from consensus_cli.training.train_composed import train_joint
@@ -136,7 +139,8 @@ def train_cmd(
     manifest, result = train_joint(data, parse_csv(modalities), out_dir, router=router, variant=variant,
                                    expert_loss_weight=expert_loss_weight, size=size, num_subpolicies=subpolicies,
                                    views=views, train_cfg=tcfg, sampler=_sampler(sampler, sampler_steps, eta),
-                                   console=console, show_progress=not quiet)
+                                   console=console, show_progress=not quiet,
+                                   init=parse_csv(init) if init is not None else None)
     out.print(f"wrote {out_dir}/: one .st per expert, {'policy.router.st, ' if router == 'learned' else ''}{manifest.name} "
               f"({result.steps} steps, val loss {result.val_loss:.4f})")
     next_step(f"consensus rollout {manifest}")

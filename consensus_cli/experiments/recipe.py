@@ -86,6 +86,7 @@ class PolicySpec:
     lr: float = 1e-3
     seed: int = 0
     modalities: list[str] = field(default_factory=list)  # kind joint
+    init: list[str] = field(default_factory=list)  # kind joint: [[train]] entries to start from, one per modality
     router: str = "learned"  # kind joint: learned | equal
     expert_loss_weight: float = 1.0
     size: str = "small"
@@ -325,6 +326,17 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
             _check(p.expert_loss_weight >= 0, f"{w}.expert_loss_weight", f"must be >= 0, got {p.expert_loss_weight}")
             _check(p.size in NETWORK_SIZES, f"{w}.size", f"must be one of {', '.join(NETWORK_SIZES)}, got {p.size!r}")
             _check(p.K >= 1, f"{w}.K", f"must be >= 1, got {p.K}")
+            if p.init:
+                _check(len(p.init) == len(p.modalities), f"{w}.init",
+                       f"needs one [[train]] entry per modality ({len(p.modalities)}), got {len(p.init)}")
+                for e, m in zip(p.init, p.modalities):
+                    _check(e in seen, f"{w}.init", f"names {e!r}, which is no [[train]] entry ({', '.join(sorted(seen))})")
+                    t = next(t for t in train if t.name == e)
+                    _check(t.fusion == "none" and t.modality == m, f"{w}.init",
+                           f"names {e!r} (modality {t.modality!r}{', fusion ' + t.fusion if t.fusion != 'none' else ''}) "
+                           f"in the place of modality {m!r}: list modality experts in the order of modalities")
+        elif p.init:
+            _check(False, f"{w}.init", f"applies to joint policies, not {p.kind!r}")
 
     ev = _build(EvalSpec, doc["evaluate"], "evaluate")
     _check(ev.episodes >= 1, "evaluate.episodes", f"must be >= 1, got {ev.episodes}")

@@ -45,8 +45,9 @@ def describe(p: PolicySpec, recipe: Recipe) -> str:
         return "fixed weights " + ", ".join(f"{recipe.trained(e).modality} {w / tot:.2g}" for e, w in zip(p.experts, p.weights)) + prior
     if p.kind == "router":
         return f"learned router ({p.variant}) on frozen " + " + ".join(recipe.trained(e).modality for e in p.experts) + prior
+    start = (", fine-tuned from the separately trained " + " + ".join(p.init) + " experts") if p.init else ""
     return (f"joint training of {' + '.join(p.modalities)} with "
-            + (f"learned router ({p.variant})" if p.router == "learned" else "equal weights"))
+            + (f"learned router ({p.variant})" if p.router == "learned" else "equal weights") + start)
 
 
 def _load(out: Path, rel: str) -> dict | None:

@@ -9,6 +9,7 @@ so the parts stay re-composable with `compose`.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 from typing import Sequence
@@ -157,8 +158,13 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
                 router: str = "learned", variant: str = "modality", expert_loss_weight: float = 1.0,
                 size: str = "small", num_subpolicies: int = 2, views: str = "modality",
                 train_cfg: TrainConfig | None = None, sampler: SamplerConfig = SamplerConfig("ddim", 16),
-                console: Console | None = None, show_progress: bool = True) -> tuple[Path, TrainResult]:
-    """Train all experts and the router end to end; write one .st per expert, the router and the manifest."""
+                console: Console | None = None, show_progress: bool = True,
+                init: Sequence[str | os.PathLike] | None = None) -> tuple[Path, TrainResult]:
+    """Train all experts and the router end to end; write one .st per expert, the router and the manifest.
+
+    ``init``: one expert file per modality, in the same order, to start from instead of a random
+    initialisation (fine-tune separately trained experts together); the networks, their sizes and their
+    normalization then come from those files, and ``size``, ``num_subpolicies`` and ``views`` are unused."""
     tcfg = train_cfg or TrainConfig()
     if router not in ("learned", "equal"):
         raise ConsensusError(f"--router must be 'learned' or 'equal' for joint training, got '{router}'")
@@ -173,15 +179,24 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     if len(set(names)) != len(names):
         raise ConsensusError(f"--modalities names a modality twice ({modalities}); give each expert its own keys, "
                              "e.g. features:features_a,features:features_b")
-    cfgs = [ExpertConfig.with_size(size, modality=split_modality_spec(m)[0], obs_keys=ks,
-                                   num_subpolicies=num_subpolicies, views=views)
-            for m, ks in zip(modalities, keys_per)]
-    splits = load_splits(data, sorted({k for ks in keys_per for k in ks}), cfgs[0])
-    for c in cfgs:
-        c.action_dim = cfgs[0].action_dim
-    schedule = NoiseSchedule()
-    experts = [seeded_init(tcfg.seed + i, lambda c=c: ModalityExpert(c, splits.obs_shapes, splits.stats, schedule))
-               for i, c in enumerate(cfgs)]
+    starts = load_init_experts(init, modalities, keys_per, tcfg.device) if init is not None else []
+    cfgs = ([ef.expert.cfg for ef in starts] if starts else
+            [ExpertConfig.with_size(size, modality=split_modality_spec(m)[0], obs_keys=ks,
+                                    num_subpolicies=num_subpolicies, views=views)
+             for m, ks in zip(modalities, keys_per)])
+    read_cfg = dataclasses.replace(cfgs[0]) if starts else cfgs[0]  # load_splits sets action_dim from the data
+    splits = load_splits(data, sorted({k for ks in keys_per for k in ks}), read_cfg)
+    if starts:
+        if read_cfg.action_dim != cfgs[0].action_dim:
+            raise ConsensusError(f"the dataset '{data}' has {read_cfg.action_dim}-d actions, but the --init experts "
+                                 f"predict {cfgs[0].action_dim}-d ones: start from experts trained on this task")
+        experts = [ef.expert.train().requires_grad_(True) for ef in starts]
+    else:
+        for c in cfgs:
+            c.action_dim = cfgs[0].action_dim
+        schedule = NoiseSchedule()
+        experts = [seeded_init(tcfg.seed + i, lambda c=c: ModalityExpert(c, splits.obs_shapes, splits.stats, schedule))
+                   for i, c in enumerate(cfgs)]
     r = (seeded_init(tcfg.seed, lambda: Router([e.embedding_dim for e in experts], [len(e.subpolicies) for e in experts],
                                                variant))
          if router == "learned" else None)
@@ -196,7 +211,9 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
                       console=console, show_progress=show_progress)
     ema_model, result = trainer.fit(state_path=out_dir / "train.state", resume=False)
     out_dir.mkdir(parents=True, exist_ok=True)
-    prov = training_provenance(splits, tcfg, result, joint=True, expert_loss_weight=expert_loss_weight, router=router)
+    extra = {"init": [{"path": ef.path.name, "sha256": ef.sha256} for ef in starts]} if starts else {}
+    prov = training_provenance(splits, tcfg, result, joint=True, expert_loss_weight=expert_loss_weight, router=router,
+                               **extra)
     files = []
     for m, e in zip(names, ema_model.experts):
         p = out_dir / f"{m}.st"
@@ -207,8 +224,29 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
         rp = out_dir / "policy.router.st"
         save_router(rp, ema_model.router, files, prov)
         write_manifest(manifest, files, router_path=rp, router_variant=variant, sampler=sampler,
-                       n_action_steps=cfgs[0].n_action_steps)
+                       n_action_steps=experts[0].cfg.n_action_steps)
     else:
         write_manifest(manifest, files, weights=[1.0 / len(files)] * len(files), sampler=sampler,
-                       n_action_steps=cfgs[0].n_action_steps)
+                       n_action_steps=experts[0].cfg.n_action_steps)
     return manifest, result
+
+
+def load_init_experts(paths: Sequence[str | os.PathLike], modalities: Sequence[str], keys_per: Sequence[Sequence[str]],
+                      device: str = "cpu") -> list[ExpertFile]:
+    """The expert files joint training starts from: one per modality, each of that modality and reading
+    exactly the keys the dataset gives that modality, all sharing schedule, chunk shape and action normalization."""
+    if len(paths) != len(modalities):
+        raise ConsensusError(f"--init names {len(paths)} expert files for {len(modalities)} modalities "
+                             f"({', '.join(modalities)}): give one file per modality, in the same order")
+    files = [load_expert(p, device) for p in paths]
+    for ef, m, keys in zip(files, modalities, keys_per):
+        want = split_modality_spec(m)[0]
+        if ef.modality != want:
+            raise ConsensusError(f"--init file '{ef.path}' is a {ef.modality} expert, but its place in --modalities "
+                                 f"is {m}: list the files in the order of --modalities")
+        own = sorted(k for k in ef.expert.obs_keys if k != ROBOT_STATE_KEY)
+        if own != sorted(keys):
+            raise ConsensusError(f"--init file '{ef.path}' reads {own}, but the dataset gives "
+                                 f"{m} the keys {sorted(keys)}: start from an expert trained on this kind of data")
+    check_compatible(files)
+    return files
