@@ -20,12 +20,13 @@ from consensus_cli.policy.manifest import check_compatible, normalize_weights, w
 class GaussianExpert(nn.Module):
     """An 'expert' whose noise prediction is exact for a^0 ~ N(mu, s^2) in every action dimension."""
 
-    def __init__(self, mu: float, s: float, K: int = 2):
+    def __init__(self, mu: float, s: float, K: int = 2, key: str = "features_x"):
         super().__init__()
-        self.cfg = ExpertConfig.with_size("tiny", modality="features", obs_keys=["features_x"], num_subpolicies=K)
+        self.cfg = ExpertConfig.with_size("tiny", modality="features", obs_keys=[key], num_subpolicies=K)
         self.schedule = NoiseSchedule()
-        self.obs_keys = ["features_x", "robot_state"]
-        self.obs_shapes = {"features_x": (1,), "robot_state": (16,)}
+        self.key = key
+        self.obs_keys = [key, "robot_state"]
+        self.obs_shapes = {key: (1,), "robot_state": (16,)}
         one = lambda d: {"min": -np.ones(d, np.float32), "max": np.ones(d, np.float32),
                          "mean": np.zeros(d, np.float32), "std": np.ones(d, np.float32)}
         self.normalizers = nn.ModuleDict({"actions": MinMaxNormalizer(one(10))})  # identity map
@@ -36,7 +37,7 @@ class GaussianExpert(nn.Module):
         return {k: obs[k].float() for k in self.obs_keys}
 
     def conditions(self, nobs):
-        return [nobs["features_x"].flatten(1)] * len(self.subpolicies)
+        return [nobs[self.key].flatten(1)] * len(self.subpolicies)
 
     def eps_subpolicies(self, a_k, k, conds):
         ab = self.schedule.alphas_cumprod.float()[k].view(-1, 1, 1)
@@ -211,3 +212,53 @@ def test_manifest_with_a_state_prior_round_trips_and_checks_the_prior(trained_sp
         load_policy(m)
     with pytest.raises(ConsensusError, match="must be a state expert"):
         ComposedPolicy([load_expert(pa), load_expert(pb)], weights=[0.5, 0.5], prior=load_expert(pa))
+
+
+def _gated_pair(gate: bool, prior: bool = False) -> ComposedPolicy:
+    from pathlib import Path
+    files = [ExpertFile(expert=GaussianExpert(mu, 0.2, key=k), path=Path(f"{k}.st"), sha256=k)
+             for mu, k in ((-0.2, "features_x"), (0.3, "features_y"))]
+    return ComposedPolicy(files, weights=[0.5, 0.5], sampler=SamplerConfig("ddpm"), gate_silent=gate,
+                          prior=_gaussian_prior(0.2, 0.2) if prior else None)
+
+
+def _half_silent(B: int, x_silent: bool = False) -> dict:
+    """features_y is all zeros in the first half of the batch; features_x is zero only when x_silent."""
+    y = np.ones((B, 2, 1), np.float32)
+    y[: B // 2] = 0.0
+    y[B // 2, 0] = 0.0  # one zero frame in the window is not silence
+    x = np.zeros((B, 2, 1), np.float32) if x_silent else np.ones((B, 2, 1), np.float32)
+    return {"features_x": x, "features_y": y, "robot_state": np.zeros((B, 2, 16), np.float32)}
+
+
+@pytest.mark.parametrize("prior", [False, True])
+def test_silence_gate_leaves_out_an_expert_whose_inputs_are_all_zero(prior):
+    obs, B = _half_silent(800), 800
+    both = (-0.2 + 0.3 - 0.2) if prior else 0.05  # Bayes (m1 + m2 - m0) with the prior, else the product mean
+    res = _gated_pair(True, prior).predict_chunk(obs, generator=torch.Generator().manual_seed(0))
+    gated, open_ = res.actions[: B // 2], res.actions[B // 2:]
+    assert abs(gated.mean() - (-0.2)) < 0.01  # the silent expert is out, and with one expert left c = 0
+    assert abs(open_.mean() - both) < 0.01
+    np.testing.assert_allclose(res.weights[: B // 2], [[1.0, 0.0]] * (B // 2), atol=1e-6)
+    np.testing.assert_allclose(res.weights[B // 2:], [[0.5, 0.5]] * (B // 2), atol=1e-6)
+    assert res.info["gated"] == ["features"]
+    # off by default: the silent expert pulls
+    res = _gated_pair(False, prior).predict_chunk(obs, generator=torch.Generator().manual_seed(0))
+    assert abs(res.actions[: B // 2].mean() - both) < 0.01 and "gated" not in res.info
+    # every expert silent: nothing is gated
+    res = _gated_pair(True, prior).predict_chunk(_half_silent(B, x_silent=True), generator=torch.Generator().manual_seed(0))
+    assert abs(res.actions[: B // 2].mean() - both) < 0.01 and res.info["gated"] == []
+
+
+def test_silence_gate_round_trips_through_the_manifest(trained_split_experts, tmp_path):
+    (pa, _, _), (pb, _, _) = trained_split_experts["a"], trained_split_experts["b"]
+    m = tmp_path / "policy.json"
+    write_manifest(m, [load_expert(pa), load_expert(pb)], weights=[0.5, 0.5])
+    assert "gate_silent" not in json.loads(m.read_text()) and not load_policy(m).gate_silent
+    write_manifest(m, [load_expert(pa), load_expert(pb)], weights=[0.5, 0.5], gate_silent=True)
+    assert json.loads(m.read_text())["gate_silent"] is True and load_policy(m).gate_silent
+    bad = json.loads(m.read_text())
+    bad["gate_silent"] = "yes"
+    m.write_text(json.dumps(bad))
+    with pytest.raises(ConsensusError, match="'gate_silent' must be true or false"):
+        load_policy(m)

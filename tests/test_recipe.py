@@ -81,6 +81,7 @@ def test_missing_section_is_named():
     (lambda d: d["policy"][3].update(init=["rgb"]), "policy[3].init"),  # one per modality
     (lambda d: d["policy"][3].update(init=["tactile", "rgb"]), "policy[3].init"),  # in the modalities' order
     (lambda d: d["policy"][2].update(init=["rgb", "tactile"]), "policy[2].init"),  # joint policies only
+    (lambda d: d["policy"][0].update(gate_silent=True), "policy[0].gate_silent"),  # one expert: nothing to gate
     (lambda d: d["evaluate"].update(seed=5), "evaluate.seed"),
     (lambda d: d["evaluate"].update(sampler="euler"), "evaluate.sampler"),
     (lambda d: d["robustness"]["conditions"].update(bad=["occlude-camera:rgb_top"]), "robustness.conditions.bad"),
@@ -125,6 +126,7 @@ def test_mini_recipe_end_to_end_resumes_and_reruns_only_dependents(tmp_path, one
     learned = json.loads((out / "policies" / "learned.json").read_text())
     assert learned["prior"]["path"] == "../experts/state.st" and "state prior divided out" in report
     assert "fine-tuned from the separately trained rgb + tactile experts" in report
+    assert learned["gate_silent"] is True and "silent experts gated out" in report
     assert (out / "plots" / "success.png").read_bytes()[:4] == b"\x89PNG"
     assert "| method |" in report and "| condition |" in report and "**total**" in report
     assert "## Targets" in report and "equal weights above RGB only" in report

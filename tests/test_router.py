@@ -139,8 +139,9 @@ def test_joint_training_writes_recomposable_experts_router_and_manifest(split_da
     policy = load_policy(run / "policy.json")
     assert policy.router is not None and len(policy.experts) == 2
     res = CliRunner().invoke(app, ["compose", str(run / "features_a.st"), str(run / "features_b.st"), "--weights", "1,3",
-                                   "--out", str(tmp_path / "manual.json")])
+                                   "--out", str(tmp_path / "manual.json"), "--gate-silent"])
     assert res.exit_code == 0 and "normalized to sum to one: 0.25, 0.75" in res.output
+    assert "silent experts gated out" in " ".join(res.output.split()) and load_policy(tmp_path / "manual.json").gate_silent
     res = CliRunner().invoke(app, ["compose", str(run / "features_a.st"), str(run / "features_b.st"), "--router",
                                    str(run / "policy.router.st"), "--out", str(tmp_path / "bound.json")])
     assert res.exit_code == 0, res.output

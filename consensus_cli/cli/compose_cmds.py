@@ -41,6 +41,8 @@ def compose_cmd(
     prior: Optional[Path] = typer.Option(None, "--prior", help="State expert (train-expert --modality state) divided out of the product: "
                                          "eps = (1+c) sum_i w_i eps_i - c eps_state, c = strength (N-1). Extension, not the paper's."),
     prior_strength: float = typer.Option(1.0, "--prior-strength", help="lambda in [0, 1] for --prior (1: Bayes' rule at equal weights)."),
+    gate_silent: bool = typer.Option(False, "--gate-silent", help="Leave an expert out of a chunk while all its own inputs "
+                                     "are exactly zero (tactile before contact); the other weights renormalize. Extension."),
     steps: int = typer.Option(300, help="Router training steps (--router learned)."),
     batch_size: int = typer.Option(32, "--batch-size"),
     lr: float = typer.Option(1e-3, help="Router learning rate."),
@@ -73,7 +75,8 @@ def compose_cmd(
         values, changed = normalize_weights(parse_weights(weights, len(files)), len(files))
         if changed:
             out.print(f"weights normalized to sum to one: {', '.join(f'{v:.4g}' for v in values)}")
-        write_manifest(out_path, files, weights=values, sampler=smp, n_action_steps=n_action_steps, action_stats=stats, **pkw)
+        write_manifest(out_path, files, weights=values, sampler=smp, n_action_steps=n_action_steps, action_stats=stats,
+                       gate_silent=gate_silent, **pkw)
         desc = ", ".join(f"{f.modality} {v:.3g}" for f, v in zip(files, values))
     elif router == "learned":
         from consensus_cli.training.train_composed import train_router
@@ -83,7 +86,7 @@ def compose_cmd(
         files, r, result = train_router(experts, data, router_path, variant=variant, train_cfg=tcfg,
                                         console=console, show_progress=not quiet, **pkw)
         write_manifest(out_path, files, router_path=router_path, router_variant=variant, sampler=smp,
-                       n_action_steps=n_action_steps, action_stats=stats, **pkw)
+                       n_action_steps=n_action_steps, action_stats=stats, gate_silent=gate_silent, **pkw)
         from consensus_cli.training.train_composed import DEAD_ROUTER_SPREAD
 
         w = result.history[-1].get("weights") if result.history else None
@@ -99,10 +102,12 @@ def compose_cmd(
         router_path = Path(router)
         r, meta = load_router(router_path, files)
         write_manifest(out_path, files, router_path=router_path, router_variant=meta.get("variant"), sampler=smp,
-                       n_action_steps=n_action_steps, action_stats=stats, **pkw)
+                       n_action_steps=n_action_steps, action_stats=stats, gate_silent=gate_silent, **pkw)
         desc = f"router {router_path} ({meta.get('variant')})"
     if prior_file is not None:
         desc += f"; prior {prior} at strength {prior_strength:g}"
+    if gate_silent:
+        desc += "; silent experts gated out"
     out.print(f"wrote {out_path}: {len(files)} experts ({', '.join(f.modality for f in files)}), {desc}")
     next_step(f"consensus rollout {out_path}   |   consensus importance {out_path} --noise-sigma 0.1")
 

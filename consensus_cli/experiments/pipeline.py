@@ -122,7 +122,7 @@ def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant:
 
 def _compose(out: Path, *, name: str, experts: list[str], weights: list[float] | None, router: str | None,
              variant: str | None, sampler: str, sampler_steps: int, n_action_steps: int, eta: float = 0.0,
-             prior: str | None = None, prior_strength: float = 1.0) -> dict:
+             prior: str | None = None, prior_strength: float = 1.0, gate_silent: bool = False) -> dict:
     from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.policy.manifest import check_compatible, normalize_weights, write_manifest
@@ -132,7 +132,7 @@ def _compose(out: Path, *, name: str, experts: list[str], weights: list[float] |
     check_compatible(files + ([pf] if pf else []))
     smp = SamplerConfig(sampler, sampler_steps, eta)
     path = out / "policies" / f"{name}.json"
-    pkw = dict(prior=pf, prior_strength=prior_strength)
+    pkw = dict(prior=pf, prior_strength=prior_strength, gate_silent=gate_silent)
     if router is None:
         values, _ = normalize_weights(weights, len(files))
         write_manifest(path, files, weights=values, sampler=smp, n_action_steps=n_action_steps, **pkw)
@@ -248,6 +248,8 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
                     variant=p.variant if router else None, **sampler, n_action_steps=ev.n_action_steps)
         if p.prior:
             comp.update(prior=prior_file[0], prior_strength=p.prior_strength)
+        if p.gate_silent:  # only when set, so older runs stay up to date
+            comp.update(gate_silent=True)
         steps.append(Step(f"compose:{p.name}", "compose", comp, files + prior_file + ([router] if router else []),
                           [f"policies/{p.name}.json"], _compose, comp))
     ev_sec = {"task": recipe.task, "episodes": ev.episodes, "seed": ev.seed, "env": ev.env}

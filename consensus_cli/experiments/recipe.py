@@ -80,6 +80,7 @@ class PolicySpec:
     weights: list[float] = field(default_factory=list)  # kind manual
     prior: str = ""  # kinds manual, router: a [[train]] entry with modality "state", divided out of the product
     prior_strength: float = 1.0
+    gate_silent: bool = False  # kinds manual, router: leave silent experts out of a chunk (extension)
     variant: str = "modality"  # router variant (router, joint)
     steps: int = 0  # router / joint training steps
     batch_size: int = 32
@@ -305,6 +306,8 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
             _check(next(t for t in train if t.name == p.prior).modality == "state", f"{w}.prior",
                    f"names {p.prior!r}, which is not a state expert (modality = \"state\")")
             _check(0.0 <= p.prior_strength <= 1.0, f"{w}.prior_strength", f"must be in [0, 1], got {p.prior_strength}")
+        if p.gate_silent:
+            _check(p.kind in ("manual", "router"), f"{w}.gate_silent", f"applies to manual and router policies, not {p.kind!r}")
         if p.kind == "manual":
             _check(len(p.weights) == len(p.experts), f"{w}.weights",
                    f"needs one weight per expert ({len(p.experts)}), got {len(p.weights)}")

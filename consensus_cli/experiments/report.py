@@ -38,6 +38,7 @@ def describe(p: PolicySpec, recipe: Recipe) -> str:
         return f"{t.modality} expert (K={t.K})"
 
     prior = f", state prior divided out (strength {p.prior_strength:g})" if p.prior else ""
+    prior += ", silent experts gated out" if p.gate_silent else ""
     if p.kind == "expert":
         return tr(p.expert) + " alone"
     if p.kind == "manual":

@@ -9,6 +9,14 @@ values or a learned router, computed once per chunk from the observation history
 Experts whose modality is missing at run time (key absent, or flagged failed) are dropped and the
 remaining weights renormalized.
 
+Silence gate (an extension, off unless a manifest sets "gate_silent"). An expert whose own inputs (all
+its keys but the robot state) are exactly zero over the whole observation window, as a tactile pad is
+before contact, is left out of that chunk's composition, per sample, and the remaining weights
+renormalize, just as for a missing sensor. A silent modality carries no evidence, but its expert still
+predicts a (state-only) action, and in the product that prediction pulls on the others. The gate reads
+the raw observations, so noise added to a normalized input (the importance analysis) does not open it.
+When every expert of a sample is silent, none is gated.
+
 Prior correction (an extension, off unless a manifest names a prior expert). Every modality expert
 also reads the robot state, so the product prod_i p_i(a | m_i, s) counts the state evidence p(a | s)
 once per expert. If the modalities are conditionally independent given (a, s), Bayes' rule gives
@@ -35,6 +43,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.diffusion import SamplerConfig, sample
 from consensus_cli.errors import ConsensusError
 from consensus_cli.policy.expert import ModalityExpert, to_tensors
@@ -67,9 +76,19 @@ def check_prior(prior: ExpertFile | None, strength: float) -> None:
                              "a prior must be a state expert (`consensus train-expert --modality state`)")
 
 
-def prior_corrected(eps: Tensor, eps_prior: Tensor, c: float) -> Tensor:
+def prior_corrected(eps: Tensor, eps_prior: Tensor, c: float | Tensor) -> Tensor:
     """(1 + c) sum_i w_i eps_i - c eps_0, with c = strength x (N - 1): see the module docstring."""
     return (1.0 + c) * eps - c * eps_prior
+
+
+def gate_weights(weights: list[Tensor], silent: Tensor) -> tuple[list[Tensor], Tensor]:
+    """Zero the weights of silent experts, per sample, and renormalize; samples whose remaining weight
+    would be zero keep their weights. ``silent`` is (B, N) bool; returns the weights and the (B, N) gate."""
+    mass = torch.stack([wi.sum(-1) for wi in weights], -1)  # (B, N)
+    gate = silent & ((mass * (~silent)).sum(-1, keepdim=True) > 0)
+    w = [wi * (~gate[:, i:i + 1]).to(wi.dtype) for i, wi in enumerate(weights)]
+    total = sum(wi.sum(-1) for wi in w)
+    return [wi / total.unsqueeze(-1) for wi in w], gate
 
 
 def renormalize(weights: list[Tensor], keep: Sequence[bool]) -> list[Tensor]:
@@ -87,7 +106,7 @@ class ComposedPolicy:
     def __init__(self, experts: Sequence[ExpertFile], weights: Sequence[float] | None = None, router=None,
                  sampler: SamplerConfig = SamplerConfig("ddim", 16), n_action_steps: int | None = None,
                  device: str = "cpu", manifest_path: Path | None = None, prior: ExpertFile | None = None,
-                 prior_strength: float = 1.0):
+                 prior_strength: float = 1.0, gate_silent: bool = False):
         if not experts:
             raise ConsensusError("a composed policy needs at least one expert")
         if (weights is None) == (router is None):
@@ -108,6 +127,7 @@ class ComposedPolicy:
         check_prior(prior, prior_strength)
         self.prior = None if prior is None else prior.expert
         self.prior_strength = float(prior_strength)
+        self.gate_silent = bool(gate_silent)
         self.sampler = sampler
         self.device = device
         self.manifest_path = manifest_path
@@ -137,11 +157,24 @@ class ComposedPolicy:
         return [all(k in obs_keys for k in e.obs_keys) and not (set(e.cfg.modalities) & self.failed)
                 for e in self.experts]
 
-    def _subpolicy_weights(self, embeddings: list[Tensor | None], keep: list[bool], k: Tensor | None, B: int):
+    def silent(self, obs: dict[str, np.ndarray], keep: Sequence[bool]) -> np.ndarray:
+        """(B, N): expert i's own inputs are all exactly zero over sample b's observation window."""
+        B = next(iter(obs.values())).shape[0]
+        out = np.zeros((B, len(self.experts)), dtype=bool)
+        for i, (e, kp) in enumerate(zip(self.experts, keep)):
+            own = [k for k in e.obs_keys if k != ROBOT_STATE_KEY]
+            if kp and own:
+                out[:, i] = np.logical_and.reduce([~np.any(obs[k].reshape(B, -1), axis=1) for k in own])
+        return out
+
+    def _subpolicy_weights(self, embeddings: list[Tensor | None], keep: list[bool], k: Tensor | None, B: int,
+                           silent: Tensor | None = None):
         if self.router is None:
             w = [wi.to(self.device).expand(B, -1) for wi in manual_subpolicy_weights(self.weights, self.experts)]
-            return renormalize(w, keep)
-        return self.router(embeddings, k=k, available=keep)
+            w = renormalize(w, keep)
+        else:
+            w = self.router(embeddings, k=k, available=keep)
+        return w if silent is None else gate_weights(w, silent)[0]
 
     # --- sampling -----------------------------------------------------------------------------------
     @torch.no_grad()
@@ -167,14 +200,23 @@ class ComposedPolicy:
                 nobs = {key: transform(key, x) for key, x in nobs.items()}
             conds.append(e.conditions(nobs))
         embeddings = [None if c is None else ModalityExpert.embedding(c) for c in conds]
+        silent = None
+        if self.gate_silent:
+            silent = torch.as_tensor(self.silent(obs, keep), device=self.device)
+            mass = ([torch.full((B, 1), float(kp), device=self.device) for kp in keep] if self.router is not None  # softmax: > 0
+                    else renormalize([torch.full((B, 1), w, device=self.device) for w in self.weights], keep))
+            silent = gate_weights(mass, silent)[1]  # only where an expert with weight is left
         timestep_router = self.router is not None and self.router.per_step
-        fixed = None if timestep_router else self._subpolicy_weights(embeddings, keep, None, B)
+        fixed = None if timestep_router else self._subpolicy_weights(embeddings, keep, None, B, silent)
         first: list = []
-        c_prior = self.prior_strength * (sum(keep) - 1) if self.prior is not None else 0.0
-        prior_cond = self.prior.conditions(self.prior.normalize_obs(tens)) if c_prior > 0 else None
+        in_use = torch.full((B,), float(sum(keep)), device=self.device)
+        if silent is not None:
+            in_use = in_use - silent.sum(-1)
+        c_prior = self.prior_strength * (in_use - 1) if self.prior is not None else torch.zeros(B, device=self.device)
+        prior_cond = self.prior.conditions(self.prior.normalize_obs(tens)) if bool(torch.any(c_prior > 0)) else None
 
         def eps_fn(a_k: Tensor, k: Tensor) -> Tensor:
-            w = fixed if fixed is not None else self._subpolicy_weights(embeddings, keep, k, B)
+            w = fixed if fixed is not None else self._subpolicy_weights(embeddings, keep, k, B, silent)
             if not first:
                 first.append(w)
             out = torch.zeros_like(a_k)
@@ -183,8 +225,8 @@ class ComposedPolicy:
                     continue
                 eps_ij = e.eps_subpolicies(a_k, k, c)  # (K, B, T, A)
                 out = out + torch.einsum("bk,kbta->bta", wi, eps_ij)  # sum_ij w_ij eps_ij
-            if prior_cond is not None:  # (1 + c) sum_ij w_ij eps_ij - c eps_0
-                out = prior_corrected(out, self.prior.eps(a_k, k, prior_cond), c_prior)
+            if prior_cond is not None:  # (1 + c) sum_ij w_ij eps_ij - c eps_0, c per sample
+                out = prior_corrected(out, self.prior.eps(a_k, k, prior_cond), c_prior.view(B, 1, 1))
             return out
 
         a0 = sample(eps_fn, (B, self.horizon, self.action_dim), self.schedule, self.sampler,
@@ -194,8 +236,10 @@ class ComposedPolicy:
         sub = [wi.cpu().numpy() for wi in w0]
         per_expert = np.stack([s.sum(-1) for s in sub], -1)
         info = {"weights": dict(zip(self.modalities, per_expert[0].round(4).tolist()))}
-        if c_prior > 0:
-            info["prior_coefficient"] = round(c_prior, 4)
+        if self.prior is not None and float(c_prior[0]) > 0:
+            info["prior_coefficient"] = round(float(c_prior[0]), 4)
+        if silent is not None:
+            info["gated"] = [m for m, g in zip(self.modalities, silent[0].tolist()) if g]
         if dropped:
             info["dropped"] = dropped
             info["note"] = f"dropped {', '.join(dropped)} (missing or failed); remaining weights renormalized"

@@ -7,10 +7,12 @@
               | {"mode": "router", "path": "policy.router.st", "sha256": "...", "variant": "modality"},
      "sampler": {"kind": "ddim", "steps": 16}, "n_action_steps": 8,
      "action_stats": null | {"source": "demos.h5", "min": [...], "max": [...]},
-     "prior": absent | {"path": "state.st", "sha256": "...", "strength": 1.0}}
+     "prior": absent | {"path": "state.st", "sha256": "...", "strength": 1.0},
+     "gate_silent": absent | true}
 
 `prior` (an extension, see composed.py) names a state-only expert whose prediction is divided out of
-the product of the experts.
+the product of the experts. `gate_silent` (an extension, see composed.py) leaves an expert out of a
+chunk while all its own inputs are exactly zero.
 """
 
 from __future__ import annotations
@@ -104,7 +106,7 @@ def write_manifest(path: str | os.PathLike, experts: Sequence[ExpertFile], *, we
                    router_path: str | os.PathLike | None = None, router_variant: str | None = None,
                    sampler: SamplerConfig = SamplerConfig("ddim", 16), n_action_steps: int = 8,
                    action_stats: dict | None = None, prior: ExpertFile | None = None,
-                   prior_strength: float = 1.0) -> dict:
+                   prior_strength: float = 1.0, gate_silent: bool = False) -> dict:
     path = Path(path)
     base = path.parent if str(path.parent) else Path(".")
     if (weights is None) == (router_path is None):
@@ -122,6 +124,8 @@ def write_manifest(path: str | os.PathLike, experts: Sequence[ExpertFile], *, we
     }
     if prior is not None:
         manifest["prior"] = {"path": _rel(prior.path, base), "sha256": prior.sha256, "strength": float(prior_strength)}
+    if gate_silent:
+        manifest["gate_silent"] = True
     write_json_atomic(path, manifest)
     return manifest
 
@@ -196,8 +200,11 @@ def load_manifest_policy(path: str | os.PathLike, device: str = "cpu"):
     except (TypeError, ValueError) as e:
         raise ConsensusError(f"manifest '{path}': bad sampler {m['sampler']} ({e})") from None
     w = m["weights"]
+    gate = m.get("gate_silent", False)
+    if not isinstance(gate, bool):
+        raise ConsensusError(f"manifest '{path}': 'gate_silent' must be true or false, got {gate!r}")
     kw = dict(sampler=sampler, n_action_steps=m.get("n_action_steps"), device=device, manifest_path=Path(path),
-              prior=prior, prior_strength=strength if prior is not None else 1.0)
+              prior=prior, prior_strength=strength if prior is not None else 1.0, gate_silent=gate)
     if w.get("mode") == "manual":
         values, _ = normalize_weights(w["values"], len(experts))
         return ComposedPolicy(experts, weights=values, **kw)
