@@ -232,7 +232,7 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
         lines += ["## Robustness", "",
                   f"{rob.episodes} episodes per condition from seed {rob.seed}; delta against the same policy unperturbed"
                   + (" (same seeds)." if rob.seed == ev.seed and rob.episodes == ev.episodes else
-                     " (note: the unperturbed run used other seeds or episode counts)."), "",
+                     ", on the seeds both ran."), "",
                   "| condition | perturbations | policy | success (95% CI) | delta vs unperturbed | source |",
                   "|---|---|---|---|---|---|"]
         rates_rc: dict[tuple[str, str], float] = {}
@@ -246,7 +246,15 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
                     continue
                 rates_rc[(name, cond)] = r["success_rate"]
                 b = base.get(name)
-                delta = f"{r['success_rate'] - b['success_rate']:+.2f}" if b else "–"
+                delta = "–"
+                if b:  # on the seeds both ran, when they share any (a 10-episode condition vs the 50-episode run)
+                    sr, sb = _per_seed(r), _per_seed(b)
+                    common = sorted(set(sr) & set(sb))
+                    if common:
+                        d = (sum(sr[k] for k in common) - sum(sb[k] for k in common)) / len(common)
+                        delta = f"{d:+.2f} ({sum(sb[k] for k in common)}/{len(common)} unperturbed on these seeds)"
+                    else:
+                        delta = f"{r['success_rate'] - b['success_rate']:+.2f}"
                 lines.append(f"| {cond} | `{' '.join(specs)}` | {name} | {_success(r)} | {delta} | [{rel}]({rel}) |")
         for name in pols:
             if name in base:
