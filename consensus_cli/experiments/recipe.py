@@ -308,6 +308,7 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
             _check(0.0 <= p.prior_strength <= 1.0, f"{w}.prior_strength", f"must be in [0, 1], got {p.prior_strength}")
         if p.gate_silent:
             _check(p.kind in ("manual", "router"), f"{w}.gate_silent", f"applies to manual and router policies, not {p.kind!r}")
+        _check(not p.init or p.kind == "joint", f"{w}.init", f"applies to joint policies, not {p.kind!r}")
         if p.kind == "manual":
             _check(len(p.weights) == len(p.experts), f"{w}.weights",
                    f"needs one weight per expert ({len(p.experts)}), got {len(p.weights)}")
@@ -338,8 +339,6 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
                     _check(t.fusion == "none" and t.modality == m, f"{w}.init",
                            f"names {e!r} (modality {t.modality!r}{', fusion ' + t.fusion if t.fusion != 'none' else ''}) "
                            f"in the place of modality {m!r}: list modality experts in the order of modalities")
-        elif p.init:
-            _check(False, f"{w}.init", f"applies to joint policies, not {p.kind!r}")
 
     ev = _build(EvalSpec, doc["evaluate"], "evaluate")
     _check(ev.episodes >= 1, "evaluate.episodes", f"must be >= 1, got {ev.episodes}")

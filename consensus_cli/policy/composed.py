@@ -200,13 +200,12 @@ class ComposedPolicy:
                 nobs = {key: transform(key, x) for key, x in nobs.items()}
             conds.append(e.conditions(nobs))
         embeddings = [None if c is None else ModalityExpert.embedding(c) for c in conds]
-        silent = None
-        if self.gate_silent:
-            silent = torch.as_tensor(self.silent(obs, keep), device=self.device)
-            mass = ([torch.full((B, 1), float(kp), device=self.device) for kp in keep] if self.router is not None  # softmax: > 0
-                    else renormalize([torch.full((B, 1), w, device=self.device) for w in self.weights], keep))
-            silent = gate_weights(mass, silent)[1]  # only where an expert with weight is left
         timestep_router = self.router is not None and self.router.per_step
+        silent = None
+        if self.gate_silent:  # the gate, fixed per chunk: silent experts, where an expert with weight is left
+            k0 = torch.zeros(B, dtype=torch.long, device=self.device) if timestep_router else None
+            _, silent = gate_weights(self._subpolicy_weights(embeddings, keep, k0, B),
+                                     torch.as_tensor(self.silent(obs, keep), device=self.device))
         fixed = None if timestep_router else self._subpolicy_weights(embeddings, keep, None, B, silent)
         first: list = []
         in_use = torch.full((B,), float(sum(keep)), device=self.device)
