@@ -201,12 +201,13 @@ class ComposedPolicy:
             conds.append(e.conditions(nobs))
         embeddings = [None if c is None else ModalityExpert.embedding(c) for c in conds]
         timestep_router = self.router is not None and self.router.per_step
+        fixed = None if timestep_router else self._subpolicy_weights(embeddings, keep, None, B)
         silent = None
         if self.gate_silent:  # the gate, fixed per chunk: silent experts, where an expert with weight is left
-            k0 = torch.zeros(B, dtype=torch.long, device=self.device) if timestep_router else None
-            _, silent = gate_weights(self._subpolicy_weights(embeddings, keep, k0, B),
-                                     torch.as_tensor(self.silent(obs, keep), device=self.device))
-        fixed = None if timestep_router else self._subpolicy_weights(embeddings, keep, None, B, silent)
+            ref = fixed if fixed is not None else self._subpolicy_weights(
+                embeddings, keep, torch.zeros(B, dtype=torch.long, device=self.device), B)
+            gated, silent = gate_weights(ref, torch.as_tensor(self.silent(obs, keep), device=self.device))
+            fixed = gated if fixed is not None else None
         first: list = []
         in_use = torch.full((B,), float(sum(keep)), device=self.device)
         if silent is not None:
