@@ -155,3 +155,76 @@ def test_mini_recipe_end_to_end_resumes_and_reruns_only_dependents(tmp_path, one
     # a step name that does not exist is a one-line error
     res = runner.invoke(app, ["run", str(MINI), "--out", str(out), "--only", "train:lidar"])
     assert res.exit_code == 2 and "train:lidar" in res.output
+
+
+PUZZLE_MINI = """
+name = "puzzle_mini"
+task = "puzzle-insertion"
+workers = 1
+
+[collect]
+episodes = 2
+seed = 0
+
+[[train]]
+name = "rgb"
+modality = "rgb"
+K = 1
+size = "tiny"
+steps = 6
+batch_size = 4
+
+[[train]]
+name = "tactile"
+modality = "tactile"
+K = 1
+size = "tiny"
+steps = 6
+batch_size = 4
+
+[[policy]]
+name = "rgb_only"
+kind = "expert"
+expert = "rgb"
+
+[[policy]]
+name = "equal"
+kind = "manual"
+experts = ["rgb", "tactile"]
+weights = [0.5, 0.5]
+
+[evaluate]
+episodes = 1
+seed = 1000
+sampler = "ddim"
+sampler_steps = 2
+env = { time_limit_s = 1.0 }
+
+[robustness]
+policies = ["equal"]
+[robustness.conditions]
+snatch = ["snatch"]
+
+[importance]
+policy = "equal"
+episodes = 1
+draws = 1
+stride = 4
+max_steps = 8
+"""
+
+
+def test_recipe_runs_on_another_task(tmp_path, one_thread):
+    """The pipeline is generic over tasks: the puzzle's own sub-tasks reach the results and the report."""
+    recipe = tmp_path / "puzzle_mini.toml"
+    recipe.write_text(PUZZLE_MINI)
+    out = tmp_path / "run"
+    res = CliRunner().invoke(app, ["run", str(recipe), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    r = json.loads((out / "results" / "equal.json").read_text())
+    assert r["task"] == "puzzle_insertion" and r["time_limit_s"] == pytest.approx(1.0)
+    assert list(r["subtask_rates"]) == ["touched", "goat_picked", "goat_placed", "goat_inserted", "cow_picked",
+                                        "cow_placed", "cow_inserted"]
+    assert (out / "results" / "robustness" / "equal__snatch.json").is_file()
+    report = (out / "report.md").read_text()
+    assert "goat_inserted" in report and "puzzle_insertion" in report

@@ -15,7 +15,7 @@ DEFAULT_COLLECT_EPISODES = 10  # small, for a quick first dataset; the paper's m
 
 
 def collect(
-    task: str = typer.Option("occluded-marker", "--task", help="task name (alias: occluded-marker)"),
+    task: str = typer.Option("occluded-marker", "--task", help="task: occluded-marker or puzzle-insertion"),
     episodes: int = typer.Option(DEFAULT_COLLECT_EPISODES, "--episodes", "-n",
                                  help=f"successful demonstrations to keep (default {DEFAULT_COLLECT_EPISODES}; the paper used 80)"),
     out: Path = typer.Option(Path("demos.h5"), "--out", "-o", help="dataset to write (HDF5, robomimic layout)"),
@@ -55,7 +55,7 @@ def collect(
 
 
 def render(
-    task: str = typer.Option("occluded-marker", "--task"),
+    task: str = typer.Option("occluded-marker", "--task", help="task: occluded-marker or puzzle-insertion"),
     seed: int = typer.Option(3, "--seed"),
     out: Path = typer.Option(Path("frame.png"), "--out", "-o", help="PNG to write"),
     steps: int = typer.Option(0, "--steps", help="scripted-expert steps to run before rendering"),
@@ -65,12 +65,6 @@ def render(
 
     frame = render_task_frame(task, seed, out, steps=steps)
     typer.echo(f"wrote {out} ({frame.shape[1]}x{frame.shape[0]})")
-
-
-def _scripted_policy():
-    from consensus_cli.sim.scripted import ScriptedExpert
-
-    return ScriptedExpert()
 
 
 def rollout(
@@ -98,8 +92,10 @@ def rollout(
 
     parse_perturbations(perturb)  # fail fast on a bad spec, before loading anything
     if policy == "scripted":
-        factory = _scripted_policy
-        pol_task, train_seeds = "occluded_marker", None
+        from consensus_cli.sim import canonical_task, scripted_expert
+
+        pol_task, train_seeds = canonical_task(task or "occluded-marker"), None
+        factory = functools.partial(scripted_expert, pol_task)
     else:
         if not Path(policy).exists():
             raise ConsensusError(f"policy file {policy} not found: pass a manifest (.json) or expert file (.st)")
@@ -110,7 +106,7 @@ def rollout(
         factory = functools.partial(load_policy, policy, device="cpu")
     use_task = task or pol_task
     if not use_task:
-        raise ConsensusError("the policy does not say which task it was trained on: pass --task occluded-marker")
+        raise ConsensusError("the policy does not say which task it was trained on: pass --task (occluded-marker or puzzle-insertion)")
     console = Console(stderr=True)
     with Progress(TextColumn("rollout"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[note]}"),
                   TimeElapsedColumn(), console=console, transient=True) as prog:

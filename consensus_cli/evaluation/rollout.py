@@ -24,7 +24,7 @@ import numpy as np
 
 from consensus_cli.errors import ConsensusError
 
-SUBTASK_KEYS = ("reached", "touched", "grasped", "lifted")
+SUBTASK_KEYS = ("reached", "touched", "grasped", "lifted")  # the occluded marker's; tasks name their own
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -102,6 +102,14 @@ class RolloutSummary:
     def successes(self) -> int:
         return sum(e.success for e in self.episodes)
 
+    @property
+    def subtask_keys(self) -> list[str]:
+        """The sub-task flags the episodes report, in the task's order."""
+        keys: list[str] = []
+        for e in self.episodes:
+            keys += [k for k in e.subtasks if k not in keys]
+        return keys
+
     def to_dict(self) -> dict:
         n = self.n
         lo, hi = wilson_interval(self.successes, n)
@@ -114,8 +122,8 @@ class RolloutSummary:
             "success_rate": self.successes / n if n else 0.0,
             "success_ci95": [lo, hi],
             "mean_completion_time_s": float(np.mean([e.completion_time_s for e in self.episodes])) if n else None,
-            "subtask_rates": {k: float(np.mean([e.subtasks.get(k, False) for e in self.episodes])) if n else 0.0
-                              for k in SUBTASK_KEYS},
+            "subtask_rates": {k: float(np.mean([e.subtasks.get(k, False) for e in self.episodes]))
+                              for k in self.subtask_keys},
             "per_episode": [e.to_dict() for e in self.episodes],
         }
 
@@ -177,7 +185,7 @@ def run_episode(env, policy, seed: int, *, record_frames: bool = False, options:
     result = EpisodeResult(
         seed=int(seed), success=success,
         completion_time_s=float(info["sim_time_s"]) if success else float(limit), steps=steps,
-        subtasks={k: bool(info.get(k, False)) for k in SUBTASK_KEYS},
+        subtasks={k: bool(info.get(k, False)) for k in getattr(base.task, "subtask_keys", SUBTASK_KEYS)},
         events=list(info.get("perturbation_events", [])), policy_info=policy_info, error=error,
     )
     return result, frames

@@ -1,10 +1,10 @@
 """Simulation: a UR5e with tactile pads and side cameras in pybullet, tasks, scripted experts.
 
-Public entry points: :func:`make_env`, :func:`canonical_task`, :func:`benchmark_env`;
-``gymnasium.make("consensus/OccludedMarker-v0")`` after importing this package.
+Public entry points: :func:`make_env`, :func:`canonical_task`, :func:`scripted_expert`, :func:`benchmark_env`;
+``gymnasium.make("consensus/OccludedMarker-v0")`` (or ``PuzzleInsertion-v0``) after importing this package.
 """
 
-from consensus_cli.sim.registry import ALIASES, TASKS, canonical_task, make_env, register_all
+from consensus_cli.sim.registry import ALIASES, TASKS, canonical_task, make_env, register_all, scripted_expert
 
 register_all()
 
@@ -16,4 +16,4 @@ def benchmark_env(steps: int = 200, task: str = "occluded_marker", seed: int = 0
     return _bench(steps=steps, task=task, seed=seed)
 
 
-__all__ = ["ALIASES", "TASKS", "benchmark_env", "canonical_task", "make_env", "register_all"]
+__all__ = ["ALIASES", "TASKS", "benchmark_env", "canonical_task", "make_env", "register_all", "scripted_expert"]

@@ -13,11 +13,10 @@ def benchmark_env(steps: int = 200, task: str = "occluded_marker", seed: int = 0
     Returns ``{"steps": n, "seconds": s, "steps_per_s": n/s, "ms_per_step": ..., "resets": k}``;
     reset time is excluded (it is timed separately as ``ms_per_reset``). Single process, so one core.
     """
-    from consensus_cli.sim.registry import make_env
-    from consensus_cli.sim.scripted import ScriptedExpert
+    from consensus_cli.sim.registry import make_env, scripted_expert
 
     env = make_env(task)
-    expert = ScriptedExpert()
+    expert = scripted_expert(task)
     expert.attach_env(env)
     step_time = reset_time = 0.0
     resets, done, n, ep = 0, True, 0, 0

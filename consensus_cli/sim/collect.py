@@ -93,7 +93,7 @@ def collect_demos(task: str, episodes: int, seed: int = 0, *, workers: int = 1, 
     kept = sorted(kept, key=lambda r: r["seed"])[:episodes]
     eps = [
         Episode(obs=r["obs"], actions=r["actions"], rewards=r["rewards"], dones=r["dones"], states=r["states"],
-                attrs={"seed": int(r["seed"]), "completion_time_s": float(r["completion_time_s"]), "probes": int(r["probes"])})
+                attrs={"seed": int(r["seed"]), "completion_time_s": float(r["completion_time_s"]), **r["expert_stats"]})
         for r in kept
     ]
     probe = make_env(task, **env_kwargs)

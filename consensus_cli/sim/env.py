@@ -54,6 +54,24 @@ class SimConfig:
         return dataclasses.asdict(self)
 
 
+def split_overrides(task_label: str, config: Any, sim: "SimConfig | None", renderer: str | None,
+                    overrides: dict) -> tuple[Any, "SimConfig"]:
+    """Apply keyword overrides to a task config (a dataclass) and the SimConfig; unknown names are refused.
+
+    ``renderer="egl"`` renders the cameras with the EGL plugin instead of TinyRenderer (CPU)."""
+    if renderer is not None:
+        base = sim or SimConfig()
+        sim = dataclasses.replace(base, camera=dataclasses.replace(base.camera, renderer=renderer))
+    task_fields = {f.name for f in dataclasses.fields(config)}
+    sim_fields = {f.name for f in dataclasses.fields(SimConfig)}
+    unknown = set(overrides) - task_fields - sim_fields
+    if unknown:
+        raise ConsensusError(f"unknown {task_label} option(s) {sorted(unknown)}; valid: {sorted(task_fields | sim_fields)}")
+    config = dataclasses.replace(config, **{k: v for k, v in overrides.items() if k in task_fields})
+    sim = dataclasses.replace(sim or SimConfig(), **{k: v for k, v in overrides.items() if k in sim_fields})
+    return config, sim
+
+
 class Task(Protocol):
     """What a task supplies to :class:`ManipulationEnv`."""
 
@@ -61,6 +79,8 @@ class Task(Protocol):
     time_limit_s: float
     workspace_min: tuple[float, float, float]
     workspace_max: tuple[float, float, float]
+    subtask_keys: tuple[str, ...]  # the sub-task flags evaluate() reports, in the order tables show them
+    safe_z: float  # a TCP height from which the gripper can move anywhere without hitting the scene
 
     def sample_layout(self, rng: np.random.Generator) -> Any: ...
 
@@ -71,6 +91,10 @@ class Task(Protocol):
     def evaluate(self, env: "ManipulationEnv") -> dict[str, bool]: ...
 
     def privileged_state(self, client: int) -> dict[str, np.ndarray]: ...
+
+    def snatch(self, client: int, rng: np.random.Generator) -> str | None:
+        """Move the object being worked on elsewhere (the 'snatch' perturbation); describe the move,
+        or return None when there is nothing to snatch."""
 
     def config_dict(self) -> dict: ...
 

@@ -3,14 +3,16 @@
 Spec syntax: ``NAME[:ARG][@STEP]`` (repeatable on the command line, one perturbation each):
 
 =========================  ======================================================================
-``snatch[@N]``             after the first finger contact with the marker (at or after step N,
-                           default 0) the marker is moved to another, free slot of the container
+``snatch[@N]``             after the first finger contact with the object being worked on (at or
+                           after step N, default 0) the task moves it elsewhere: the marker to
+                           another, free slot of the container; a puzzle piece to another place
+                           in the pick area
 ``occlude-camera:CAM[@N]`` camera CAM (``rgb_left``/``rgb_right``, or ``left``/``right``) returns a
                            black image from step N on (default 0, i.e. from the reset observation);
                            its depth no longer reaches the point cloud (a card in front of the lens)
 ``reposition``             objects move between consecutive executions while the robot is not
                            reset: each episode starts where the previous one ended (gripper opened,
-                           raised above the rim if it was inside the container); runs serially
+                           raised to the task's safe height if it was below it); runs serially
 ``tactile-noise:SIGMA[@N]`` Gaussian noise N(0, SIGMA^2) on both tactile images, clipped to [0, 1]
 ``camera-noise:SIGMA[@N]``  Gaussian noise N(0, SIGMA^2) on every RGB image, in units of full
                            intensity (SIGMA=0.1 is 25.5 grey levels), clipped to [0, 255]
@@ -160,26 +162,18 @@ class PerturbedEnv(gym.Wrapper):
         base = self.base
         pos, R = base.robot.tcp_pose()
         pos = pos.copy()
-        pos[2] = max(pos[2], base.task.rim_z + 0.04)
+        pos[2] = max(pos[2], base.task.safe_z)
         from consensus_cli.sim.robot import rot6d_from_matrix
 
         self._last_tcp = (pos.tolist(), rot6d_from_matrix(R).tolist(), base.robot.joint_positions().tolist())
 
     def _snatch(self) -> None:
         base = self.base
-        task, rng = base.task, base.perturb_rng
-        cur = task.marker_slot_now(base.client)
-        occupied = {cur, task.layout.block_slot}
-        free = [s for s in range(task.config.n_slots) if s not in occupied]
-        if not free:
+        event = base.task.snatch(base.client, base.perturb_rng)
+        if event is None:
             return
-        slot = int(free[int(rng.integers(len(free)))])
-        c = task.config
-        off = (float(rng.uniform(-c.jitter_along, c.jitter_along)), float(rng.uniform(-c.jitter_across, c.jitter_across)),
-               float(rng.uniform(-c.jitter_yaw, c.jitter_yaw)))
-        task.move_marker(base.client, slot, off)
         self._snatched = True
-        self.events.append({"step": base.steps, "event": f"snatch marker to slot {slot}"})
+        self.events.append({"step": base.steps, "event": event})
 
     def _noisy(self, obs: dict) -> dict:
         base = self.base

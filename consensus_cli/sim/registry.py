@@ -1,6 +1,6 @@
 """Task names, aliases and the gymnasium registration of the simulated tasks.
 
-``make_env("occluded-marker", **kwargs)`` builds the env directly (no gymnasium wrappers, so the
+``make_env("occluded-marker", **kwargs)`` (or ``"puzzle-insertion"``) builds the env directly (no gymnasium wrappers, so the
 env is exactly as deterministic as its seed). ``gymnasium.make("consensus/OccludedMarker-v0")``
 works too once ``consensus_cli.sim`` is imported. Keyword arguments override fields of the task's
 config (e.g. ``time_limit_s=20``) or of :class:`~consensus_cli.sim.env.SimConfig`.
@@ -12,15 +12,22 @@ import importlib
 
 from consensus_cli.errors import ConsensusError
 
-# canonical task name -> (gymnasium id, entry point)
-TASKS: dict[str, tuple[str, str]] = {
-    "occluded_marker": ("consensus/OccludedMarker-v0", "consensus_cli.sim.tasks.occluded_marker:OccludedMarkerEnv"),
+# canonical task name -> (gymnasium id, env entry point, scripted-expert entry point)
+TASKS: dict[str, tuple[str, str, str]] = {
+    "occluded_marker": ("consensus/OccludedMarker-v0", "consensus_cli.sim.tasks.occluded_marker:OccludedMarkerEnv",
+                        "consensus_cli.sim.scripted:ScriptedExpert"),
+    "puzzle_insertion": ("consensus/PuzzleInsertion-v0", "consensus_cli.sim.tasks.puzzle_insertion:PuzzleInsertionEnv",
+                         "consensus_cli.sim.tasks.puzzle_insertion:PuzzleExpert"),
 }
 ALIASES: dict[str, str] = {
     "occluded-marker": "occluded_marker",
     "occludedmarker": "occluded_marker",
     "marker": "occluded_marker",
     "consensus/occludedmarker-v0": "occluded_marker",
+    "puzzle-insertion": "puzzle_insertion",
+    "puzzleinsertion": "puzzle_insertion",
+    "puzzle": "puzzle_insertion",
+    "consensus/puzzleinsertion-v0": "puzzle_insertion",
 }
 
 
@@ -36,21 +43,29 @@ def canonical_task(name: str) -> str:
     raise ConsensusError(f"unknown task {name!r}: available tasks are {sorted(TASKS)} (aliases: {sorted(ALIASES)})")
 
 
+def _load(entry: str):
+    module, name = entry.split(":")
+    return getattr(importlib.import_module(module), name)
+
+
 def make_env(task_name: str, **kwargs):
     """Construct the env of a task (any alias) with config overrides as keyword arguments."""
-    gym_id, entry = TASKS[canonical_task(task_name)]
-    module, cls = entry.split(":")
-    env_cls = getattr(importlib.import_module(module), cls)
+    env_cls = _load(TASKS[canonical_task(task_name)][1])
     try:
         return env_cls(**kwargs)
     except TypeError as e:
         raise ConsensusError(f"bad options for task {task_name!r}: {e}") from e
 
 
+def scripted_expert(task_name: str):
+    """A new scripted expert for a task (any alias): ``attach_env(env)``, ``reset()``, ``act(obs)``."""
+    return _load(TASKS[canonical_task(task_name)][2])()
+
+
 def register_all() -> None:
     """Register every task with gymnasium (idempotent)."""
     import gymnasium
 
-    for gym_id, entry in TASKS.values():
+    for gym_id, entry, _ in TASKS.values():
         if gym_id not in gymnasium.registry:
             gymnasium.register(id=gym_id, entry_point=entry)

@@ -46,15 +46,14 @@ def composite_frame(env, obs: dict) -> np.ndarray:
 def render_task_frame(task: str, seed: int, out, steps: int = 0, env_kwargs: dict | None = None) -> np.ndarray:
     """Reset `task` at `seed`, run the scripted expert `steps` steps, write the composite PNG atomically."""
     from consensus_cli.errors import ConsensusError
-    from consensus_cli.sim import make_env
-    from consensus_cli.sim.scripted import ScriptedExpert
+    from consensus_cli.sim import make_env, scripted_expert
 
     if steps < 0:
         raise ConsensusError(f"--steps must be >= 0, got {steps}")
     env = make_env(task, **(env_kwargs or {}))
     try:
         obs, _ = env.reset(seed=seed)
-        expert = ScriptedExpert()
+        expert = scripted_expert(task)
         expert.attach_env(env)
         expert.reset()
         for _ in range(steps):

@@ -75,6 +75,11 @@ class RobotConfig:
     ik_iterations: int = 60
     ik_damping: float = 1e-3
     home_tcp: tuple[float, float, float] = (0.40, 0.0, 0.30)
+    # Couple the two fingers with a gear constraint, as a real parallel gripper's linkage does. Uncoupled,
+    # two force-limited fingers squeezing an object are in neutral balance and the pair drifts along the
+    # closing axis with the object between them (by up to 1 cm over a carry). The occluded marker keeps
+    # them uncoupled so its datasets and results stay as published; puzzle insertion couples them.
+    coupled_fingers: bool = False
 
 
 HOME_SEED_JOINTS = (math.pi, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0)  # elbow up, facing +x
@@ -324,6 +329,10 @@ class Robot:
                 self.uid, link, lateralFriction=config.finger_friction, spinningFriction=0.002,
                 frictionAnchor=True, physicsClientId=client,
             )
+        if config.coupled_fingers:
+            gear = p.createConstraint(self.uid, self.finger_joints[0], self.uid, self.finger_joints[1], p.JOINT_GEAR,
+                                      [1, 0, 0], [0, 0, 0], [0, 0, 0], physicsClientId=client)
+            p.changeConstraint(gear, gearRatio=-1.0, maxForce=200.0, erp=0.2, physicsClientId=client)
         self.target_pos = np.zeros(3)
         self.target_rot = np.eye(3)
         self.gripper_cmd = 0.0

@@ -74,6 +74,11 @@ class ScriptedExpert:
         self.gripper = 0.0
         self.yaw = self._grip_yaw()
 
+    @property
+    def stats(self) -> dict[str, int]:
+        """Per-episode counts stored with each demonstration."""
+        return {"probes": int(self.probes)}
+
     def _grip_yaw(self) -> float:
         return float(self.env.layout.container_yaw)
 
@@ -142,8 +147,10 @@ class ScriptedExpert:
 
 
 def run_expert_episode(env, seed: int, record: bool = False, options: dict | None = None) -> dict:
-    """Run the scripted expert on one seed; with ``record`` keep obs/actions/states for a dataset."""
-    expert = ScriptedExpert()
+    """Run the task's scripted expert on one seed; with ``record`` keep obs/actions/states for a dataset."""
+    from consensus_cli.sim.registry import scripted_expert
+
+    expert = scripted_expert(env.unwrapped.task.name)
     expert.attach_env(env)
     obs, info = env.reset(seed=seed, options=options)
     expert.reset()
@@ -165,7 +172,7 @@ def run_expert_episode(env, seed: int, record: bool = False, options: dict | Non
         if term or trunc:
             break
     out = {"seed": seed, "success": bool(info["success"]), "steps": len(actions), "info": info,
-           "completion_time_s": float(info["sim_time_s"]), "probes": expert.probes}
+           "completion_time_s": float(info["sim_time_s"]), "expert_stats": dict(expert.stats)}
     if record:
         out["obs"] = {k: np.stack(v) for k, v in buf.items()}
         out["actions"] = np.stack(actions).astype(np.float32)

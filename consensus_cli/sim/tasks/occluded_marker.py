@@ -38,7 +38,7 @@ import numpy as np
 import pybullet as p
 
 from consensus_cli.sim import robot as rb
-from consensus_cli.sim.env import ManipulationEnv, SimConfig
+from consensus_cli.sim.env import ManipulationEnv, SimConfig, split_overrides
 
 
 @dataclass(frozen=True)
@@ -93,6 +93,7 @@ def _yaw_quat(yaw: float, lying: bool) -> tuple[float, ...]:
 
 class OccludedMarkerTask:
     name = "occluded_marker"
+    subtask_keys = ("reached", "touched", "grasped", "lifted")
 
     def __init__(self, config: OccludedMarkerConfig | None = None):
         self.config = config or OccludedMarkerConfig()
@@ -114,6 +115,11 @@ class OccludedMarkerTask:
     @property
     def rim_z(self) -> float:
         return self.config.wall_height
+
+    @property
+    def safe_z(self) -> float:
+        """A TCP height from which the gripper clears the container walls."""
+        return self.rim_z + 0.04
 
     def slot_centers(self) -> np.ndarray:
         c = self.config
@@ -207,6 +213,19 @@ class OccludedMarkerTask:
         p.resetBaseVelocity(self.marker_uid, [0, 0, 0], [0, 0, 0], physicsClientId=client)
         self.layout = self.layout.moved(marker_slot=slot, marker_offset=offset)
 
+    def snatch(self, client: int, rng: np.random.Generator) -> str | None:
+        """Move the marker to another, free slot (the 'snatch' perturbation); None when none is free."""
+        occupied = {self.marker_slot_now(client), self.layout.block_slot}
+        free = [s for s in range(self.config.n_slots) if s not in occupied]
+        if not free:
+            return None
+        slot = int(free[int(rng.integers(len(free)))])
+        c = self.config
+        off = (float(rng.uniform(-c.jitter_along, c.jitter_along)), float(rng.uniform(-c.jitter_across, c.jitter_across)),
+               float(rng.uniform(-c.jitter_yaw, c.jitter_yaw)))
+        self.move_marker(client, slot, off)
+        return f"snatch marker to slot {slot}"
+
     def marker_slot_now(self, client: int) -> int:
         """Which slot the marker's centre lies in now (-1 when outside all slots)."""
         pos, _ = p.getBasePositionAndOrientation(self.marker_uid, physicsClientId=client)
@@ -256,19 +275,5 @@ class OccludedMarkerEnv(ManipulationEnv):
     def __init__(self, render_mode: str | None = "rgb_array", sim: SimConfig | None = None,
                  config: OccludedMarkerConfig | None = None, renderer: str | None = None, **overrides):
         """``renderer="egl"`` renders the cameras with the EGL plugin instead of TinyRenderer (CPU)."""
-        cfg = config or OccludedMarkerConfig()
-        if renderer is not None:
-            base = sim or SimConfig()
-            sim = dataclasses.replace(base, camera=dataclasses.replace(base.camera, renderer=renderer))
-        task_fields = {f.name for f in dataclasses.fields(OccludedMarkerConfig)}
-        sim_fields = {f.name for f in dataclasses.fields(SimConfig)}
-        unknown = set(overrides) - task_fields - sim_fields
-        if unknown:
-            from consensus_cli.errors import ConsensusError
-
-            raise ConsensusError(
-                f"unknown occluded-marker option(s) {sorted(unknown)}; valid: {sorted(task_fields | sim_fields)}"
-            )
-        cfg = dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if k in task_fields})
-        sim = dataclasses.replace(sim or SimConfig(), **{k: v for k, v in overrides.items() if k in sim_fields})
+        cfg, sim = split_overrides("occluded-marker", config or OccludedMarkerConfig(), sim, renderer, overrides)
         super().__init__(OccludedMarkerTask(cfg), sim, render_mode)
