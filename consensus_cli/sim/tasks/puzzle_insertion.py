@@ -65,7 +65,7 @@ class PuzzleInsertionConfig:
     goat_yaw: tuple[float, float] = (-0.40, 0.40)
     inserted_height: float = 0.006  # piece bottom at most this far above the table
     upright_tilt: float = 0.20  # rad
-    time_limit_s: float = 25.0  # scripted expert: mean 10.5 s, max 12.1 s on seeds 0..9 -> about 2x its slowest
+    time_limit_s: float = 25.0  # scripted expert: 100/100 on seeds 0..99, mean 10.4 s, max 12.4 s -> 2x its slowest
     approach_height: float = 0.22  # TCP height of the home pose
 
 
