@@ -56,10 +56,11 @@ def test_same_seed_same_obs_in_process_and_keys():
     env.close()
 
 
-def test_check_env_passes():
+@pytest.mark.parametrize("task", ["occluded-marker", "puzzle-insertion"])
+def test_check_env_passes(task):
     from gymnasium.utils.env_checker import check_env
 
-    env = sim.make_env("occluded-marker")
+    env = sim.make_env(task)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         check_env(env)

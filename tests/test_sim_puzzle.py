@@ -1,7 +1,5 @@
 """Puzzle insertion: the env, its scripted expert, and why it needs touch (the in-hand offset)."""
 
-import warnings
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -39,16 +37,6 @@ def test_registration_keys_and_determinism():
     for k in env.task.subtask_keys + ("success", "in_contact"):
         assert k in info and info[k] is False
     assert env.sim.robot.coupled_fingers
-    env.close()
-
-
-def test_check_env_passes():
-    from gymnasium.utils.env_checker import check_env
-
-    env = sim.make_env("puzzle-insertion")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        check_env(env)
     env.close()
 
 

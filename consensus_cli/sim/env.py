@@ -72,6 +72,18 @@ def split_overrides(task_label: str, config: Any, sim: "SimConfig | None", rende
     return config, sim
 
 
+def body_poses(client: int, bodies: dict[str, int]) -> dict[str, np.ndarray]:
+    """Each body's pose as float32 (pos 3 + quat xyzw 4); zeros for a body that is absent (uid < 0)."""
+    out = {}
+    for name, uid in bodies.items():
+        if uid < 0:
+            out[name] = np.zeros(7, dtype=np.float32)
+            continue
+        pos, q = p.getBasePositionAndOrientation(uid, physicsClientId=client)
+        out[name] = np.asarray(list(pos) + list(q), dtype=np.float32)
+    return out
+
+
 class Task(Protocol):
     """What a task supplies to :class:`ManipulationEnv`."""
 

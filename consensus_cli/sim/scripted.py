@@ -37,32 +37,55 @@ import math
 import numpy as np
 
 from consensus_cli.sim import robot as rb
-from consensus_cli.sim.tasks.occluded_marker import OccludedMarkerEnv
 
 PROBE_TCP_Z = 0.019  # pad centre height when probing: fingertips 1 mm above the container floor
 CLEAR_TCP_Z = 0.048  # fingertips clear the 16 mm objects when travelling between slots
 RELEASE_CMD = 0.45  # gripper command between probes: fingers about 5 cm apart ("this slot is done")
 
 
-class ScriptedExpert:
-    """Policy-like object: ``attach_env(env)``, ``reset()``, ``act(obs) -> (10,)`` float32."""
+class CartesianScript:
+    """Base of the scripted experts: a policy-like object (``attach_env(env)``, ``reset()``,
+    ``act(obs) -> (10,)`` float32) that steers a commanded TCP position at a bounded speed."""
 
     obs_keys = ["robot_state"]
-    task = "occluded_marker"
 
-    def __init__(self, env: OccludedMarkerEnv | None = None):
+    def __init__(self, env=None):
         self.env = env
         self.last_info: dict = {}
 
     def attach_env(self, env) -> None:
         self.env = env.unwrapped
 
+    def _episode_rng(self) -> np.random.Generator:
+        """The per-episode generator of the expert's own variation, ``default_rng([seed, 3])``."""
+        if self.env is None:
+            raise RuntimeError(f"{type(self).__name__} needs the env: call attach_env(env) before reset()")
+        seed = self.env.episode_seed if self.env.episode_seed is not None else 0
+        return np.random.default_rng([seed, 3])
+
+    def _move_towards(self, goal: np.ndarray, speed: float) -> bool:
+        """Step the commanded position towards `goal` by at most `speed`; True once it is there."""
+        d = goal - self.cmd_pos
+        n = float(np.linalg.norm(d))
+        if n <= speed:
+            self.cmd_pos = goal.copy()
+            return True
+        self.cmd_pos = self.cmd_pos + d * (speed / n)
+        return False
+
+    def _action(self, yaw: float, gripper: float) -> np.ndarray:
+        R = rb.top_down_rotation(yaw)
+        return np.concatenate([self.cmd_pos, rb.rot6d_from_matrix(R), [gripper]]).astype(np.float32)
+
+
+class ScriptedExpert(CartesianScript):
+    """The occluded marker's scripted expert (see the module docstring)."""
+
+    task = "occluded_marker"
+
     def reset(self) -> None:
+        rng = self._episode_rng()
         env = self.env
-        if env is None:
-            raise RuntimeError("ScriptedExpert needs the env: call attach_env(env) before reset()")
-        seed = env.episode_seed if env.episode_seed is not None else 0
-        rng = np.random.default_rng([seed, 3])
         self.speed = float(rng.uniform(0.022, 0.029))  # m per control step (max 0.03)
         self.approach_z = float(env.task.rim_z + rng.uniform(0.05, 0.08))
         self.hold_steps = int(rng.integers(7, 10))  # see the module docstring
@@ -85,15 +108,6 @@ class ScriptedExpert:
     def _slot_xy(self, slot: int) -> np.ndarray:
         task = self.env.task
         return task.to_world(self.env.layout, (task.slot_centers()[slot], 0.0))
-
-    def _move_towards(self, goal: np.ndarray, speed: float) -> bool:
-        d = goal - self.cmd_pos
-        n = float(np.linalg.norm(d))
-        if n <= speed:
-            self.cmd_pos = goal.copy()
-            return True
-        self.cmd_pos = self.cmd_pos + d * (speed / n)
-        return False
 
     def _holding_marker(self) -> bool:
         contacts = self.env.finger_contacts()
@@ -141,9 +155,8 @@ class ScriptedExpert:
             self.timer += 1
             if width > 0.07:
                 self.phase = "descend"
-        R = rb.top_down_rotation(self.yaw)
         self.last_info = {"phase": self.phase, "slot": self.slot}
-        return np.concatenate([self.cmd_pos, rb.rot6d_from_matrix(R), [self.gripper]]).astype(np.float32)
+        return self._action(self.yaw, self.gripper)
 
 
 def run_expert_episode(env, seed: int, record: bool = False, options: dict | None = None) -> dict:

@@ -38,7 +38,7 @@ import numpy as np
 import pybullet as p
 
 from consensus_cli.sim import robot as rb
-from consensus_cli.sim.env import ManipulationEnv, SimConfig, split_overrides
+from consensus_cli.sim.env import ManipulationEnv, SimConfig, body_poses, split_overrides
 
 
 @dataclass(frozen=True)
@@ -259,14 +259,8 @@ class OccludedMarkerTask:
 
     def privileged_state(self, client: int) -> dict[str, np.ndarray]:
         """Object poses (pos 3 + quat xyzw 4) and the container pose; for analysis only."""
-        out = {}
-        for name, uid in (("marker_pose", self.marker_uid), ("block_pose", self.block_uid), ("container_pose", self.container_uid)):
-            if uid < 0:
-                out[name] = np.zeros(7, dtype=np.float32)
-                continue
-            pos, q = p.getBasePositionAndOrientation(uid, physicsClientId=client)
-            out[name] = np.asarray(list(pos) + list(q), dtype=np.float32)
-        return out
+        return body_poses(client, {"marker_pose": self.marker_uid, "block_pose": self.block_uid,
+                                   "container_pose": self.container_uid})
 
 
 class OccludedMarkerEnv(ManipulationEnv):

@@ -39,7 +39,8 @@ import numpy as np
 import pybullet as p
 
 from consensus_cli.sim import robot as rb
-from consensus_cli.sim.env import ManipulationEnv, SimConfig, split_overrides
+from consensus_cli.sim.env import ManipulationEnv, SimConfig, body_poses, split_overrides
+from consensus_cli.sim.scripted import CartesianScript
 
 PIECES = ("goat", "cow")
 
@@ -281,15 +282,8 @@ class PuzzleInsertionTask:
 
     def privileged_state(self, client: int) -> dict[str, np.ndarray]:
         """Piece poses and the board pose (pos 3 + quat xyzw 4); for analysis only."""
-        out = {}
-        for name, uid in (("goat_pose", self.piece_uids.get("goat", -1)), ("cow_pose", self.piece_uids.get("cow", -1)),
-                          ("board_pose", self.board_uid)):
-            if uid < 0:
-                out[name] = np.zeros(7, dtype=np.float32)
-                continue
-            pos, q = p.getBasePositionAndOrientation(uid, physicsClientId=client)
-            out[name] = np.asarray(list(pos) + list(q), dtype=np.float32)
-        return out
+        return body_poses(client, {"goat_pose": self.piece_uids.get("goat", -1),
+                                   "cow_pose": self.piece_uids.get("cow", -1), "board_pose": self.board_uid})
 
 
 class PuzzleInsertionEnv(ManipulationEnv):
@@ -304,7 +298,7 @@ class PuzzleInsertionEnv(ManipulationEnv):
         super().__init__(PuzzleInsertionTask(cfg), sim, render_mode)
 
 
-class PuzzleExpert:
+class PuzzleExpert(CartesianScript):
     """Scripted expert: for the goat, then the cow: grasp (off centre), lift, carry to the hole corrected
     by the in-hand offset, insert, release.
 
@@ -317,22 +311,11 @@ class PuzzleExpert:
     A grasp that does not hold (both fingers on the piece after the squeeze) is retried.
     """
 
-    obs_keys = ["robot_state"]
     task = "puzzle_insertion"
 
-    def __init__(self, env: PuzzleInsertionEnv | None = None):
-        self.env = env
-        self.last_info: dict = {}
-
-    def attach_env(self, env) -> None:
-        self.env = env.unwrapped
-
     def reset(self) -> None:
+        rng = self._episode_rng()
         env = self.env
-        if env is None:
-            raise RuntimeError("PuzzleExpert needs the env: call attach_env(env) before reset()")
-        seed = env.episode_seed if env.episode_seed is not None else 0
-        rng = np.random.default_rng([seed, 3])
         self.speed = float(rng.uniform(0.022, 0.029))  # m per control step (max 0.03)
         self.offsets = {pc: float(rng.uniform(-0.010, 0.010)) for pc in PIECES}  # across the pads (tool y)
         self.depths = {pc: float(rng.uniform(0.014, 0.022)) for pc in PIECES}  # TCP below the piece's top
@@ -364,15 +347,6 @@ class PuzzleExpert:
             self.yaw = wrap_half_turn(math.atan2(R[1, 0], R[0, 0]))
         else:  # a cylinder: any yaw holds; take the board's so no turn is needed at the hole
             self.yaw = wrap_half_turn(layout.board_yaw)
-
-    def _move_towards(self, goal: np.ndarray, speed: float) -> bool:
-        d = goal - self.cmd_pos
-        n = float(np.linalg.norm(d))
-        if n <= speed:
-            self.cmd_pos = goal.copy()
-            return True
-        self.cmd_pos = self.cmd_pos + d * (speed / n)
-        return False
 
     def _holding(self) -> bool:
         uid = self.env.task.piece_uids[self.piece]
@@ -468,6 +442,5 @@ class PuzzleExpert:
                     self.phase = "approach"
                 else:
                     self.phase = "done"
-        R = rb.top_down_rotation(self.yaw)
         self.last_info = {"phase": self.phase, "piece": self.piece}
-        return np.concatenate([self.cmd_pos, rb.rot6d_from_matrix(R), [self.gripper]]).astype(np.float32)
+        return self._action(self.yaw, self.gripper)
