@@ -11,13 +11,13 @@ import typer
 from consensus_cli.cli.common import guarded
 from consensus_cli.errors import ConsensusError
 
-DEFAULT_COLLECT_EPISODES = 10  # small, for a quick first dataset; the paper's marker task used 80
+DEFAULT_COLLECT_EPISODES = 10  # small, for a quick first dataset; the paper used 80 (marker) and 50 (puzzle)
 
 
 def collect(
     task: str = typer.Option("occluded-marker", "--task", help="task: occluded-marker or puzzle-insertion"),
     episodes: int = typer.Option(DEFAULT_COLLECT_EPISODES, "--episodes", "-n",
-                                 help=f"successful demonstrations to keep (default {DEFAULT_COLLECT_EPISODES}; the paper used 80)"),
+                                 help=f"successful demonstrations to keep (default {DEFAULT_COLLECT_EPISODES}; the paper used 80 for the marker, 50 for the puzzle)"),
     out: Path = typer.Option(Path("demos.h5"), "--out", "-o", help="dataset to write (HDF5, robomimic layout)"),
     seed: int = typer.Option(0, "--seed", help="first seed; seeds seed, seed+1, ... are tried in order"),
     workers: int = typer.Option(1, "--workers", "-j", help="parallel processes (same result as serial)"),
