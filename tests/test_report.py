@@ -35,6 +35,17 @@ def test_success_difference_uses_the_seeds_both_runs_share(tmp_path):
     assert alone["value"] == pytest.approx(0.75) and alone["met"] is True
 
 
+def test_a_loss_bound_against_zero_successes_is_untestable_not_met(tmp_path):
+    _result(tmp_path / "results" / "tuned.json", {1000: False, 1001: False})
+    _result(tmp_path / "results" / "robustness" / "tuned__occluded.json", {1000: False, 1001: False})
+    t = TargetSpec("occluded costs <= 15 points", "success", "tuned@occluded", -0.15, over="tuned")
+    e = evaluate_target(t, tmp_path)
+    assert e["met"] is None and e["untestable"] and "nothing to lose" in e["detail"]
+    _result(tmp_path / "results" / "tuned.json", {1000: True, 1001: False})  # now there is something to lose
+    e = evaluate_target(t, tmp_path)
+    assert e["met"] is False and not e.get("untestable") and e["value"] == pytest.approx(-0.5)
+
+
 def test_missing_inputs_are_not_run_rather_than_met(tmp_path):
     e = evaluate_target(TargetSpec("x", "success", "learned", 0.0), tmp_path)
     assert e["met"] is None and e["value"] is None

@@ -135,7 +135,10 @@ def _success_ref(out: Path, ref: str) -> tuple[str, dict | None]:
 
 
 def evaluate_target(t: TargetSpec, out: Path) -> dict:
-    """{'value': measured number or None, 'met': bool or None, 'detail': how it was computed, 'sources': [...]}."""
+    """{'value': measured number or None, 'met': bool or None, 'detail': how it was computed, 'sources': [...]}.
+
+    'met' is None when an input was not produced, and also (with 'untestable': True) for a bound on a loss
+    (``at_least <= 0``) against a policy that never succeeded on the shared seeds."""
     if t.kind == "success":
         rel_v, rv = _success_ref(out, t.value)
         if rv is None:
@@ -156,9 +159,11 @@ def evaluate_target(t: TargetSpec, out: Path) -> dict:
             a, b = float(rv["success_rate"]), float(ro["success_rate"])
             n = "different seeds"
         v = a - b
-        return {"value": v, "met": v >= t.at_least - 1e-9,
-                "detail": f"success({t.value}) {a:.2f} - success({t.over}) {b:.2f} = {v:+.2f} on {n}",
-                "sources": [rel_v, rel_o]}
+        detail = f"success({t.value}) {a:.2f} - success({t.over}) {b:.2f} = {v:+.2f} on {n}"
+        if t.at_least <= 0 and b == 0:  # "loses at most X": a policy that never succeeds has nothing to lose
+            return {"value": v, "met": None, "untestable": True, "sources": [rel_v, rel_o],
+                    "detail": f"{detail}; {t.over} succeeded on none of them, so there is nothing to lose"}
+        return {"value": v, "met": v >= t.at_least - 1e-9, "detail": detail, "sources": [rel_v, rel_o]}
     rel = "importance/importance.json"
     s = _load(out, rel)
     if s is None:
@@ -298,7 +303,7 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
             e = evaluate_target(t, out)
             val = "–" if e["value"] is None else (f"{e['value']:+.2f}" if t.kind == "success" and t.over else f"{e['value']:.2f}")
             op = ("ratio >=" if t.kind == "importance" else "difference >=" if t.over else ">=")
-            met = {True: "yes", False: "**no**", None: "not run"}[e["met"]]
+            met = "untestable" if e.get("untestable") else {True: "yes", False: "**no**", None: "not run"}[e["met"]]
             src = ", ".join(f"[{x}]({x})" for x in e["sources"])
             lines.append(f"| {t.claim} | {val} | {op} {t.at_least:g} | {met} | {e['detail']} | {src} |")
         lines.append("")
