@@ -78,7 +78,7 @@ def test_in_hand_offset_shows_on_the_pads_and_decides_the_insertion():
     expert.reset()
     expert.offsets["goat"] = 0.008
     obs, _ = _run_until(env, expert, obs, "carry")
-    expert._feel = lambda: True  # stop updating: pretend the piece sits at the pad centre
+    expert._feel = lambda: None  # stop updating: pretend the piece sits at the pad centre
     expert.in_hand = np.array([0.0, 0.0, expert.in_hand[2]])
     obs, info = _run_until(env, expert, obs, "retreat")
     assert not env.task.piece_status(env.client, "goat")["inserted"]

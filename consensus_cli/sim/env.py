@@ -252,6 +252,10 @@ class ManipulationEnv(gym.Env):
             out.append({cp[2] for cp in cps if cp[2] != self.robot.uid})
         return out
 
+    def held_by_both(self, uid: int, contacts: list[set[int]] | None = None) -> bool:
+        """Whether both fingers touch body `uid` (pass `contacts` from finger_contacts() to reuse them)."""
+        return all(uid in s for s in (contacts if contacts is not None else self.finger_contacts()))
+
     def _info(self) -> dict[str, Any]:
         flags = self.task.evaluate(self)
         for k, v in flags.items():

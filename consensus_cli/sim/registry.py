@@ -1,7 +1,7 @@
 """Task names, aliases and the gymnasium registration of the simulated tasks.
 
-``make_env("occluded-marker", **kwargs)`` (or ``"puzzle-insertion"``) builds the env directly (no gymnasium wrappers, so the
-env is exactly as deterministic as its seed). ``gymnasium.make("consensus/OccludedMarker-v0")``
+``make_env("occluded-marker", **kwargs)`` (or ``"puzzle-insertion"``) builds the env directly (no
+gymnasium wrappers, so the env is exactly as deterministic as its seed). ``gymnasium.make("consensus/OccludedMarker-v0")``
 works too once ``consensus_cli.sim`` is imported. Keyword arguments override fields of the task's
 config (e.g. ``time_limit_s=20``) or of :class:`~consensus_cli.sim.env.SimConfig`.
 """

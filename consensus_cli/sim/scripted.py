@@ -110,8 +110,7 @@ class ScriptedExpert(CartesianScript):
         return task.to_world(self.env.layout, (task.slot_centers()[slot], 0.0))
 
     def _holding_marker(self) -> bool:
-        contacts = self.env.finger_contacts()
-        return all(self.env.task.marker_uid in s for s in contacts)
+        return self.env.held_by_both(self.env.task.marker_uid)
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         env, task = self.env, self.env.task

@@ -249,7 +249,7 @@ class PuzzleInsertionTask:
         for piece in PIECES:
             uid = self.piece_uids[piece]
             st = self.piece_status(client, piece)
-            held = all(uid in s for s in contacts)
+            held = env.held_by_both(uid, contacts)
             flags[f"{piece}_picked"] = bool(held and st["bottom_z"] > 0.03)
             flags[f"{piece}_placed"] = st["placed"]
             flags[f"{piece}_inserted"] = st["inserted"]
@@ -326,7 +326,6 @@ class PuzzleExpert(CartesianScript):
         self.retries = 0
         self.cmd_pos = env.robot.target_pos.copy()
         self.gripper = 0.0
-        self.yaw = 0.0
         self.in_hand: np.ndarray | None = None  # piece centre in the tool frame, measured at the lift
         self.in_hand_yaw = 0.0
         self._grasp_yaw()
@@ -349,8 +348,7 @@ class PuzzleExpert(CartesianScript):
             self.yaw = wrap_half_turn(layout.board_yaw)
 
     def _holding(self) -> bool:
-        uid = self.env.task.piece_uids[self.piece]
-        return all(uid in s for s in self.env.finger_contacts())
+        return self.env.held_by_both(self.env.task.piece_uids[self.piece])
 
     def _grasp_point(self) -> np.ndarray:
         task, c = self.env.task, self.env.task.config
@@ -360,15 +358,14 @@ class PuzzleExpert(CartesianScript):
         tcp[2] = c.piece_height - self.depths[self.piece]
         return tcp
 
-    def _feel(self) -> bool:
-        """Where the held piece sits in the hand now (the tactile images' information); always True."""
+    def _feel(self) -> None:
+        """Where the held piece sits in the hand now (the tactile images' information)."""
         env = self.env
         tcp, R = env.robot.tcp_pose()
         pos, Rp = env.task.piece_pose(env.client, self.piece)
         self.in_hand = R.T @ (pos - tcp)
         tool_yaw = math.atan2(R[1, 0], R[0, 0])
         self.in_hand_yaw = wrap_half_turn(math.atan2(Rp[1, 0], Rp[0, 0]) - tool_yaw)
-        return True
 
     def _hole_target(self, z_bottom: float) -> np.ndarray:
         """TCP position that puts the held piece's centre over its hole with its bottom at z_bottom."""
@@ -413,10 +410,12 @@ class PuzzleExpert(CartesianScript):
             if not self._holding():
                 self.phase, self.timer = "regrasp", 0
                 self.retries += 1
-            elif self._feel() and self._move_towards(np.array([self.cmd_pos[0], self.cmd_pos[1], travel_z]), 0.8 * self.speed):
-                if self.piece == "goat":  # turn the block so it lines up with its hole
-                    self.yaw = wrap_half_turn(env.layout.board_yaw - self.in_hand_yaw)
-                self.phase = "carry"
+            else:
+                self._feel()
+                if self._move_towards(np.array([self.cmd_pos[0], self.cmd_pos[1], travel_z]), 0.8 * self.speed):
+                    if self.piece == "goat":  # turn the block so it lines up with its hole
+                        self.yaw = wrap_half_turn(env.layout.board_yaw - self.in_hand_yaw)
+                    self.phase = "carry"
         elif self.phase == "carry":
             if self._holding():
                 self._feel()
