@@ -22,10 +22,10 @@ def mini_doc() -> dict:
     return tomllib.loads(MINI.read_text())
 
 
-@pytest.mark.parametrize("name", ["mini", "quickstart", "occluded_marker", "puzzle_insertion"])
+@pytest.mark.parametrize("name", ["mini", "quickstart", "occluded_marker", "puzzle_insertion", "spoon_reorientation"])
 def test_shipped_recipes_parse(name):
     r = load_recipe(RECIPES / f"{name}.toml")
-    assert r.task == ("puzzle_insertion" if name.startswith("puzzle") else "occluded_marker")
+    assert r.task == (name if name in ("puzzle_insertion", "spoon_reorientation") else "occluded_marker")
     assert r.eval_policies(), "every recipe evaluates something"
     tried = r.collect.seed_range()
     assert not set(range(r.evaluate.seed, r.evaluate.seed + r.evaluate.episodes)) & set(tried)

@@ -56,7 +56,7 @@ def test_same_seed_same_obs_in_process_and_keys():
     env.close()
 
 
-@pytest.mark.parametrize("task", ["occluded-marker", "puzzle-insertion"])
+@pytest.mark.parametrize("task", ["occluded-marker", "puzzle-insertion", "spoon-reorientation"])
 def test_check_env_passes(task):
     from gymnasium.utils.env_checker import check_env
 

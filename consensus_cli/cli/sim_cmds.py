@@ -10,14 +10,16 @@ import typer
 
 from consensus_cli.cli.common import guarded
 from consensus_cli.errors import ConsensusError
+from consensus_cli.sim.registry import TASKS
 
-DEFAULT_COLLECT_EPISODES = 10  # small, for a quick first dataset; the paper used 80 (marker) and 50 (puzzle)
+DEFAULT_COLLECT_EPISODES = 10  # small, for a quick first dataset; the paper used 80 (marker), 60 (spoon), 50 (puzzle)
+TASK_NAMES = ", ".join(name.replace("_", "-") for name in TASKS)
 
 
 def collect(
-    task: str = typer.Option("occluded-marker", "--task", help="task: occluded-marker or puzzle-insertion"),
+    task: str = typer.Option("occluded-marker", "--task", help=f"task: {TASK_NAMES}"),
     episodes: int = typer.Option(DEFAULT_COLLECT_EPISODES, "--episodes", "-n",
-                                 help=f"successful demonstrations to keep (default {DEFAULT_COLLECT_EPISODES}; the paper used 80 for the marker, 50 for the puzzle)"),
+                                 help=f"successful demonstrations to keep (default {DEFAULT_COLLECT_EPISODES}; the paper used 80 for the marker, 60 for the spoon, 50 for the puzzle)"),
     out: Path = typer.Option(Path("demos.h5"), "--out", "-o", help="dataset to write (HDF5, robomimic layout)"),
     seed: int = typer.Option(0, "--seed", help="first seed; seeds seed, seed+1, ... are tried in order"),
     workers: int = typer.Option(1, "--workers", "-j", help="parallel processes (same result as serial)"),
@@ -55,7 +57,7 @@ def collect(
 
 
 def render(
-    task: str = typer.Option("occluded-marker", "--task", help="task: occluded-marker or puzzle-insertion"),
+    task: str = typer.Option("occluded-marker", "--task", help=f"task: {TASK_NAMES}"),
     seed: int = typer.Option(3, "--seed"),
     out: Path = typer.Option(Path("frame.png"), "--out", "-o", help="PNG to write"),
     steps: int = typer.Option(0, "--steps", help="scripted-expert steps to run before rendering"),
@@ -106,7 +108,7 @@ def rollout(
         factory = functools.partial(load_policy, policy, device="cpu")
     use_task = task or pol_task
     if not use_task:
-        raise ConsensusError("the policy does not say which task it was trained on: pass --task (occluded-marker or puzzle-insertion)")
+        raise ConsensusError(f"the policy does not say which task it was trained on: pass --task (one of {TASK_NAMES})")
     console = Console(stderr=True)
     with Progress(TextColumn("rollout"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[note]}"),
                   TimeElapsedColumn(), console=console, transient=True) as prog:

@@ -1,6 +1,6 @@
 """Task names, aliases and the gymnasium registration of the simulated tasks.
 
-``make_env("occluded-marker", **kwargs)`` (or ``"puzzle-insertion"``) builds the env directly (no
+``make_env("occluded-marker", **kwargs)`` (or ``"puzzle-insertion"``, ``"spoon-reorientation"``) builds the env directly (no
 gymnasium wrappers, so the env is exactly as deterministic as its seed). ``gymnasium.make("consensus/OccludedMarker-v0")``
 works too once ``consensus_cli.sim`` is imported. Keyword arguments override fields of the task's
 config (e.g. ``time_limit_s=20``) or of :class:`~consensus_cli.sim.env.SimConfig`.
@@ -18,6 +18,9 @@ TASKS: dict[str, tuple[str, str, str]] = {
                         "consensus_cli.sim.scripted:ScriptedExpert"),
     "puzzle_insertion": ("consensus/PuzzleInsertion-v0", "consensus_cli.sim.tasks.puzzle_insertion:PuzzleInsertionEnv",
                          "consensus_cli.sim.tasks.puzzle_insertion:PuzzleExpert"),
+    "spoon_reorientation": ("consensus/SpoonReorientation-v0",
+                            "consensus_cli.sim.tasks.spoon_reorientation:SpoonReorientationEnv",
+                            "consensus_cli.sim.tasks.spoon_reorientation:SpoonExpert"),
 }
 ALIASES: dict[str, str] = {
     "occluded-marker": "occluded_marker",
@@ -28,6 +31,10 @@ ALIASES: dict[str, str] = {
     "puzzleinsertion": "puzzle_insertion",
     "puzzle": "puzzle_insertion",
     "consensus/puzzleinsertion-v0": "puzzle_insertion",
+    "spoon-reorientation": "spoon_reorientation",
+    "spoonreorientation": "spoon_reorientation",
+    "spoon": "spoon_reorientation",
+    "consensus/spoonreorientation-v0": "spoon_reorientation",
 }
 
 

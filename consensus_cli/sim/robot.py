@@ -80,6 +80,11 @@ class RobotConfig:
     # closing axis with the object between them (by up to 1 cm over a carry). The occluded marker keeps
     # them uncoupled so its datasets and results stay as published; puzzle insertion couples them.
     coupled_fingers: bool = False
+    # A force-controlled grip (a task option, like the coupling; None keeps the position-only gripper).
+    # When set, commands below 0.5 set the opening as usual (0 = open, 0.5 = closed) and commands from
+    # 0.5 to 1 close fully with a squeeze force rising from grip_force_min_n to finger_force_n, as a
+    # real gripper's force setting does. A light squeeze lets a held object turn about the closing axis.
+    grip_force_min_n: float | None = None
 
 
 HOME_SEED_JOINTS = (math.pi, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0)  # elbow up, facing +x
@@ -402,11 +407,21 @@ class Robot:
                 maxVelocity=JOINT_SPEED, positionGain=1.0, velocityGain=1.0, physicsClientId=self.client,
             )
 
+    def finger_target(self, cmd: float) -> tuple[float, float]:
+        """The finger joint target (half-gap, metres) and force limit (newtons) for a gripper command."""
+        c = self.config
+        cmd = float(np.clip(cmd, 0.0, 1.0))
+        if c.grip_force_min_n is None:
+            return FINGER_MAX_OPEN * 0.9 * (1.0 - cmd), c.finger_force_n
+        if cmd < 0.5:
+            return FINGER_MAX_OPEN * 0.9 * (1.0 - 2.0 * cmd), c.finger_force_n
+        return 0.0, c.grip_force_min_n + (c.finger_force_n - c.grip_force_min_n) * (2.0 * cmd - 1.0)
+
     def _drive_fingers(self, cmd: float) -> None:
-        target = FINGER_MAX_OPEN * 0.9 * (1.0 - float(np.clip(cmd, 0.0, 1.0)))
+        target, force = self.finger_target(cmd)
         for j in self.finger_joints:
             p.setJointMotorControl2(
-                self.uid, j, p.POSITION_CONTROL, targetPosition=target, force=self.config.finger_force_n,
+                self.uid, j, p.POSITION_CONTROL, targetPosition=target, force=force,
                 maxVelocity=self.config.finger_speed_mps, positionGain=0.5, physicsClientId=self.client,
             )
 

@@ -1,0 +1,125 @@
+"""Spoon reorientation: the env, the force-controlled grip, its scripted expert and why it needs touch."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import consensus_cli.sim as sim
+from consensus_cli.errors import ConsensusError
+from consensus_cli.sim import robot as rb
+from consensus_cli.sim.perturbations import apply_perturbations
+from consensus_cli.sim.scripted import run_expert_episode
+from consensus_cli.sim.tasks.spoon_reorientation import SpoonExpert
+
+
+def _run_until(env, expert, obs, phase, max_steps=120):
+    for _ in range(max_steps):
+        obs, _, term, trunc, info = env.step(expert.act(obs))
+        if expert.phase == phase or term or trunc:
+            return obs, info
+    raise AssertionError(f"the expert never reached phase {phase!r} (now {expert.phase!r})")
+
+
+def _band_angle(pad: np.ndarray) -> float:
+    """Principal direction of a tactile image in degrees: 0 = along the columns, 90 = along the rows."""
+    rows, cols = np.nonzero(pad > 0)
+    w = pad[rows, cols]
+    r, c = rows - np.average(rows, weights=w), cols - np.average(cols, weights=w)
+    cov = np.array([[np.average(c * c, weights=w), np.average(c * r, weights=w)],
+                    [np.average(c * r, weights=w), np.average(r * r, weights=w)]])
+    evals, evecs = np.linalg.eigh(cov)
+    v = evecs[:, -1]
+    return abs(math.degrees(math.atan2(v[1], v[0]))) % 180
+
+
+def test_registration_keys_and_determinism():
+    env = gym.make("consensus/SpoonReorientation-v0")
+    assert env.unwrapped.task.name == "spoon_reorientation"
+    env.close()
+    assert sim.canonical_task("Spoon") == "spoon_reorientation"
+    with pytest.raises(ConsensusError, match="unknown spoon-reorientation option"):
+        sim.make_env("spoon-reorientation", cup_hieght=0.1)
+    env = sim.make_env("spoon-reorientation")
+    a, info = env.reset(seed=4)
+    b, _ = env.reset(seed=4)
+    c, _ = env.reset(seed=5)
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+    assert not np.array_equal(a["rgb_left"], c["rgb_left"])
+    for k in env.task.subtask_keys + ("success", "in_contact"):
+        assert k in info and info[k] is False
+    assert env.sim.robot.coupled_fingers and env.sim.robot.grip_force_min_n is not None
+    env.close()
+
+
+def test_force_controlled_grip_mapping():
+    """Below 0.5 the command sets the opening; from 0.5 to 1 it closes with a rising force."""
+    class Stub:
+        pass
+
+    for cfg, cmd, want_target, want_force in [
+        (rb.RobotConfig(), 0.0, rb.FINGER_MAX_OPEN * 0.9, 20.0),
+        (rb.RobotConfig(), 0.5, rb.FINGER_MAX_OPEN * 0.45, 20.0),  # position-only gripper: unchanged
+        (rb.RobotConfig(grip_force_min_n=0.5), 0.25, rb.FINGER_MAX_OPEN * 0.45, 20.0),
+        (rb.RobotConfig(grip_force_min_n=0.5), 0.5, 0.0, 0.5),
+        (rb.RobotConfig(grip_force_min_n=0.5), 0.75, 0.0, 10.25),
+        (rb.RobotConfig(grip_force_min_n=0.5), 1.0, 0.0, 20.0),
+    ]:
+        stub = Stub()
+        stub.config = cfg
+        target, force = rb.Robot.finger_target(stub, cmd)
+        assert target == pytest.approx(want_target) and force == pytest.approx(want_force), (cfg, cmd)
+
+
+@pytest.mark.parametrize("seed", [0, 7])
+def test_scripted_expert_reorients_and_places_the_spoon(seed):
+    env = sim.make_env("spoon-reorientation")
+    r = run_expert_episode(env, seed)
+    assert r["success"], r["info"]
+    for k in env.task.subtask_keys:
+        assert r["info"][k], k
+    assert r["completion_time_s"] < env.task.time_limit_s / 1.8
+    assert r["expert_stats"]["loosen_steps"] > 0
+    env.close()
+
+
+def test_the_pads_show_the_spoon_turn_and_where_it_hangs_decides_the_placement():
+    """The band turns from across the pad to along it; carrying as if the head hung under the TCP misses."""
+    env = sim.make_env("spoon-reorientation")
+    obs, _ = env.reset(seed=2)
+    expert = SpoonExpert()
+    expert.attach_env(env)
+    expert.reset()
+    obs, _ = _run_until(env, expert, obs, "loosen")
+    flat = _band_angle(obs["tactile_left"] + obs["tactile_right"])
+    obs, _ = _run_until(env, expert, obs, "carry")
+    hanging = _band_angle(obs["tactile_left"] + obs["tactile_right"])
+    assert math.degrees(env.task.head_down_tilt(env.client)) < 20
+    assert abs(flat - 90) > 60, flat  # lying flat: a band along the columns
+    assert abs(hanging - 90) < 30, hanging  # hanging: a band along the rows
+    # on this seed the pivot slid along the pads: the head hangs ~4 cm off the TCP's vertical
+    assert np.linalg.norm(expert.hang[:2]) > 0.03
+
+    obs, _ = env.reset(seed=2)
+    expert = SpoonExpert()
+    expert.attach_env(env)
+    expert.reset()
+    obs, _ = _run_until(env, expert, obs, "carry")
+    straight_down = np.array([0.0, 0.0, expert.hang[2]])
+    expert._feel = lambda: setattr(expert, "hang", straight_down)  # a policy that does not feel the hang
+    expert._feel()
+    obs, info = _run_until(env, expert, obs, "done")
+    assert not info["success"] and not env.task.in_cup(env.client)
+    env.close()
+
+
+def test_snatch_moves_the_spoon_and_the_expert_regrasps():
+    env = apply_perturbations(sim.make_env("spoon-reorientation"), ["snatch"])
+    r = run_expert_episode(env, 1001)
+    events = r["info"]["perturbation_events"]
+    assert len(events) == 1 and events[0]["event"].startswith("snatch spoon")
+    assert r["expert_stats"]["regrasps"] >= 1
+    assert r["success"], r["info"]
+    env.close()
