@@ -94,6 +94,8 @@ def test_the_pads_show_the_spoon_turn_and_where_it_hangs_decides_the_placement()
     expert.reset()
     obs, _ = _run_until(env, expert, obs, "loosen")
     flat = _band_angle(obs["tactile_left"] + obs["tactile_right"])
+    obs, _ = _run_until(env, expert, obs, "squeeze")
+    assert 0.2 < obs["tactile_left"].max() < 0.9  # the loosened squeeze (0.6-1.5 N) reads below full scale
     obs, _ = _run_until(env, expert, obs, "carry")
     hanging = _band_angle(obs["tactile_left"] + obs["tactile_right"])
     assert math.degrees(env.task.head_down_tilt(env.client)) < 20

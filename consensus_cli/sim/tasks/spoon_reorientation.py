@@ -21,7 +21,8 @@ Why each modality is needed (the paper's "in-hand reorientation" task):
   moment to squeeze again cannot be timed; it has to be felt. The 12 x 32 tactile image shows the
   handle as a band: two rows wide across the pad while the spoon lies flat, two columns wide along it
   once the spoon hangs upright, and the band's angle in between. The band's intensity also shows the
-  squeeze force. Squeezing too early leaves the spoon slanted, and its head then misses the cup.
+  squeeze force: this task's pads reach full scale at 2 N (the other tasks' at 15 N), so the loosened
+  squeeze of 0.6-1.5 N reads 0.3-0.75 and the full 20 N squeeze saturates. Squeezing too early leaves the spoon slanted, and its head then misses the cup.
   From the side cameras at 96 x 128 the 10 mm handle is two or three pixels wide; robot_state does
   not see the spoon at all (the gripper width is the handle's 10 mm at any angle).
 - Tactile alone (with robot state) cannot know where the stand or the cup are.
@@ -45,6 +46,7 @@ import pybullet as p
 from consensus_cli.sim import robot as rb
 from consensus_cli.sim.env import ManipulationEnv, SimConfig, body_poses, split_overrides
 from consensus_cli.sim.scripted import CartesianScript
+from consensus_cli.sim.tactile import TactileConfig
 
 
 @dataclass(frozen=True)
@@ -280,8 +282,9 @@ class SpoonReorientationEnv(ManipulationEnv):
     def __init__(self, render_mode: str | None = "rgb_array", sim: SimConfig | None = None,
                  config: SpoonReorientationConfig | None = None, renderer: str | None = None, **overrides):
         """``renderer="egl"`` renders the cameras with the EGL plugin instead of TinyRenderer (CPU)."""
-        if sim is None:  # coupled fingers, and a force-controlled grip for the pivot
-            sim = SimConfig(robot=rb.RobotConfig(coupled_fingers=True, grip_force_min_n=0.15))
+        if sim is None:  # coupled fingers, a force-controlled grip for the pivot, pads that feel a light squeeze
+            sim = SimConfig(robot=rb.RobotConfig(coupled_fingers=True, grip_force_min_n=0.15),
+                            tactile=TactileConfig(full_scale_force_n=2.0))
         cfg, sim = split_overrides("spoon-reorientation", config or SpoonReorientationConfig(), sim, renderer,
                                    overrides)
         super().__init__(SpoonReorientationTask(cfg), sim, render_mode)
