@@ -1,7 +1,8 @@
 """Simulation: a UR5e with tactile pads and side cameras in pybullet, tasks, scripted experts.
 
 Public entry points: :func:`make_env`, :func:`canonical_task`, :func:`scripted_expert`, :func:`benchmark_env`;
-``gymnasium.make("consensus/OccludedMarker-v0")`` (or ``PuzzleInsertion-v0``) after importing this package.
+``gymnasium.make("consensus/OccludedMarker-v0")`` (or ``SpoonReorientation-v0``, ``PuzzleInsertion-v0``) after
+importing this package.
 """
 
 from consensus_cli.sim.registry import ALIASES, TASKS, canonical_task, make_env, register_all, scripted_expert
