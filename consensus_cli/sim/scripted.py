@@ -73,6 +73,16 @@ class CartesianScript:
         self.cmd_pos = self.cmd_pos + d * (speed / n)
         return False
 
+    def _rise_to(self, z: float, speed: float) -> bool:
+        """Move the commanded position straight up (or down) to height z; True once it is there."""
+        return self._move_towards(np.array([self.cmd_pos[0], self.cmd_pos[1], z]), speed)
+
+    def _release(self, width: float, open_width: float) -> bool:
+        """Open the gripper (counting steps in ``timer``); True after 3 steps once it is wider than open_width."""
+        self.gripper = 0.0
+        self.timer += 1
+        return self.timer >= 3 and width > open_width
+
     def _action(self, yaw: float, gripper: float) -> np.ndarray:
         R = rb.top_down_rotation(yaw)
         return np.concatenate([self.cmd_pos, rb.rot6d_from_matrix(R), [gripper]]).astype(np.float32)
@@ -142,7 +152,7 @@ class ScriptedExpert(CartesianScript):
         elif self.phase == "open":  # release: half open while rising to the travel height
             self.gripper = RELEASE_CMD
             self.timer += 1
-            up = self._move_towards(np.array([self.cmd_pos[0], self.cmd_pos[1], CLEAR_TCP_Z]), 0.4 * self.speed)
+            up = self._rise_to(CLEAR_TCP_Z, 0.4 * self.speed)
             if self.timer >= 3 and width > 0.035 and up:
                 self.slot = (self.slot + 1) % task.config.n_slots
                 self.phase = "traverse"

@@ -402,7 +402,7 @@ class PuzzleExpert(CartesianScript):
         elif self.phase == "regrasp":  # open and rise a little, then approach again
             self.gripper = 0.0
             self.timer += 1
-            self._move_towards(np.array([self.cmd_pos[0], self.cmd_pos[1], c.piece_height + 0.03]), 0.5 * self.speed)
+            self._rise_to(c.piece_height + 0.03, 0.5 * self.speed)
             if self.timer >= 4 and width > 0.06:
                 self._grasp_yaw()
                 self.phase = "approach"
@@ -412,7 +412,7 @@ class PuzzleExpert(CartesianScript):
                 self.retries += 1
             else:
                 self._feel()
-                if self._move_towards(np.array([self.cmd_pos[0], self.cmd_pos[1], travel_z]), 0.8 * self.speed):
+                if self._rise_to(travel_z, 0.8 * self.speed):
                     if self.piece == "goat":  # turn the block so it lines up with its hole
                         self.yaw = wrap_half_turn(env.layout.board_yaw - self.in_hand_yaw)
                     self.phase = "carry"
@@ -429,12 +429,10 @@ class PuzzleExpert(CartesianScript):
             if self._move_towards(goal, slow):
                 self.phase, self.timer = "release", 0
         elif self.phase == "release":
-            self.gripper = 0.0
-            self.timer += 1
-            if self.timer >= 3 and width > 0.05:
+            if self._release(width, 0.05):
                 self.phase = "retreat"
         elif self.phase == "retreat":
-            if self._move_towards(np.array([self.cmd_pos[0], self.cmd_pos[1], travel_z]), self.speed):
+            if self._rise_to(travel_z, self.speed):
                 self.piece_index += 1
                 if self.piece_index < len(PIECES):
                     self._grasp_yaw()

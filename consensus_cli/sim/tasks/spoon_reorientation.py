@@ -376,12 +376,12 @@ class SpoonExpert(CartesianScript):
         elif self.phase == "regrasp":  # the spoon is not between the fingers: open, rise, approach again
             self.gripper = 0.0
             self.timer += 1
-            self._move_towards(np.array([self.cmd_pos[0], self.cmd_pos[1], c.stand_height + 0.06]), 0.5 * self.speed)
+            self._rise_to(c.stand_height + 0.06, 0.5 * self.speed)
             if self.timer >= 4 and width > 0.06:
                 self._aim()
                 self.phase = "approach"
         elif self.phase == "lift":
-            if self._move_towards(np.array([self.cmd_pos[0], self.cmd_pos[1], travel_z]), 0.8 * self.speed):
+            if self._rise_to(travel_z, 0.8 * self.speed):
                 self.phase, self.timer = "loosen", 0
         elif self.phase == "loosen":  # let the head swing down; squeeze again once it hangs still
             self.gripper = self.loose_cmd
@@ -419,12 +419,10 @@ class SpoonExpert(CartesianScript):
             if self._move_towards(self._over_cup(c.cup_wall + 0.012 + c.head_half[0] - self.hang[2]), 0.6 * self.speed):
                 self.phase, self.timer = "release", 0
         elif self.phase == "release":
-            self.gripper = 0.0
-            self.timer += 1
-            if self.timer >= 3 and width > 0.04:
+            if self._release(width, 0.04):
                 self.phase = "retreat"
         elif self.phase == "retreat":
-            if self._move_towards(np.array([self.cmd_pos[0], self.cmd_pos[1], travel_z]), self.speed):
+            if self._rise_to(travel_z, self.speed):
                 self.phase = "done"
         self.last_info = {"phase": self.phase}
         return self._action(self.yaw, self.gripper)
