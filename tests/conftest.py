@@ -47,3 +47,12 @@ def latent_batch(data_path, n: int = 64, seed: int = 0):
         s = WindowSampler(eps, ds.obs_keys)
     idx = np.random.default_rng(seed).choice(len(s), n, replace=False)
     return s.batch(idx)
+
+
+def run_expert_until(env, expert, obs, phase: str, max_steps: int = 120):
+    """Step a scripted expert until it enters `phase` (or the episode ends); returns (obs, info)."""
+    for _ in range(max_steps):
+        obs, _, term, trunc, info = env.step(expert.act(obs))
+        if expert.phase == phase or term or trunc:
+            return obs, info
+    raise AssertionError(f"the expert never reached phase {phase!r} (now {expert.phase!r})")

@@ -10,13 +10,7 @@ from consensus_cli.sim.perturbations import apply_perturbations
 from consensus_cli.sim.scripted import run_expert_episode
 from consensus_cli.sim.tasks.puzzle_insertion import PIECES, PuzzleExpert
 
-
-def _run_until(env, expert, obs, phase, max_steps=80):
-    for _ in range(max_steps):
-        obs, _, term, trunc, info = env.step(expert.act(obs))
-        if expert.phase == phase or term or trunc:
-            return obs, info
-    raise AssertionError(f"the expert never reached phase {phase!r} (now {expert.phase!r})")
+from conftest import run_expert_until
 
 
 def test_registration_keys_and_determinism():
@@ -62,7 +56,7 @@ def test_in_hand_offset_shows_on_the_pads_and_decides_the_insertion():
         expert.attach_env(env)
         expert.reset()
         expert.offsets["goat"] = offset
-        obs, _ = _run_until(env, expert, obs, "lift")
+        obs, _ = run_expert_until(env, expert, obs, "lift")
         pad = obs["tactile_left"] + obs["tactile_right"]
         assert pad.sum() > 0
         cols = pad.sum(axis=0)
@@ -77,10 +71,10 @@ def test_in_hand_offset_shows_on_the_pads_and_decides_the_insertion():
     expert.attach_env(env)
     expert.reset()
     expert.offsets["goat"] = 0.008
-    obs, _ = _run_until(env, expert, obs, "carry")
+    obs, _ = run_expert_until(env, expert, obs, "carry")
     expert._feel = lambda: None  # stop updating: pretend the piece sits at the pad centre
     expert.in_hand = np.array([0.0, 0.0, expert.in_hand[2]])
-    obs, info = _run_until(env, expert, obs, "retreat")
+    obs, info = run_expert_until(env, expert, obs, "retreat")
     assert not env.task.piece_status(env.client, "goat")["inserted"]
     env.close()
 

@@ -13,13 +13,7 @@ from consensus_cli.sim.perturbations import apply_perturbations
 from consensus_cli.sim.scripted import run_expert_episode
 from consensus_cli.sim.tasks.spoon_reorientation import SpoonExpert
 
-
-def _run_until(env, expert, obs, phase, max_steps=120):
-    for _ in range(max_steps):
-        obs, _, term, trunc, info = env.step(expert.act(obs))
-        if expert.phase == phase or term or trunc:
-            return obs, info
-    raise AssertionError(f"the expert never reached phase {phase!r} (now {expert.phase!r})")
+from conftest import run_expert_until
 
 
 def _band_angle(pad: np.ndarray) -> float:
@@ -92,11 +86,11 @@ def test_the_pads_show_the_spoon_turn_and_where_it_hangs_decides_the_placement()
     expert = SpoonExpert()
     expert.attach_env(env)
     expert.reset()
-    obs, _ = _run_until(env, expert, obs, "loosen")
+    obs, _ = run_expert_until(env, expert, obs, "loosen")
     flat = _band_angle(obs["tactile_left"] + obs["tactile_right"])
-    obs, _ = _run_until(env, expert, obs, "squeeze")
+    obs, _ = run_expert_until(env, expert, obs, "squeeze")
     assert 0.2 < obs["tactile_left"].max() < 0.9  # the loosened squeeze (0.6-1.5 N) reads below full scale
-    obs, _ = _run_until(env, expert, obs, "carry")
+    obs, _ = run_expert_until(env, expert, obs, "carry")
     hanging = _band_angle(obs["tactile_left"] + obs["tactile_right"])
     assert math.degrees(env.task.head_down_tilt(env.client)) < 20
     assert abs(flat - 90) > 60, flat  # lying flat: a band along the columns
@@ -108,11 +102,11 @@ def test_the_pads_show_the_spoon_turn_and_where_it_hangs_decides_the_placement()
     expert = SpoonExpert()
     expert.attach_env(env)
     expert.reset()
-    obs, _ = _run_until(env, expert, obs, "carry")
+    obs, _ = run_expert_until(env, expert, obs, "carry")
     straight_down = np.array([0.0, 0.0, expert.hang[2]])
     expert._feel = lambda: setattr(expert, "hang", straight_down)  # a policy that does not feel the hang
     expert._feel()
-    obs, info = _run_until(env, expert, obs, "done")
+    obs, info = run_expert_until(env, expert, obs, "done")
     assert not info["success"] and not env.task.in_cup(env.client)
     env.close()
 
