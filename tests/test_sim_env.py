@@ -56,6 +56,33 @@ def test_same_seed_same_obs_in_process_and_keys():
     env.close()
 
 
+@pytest.mark.parametrize("task, gym_id, alias, bad_option, coupled, force_grip", [
+    ("puzzle_insertion", "consensus/PuzzleInsertion-v0", "Puzzle", "clearence", True, False),
+    ("spoon_reorientation", "consensus/SpoonReorientation-v0", "Spoon", "cup_hieght", True, True),
+])
+def test_task_registration_keys_and_determinism(task, gym_id, alias, bad_option, coupled, force_grip):
+    env = gym.make(gym_id)
+    assert env.unwrapped.task.name == task
+    env.close()
+    assert sim.canonical_task(alias) == task
+    label = task.replace("_", "-")
+    with pytest.raises(ConsensusError, match=f"unknown {label} option"):
+        sim.make_env(label, **{bad_option: 0.01})
+    env = sim.make_env(label)
+    a, info = env.reset(seed=4)
+    b, _ = env.reset(seed=4)
+    c, _ = env.reset(seed=5)
+    assert set(a) == {"rgb_left", "rgb_right", "tactile_left", "tactile_right", "pointcloud", "robot_state"}
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+    assert not np.array_equal(a["rgb_left"], c["rgb_left"])
+    for k in env.task.subtask_keys + ("success", "in_contact"):
+        assert k in info and info[k] is False
+    assert env.sim.robot.coupled_fingers == coupled
+    assert (env.sim.robot.grip_force_min_n is not None) == force_grip
+    env.close()
+
+
 @pytest.mark.parametrize("task", ["occluded-marker", "puzzle-insertion", "spoon-reorientation"])
 def test_check_env_passes(task):
     from gymnasium.utils.env_checker import check_env

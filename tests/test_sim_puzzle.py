@@ -1,37 +1,14 @@
 """Puzzle insertion: the env, its scripted expert, and why it needs touch (the in-hand offset)."""
 
-import gymnasium as gym
 import numpy as np
 import pytest
 
 import consensus_cli.sim as sim
-from consensus_cli.errors import ConsensusError
 from consensus_cli.sim.perturbations import apply_perturbations
 from consensus_cli.sim.scripted import run_expert_episode
 from consensus_cli.sim.tasks.puzzle_insertion import PIECES, PuzzleExpert
 
 from conftest import run_expert_until
-
-
-def test_registration_keys_and_determinism():
-    env = gym.make("consensus/PuzzleInsertion-v0")
-    assert env.unwrapped.task.name == "puzzle_insertion"
-    env.close()
-    assert sim.canonical_task("Puzzle") == "puzzle_insertion"
-    with pytest.raises(ConsensusError, match="unknown puzzle-insertion option"):
-        sim.make_env("puzzle-insertion", clearence=0.01)
-    env = sim.make_env("puzzle-insertion")
-    a, info = env.reset(seed=4)
-    b, _ = env.reset(seed=4)
-    c, _ = env.reset(seed=5)
-    assert set(a) == {"rgb_left", "rgb_right", "tactile_left", "tactile_right", "pointcloud", "robot_state"}
-    for k in a:
-        assert np.array_equal(a[k], b[k]), k
-    assert not np.array_equal(a["rgb_left"], c["rgb_left"])
-    for k in env.task.subtask_keys + ("success", "in_contact"):
-        assert k in info and info[k] is False
-    assert env.sim.robot.coupled_fingers
-    env.close()
 
 
 @pytest.mark.parametrize("seed", [0, 7])

@@ -2,12 +2,10 @@
 
 import math
 
-import gymnasium as gym
 import numpy as np
 import pytest
 
 import consensus_cli.sim as sim
-from consensus_cli.errors import ConsensusError
 from consensus_cli.sim import robot as rb
 from consensus_cli.sim.perturbations import apply_perturbations
 from consensus_cli.sim.scripted import run_expert_episode
@@ -26,26 +24,6 @@ def _band_angle(pad: np.ndarray) -> float:
     evals, evecs = np.linalg.eigh(cov)
     v = evecs[:, -1]
     return abs(math.degrees(math.atan2(v[1], v[0]))) % 180
-
-
-def test_registration_keys_and_determinism():
-    env = gym.make("consensus/SpoonReorientation-v0")
-    assert env.unwrapped.task.name == "spoon_reorientation"
-    env.close()
-    assert sim.canonical_task("Spoon") == "spoon_reorientation"
-    with pytest.raises(ConsensusError, match="unknown spoon-reorientation option"):
-        sim.make_env("spoon-reorientation", cup_hieght=0.1)
-    env = sim.make_env("spoon-reorientation")
-    a, info = env.reset(seed=4)
-    b, _ = env.reset(seed=4)
-    c, _ = env.reset(seed=5)
-    for k in a:
-        assert np.array_equal(a[k], b[k]), k
-    assert not np.array_equal(a["rgb_left"], c["rgb_left"])
-    for k in env.task.subtask_keys + ("success", "in_contact"):
-        assert k in info and info[k] is False
-    assert env.sim.robot.coupled_fingers and env.sim.robot.grip_force_min_n is not None
-    env.close()
 
 
 def test_force_controlled_grip_mapping():
