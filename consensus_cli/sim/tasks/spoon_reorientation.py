@@ -71,7 +71,7 @@ class SpoonReorientationConfig:
     cup_height: float = 0.08
     upright_tilt: float = math.radians(45)  # success: spoon axis within this of vertical
     reoriented_tilt: float = math.radians(20)
-    time_limit_s: float = 20.0  # scripted expert: 99/100 on seeds 0..99, mean 7.1 s, max 9.3 s -> ~2x its slowest
+    time_limit_s: float = 20.0  # scripted expert: 99/100 on seeds 0..99, mean 7.2 s, max 9.4 s -> ~2x its slowest
     approach_height: float = 0.24  # TCP height of the home pose
 
     @property
@@ -300,10 +300,13 @@ class SpoonExpert(CartesianScript):
     the pad). The spoon is squeezed again only once it has stopped turning (its angle changed by less
     than 1.5 degrees in each of two control steps, within 30 degrees of vertical), so a swing is waited
     out; friction may stop it a little short of vertical, and the carry corrects for where the head
-    hangs. If it sticks further out than 30 degrees for three steps, the squeeze is loosened a little more. Per seed (``default_rng([seed, 3])``): the travel speed,
-    the grasp point (22-36 mm from the handle's end), how light the loosened squeeze is (0.6-1.5 N)
-    and how long it squeezes at the grasp; the head's mass varies with the layout. A grasp that does
-    not hold (both fingers on the spoon after the squeeze, e.g. after a snatch) is retried.
+    hangs. If it sticks further out than 30 degrees for three steps, the squeeze is loosened a little
+    more. Above the cup it waits again until the head has moved less than 2 mm in each of two steps.
+
+    Per seed (``default_rng([seed, 3])``): the travel speed, the grasp point (22-36 mm from the
+    handle's end), how light the loosened squeeze is (0.6-1.5 N) and how long it squeezes at the grasp;
+    the head's mass varies with the layout. A grasp that does not hold (both fingers on the spoon after
+    the squeeze, e.g. after a snatch) is retried.
     """
 
     task = "spoon_reorientation"
@@ -405,7 +408,7 @@ class SpoonExpert(CartesianScript):
         elif self.phase == "carry":  # the head may still sway: keep feeling where it hangs
             self._feel()
             if self._move_towards(self._over_cup(travel_z), self.speed):
-                self.phase, self.timer = "settle", 0
+                self.phase, self.timer, self.still_steps = "settle", 0, 0
         elif self.phase == "settle":  # wait above the cup until the head hangs still
             before = self.hang.copy()
             self._feel()
