@@ -385,7 +385,7 @@ class SpoonExpert(CartesianScript):
                 self.phase = "approach"
         elif self.phase == "lift":
             if self._rise_to(travel_z, 0.8 * self.speed):
-                self.phase, self.timer = "loosen", 0
+                self.phase = "loosen"
         elif self.phase == "loosen":  # let the head swing down; squeeze again once it hangs still
             self.gripper = self.loose_cmd
             self.loosen_steps += 1
