@@ -40,27 +40,12 @@ def test_determinism_across_processes():
     assert _hash_in_subprocess() == _hash_in_subprocess()
 
 
-def test_same_seed_same_obs_in_process_and_keys():
-    env = sim.make_env("occluded_marker")
-    a, info = env.reset(seed=4)
-    b, _ = env.reset(seed=4)
-    c, _ = env.reset(seed=5)
-    assert set(a) == {"rgb_left", "rgb_right", "tactile_left", "tactile_right", "pointcloud", "robot_state"}
-    for k in a:
-        assert np.array_equal(a[k], b[k]), k
-    assert not np.array_equal(a["pointcloud"], c["pointcloud"])
-    assert a["rgb_left"].shape == (96, 128, 3) and a["rgb_left"].dtype == np.uint8
-    assert a["robot_state"].shape == (16,) and a["robot_state"].dtype == np.float32
-    for k in ("success", "reached", "touched", "grasped", "lifted", "in_contact", "sim_time_s"):
-        assert k in info
-    env.close()
-
-
 @pytest.mark.parametrize("task, gym_id, alias, bad_option, coupled, force_grip", [
+    ("occluded_marker", "consensus/OccludedMarker-v0", "Occluded-Marker", "wall_hieght", False, False),
     ("puzzle_insertion", "consensus/PuzzleInsertion-v0", "Puzzle", "clearence", True, False),
     ("spoon_reorientation", "consensus/SpoonReorientation-v0", "Spoon", "cup_hieght", True, True),
 ])
-def test_task_registration_keys_and_determinism(task, gym_id, alias, bad_option, coupled, force_grip):
+def test_registration_keys_and_determinism(task, gym_id, alias, bad_option, coupled, force_grip):
     env = gym.make(gym_id)
     assert env.unwrapped.task.name == task
     env.close()
@@ -76,8 +61,12 @@ def test_task_registration_keys_and_determinism(task, gym_id, alias, bad_option,
     for k in a:
         assert np.array_equal(a[k], b[k]), k
     assert not np.array_equal(a["rgb_left"], c["rgb_left"])
+    assert not np.array_equal(a["pointcloud"], c["pointcloud"])
+    assert a["rgb_left"].shape == (96, 128, 3) and a["rgb_left"].dtype == np.uint8
+    assert a["robot_state"].shape == (16,) and a["robot_state"].dtype == np.float32
     for k in env.task.subtask_keys + ("success", "in_contact"):
         assert k in info and info[k] is False
+    assert "sim_time_s" in info
     assert env.sim.robot.coupled_fingers == coupled
     assert (env.sim.robot.grip_force_min_n is not None) == force_grip
     env.close()
@@ -94,15 +83,9 @@ def test_check_env_passes(task):
     env.close()
 
 
-def test_registration_and_aliases():
-    env = gym.make("consensus/OccludedMarker-v0")
-    assert env.unwrapped.task.name == "occluded_marker"
-    env.close()
-    assert sim.canonical_task("Occluded-Marker") == "occluded_marker"
+def test_unknown_task_is_refused():
     with pytest.raises(ConsensusError, match="unknown task"):
         sim.make_env("open-drawer")
-    with pytest.raises(ConsensusError, match="unknown occluded-marker option"):
-        sim.make_env("occluded-marker", wall_hieght=0.1)
 
 
 def test_bad_actions_are_refused():
