@@ -92,11 +92,6 @@ class Layout:
         return dataclasses.replace(self, **changes)
 
 
-def _rot2(yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s], [s, c]])
-
-
 class SpoonReorientationTask:
     name = "spoon_reorientation"
     subtask_keys = ("touched", "grasped", "reoriented", "placed")
