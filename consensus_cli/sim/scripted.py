@@ -83,6 +83,14 @@ class CartesianScript:
         self.timer += 1
         return self.timer >= 3 and width > open_width
 
+    def _reopen(self, width: float, z: float) -> bool:
+        """After a grasp that did not hold: open while rising to height z (counting steps in ``timer``);
+        True after 4 steps once the fingers are more than 6 cm apart, ready to approach again."""
+        self.gripper = 0.0
+        self.timer += 1
+        self._rise_to(z, 0.5 * self.speed)
+        return self.timer >= 4 and width > 0.06
+
     def _action(self, yaw: float, gripper: float) -> np.ndarray:
         R = rb.top_down_rotation(yaw)
         return np.concatenate([self.cmd_pos, rb.rot6d_from_matrix(R), [gripper]]).astype(np.float32)

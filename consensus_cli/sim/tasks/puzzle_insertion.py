@@ -400,10 +400,7 @@ class PuzzleExpert(CartesianScript):
                     self.phase, self.timer = "regrasp", 0
                     self.retries += 1
         elif self.phase == "regrasp":  # open and rise a little, then approach again
-            self.gripper = 0.0
-            self.timer += 1
-            self._rise_to(c.piece_height + 0.03, 0.5 * self.speed)
-            if self.timer >= 4 and width > 0.06:
+            if self._reopen(width, c.piece_height + 0.03):
                 self._grasp_yaw()
                 self.phase = "approach"
         elif self.phase == "lift":

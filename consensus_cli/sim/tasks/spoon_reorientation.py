@@ -372,10 +372,7 @@ class SpoonExpert(CartesianScript):
                     self.phase, self.timer = "regrasp", 0
                     self.regrasps += 1
         elif self.phase == "regrasp":  # the spoon is not between the fingers: open, rise, approach again
-            self.gripper = 0.0
-            self.timer += 1
-            self._rise_to(c.stand_height + 0.06, 0.5 * self.speed)
-            if self.timer >= 4 and width > 0.06:
+            if self._reopen(width, c.stand_height + 0.06):
                 self._aim()
                 self.phase = "approach"
         elif self.phase == "lift":
