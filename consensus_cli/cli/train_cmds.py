@@ -25,6 +25,7 @@ def train_expert_cmd(
     views: str = typer.Option("modality", help="'modality': each sub-policy its own view; 'init': same input, other init."),
     fusion: str = typer.Option("none", help="Baselines over joined modalities: concat or moe."),
     obs_keys: Optional[str] = typer.Option(None, "--obs-keys", help="Comma-separated subset of the modality's keys."),
+    state_fields: Optional[str] = typer.Option(None, "--state-fields", help="Robot-state fields to read, comma-separated, from ee_pos, ee_rot6d, gripper_width, joints [default: all]."),
     steps: Optional[int] = typer.Option(None, help="Optimizer steps [default: 600 unless --epochs]."),
     epochs: Optional[int] = typer.Option(None, help="Passes over the training windows (instead of --steps)."),
     batch_size: int = typer.Option(32, "--batch-size"),
@@ -42,7 +43,8 @@ def train_expert_cmd(
         steps = 600
     tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device)
     expert, result = train_expert(data, modality, out_path, size=size, num_subpolicies=subpolicies, views=views,
-                                  fusion=fusion, obs_keys=parse_csv(obs_keys) or None, train_cfg=tcfg,
+                                  fusion=fusion, obs_keys=parse_csv(obs_keys) or None,
+                                  state_fields=parse_csv(state_fields) or None, train_cfg=tcfg,
                                   action_stats=action_stats, resume=resume, console=console, show_progress=not quiet)
     from consensus_cli.networks import count_parameters
     val = "-" if result.val_loss is None else f"{result.val_loss:.4f}"

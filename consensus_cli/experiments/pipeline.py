@@ -79,12 +79,13 @@ def _train_cfg(steps: int, batch_size: int, lr: float, seed: int):
 
 
 def _train(out: Path, *, name: str, modality: str, steps: int, K: int, size: str, batch_size: int, lr: float,
-           fusion: str, views: str, seed: int, show_progress: bool = False) -> dict:
+           fusion: str, views: str, seed: int, state_fields: list[str] | None = None,
+           show_progress: bool = False) -> dict:
     from consensus_cli.training.train_expert import train_expert
 
     path = out / "experts" / f"{name}.st"
     _, res = train_expert(out / DATA, modality, path, size=size, num_subpolicies=K, views=views, fusion=fusion,
-                          train_cfg=_train_cfg(steps, batch_size, lr, seed), show_progress=show_progress)
+                          state_fields=state_fields, train_cfg=_train_cfg(steps, batch_size, lr, seed), show_progress=show_progress)
     Path(str(path) + ".state").unlink(missing_ok=True)  # the run is complete: no resume state to keep
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss}
 
@@ -217,7 +218,10 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
                       _collect, dict(task=recipe.task, episodes=c.episodes, seed=c.seed, workers=c.workers,
                                      env=c.env, valid_fraction=c.valid_fraction)))
     for t in recipe.train:
-        steps.append(Step(f"train:{t.name}", "train", t, [DATA], [f"experts/{t.name}.st"], _train,
+        sec = dataclasses.asdict(t)
+        if not t.state_fields:  # only when set, so run folders from before state_fields existed stay up to date
+            del sec["state_fields"]
+        steps.append(Step(f"train:{t.name}", "train", sec, [DATA], [f"experts/{t.name}.st"], _train,
                           dict(**dataclasses.asdict(t), show_progress=show_progress)))
     ev = recipe.evaluate
     sampler = dict(sampler=ev.sampler, sampler_steps=ev.sampler_steps)

@@ -6,7 +6,7 @@ train, how to compose them into named policies, and how to evaluate them.
     workers = 2                       # parallel processes for independent trainings
 
     [collect]       episodes, seed, workers, valid_fraction, env = {...}
-    [[train]]       name, modality, K, size, steps, batch_size, lr, fusion, views, seed
+    [[train]]       name, modality, K, size, steps, batch_size, lr, fusion, views, seed, state_fields
     [[policy]]      name, kind = "expert" | "manual" | "router" | "joint", ...
     [evaluate]      episodes, seed, workers, sampler, sampler_steps, eta, n_action_steps, policies, env
     [robustness]    policies, episodes, seed, [robustness.conditions] name = ["spec", ...]
@@ -69,6 +69,7 @@ class TrainSpec:
     fusion: str = "none"  # none | concat | moe
     views: str = "modality"
     seed: int = 0
+    state_fields: list[str] = field(default_factory=list)  # robot-state fields read (empty: all)
 
 
 @dataclass

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import asdict, dataclass, field
 
+from consensus_cli.data.keys import ROBOT_STATE_LAYOUT
 from consensus_cli.errors import ConsensusError
 
 FUSIONS = ("none", "concat", "moe")
@@ -33,6 +34,9 @@ class ExpertConfig:
 
     modality: str = "rgb"  # a registered modality, or several joined by '+' for the fusion baselines
     obs_keys: list[str] = field(default_factory=list)  # modality keys; robot_state is always added
+    # The robot-state fields the expert reads (names of ROBOT_STATE_LAYOUT); empty: all of them. Leaving
+    # out the gripper width removes a copycat cue: a policy that reads its own partial close as "closing".
+    state_fields: tuple[str, ...] = ()
     num_subpolicies: int = 2  # K
     views: str = "modality"  # "modality": each sub-policy sees its own view; "init": same input, other init
     fusion: str = "none"  # baselines: "concat" (one policy on concatenated embeddings) or "moe"
@@ -64,12 +68,26 @@ class ExpertConfig:
             raise ConsensusError(f"an expert needs K >= 1 sub-policies, got {self.num_subpolicies}")
         if "+" in self.modality and self.fusion == "none":
             raise ConsensusError(f"modality '{self.modality}' joins several modalities: pass --fusion concat or --fusion moe")
-        for name in ("down_dims", "image_widths", "tactile_widths", "point_hidden", "feature_hidden"):
+        for name in ("down_dims", "image_widths", "tactile_widths", "point_hidden", "feature_hidden", "state_fields"):
             setattr(self, name, tuple(getattr(self, name)))
+        bad = [f for f in self.state_fields if f not in ROBOT_STATE_LAYOUT]
+        if bad:
+            raise ConsensusError(f"unknown robot-state fields {bad}: choose from {', '.join(ROBOT_STATE_LAYOUT)}")
+        if len(set(self.state_fields)) != len(self.state_fields):
+            raise ConsensusError(f"robot-state fields {list(self.state_fields)} name a field twice")
 
     @property
     def modalities(self) -> list[str]:
         return self.modality.split("+")
+
+    def state_index(self, state_dim: int) -> list[int]:
+        """The robot-state dimensions the sub-policies read, in layout order (all when state_fields is empty)."""
+        if not self.state_fields:
+            return list(range(state_dim))
+        idx = [i for f in ROBOT_STATE_LAYOUT if f in self.state_fields for i in range(*ROBOT_STATE_LAYOUT[f])]
+        if max(idx) >= state_dim:
+            raise ConsensusError(f"robot state has {state_dim} dimensions; fields {list(self.state_fields)} need {max(idx) + 1}")
+        return idx
 
     @classmethod
     def with_size(cls, size: str, **kwargs) -> "ExpertConfig":

@@ -39,7 +39,9 @@ class SubPolicy(nn.Module):
             mod = get_modality(modality_of_key(key))
             self.views[key] = mod.view(j, cfg.views)
             self.encoders[key] = mod.build_encoder(tuple(obs_shapes[key]), self.views[key], cfg)
-        self.state_encoder = MLPEncoder(obs_shapes[ROBOT_STATE_KEY][-1], (2 * cfg.state_embed_dim,), cfg.state_embed_dim)
+        state_index = cfg.state_index(obs_shapes[ROBOT_STATE_KEY][-1])
+        self.register_buffer("state_index", torch.tensor(state_index, dtype=torch.long), persistent=False)
+        self.state_encoder = MLPEncoder(len(state_index), (2 * cfg.state_embed_dim,), cfg.state_embed_dim)
         self.groups = {m: [k for k in self.keys if modality_of_key(k) == m] for m in cfg.modalities}
         if cfg.fusion == "moe":
             self.projections = nn.ModuleDict({m: nn.Linear(len(ks) * cfg.embed_dim, cfg.embed_dim)
@@ -66,7 +68,7 @@ class SubPolicy(nn.Module):
             fused = (g.unsqueeze(-1) * f).sum(1)
         else:
             fused = torch.cat([feats[k] for k in self.keys], -1) if self.keys else nobs[ROBOT_STATE_KEY].new_zeros(B * n, 0)
-        state = self.state_encoder(nobs[ROBOT_STATE_KEY].flatten(0, 1))
+        state = self.state_encoder(nobs[ROBOT_STATE_KEY].flatten(0, 1).index_select(-1, self.state_index))
         return torch.cat([fused, state], -1).view(B, -1)
 
     def forward(self, a_k: Tensor, k: Tensor, cond: Tensor) -> Tensor:

@@ -104,7 +104,7 @@ def expert_loss(model: ModalityExpert, batch: dict, gen):
 
 def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike, *, cfg: ExpertConfig | None = None,
                  size: str = "small", num_subpolicies: int = 2, views: str = "modality", fusion: str = "none",
-                 obs_keys: Sequence[str] | None = None, train_cfg: TrainConfig | None = None,
+                 obs_keys: Sequence[str] | None = None, state_fields: Sequence[str] | None = None, train_cfg: TrainConfig | None = None,
                  action_stats: str | os.PathLike | None = None, resume: bool = False,
                  schedule: NoiseSchedule | None = None, console: Console | None = None,
                  show_progress: bool = True) -> tuple[ModalityExpert, TrainResult]:
@@ -118,7 +118,8 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
         keys = select_obs_keys(modality, ds.obs_keys, str(data), obs_keys)
     if cfg is None:
         k = 1 if fusion != "none" and num_subpolicies == 2 else num_subpolicies  # baselines: one policy
-        cfg = ExpertConfig.with_size(size, modality=modality, obs_keys=keys, num_subpolicies=k, views=views, fusion=fusion)
+        cfg = ExpertConfig.with_size(size, modality=modality, obs_keys=keys, num_subpolicies=k, views=views, fusion=fusion,
+                                     state_fields=tuple(state_fields or ()))
     else:
         cfg.obs_keys = keys
     splits = load_splits(data, keys, cfg)
