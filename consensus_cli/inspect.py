@@ -31,7 +31,8 @@ def inspect_expert(path: Path):
     cfg, prov = meta.get("config", {}), meta.get("provenance", {})
     rows = [("kind", "expert"), ("modality", meta.get("modality")), ("obs keys", ", ".join(meta.get("obs_keys", []))),
             ("sub-policies K", str(cfg.get("num_subpolicies"))), ("views", cfg.get("views", "")),
-            ("fusion", cfg.get("fusion", "")), ("parameters", f"{n_params:,}"),
+            ("fusion", cfg.get("fusion", "")), ("robot state", ", ".join(cfg.get("state_fields") or ["all fields"])),
+            ("parameters", f"{n_params:,}"),
             ("action shape", meta.get("action_shape")), ("obs shapes", meta.get("obs_shapes")),
             ("schedule", meta.get("schedule"))]
     net = {k: cfg[k] for k in ("size", "down_dims", "embed_dim", "n_obs_steps", "horizon", "n_action_steps") if k in cfg}

@@ -56,6 +56,11 @@ def test_dataset_missing_the_modality_key(tiny_data):
     one_line_error(run("train-expert", "--modality", "rgb", "--data", tiny_data), "has no 'rgb' observation")
 
 
+def test_unknown_robot_state_field(tiny_data):
+    one_line_error(run("train-expert", "--modality", "features", "--data", tiny_data, "--state-fields", "width"),
+                   "unknown robot-state fields ['width']")
+
+
 def test_missing_and_foreign_dataset(tmp_path):
     one_line_error(run("train-expert", "--modality", "tactile", "--data", tmp_path / "nope.h5"), "does not exist")
     (tmp_path / "junk.h5").write_bytes(b"not hdf5 at all")

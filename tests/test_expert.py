@@ -88,3 +88,30 @@ def test_resume_continues_to_the_same_weights(split_data, tmp_path):
     a, b = load_expert(tmp_path / "full.st").expert, load_expert(tmp_path / "part.st").expert
     for v1, v2 in zip(a.state_dict().values(), b.state_dict().values()):
         assert torch.allclose(v1, v2, atol=1e-6)
+
+
+def test_state_fields_leave_the_gripper_width_unread(split_data, tmp_path):
+    """--state-fields without gripper_width: the file records it, and the width no longer moves the chunk."""
+    from consensus_cli.inspect import inspect_path
+    from consensus_cli.training.train_expert import train_expert
+    from consensus_cli.training.trainer import TrainConfig
+
+    path = tmp_path / "no_width.st"
+    train_expert(split_data, "features", path, size="tiny", obs_keys=["features_a"], num_subpolicies=1,
+                 state_fields=["ee_pos", "ee_rot6d", "joints"],
+                 train_cfg=TrainConfig(steps=20, batch_size=16, seed=0), show_progress=False)
+    ef = load_expert(path)
+    assert ef.expert.cfg.state_fields == ("ee_pos", "ee_rot6d", "joints")
+    assert ef.expert.subpolicies[0].state_encoder.net[0].in_features == 15
+    policy = ComposedPolicy.from_expert_file(path)
+    b = latent_batch(split_data, 8)
+    chunk = lambda obs: policy.predict_chunk(obs, generator=torch.Generator().manual_seed(0)).actions
+    base = chunk(b["obs"])
+    for dim, moves in ((9, False), (0, True)):  # gripper width: unread; ee x: read
+        obs = {k: v.copy() for k, v in b["obs"].items()}
+        obs["robot_state"][..., dim] += 0.05
+        assert np.array_equal(chunk(obs), base) != moves, dim
+    from rich.console import Console
+    console = Console(width=200, record=True)
+    console.print(inspect_path(path))
+    assert "ee_pos, ee_rot6d, joints" in console.export_text()

@@ -71,6 +71,8 @@ def test_missing_section_is_named():
     (lambda d: d["train"][0].update(lr="fast"), "train[0].lr"),
     (lambda d: d["train"][0].update(modality="sonar"), "train[0].modality"),
     (lambda d: d["train"][1].update(fusion="concat"), "train[1].fusion"),
+    (lambda d: d["train"][0].update(state_fields=["width"]), "train[0].state_fields"),
+    (lambda d: d["train"][0].update(state_fields=["ee_pos", "ee_pos"]), "train[0].state_fields"),
     (lambda d: d["policy"][1].update(weights=[1.0]), "policy[1].weights"),
     (lambda d: d["policy"][2].update(experts=["rgb", "lidar"]), "policy[2].experts"),
     (lambda d: d["policy"][0].update(kind="magic"), "policy[0].kind"),

@@ -227,6 +227,7 @@ def _check(cond: bool, where: str, msg: str) -> None:
 def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     """Validate a parsed TOML document and return the typed recipe."""
     from consensus_cli.diffusion import SamplerConfig
+    from consensus_cli.data.keys import ROBOT_STATE_LAYOUT
     from consensus_cli.policy.config import FUSIONS, NETWORK_SIZES, VIEWS
     from consensus_cli.policy.modalities import get_modality
     from consensus_cli.sim import canonical_task
@@ -277,6 +278,9 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         _check(t.size in NETWORK_SIZES, f"{w}.size", f"must be one of {', '.join(NETWORK_SIZES)}, got {t.size!r}")
         _check(t.fusion in FUSIONS, f"{w}.fusion", f"must be one of {', '.join(FUSIONS)}, got {t.fusion!r}")
         _check(t.views in VIEWS, f"{w}.views", f"must be one of {', '.join(VIEWS)}, got {t.views!r}")
+        bad = [f for f in t.state_fields if f not in ROBOT_STATE_LAYOUT]
+        _check(not bad and len(set(t.state_fields)) == len(t.state_fields), f"{w}.state_fields",
+               f"must be distinct names from {', '.join(ROBOT_STATE_LAYOUT)}, got {t.state_fields}")
         joined = "+" in t.modality
         _check(joined == (t.fusion != "none"), f"{w}.fusion",
                "must be concat or moe exactly when modality joins several with '+'" +
