@@ -30,6 +30,7 @@ def train_expert_cmd(
     epochs: Optional[int] = typer.Option(None, help="Passes over the training windows (instead of --steps)."),
     batch_size: int = typer.Option(32, "--batch-size"),
     lr: float = typer.Option(3e-4, help="AdamW learning rate (cosine schedule with warm-up)."),
+    noise_draws: int = typer.Option(1, "--noise-draws", help="(noise, step) draws per window, the observation encoded once: more denoising targets per step for little extra time on images."),
     seed: int = typer.Option(0),
     device: str = typer.Option("cpu", help="cpu or cuda."),
     resume: bool = typer.Option(False, "--resume", help="Continue from <out>.state (saved during training)."),
@@ -41,7 +42,8 @@ def train_expert_cmd(
     out_path = out_path or Path(f"{modality.replace('+', '_')}.st")
     if steps is None and epochs is None:
         steps = 600
-    tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device)
+    tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
+                       noise_draws=noise_draws)
     expert, result = train_expert(data, modality, out_path, size=size, num_subpolicies=subpolicies, views=views,
                                   fusion=fusion, obs_keys=parse_csv(obs_keys) or None,
                                   state_fields=parse_csv(state_fields) or None, train_cfg=tcfg,

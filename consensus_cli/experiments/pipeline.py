@@ -72,20 +72,21 @@ def _collect(out: Path, *, task: str, episodes: int, seed: int, workers: int, en
     return {"demos": len(res.episodes), "failed_seeds": len(res.failed), "seeds": [res.tried[0], res.tried[-1]]}
 
 
-def _train_cfg(steps: int, batch_size: int, lr: float, seed: int):
+def _train_cfg(steps: int, batch_size: int, lr: float, seed: int, noise_draws: int = 1):
     from consensus_cli.training.trainer import TrainConfig
 
-    return TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device="cpu")
+    return TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device="cpu", noise_draws=noise_draws)
 
 
 def _train(out: Path, *, name: str, modality: str, steps: int, K: int, size: str, batch_size: int, lr: float,
-           fusion: str, views: str, seed: int, state_fields: list[str] | None = None,
+           fusion: str, views: str, seed: int, state_fields: list[str] | None = None, noise_draws: int = 1,
            show_progress: bool = False) -> dict:
     from consensus_cli.training.train_expert import train_expert
 
     path = out / "experts" / f"{name}.st"
     _, res = train_expert(out / DATA, modality, path, size=size, num_subpolicies=K, views=views, fusion=fusion,
-                          state_fields=state_fields, train_cfg=_train_cfg(steps, batch_size, lr, seed), show_progress=show_progress)
+                          state_fields=state_fields, train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws),
+                          show_progress=show_progress)
     Path(str(path) + ".state").unlink(missing_ok=True)  # the run is complete: no resume state to keep
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss}
 
@@ -219,8 +220,9 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
                                      env=c.env, valid_fraction=c.valid_fraction)))
     for t in recipe.train:
         sec = dataclasses.asdict(t)
-        if not t.state_fields:  # only when set, so run folders from before state_fields existed stay up to date
-            del sec["state_fields"]
+        for key, default in (("state_fields", []), ("noise_draws", 1)):
+            if sec[key] == default:  # only when set, so run folders from before these options stay up to date
+                del sec[key]
         steps.append(Step(f"train:{t.name}", "train", sec, [DATA], [f"experts/{t.name}.st"], _train,
                           dict(**dataclasses.asdict(t), show_progress=show_progress)))
     ev = recipe.evaluate

@@ -6,7 +6,8 @@ train, how to compose them into named policies, and how to evaluate them.
     workers = 2                       # parallel processes for independent trainings
 
     [collect]       episodes, seed, workers, valid_fraction, env = {...}
-    [[train]]       name, modality, K, size, steps, batch_size, lr, fusion, views, seed, state_fields
+    [[train]]       name, modality, K, size, steps, batch_size, lr, fusion, views, seed, state_fields,
+                    noise_draws
     [[policy]]      name, kind = "expert" | "manual" | "router" | "joint", ...
     [evaluate]      episodes, seed, workers, sampler, sampler_steps, eta, n_action_steps, policies, env
     [robustness]    policies, episodes, seed, [robustness.conditions] name = ["spec", ...]
@@ -70,6 +71,7 @@ class TrainSpec:
     views: str = "modality"
     seed: int = 0
     state_fields: list[str] = field(default_factory=list)  # robot-state fields read (empty: all)
+    noise_draws: int = 1  # (noise, k) draws per window in each step
 
 
 @dataclass
@@ -278,6 +280,7 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         _check(t.size in NETWORK_SIZES, f"{w}.size", f"must be one of {', '.join(NETWORK_SIZES)}, got {t.size!r}")
         _check(t.fusion in FUSIONS, f"{w}.fusion", f"must be one of {', '.join(FUSIONS)}, got {t.fusion!r}")
         _check(t.views in VIEWS, f"{w}.views", f"must be one of {', '.join(VIEWS)}, got {t.views!r}")
+        _check(t.noise_draws >= 1, f"{w}.noise_draws", f"must be >= 1, got {t.noise_draws}")
         bad = [f for f in t.state_fields if f not in ROBOT_STATE_LAYOUT]
         _check(not bad and len(set(t.state_fields)) == len(t.state_fields), f"{w}.state_fields",
                f"must be distinct names from {', '.join(ROBOT_STATE_LAYOUT)}, got {t.state_fields}")

@@ -143,14 +143,21 @@ class ModalityExpert(nn.Module):
     def unnormalize_actions(self, actions: Tensor) -> Tensor:
         return self.normalizers[ACTIONS].unnormalize(actions)
 
-    def loss(self, obs: dict[str, Tensor], actions: Tensor, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
-        """Each sub-policy's own noise-prediction loss MSE(eps_ij(a^k, k), eps); returns (sum, per-sub-policy)."""
+    def loss(self, obs: dict[str, Tensor], actions: Tensor, generator: torch.Generator | None = None,
+             draws: int = 1) -> tuple[Tensor, Tensor]:
+        """Each sub-policy's own noise-prediction loss MSE(eps_ij(a^k, k), eps); returns (sum, per-sub-policy).
+
+        With draws > 1 every window is noised `draws` times (own noise, own step k) and the observation is
+        encoded once: the denoiser sees more (noise, k) pairs per step for little more than the cost of
+        the U-Net, since the encoders dominate a step on images. draws = 1 is the plain estimator.
+        """
         a0 = self.normalize_actions(actions)
-        noise = torch.randn(a0.shape, generator=generator, device=a0.device)
-        k = torch.randint(0, self.schedule.num_train_steps, (a0.shape[0],), generator=generator, device=a0.device)
-        a_k = self.schedule.add_noise(a0, noise, k)
+        noise = torch.cat([torch.randn(a0.shape, generator=generator, device=a0.device) for _ in range(draws)])
+        k = torch.cat([torch.randint(0, self.schedule.num_train_steps, (a0.shape[0],), generator=generator, device=a0.device)
+                       for _ in range(draws)])
+        a_k = self.schedule.add_noise(a0.repeat(draws, 1, 1), noise, k)
         conds = self.conditions(self.normalize_obs(obs))
-        per = torch.stack([F.mse_loss(sp(a_k, k, c), noise) for sp, c in zip(self.subpolicies, conds)])
+        per = torch.stack([F.mse_loss(sp(a_k, k, c.repeat(draws, 1)), noise) for sp, c in zip(self.subpolicies, conds)])
         return per.sum(), per.detach()
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -97,8 +98,8 @@ def training_provenance(splits: DataSplits, tcfg: TrainConfig, result: TrainResu
             "val_loss": None if result.val_loss is None else round(result.val_loss, 6), **extra}
 
 
-def expert_loss(model: ModalityExpert, batch: dict, gen):
-    total, per = model.loss(batch["obs"], batch["action"], gen)
+def expert_loss(model: ModalityExpert, batch: dict, gen, draws: int = 1):
+    total, per = model.loss(batch["obs"], batch["action"], gen, draws=draws)
     return total, {"subpolicy_losses": [round(float(x), 5) for x in per]}
 
 
@@ -128,11 +129,13 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
         stats = {**stats, "actions": read_action_stats(action_stats)}
         splits.provenance["action_stats_from"] = Path(action_stats).name
     expert = seeded_init(train_cfg.seed, lambda: ModalityExpert(cfg, splits.obs_shapes, stats, schedule or NoiseSchedule()))
-    trainer = Trainer(expert, expert_loss, splits.train, splits.valid, train_cfg, label=f"expert {modality}",
+    loss_fn = functools.partial(expert_loss, draws=train_cfg.noise_draws)
+    trainer = Trainer(expert, loss_fn, splits.train, splits.valid, train_cfg, label=f"expert {modality}",
                       console=console, show_progress=show_progress)
     state_path = Path(str(out) + ".state")
     ema_expert, result = trainer.fit(state_path=state_path, resume=resume)
-    provenance = training_provenance(splits, train_cfg, result,
+    extra = {"noise_draws": train_cfg.noise_draws} if train_cfg.noise_draws != 1 else {}
+    provenance = training_provenance(splits, train_cfg, result, **extra,
                                      epochs=round(result.steps * train_cfg.batch_size / max(1, len(splits.train)), 2))
     save_expert(out, ema_expert, provenance)
     return ema_expert, result

@@ -46,6 +46,7 @@ class TrainConfig:
     val_max_samples: int = 256
     grad_clip: float = 1.0
     stop_after: int | None = None  # stop after this many steps in this invocation; continue later with resume
+    noise_draws: int = 1  # expert training: (noise, k) draws per window, the observation encoded once
 
     def total_steps(self, n_samples: int) -> int:
         if self.steps is not None:
@@ -60,6 +61,8 @@ class TrainConfig:
     def check(self) -> None:
         if self.batch_size < 1:
             raise ConsensusError(f"--batch-size must be >= 1, got {self.batch_size}")
+        if self.noise_draws < 1:
+            raise ConsensusError(f"--noise-draws must be >= 1, got {self.noise_draws}")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ConsensusError("--device cuda was asked for but no CUDA device is available; use --device cpu")
         if self.device not in ("cpu",) and not self.device.startswith("cuda"):
