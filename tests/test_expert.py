@@ -1,6 +1,7 @@
 """A tiny expert learns from synthetic data, saves, loads and samples reproducibly."""
 
 import numpy as np
+import pytest
 import torch
 
 from consensus_cli.diffusion import SamplerConfig
@@ -115,3 +116,38 @@ def test_state_fields_leave_the_gripper_width_unread(split_data, tmp_path):
     console = Console(width=200, record=True)
     console.print(inspect_path(path))
     assert "ee_pos, ee_rot6d, joints" in console.export_text()
+
+
+def test_noise_draws_average_independent_draws_over_one_encoding(trained_split_experts, split_data):
+    """loss(draws=2) is the mean of two single-draw losses taken with the draws' own noise and steps."""
+    import torch.nn.functional as F
+
+    _, expert, _ = trained_split_experts["a"]
+    expert = expert.eval()
+    b = latent_batch(split_data, 16)
+    obs = {k: torch.from_numpy(v) for k, v in b["obs"].items()}
+    actions = torch.from_numpy(b["action"])
+    total, per = expert.loss(obs, actions, torch.Generator().manual_seed(7), draws=2)
+    g = torch.Generator().manual_seed(7)
+    a0 = expert.normalize_actions(actions)
+    noises = [torch.randn(a0.shape, generator=g) for _ in range(2)]
+    ks = [torch.randint(0, expert.schedule.num_train_steps, (a0.shape[0],), generator=g) for _ in range(2)]
+    conds = expert.conditions(expert.normalize_obs(obs))
+    want = torch.stack([torch.stack([F.mse_loss(sp(expert.schedule.add_noise(a0, n, k), k, c), n)
+                                     for n, k in zip(noises, ks)]).mean() for sp, c in zip(expert.subpolicies, conds)])
+    assert torch.allclose(per, want, rtol=1e-5, atol=1e-6)
+    single, _ = expert.loss(obs, actions, torch.Generator().manual_seed(7))
+    assert not torch.allclose(total, single)  # a second draw changes the estimate
+
+
+def test_noise_draws_train_and_are_recorded(split_data, tmp_path):
+    from consensus_cli.errors import ConsensusError
+    from consensus_cli.training.train_expert import train_expert
+    from consensus_cli.training.trainer import TrainConfig
+
+    path = tmp_path / "d3.st"
+    train_expert(split_data, "features", path, size="tiny", obs_keys=["features_a"], num_subpolicies=1,
+                 train_cfg=TrainConfig(steps=5, batch_size=8, seed=0, noise_draws=3), show_progress=False)
+    assert load_expert(path).provenance["noise_draws"] == 3
+    with pytest.raises(ConsensusError, match="--noise-draws must be >= 1"):
+        TrainConfig(steps=5, noise_draws=0).check()
