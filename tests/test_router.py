@@ -11,6 +11,7 @@ from consensus_cli.data.dataset import Episode, write_dataset
 from consensus_cli.data.normalize import MinMaxNormalizer
 from consensus_cli.diffusion import NoiseSchedule, SamplerConfig
 from consensus_cli.policy.config import ExpertConfig
+from consensus_cli.policy.expert import ModalityExpert
 from consensus_cli.policy.expert_file import ExpertFile
 from consensus_cli.errors import ConsensusError
 from consensus_cli.policy.composed import load_policy
@@ -47,7 +48,7 @@ class LatentExpert(nn.Module):
 
     def eps_subpolicies(self, a_k, k, conds):
         ab = self.schedule.alphas_cumprod.float()[k].view(-1, 1, 1)
-        mu = self._z.view(-1, 1, 1)
+        mu = self._z.repeat(a_k.shape[0] // self._z.shape[0], 1).view(-1, 1, 1)  # noise draws repeat the batch
         return ((1 - ab).sqrt() * (a_k - ab.sqrt() * mu) / (ab * 0.05 ** 2 + 1 - ab)).unsqueeze(0)
 
 
@@ -193,3 +194,32 @@ def test_joint_training_can_start_from_separately_trained_experts(split_data, tr
         res = train(tmp_path / "bad", "--init", bad)
         assert res.exit_code != 0 and says in res.output, res.output
         assert not (tmp_path / "bad").exists()
+
+
+def test_composed_loss_with_noise_draws_is_the_mean_over_draws(regime_setup):
+    """Consensus.losses(draws=2): the composed loss of two draws at once equals the mean of the two
+    single-draw losses (same noise and steps), with the router's weights recomputed per draw."""
+    from consensus_cli.data.dataset import DemoDataset
+    from consensus_cli.data.sampler import WindowSampler
+    from consensus_cli.training.train_composed import Consensus
+
+    data, _, experts, router = regime_setup
+    with DemoDataset(data) as ds:
+        b = WindowSampler(ds.read_episodes("train"), ds.obs_keys).batch(np.arange(12))
+    obs = {k: torch.from_numpy(v) for k, v in b["obs"].items()}
+    actions = torch.from_numpy(b["action"])
+    model = Consensus([ef.expert for ef in experts], router.eval())
+    both, _, _ = model.losses(obs, actions, torch.Generator().manual_seed(3), draws=2)
+
+    g = torch.Generator().manual_seed(3)
+    a0 = experts[0].expert.normalize_actions(actions)
+    noises = [torch.randn(a0.shape, generator=g) for _ in range(2)]
+    ks = [torch.randint(0, experts[0].expert.schedule.num_train_steps, (a0.shape[0],), generator=g) for _ in range(2)]
+    singles = []
+    for noise, k in zip(noises, ks):
+        a_k = experts[0].expert.schedule.add_noise(a0, noise, k)
+        conds = [e.expert.conditions(e.expert.normalize_obs(obs)) for e in experts]
+        w = router([ModalityExpert.embedding(c) for c in conds], k=k)
+        eps = sum(torch.einsum("bk,kbta->bta", wi, e.expert.eps_subpolicies(a_k, k, c)) for wi, e, c in zip(w, experts, conds))
+        singles.append(torch.nn.functional.mse_loss(eps, noise))
+    torch.testing.assert_close(both, torch.stack(singles).mean(), rtol=1e-5, atol=1e-6)

@@ -127,6 +127,7 @@ def train_cmd(
     batch_size: int = typer.Option(32, "--batch-size"),
     lr: float = typer.Option(3e-4),
     seed: int = typer.Option(0),
+    noise_draws: int = typer.Option(1, "--noise-draws", help="(noise, step) draws per window, each observation encoded once."),
     device: str = typer.Option("cpu"),
     sampler: str = typer.Option("ddim"),
     sampler_steps: int = typer.Option(16, "--sampler-steps"),
@@ -140,7 +141,8 @@ def train_cmd(
 
     if steps is None and epochs is None:
         steps = 600
-    tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device)
+    tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
+                       noise_draws=noise_draws)
     manifest, result = train_joint(data, parse_csv(modalities), out_dir, router=router, variant=variant,
                                    expert_loss_weight=expert_loss_weight, size=size, num_subpolicies=subpolicies,
                                    views=views, train_cfg=tcfg, sampler=_sampler(sampler, sampler_steps, eta),

@@ -8,7 +8,7 @@ train, how to compose them into named policies, and how to evaluate them.
     [collect]       episodes, seed, workers, valid_fraction, env = {...}
     [[train]]       name, modality, K, size, steps, batch_size, lr, fusion, views, seed, state_fields,
                     noise_draws
-    [[policy]]      name, kind = "expert" | "manual" | "router" | "joint", ...
+    [[policy]]      name, kind = "expert" | "manual" | "router" | "joint", ... (joint: noise_draws)
     [evaluate]      episodes, seed, workers, sampler, sampler_steps, eta, n_action_steps, policies, env
     [robustness]    policies, episodes, seed, [robustness.conditions] name = ["spec", ...]
     [importance]    policy, noise_sigma, episodes, seed, draws, ema_alpha, stride, max_steps
@@ -95,6 +95,7 @@ class PolicySpec:
     expert_loss_weight: float = 1.0
     size: str = "small"
     K: int = 2
+    noise_draws: int = 1  # kind joint: (noise, k) draws per window in each step
 
 
 @dataclass
@@ -317,6 +318,8 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         if p.gate_silent:
             _check(p.kind in ("manual", "router"), f"{w}.gate_silent", f"applies to manual and router policies, not {p.kind!r}")
         _check(not p.init or p.kind == "joint", f"{w}.init", f"applies to joint policies, not {p.kind!r}")
+        _check(p.noise_draws == 1 or p.kind == "joint", f"{w}.noise_draws", f"applies to joint policies, not {p.kind!r}")
+        _check(p.noise_draws >= 1, f"{w}.noise_draws", f"must be >= 1, got {p.noise_draws}")
         if p.kind == "manual":
             _check(len(p.weights) == len(p.experts), f"{w}.weights",
                    f"needs one weight per expert ({len(p.experts)}), got {len(p.weights)}")

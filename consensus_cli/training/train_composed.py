@@ -47,25 +47,31 @@ class Consensus(nn.Module):
         self.prior = prior  # frozen state expert divided out of the product (see policy/composed.py)
         self.prior_c = 0.0 if prior is None else float(prior_strength) * (len(experts) - 1)
 
-    def losses(self, obs: dict, actions: torch.Tensor, gen: torch.Generator):
-        """(L_composed, [sum_j L_ij per expert], mean consensus weight per expert)."""
+    def losses(self, obs: dict, actions: torch.Tensor, gen: torch.Generator, draws: int = 1):
+        """(L_composed, [sum_j L_ij per expert], mean consensus weight per expert).
+
+        draws > 1: every window noised `draws` times, its observation encoded once (as `ModalityExpert.loss`).
+        """
         a0 = self.experts[0].normalize_actions(actions)
-        noise = torch.randn(a0.shape, generator=gen, device=a0.device)
-        k = torch.randint(0, self.experts[0].schedule.num_train_steps, (a0.shape[0],), generator=gen, device=a0.device)
-        a_k = self.experts[0].schedule.add_noise(a0, noise, k)
+        schedule = self.experts[0].schedule
+        noise = torch.cat([torch.randn(a0.shape, generator=gen, device=a0.device) for _ in range(draws)])
+        k = torch.cat([torch.randint(0, schedule.num_train_steps, (a0.shape[0],), generator=gen, device=a0.device)
+                       for _ in range(draws)])
+        a_k = schedule.add_noise(a0.repeat(draws, 1, 1), noise, k)
         eps_ij, embeddings = [], []
         for e in self.experts:
-            conds = e.conditions(e.normalize_obs(obs))
+            conds = [c.repeat(draws, 1) for c in e.conditions(e.normalize_obs(obs))]
             embeddings.append(ModalityExpert.embedding(conds))
-            eps_ij.append(e.eps_subpolicies(a_k, k, conds))  # (K, B, T, A)
+            eps_ij.append(e.eps_subpolicies(a_k, k, conds))  # (K, B * draws, T, A)
         if self.router is not None:
             w = self.router(embeddings, k=k)
         else:
-            w = [wi.to(a0.device).expand(a0.shape[0], -1) for wi in self.fixed]
+            w = [wi.to(a0.device).expand(a_k.shape[0], -1) for wi in self.fixed]
         eps = sum(torch.einsum("bk,kbta->bta", wi, ei) for wi, ei in zip(w, eps_ij))  # sum_ij w_ij eps_ij
         if self.prior is not None and self.prior_c > 0:
             with torch.no_grad():
-                eps0 = self.prior.eps(a_k, k, self.prior.conditions(self.prior.normalize_obs(obs)))
+                conds0 = [c.repeat(draws, 1) for c in self.prior.conditions(self.prior.normalize_obs(obs))]
+                eps0 = self.prior.eps(a_k, k, conds0)
             eps = prior_corrected(eps, eps0, self.prior_c)
         composed = F.mse_loss(eps, noise)
         own = [sum(F.mse_loss(ei[j], noise) for j in range(ei.shape[0])) for ei in eps_ij]
@@ -119,7 +125,7 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
         model.router = m.router
         for e in model.experts:
             e.eval()  # frozen experts: centre crops, no dropout of any kind
-        composed, _, w = model.losses(batch["obs"], batch["action"], gen)
+        composed, _, w = model.losses(batch["obs"], batch["action"], gen, draws=tcfg.noise_draws)
         return composed, {"weights": [round(float(x), 4) for x in w]}
 
     trainer = Trainer(holder, loss_fn, splits.train, splits.valid, tcfg, label=f"router ({variant})",
@@ -203,7 +209,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     model = Consensus(experts, r, fixed_weights=None if r is not None else [1.0 / len(experts)] * len(experts))
 
     def loss_fn(m, batch, gen):
-        composed, own, w = m.losses(batch["obs"], batch["action"], gen)
+        composed, own, w = m.losses(batch["obs"], batch["action"], gen, draws=tcfg.noise_draws)
         total = composed + expert_loss_weight * sum(own)
         return total, {"composed": round(float(composed.detach()), 5), "weights": [round(float(x), 4) for x in w]}
 
@@ -212,6 +218,8 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     ema_model, result = trainer.fit(state_path=out_dir / "train.state", resume=False)
     out_dir.mkdir(parents=True, exist_ok=True)
     extra = {"init": [{"path": ef.path.name, "sha256": ef.sha256} for ef in starts]} if starts else {}
+    if tcfg.noise_draws != 1:
+        extra["noise_draws"] = tcfg.noise_draws
     prov = training_provenance(splits, tcfg, result, joint=True, expert_loss_weight=expert_loss_weight, router=router,
                                **extra)
     files = []
