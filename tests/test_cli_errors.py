@@ -48,6 +48,13 @@ def test_help_lists_every_command_and_version():
     assert run("--version").output.strip().startswith("consensus ")
 
 
+def test_help_shows_defaults_written_in_brackets():
+    """Help text is rich markup: an unescaped '[default: ...]' would vanish from --help."""
+    for cmd, shown in (("train-expert", "[default: 600 unless"), ("train-expert", "[default: all]"),
+                       ("importance", "[default: the experts'"), ("train", "[default: 600 unless")):
+        assert shown in " ".join(run(cmd, "--help").output.replace("│", " ").split()), cmd
+
+
 def test_unknown_modality(tiny_data):
     one_line_error(run("train-expert", "--modality", "audio", "--data", tiny_data), "unknown modality 'audio'")
 

@@ -220,6 +220,7 @@ def test_composed_loss_with_noise_draws_is_the_mean_over_draws(regime_setup):
         a_k = experts[0].expert.schedule.add_noise(a0, noise, k)
         conds = [e.expert.conditions(e.expert.normalize_obs(obs)) for e in experts]
         w = router([ModalityExpert.embedding(c) for c in conds], k=k)
-        eps = sum(torch.einsum("bk,kbta->bta", wi, e.expert.eps_subpolicies(a_k, k, c)) for wi, e, c in zip(w, experts, conds))
+        eps = sum(torch.einsum("bk,kbta->bta", wi, e.expert.eps_subpolicies(a_k, k, c))
+                  for wi, e, c in zip(w, experts, conds))
         singles.append(torch.nn.functional.mse_loss(eps, noise))
     torch.testing.assert_close(both, torch.stack(singles).mean(), rtol=1e-5, atol=1e-6)

@@ -19,7 +19,7 @@ def register(app: typer.Typer) -> None:
 
 def importance_cmd(
     policy: Path = typer.Argument(Path("policy.json"), help="Manifest (.json) or expert file (.st)."),
-    task: Optional[str] = typer.Option(None, help="Task [default: the experts' training task]."),
+    task: Optional[str] = typer.Option(None, help="Task \\[default: the experts' training task]."),
     noise_sigma: float = typer.Option(0.1, "--noise-sigma", help="Std of the Gaussian added to a modality's normalized input."),
     episodes: int = typer.Option(3, help="Rollout episodes."),
     seed: int = typer.Option(5000, help="First episode seed (must not overlap the training seeds)."),

@@ -122,7 +122,7 @@ def train_cmd(
     size: str = typer.Option("small"),
     subpolicies: int = typer.Option(2, "--subpolicies", "-K"),
     views: str = typer.Option("modality"),
-    steps: Optional[int] = typer.Option(None, help="Optimizer steps [default: 600 unless --epochs]."),
+    steps: Optional[int] = typer.Option(None, help="Optimizer steps \\[default: 600 unless --epochs]."),
     epochs: Optional[int] = typer.Option(None),
     batch_size: int = typer.Option(32, "--batch-size"),
     lr: float = typer.Option(3e-4),

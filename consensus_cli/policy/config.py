@@ -86,7 +86,8 @@ class ExpertConfig:
             return list(range(state_dim))
         idx = [i for f in ROBOT_STATE_LAYOUT if f in self.state_fields for i in range(*ROBOT_STATE_LAYOUT[f])]
         if max(idx) >= state_dim:
-            raise ConsensusError(f"robot state has {state_dim} dimensions; fields {list(self.state_fields)} need {max(idx) + 1}")
+            raise ConsensusError(f"robot state has {state_dim} dimensions; fields {list(self.state_fields)} "
+                                 f"need {max(idx) + 1}")
         return idx
 
     @classmethod

@@ -153,8 +153,8 @@ class ModalityExpert(nn.Module):
         """
         a0 = self.normalize_actions(actions)
         noise = torch.cat([torch.randn(a0.shape, generator=generator, device=a0.device) for _ in range(draws)])
-        k = torch.cat([torch.randint(0, self.schedule.num_train_steps, (a0.shape[0],), generator=generator, device=a0.device)
-                       for _ in range(draws)])
+        n_steps = self.schedule.num_train_steps
+        k = torch.cat([torch.randint(0, n_steps, (a0.shape[0],), generator=generator, device=a0.device) for _ in range(draws)])
         a_k = self.schedule.add_noise(a0.repeat(draws, 1, 1), noise, k)
         conds = self.conditions(self.normalize_obs(obs))
         per = torch.stack([F.mse_loss(sp(a_k, k, c.repeat(draws, 1)), noise) for sp, c in zip(self.subpolicies, conds)])

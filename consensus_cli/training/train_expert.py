@@ -105,7 +105,8 @@ def expert_loss(model: ModalityExpert, batch: dict, gen, draws: int = 1):
 
 def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike, *, cfg: ExpertConfig | None = None,
                  size: str = "small", num_subpolicies: int = 2, views: str = "modality", fusion: str = "none",
-                 obs_keys: Sequence[str] | None = None, state_fields: Sequence[str] | None = None, train_cfg: TrainConfig | None = None,
+                 obs_keys: Sequence[str] | None = None, state_fields: Sequence[str] | None = None,
+                 train_cfg: TrainConfig | None = None,
                  action_stats: str | os.PathLike | None = None, resume: bool = False,
                  schedule: NoiseSchedule | None = None, console: Console | None = None,
                  show_progress: bool = True) -> tuple[ModalityExpert, TrainResult]:
