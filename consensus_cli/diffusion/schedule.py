@@ -58,6 +58,15 @@ class NoiseSchedule:
         abar = self.alphas_cumprod.to(a0.device, torch.float32)[k].view(-1, *([1] * (a0.dim() - 1)))
         return abar.sqrt() * a0 + (1 - abar).sqrt() * noise
 
+    def training_draws(self, a0: torch.Tensor, generator: torch.Generator | None = None,
+                       draws: int = 1) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(noise, k, a^k) for a training step: `draws` noisings of every clean chunk in a0 (B, T, A),
+        stacked draw after draw along the batch, so (draws * B, ...). All noises are drawn before all steps."""
+        noise = torch.cat([torch.randn(a0.shape, generator=generator, device=a0.device) for _ in range(draws)])
+        k = torch.cat([torch.randint(0, self.num_train_steps, (a0.shape[0],), generator=generator, device=a0.device)
+                       for _ in range(draws)])
+        return noise, k, self.add_noise(a0.repeat(draws, *([1] * (a0.dim() - 1))), noise, k)
+
     def to_dict(self) -> dict:
         return asdict(self)
 

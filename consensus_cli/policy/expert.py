@@ -151,11 +151,7 @@ class ModalityExpert(nn.Module):
         encoded once: the denoiser sees more (noise, k) pairs per step for little more than the cost of
         the U-Net, since the encoders dominate a step on images. draws = 1 is the plain estimator.
         """
-        a0 = self.normalize_actions(actions)
-        noise = torch.cat([torch.randn(a0.shape, generator=generator, device=a0.device) for _ in range(draws)])
-        n_steps = self.schedule.num_train_steps
-        k = torch.cat([torch.randint(0, n_steps, (a0.shape[0],), generator=generator, device=a0.device) for _ in range(draws)])
-        a_k = self.schedule.add_noise(a0.repeat(draws, 1, 1), noise, k)
+        noise, k, a_k = self.schedule.training_draws(self.normalize_actions(actions), generator, draws)
         conds = self.conditions(self.normalize_obs(obs))
         per = torch.stack([F.mse_loss(sp(a_k, k, c.repeat(draws, 1)), noise) for sp, c in zip(self.subpolicies, conds)])
         return per.sum(), per.detach()

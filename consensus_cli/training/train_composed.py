@@ -52,12 +52,7 @@ class Consensus(nn.Module):
 
         draws > 1: every window noised `draws` times, its observation encoded once (as `ModalityExpert.loss`).
         """
-        a0 = self.experts[0].normalize_actions(actions)
-        schedule = self.experts[0].schedule
-        noise = torch.cat([torch.randn(a0.shape, generator=gen, device=a0.device) for _ in range(draws)])
-        k = torch.cat([torch.randint(0, schedule.num_train_steps, (a0.shape[0],), generator=gen, device=a0.device)
-                       for _ in range(draws)])
-        a_k = schedule.add_noise(a0.repeat(draws, 1, 1), noise, k)
+        noise, k, a_k = self.experts[0].schedule.training_draws(self.experts[0].normalize_actions(actions), gen, draws)
         eps_ij, embeddings = [], []
         for e in self.experts:
             conds = [c.repeat(draws, 1) for c in e.conditions(e.normalize_obs(obs))]
@@ -66,7 +61,7 @@ class Consensus(nn.Module):
         if self.router is not None:
             w = self.router(embeddings, k=k)
         else:
-            w = [wi.to(a0.device).expand(a_k.shape[0], -1) for wi in self.fixed]
+            w = [wi.to(a_k.device).expand(a_k.shape[0], -1) for wi in self.fixed]
         eps = sum(torch.einsum("bk,kbta->bta", wi, ei) for wi, ei in zip(w, eps_ij))  # sum_ij w_ij eps_ij
         if self.prior is not None and self.prior_c > 0:
             with torch.no_grad():
