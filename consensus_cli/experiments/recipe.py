@@ -230,8 +230,7 @@ def _check(cond: bool, where: str, msg: str) -> None:
 def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     """Validate a parsed TOML document and return the typed recipe."""
     from consensus_cli.diffusion import SamplerConfig
-    from consensus_cli.data.keys import ROBOT_STATE_LAYOUT
-    from consensus_cli.policy.config import FUSIONS, NETWORK_SIZES, VIEWS
+    from consensus_cli.policy.config import FUSIONS, NETWORK_SIZES, VIEWS, ExpertConfig
     from consensus_cli.policy.modalities import get_modality
     from consensus_cli.sim import canonical_task
     from consensus_cli.sim.perturbations import parse_perturbations
@@ -282,9 +281,10 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         _check(t.fusion in FUSIONS, f"{w}.fusion", f"must be one of {', '.join(FUSIONS)}, got {t.fusion!r}")
         _check(t.views in VIEWS, f"{w}.views", f"must be one of {', '.join(VIEWS)}, got {t.views!r}")
         _check(t.noise_draws >= 1, f"{w}.noise_draws", f"must be >= 1, got {t.noise_draws}")
-        bad = [f for f in t.state_fields if f not in ROBOT_STATE_LAYOUT]
-        _check(not bad and len(set(t.state_fields)) == len(t.state_fields), f"{w}.state_fields",
-               f"must be distinct names from {', '.join(ROBOT_STATE_LAYOUT)}, got {t.state_fields}")
+        try:
+            ExpertConfig(state_fields=t.state_fields)  # the expert's own check of the field names
+        except ConsensusError as e:
+            raise ConsensusError(f"{w}.state_fields: {e}") from None
         joined = "+" in t.modality
         _check(joined == (t.fusion != "none"), f"{w}.fusion",
                "must be concat or moe exactly when modality joins several with '+'" +
