@@ -76,6 +76,9 @@ def test_missing_section_is_named():
     (lambda d: d["policy"][3].update(noise_draws=0), "policy[3].noise_draws"),
     (lambda d: d["policy"][2].update(noise_draws=2), "policy[2].noise_draws"),  # joint policies only
     (lambda d: d["train"][0].update(state_fields=["ee_pos", "ee_pos"]), "train[0].state_fields"),
+    (lambda d: d["policy"][3].update(init=[], state_fields=["width"]), "policy[3].state_fields"),
+    (lambda d: d["policy"][3].update(state_fields=["ee_pos"]), "policy[3].state_fields"),  # init files carry them
+    (lambda d: d["policy"][2].update(state_fields=["ee_pos"]), "policy[2].state_fields"),  # joint policies only
     (lambda d: d["policy"][1].update(weights=[1.0]), "policy[1].weights"),
     (lambda d: d["policy"][2].update(experts=["rgb", "lidar"]), "policy[2].experts"),
     (lambda d: d["policy"][0].update(kind="magic"), "policy[0].kind"),

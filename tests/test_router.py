@@ -196,6 +196,30 @@ def test_joint_training_can_start_from_separately_trained_experts(split_data, tr
         assert not (tmp_path / "bad").exists()
 
 
+def test_joint_training_from_scratch_reads_the_state_fields_asked_for(split_data, trained_split_experts, tmp_path):
+    """train --state-fields: every expert of the joint run records the fields; with --init they come from the
+    files, so asking for them too is one clear line and nothing is written."""
+    from typer.testing import CliRunner
+    from consensus_cli.cli.app import app
+
+    def train(out, *extra):
+        return CliRunner().invoke(app, ["train", "--modalities", "features:features_a,features:features_b", "--data",
+                                        str(split_data), "--out-dir", str(out), "--size", "tiny", "-K", "1",
+                                        "--steps", "5", "--batch-size", "16", "--quiet", *extra])
+
+    res = train(tmp_path / "run", "--state-fields", "ee_pos,joints")
+    assert res.exit_code == 0, res.output
+    for stem in ("features_a", "features_b"):
+        assert load_expert(tmp_path / "run" / f"{stem}.st").expert.cfg.state_fields == ("ee_pos", "joints")
+    a, b = trained_split_experts["a"][0], trained_split_experts["b"][0]
+    res = train(tmp_path / "bad", "--init", f"{a},{b}", "--state-fields", "ee_pos")
+    assert res.exit_code != 0 and "cannot be combined with --init" in res.output, res.output
+    assert not (tmp_path / "bad").exists()
+    res = train(tmp_path / "bad", "--state-fields", "width")
+    assert res.exit_code != 0 and "unknown robot-state fields ['width']" in res.output, res.output
+    assert not (tmp_path / "bad").exists()
+
+
 def test_composed_loss_with_noise_draws_is_the_mean_over_draws(regime_setup):
     """Consensus.losses(draws=2): the composed loss of two draws at once equals the mean of the two
     single-draw losses (same noise and steps), with the router's weights recomputed per draw."""

@@ -134,7 +134,9 @@ def train_cmd(
     eta: float = typer.Option(0.0, "--eta", help="ddim stochasticity: 0 deterministic, 1 ancestral."),
     init: Optional[str] = typer.Option(None, "--init", help="Comma-separated expert files, one per modality in the "
                                        "order of --modalities, to start from (fine-tune separately trained experts "
-                                       "together); --size, -K and --views then come from the files."),
+                                       "together); --size, -K, --views and --state-fields then come from the files."),
+    state_fields: Optional[str] = typer.Option(None, "--state-fields", help="Robot-state fields every expert reads, "
+                                               "comma-separated, as for train-expert \\[default: all]."),
     quiet: bool = typer.Option(False, "--quiet"),
 ):
     from consensus_cli.training.train_composed import train_joint
@@ -147,7 +149,8 @@ def train_cmd(
                                    expert_loss_weight=expert_loss_weight, size=size, num_subpolicies=subpolicies,
                                    views=views, train_cfg=tcfg, sampler=_sampler(sampler, sampler_steps, eta),
                                    console=console, show_progress=not quiet,
-                                   init=parse_csv(init) if init is not None else None)
+                                   init=parse_csv(init) if init is not None else None,
+                                   state_fields=parse_csv(state_fields) or None)
     out.print(f"wrote {out_dir}/: one .st per expert, {'policy.router.st, ' if router == 'learned' else ''}{manifest.name} "
               f"({result.steps} steps, val loss {result.val_loss:.4f})")
     next_step(f"consensus rollout {manifest}")

@@ -8,7 +8,7 @@ train, how to compose them into named policies, and how to evaluate them.
     [collect]       episodes, seed, workers, valid_fraction, env = {...}
     [[train]]       name, modality, K, size, steps, batch_size, lr, fusion, views, seed, state_fields,
                     noise_draws
-    [[policy]]      name, kind = "expert" | "manual" | "router" | "joint", ... (joint: noise_draws)
+    [[policy]]      name, kind = "expert" | "manual" | "router" | "joint", ... (joint: noise_draws, state_fields)
     [evaluate]      episodes, seed, workers, sampler, sampler_steps, eta, n_action_steps, policies, env
     [robustness]    policies, episodes, seed, [robustness.conditions] name = ["spec", ...]
     [importance]    policy, noise_sigma, episodes, seed, draws, ema_alpha, stride, max_steps
@@ -96,6 +96,7 @@ class PolicySpec:
     size: str = "small"
     K: int = 2
     noise_draws: int = 1  # kind joint: (noise, k) draws per window in each step
+    state_fields: list[str] = field(default_factory=list)  # kind joint from scratch: robot-state fields read (empty: all)
 
 
 @dataclass
@@ -226,6 +227,15 @@ def _check(cond: bool, where: str, msg: str) -> None:
         raise ConsensusError(f"{where} {msg}")
 
 
+def _check_state_fields(fields: list[str], where: str) -> None:
+    from consensus_cli.policy.config import ExpertConfig
+
+    try:
+        ExpertConfig(state_fields=tuple(fields))  # the expert's own check of the field names
+    except ConsensusError as e:
+        raise ConsensusError(f"{where}: {e}") from None
+
+
 # --- the recipe ---------------------------------------------------------------------------------
 def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     """Validate a parsed TOML document and return the typed recipe."""
@@ -281,10 +291,7 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         _check(t.fusion in FUSIONS, f"{w}.fusion", f"must be one of {', '.join(FUSIONS)}, got {t.fusion!r}")
         _check(t.views in VIEWS, f"{w}.views", f"must be one of {', '.join(VIEWS)}, got {t.views!r}")
         _check(t.noise_draws >= 1, f"{w}.noise_draws", f"must be >= 1, got {t.noise_draws}")
-        try:
-            ExpertConfig(state_fields=t.state_fields)  # the expert's own check of the field names
-        except ConsensusError as e:
-            raise ConsensusError(f"{w}.state_fields: {e}") from None
+        _check_state_fields(t.state_fields, f"{w}.state_fields")
         joined = "+" in t.modality
         _check(joined == (t.fusion != "none"), f"{w}.fusion",
                "must be concat or moe exactly when modality joins several with '+'" +
@@ -320,6 +327,10 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         _check(not p.init or p.kind == "joint", f"{w}.init", f"applies to joint policies, not {p.kind!r}")
         _check(p.noise_draws == 1 or p.kind == "joint", f"{w}.noise_draws", f"applies to joint policies, not {p.kind!r}")
         _check(p.noise_draws >= 1, f"{w}.noise_draws", f"must be >= 1, got {p.noise_draws}")
+        if p.state_fields:
+            _check(p.kind == "joint" and not p.init, f"{w}.state_fields",
+                   "applies to joint policies trained from scratch (with init, the fields come from the [[train]] entries)")
+            _check_state_fields(p.state_fields, f"{w}.state_fields")
         if p.kind == "manual":
             _check(len(p.weights) == len(p.experts), f"{w}.weights",
                    f"needs one weight per expert ({len(p.experts)}), got {len(p.weights)}")

@@ -160,12 +160,15 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
                 size: str = "small", num_subpolicies: int = 2, views: str = "modality",
                 train_cfg: TrainConfig | None = None, sampler: SamplerConfig = SamplerConfig("ddim", 16),
                 console: Console | None = None, show_progress: bool = True,
-                init: Sequence[str | os.PathLike] | None = None) -> tuple[Path, TrainResult]:
+                init: Sequence[str | os.PathLike] | None = None,
+                state_fields: Sequence[str] | None = None) -> tuple[Path, TrainResult]:
     """Train all experts and the router end to end; write one .st per expert, the router and the manifest.
 
     ``init``: one expert file per modality, in the same order, to start from instead of a random
     initialisation (fine-tune separately trained experts together); the networks, their sizes and their
-    normalization then come from those files, and ``size``, ``num_subpolicies`` and ``views`` are unused."""
+    normalization then come from those files, and ``size``, ``num_subpolicies``, ``views`` and
+    ``state_fields`` must be left unset. ``state_fields``: the robot-state fields every expert reads
+    (empty: all), as ``train-expert --state-fields``."""
     tcfg = train_cfg or TrainConfig()
     if router not in ("learned", "equal"):
         raise ConsensusError(f"--router must be 'learned' or 'equal' for joint training, got '{router}'")
@@ -173,6 +176,9 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
         raise ConsensusError(f"--expert-loss-weight must be >= 0, got {expert_loss_weight}")
     if not modalities:
         raise ConsensusError("--modalities is empty: name at least one, e.g. rgb,tactile")
+    if init is not None and state_fields:
+        raise ConsensusError("--state-fields cannot be combined with --init: the robot-state fields come from the "
+                             "--init files (train them with train-expert --state-fields)")
     out_dir = Path(out_dir)
     with DemoDataset(data) as ds:
         keys_per = [select_obs_keys(m, ds.obs_keys, str(data)) for m in modalities]
@@ -183,7 +189,8 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     starts = load_init_experts(init, modalities, keys_per, tcfg.device) if init is not None else []
     cfgs = ([ef.expert.cfg for ef in starts] if starts else
             [ExpertConfig.with_size(size, modality=split_modality_spec(m)[0], obs_keys=ks,
-                                    num_subpolicies=num_subpolicies, views=views)
+                                    num_subpolicies=num_subpolicies, views=views,
+                                    state_fields=tuple(state_fields or ()))
              for m, ks in zip(modalities, keys_per)])
     read_cfg = dataclasses.replace(cfgs[0]) if starts else cfgs[0]  # load_splits sets action_dim from the data
     splits = load_splits(data, sorted({k for ks in keys_per for k in ks}), read_cfg)
