@@ -248,3 +248,34 @@ def test_composed_loss_with_noise_draws_is_the_mean_over_draws(regime_setup):
                   for wi, e, c in zip(w, experts, conds))
         singles.append(torch.nn.functional.mse_loss(eps, noise))
     torch.testing.assert_close(both, torch.stack(singles).mean(), rtol=1e-5, atol=1e-6)
+
+
+def test_composed_loss_under_the_silence_gate_leaves_silent_experts_out(regime_setup):
+    """Consensus(gate_silent=True): on windows where features_b reads only zeros the composed loss is expert a's
+    own loss (b's weight gated to zero, a's renormalized to one); where b reads something, nothing changes."""
+    from consensus_cli.data.dataset import DemoDataset
+    from consensus_cli.data.sampler import WindowSampler
+    from consensus_cli.training.train_composed import Consensus
+
+    data, _, experts, router = regime_setup
+    with DemoDataset(data) as ds:
+        b = WindowSampler(ds.read_episodes("train"), ds.obs_keys).batch(np.arange(12))
+    obs = {k: torch.from_numpy(v) for k, v in b["obs"].items()}
+    actions = torch.from_numpy(b["action"])
+    models = [ef.expert for ef in experts]
+    assert bool(torch.all(obs["features_b"].abs().sum((1, 2)) > 0))  # nobody silent: the gate changes nothing
+
+    def loss(model, o):
+        return model.losses(o, actions, torch.Generator().manual_seed(5), draws=2)
+
+    ungated, gated = Consensus(models, router.eval()), Consensus(models, router.eval(), gate_silent=True)
+    torch.testing.assert_close(loss(gated, obs)[0], loss(ungated, obs)[0])
+    silent = dict(obs, features_b=torch.zeros_like(obs["features_b"]))
+    composed, _, mean_w = loss(gated, silent)
+    alone = Consensus(models[:1], None, fixed_weights=[1.0])
+    torch.testing.assert_close(composed, loss(alone, obs)[0])
+    torch.testing.assert_close(mean_w, torch.tensor([1.0, 0.0]))
+    equal = [Consensus(models, None, fixed_weights=[0.5, 0.5], gate_silent=g) for g in (False, True)]
+    torch.testing.assert_close(loss(equal[1], silent)[0], composed)  # fixed weights are gated too
+    assert float(loss(equal[0], silent)[0]) > 10 * float(composed)  # without the gate, b's z = 0 pulls the sum off
+

@@ -42,7 +42,8 @@ def compose_cmd(
                                          "eps = (1+c) sum_i w_i eps_i - c eps_state, c = strength (N-1). Extension, not the paper's."),
     prior_strength: float = typer.Option(1.0, "--prior-strength", help="lambda in [0, 1] for --prior (1: Bayes' rule at equal weights)."),
     gate_silent: bool = typer.Option(False, "--gate-silent", help="Leave an expert out of a chunk while all its own inputs "
-                                     "are exactly zero (tactile before contact); the other weights renormalize. Extension."),
+                                     "are exactly zero (tactile before contact); the other weights renormalize. With "
+                                     "--router learned the router is trained under the gate. Extension."),
     steps: int = typer.Option(300, help="Router training steps (--router learned)."),
     batch_size: int = typer.Option(32, "--batch-size"),
     lr: float = typer.Option(1e-3, help="Router learning rate."),
@@ -84,7 +85,7 @@ def compose_cmd(
         router_path = out_path.with_suffix(".router.st")
         tcfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device)
         files, r, result = train_router(experts, data, router_path, variant=variant, train_cfg=tcfg,
-                                        console=console, show_progress=not quiet, **pkw)
+                                        console=console, show_progress=not quiet, gate_silent=gate_silent, **pkw)
         write_manifest(out_path, files, router_path=router_path, router_variant=variant, sampler=smp,
                        n_action_steps=n_action_steps, action_stats=stats, gate_silent=gate_silent, **pkw)
         from consensus_cli.training.train_composed import DEAD_ROUTER_SPREAD

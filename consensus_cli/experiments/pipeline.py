@@ -92,7 +92,8 @@ def _train(out: Path, *, name: str, modality: str, steps: int, K: int, size: str
 
 
 def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: int, batch_size: int, lr: float,
-            seed: int, prior: str = "", prior_strength: float = 1.0, show_progress: bool = False) -> dict:
+            seed: int, prior: str = "", prior_strength: float = 1.0, gate_silent: bool = False,
+            show_progress: bool = False) -> dict:
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.training.train_composed import train_router
 
@@ -100,7 +101,7 @@ def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: in
     pf = load_expert(out / "experts" / f"{prior}.st") if prior else None
     _, _, res = train_router(paths, out / DATA, out / "policies" / f"{name}.router.st", variant=variant,
                              train_cfg=_train_cfg(steps, batch_size, lr, seed), show_progress=show_progress,
-                             prior=pf, prior_strength=prior_strength)
+                             prior=pf, prior_strength=prior_strength, gate_silent=gate_silent)
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss,
             "weights": res.history[-1].get("weights") if res.history else None,
             "weight_spread": res.extra.get("weight_spread")}
@@ -250,6 +251,8 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
         if p.kind == "router":
             sec = {k: getattr(p, k) for k in ("experts", "variant", "steps", "batch_size", "lr", "seed")}
             sec.update(prior)
+            if p.gate_silent:  # trained under the gate it samples with; only when set, so ungated runs stay up to date
+                sec["gate_silent"] = True
             steps.append(Step(f"router:{p.name}", "router", sec, [DATA] + files + prior_file, [router], _router,
                               dict(name=p.name, **sec, show_progress=show_progress)))
         weights = [1.0] if p.kind == "expert" else (list(p.weights) if p.kind == "manual" else None)

@@ -91,6 +91,19 @@ def gate_weights(weights: list[Tensor], silent: Tensor) -> tuple[list[Tensor], T
     return [wi / total.unsqueeze(-1) for wi in w], gate
 
 
+def silent_experts(experts: Sequence[ModalityExpert], obs: dict, keep: Sequence[bool] | None = None) -> Tensor:
+    """(B, N) bool: expert i reads only exact zeros in its own inputs (robot state aside) over sample b's
+    observation window. ``obs`` holds raw observations (arrays or tensors); experts not kept are never silent."""
+    B = len(next(iter(obs.values())))
+    out = torch.zeros(B, len(experts), dtype=torch.bool)
+    for i, e in enumerate(experts):
+        own = [k for k in e.obs_keys if k != ROBOT_STATE_KEY]
+        if own and (keep is None or keep[i]):
+            zero = [~torch.as_tensor(obs[k]).reshape(B, -1).any(1) for k in own]
+            out[:, i] = torch.stack(zero).all(0).cpu()
+    return out
+
+
 def renormalize(weights: list[Tensor], keep: Sequence[bool]) -> list[Tensor]:
     """Zero the dropped experts' weights and rescale the rest to sum to one (over experts and sub-policies)."""
     w = [wi * float(k) for wi, k in zip(weights, keep)]
@@ -157,15 +170,9 @@ class ComposedPolicy:
         return [all(k in obs_keys for k in e.obs_keys) and not (set(e.cfg.modalities) & self.failed)
                 for e in self.experts]
 
-    def silent(self, obs: dict[str, np.ndarray], keep: Sequence[bool]) -> np.ndarray:
+    def silent(self, obs: dict[str, np.ndarray], keep: Sequence[bool]) -> Tensor:
         """(B, N): expert i's own inputs are all exactly zero over sample b's observation window."""
-        B = next(iter(obs.values())).shape[0]
-        out = np.zeros((B, len(self.experts)), dtype=bool)
-        for i, (e, kp) in enumerate(zip(self.experts, keep)):
-            own = [k for k in e.obs_keys if k != ROBOT_STATE_KEY]
-            if kp and own:
-                out[:, i] = np.logical_and.reduce([~np.any(obs[k].reshape(B, -1), axis=1) for k in own])
-        return out
+        return silent_experts(self.experts, obs, keep)
 
     def _subpolicy_weights(self, embeddings: list[Tensor | None], keep: list[bool], k: Tensor | None, B: int,
                            silent: Tensor | None = None):
@@ -206,7 +213,7 @@ class ComposedPolicy:
         if self.gate_silent:  # the gate, fixed per chunk: silent experts, where an expert with weight is left
             ref = fixed if fixed is not None else self._subpolicy_weights(
                 embeddings, keep, torch.zeros(B, dtype=torch.long, device=self.device), B)
-            gated, silent = gate_weights(ref, torch.as_tensor(self.silent(obs, keep), device=self.device))
+            gated, silent = gate_weights(ref, self.silent(obs, keep).to(self.device))
             fixed = gated if fixed is not None else None
         first: list = []
         in_use = torch.full((B,), float(sum(keep)), device=self.device)

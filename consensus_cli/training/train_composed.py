@@ -25,7 +25,8 @@ from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.diffusion import NoiseSchedule, SamplerConfig
 from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import sha256_file
-from consensus_cli.policy.composed import check_prior, manual_subpolicy_weights, prior_corrected
+from consensus_cli.policy.composed import (check_prior, gate_weights, manual_subpolicy_weights, prior_corrected,
+                                          silent_experts)
 from consensus_cli.policy.config import ExpertConfig
 from consensus_cli.policy.expert import ModalityExpert, to_tensors
 from consensus_cli.policy.expert_file import ExpertFile, load_expert, save_expert
@@ -39,13 +40,14 @@ class Consensus(nn.Module):
     """Experts + router (or fixed weights) as one module, for training on the composed loss."""
 
     def __init__(self, experts: Sequence[ModalityExpert], router: Router | None, fixed_weights: Sequence[float] | None = None,
-                 prior: ModalityExpert | None = None, prior_strength: float = 1.0):
+                 prior: ModalityExpert | None = None, prior_strength: float = 1.0, gate_silent: bool = False):
         super().__init__()
         self.experts = nn.ModuleList(experts)
         self.router = router
         self.fixed = None if fixed_weights is None else manual_subpolicy_weights(fixed_weights, experts)
         self.prior = prior  # frozen state expert divided out of the product (see policy/composed.py)
         self.prior_c = 0.0 if prior is None else float(prior_strength) * (len(experts) - 1)
+        self.gate_silent = bool(gate_silent)  # train under the silence gate the policy will sample with
 
     def losses(self, obs: dict, actions: torch.Tensor, gen: torch.Generator, draws: int = 1):
         """(L_composed, [sum_j L_ij per expert], mean consensus weight per expert).
@@ -62,6 +64,8 @@ class Consensus(nn.Module):
             w = self.router(embeddings, k=k)
         else:
             w = [wi.to(a_k.device).expand(a_k.shape[0], -1) for wi in self.fixed]
+        if self.gate_silent:
+            w = gate_weights(w, silent_experts(self.experts, obs).to(a_k.device).repeat(draws, 1))[0]
         eps = sum(torch.einsum("bk,kbta->bta", wi, ei) for wi, ei in zip(w, eps_ij))  # sum_ij w_ij eps_ij
         if self.prior is not None and self.prior_c > 0:
             with torch.no_grad():
@@ -77,20 +81,22 @@ class Consensus(nn.Module):
 def train_router(expert_paths: Sequence[str | os.PathLike], data: str | os.PathLike, router_out: str | os.PathLike,
                  *, variant: str = "modality", train_cfg: TrainConfig | None = None, console: Console | None = None,
                  show_progress: bool = True, hidden: int = 128, prior: ExpertFile | None = None,
-                 prior_strength: float = 1.0) -> tuple[list[ExpertFile], Router, TrainResult]:
+                 prior_strength: float = 1.0, gate_silent: bool = False) -> tuple[list[ExpertFile], Router, TrainResult]:
     """Fit a router on frozen experts by minimizing MSE(sum_i w_i eps_i, noise) over the dataset
-    (with a prior: the prior-corrected composition of policy/composed.py)."""
+    (with a prior: the prior-corrected composition of policy/composed.py; with ``gate_silent``: the
+    weights gated as the policy will gate them, so silent windows train only the other experts' weights)."""
     tcfg = train_cfg or TrainConfig(steps=300)
     experts = [load_expert(p, tcfg.device) for p in expert_paths]
     router, result = fit_router(experts, data, router_out, variant=variant, train_cfg=tcfg, console=console,
-                                show_progress=show_progress, hidden=hidden, prior=prior, prior_strength=prior_strength)
+                                show_progress=show_progress, hidden=hidden, prior=prior, prior_strength=prior_strength,
+                                gate_silent=gate_silent)
     return experts, router, result
 
 
 def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_out: str | os.PathLike, *,
                variant: str = "modality", train_cfg: TrainConfig | None = None, console: Console | None = None,
                show_progress: bool = True, hidden: int = 128, prior: ExpertFile | None = None,
-               prior_strength: float = 1.0) -> tuple[Router, TrainResult]:
+               prior_strength: float = 1.0, gate_silent: bool = False) -> tuple[Router, TrainResult]:
     """`train_router` on experts already loaded."""
     tcfg = train_cfg or TrainConfig(steps=300)
     check_prior(prior, prior_strength)
@@ -107,7 +113,7 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
     if prior is not None:
         prior.expert.requires_grad_(False).eval()
     model = Consensus([ef.expert for ef in experts], router, prior=None if prior is None else prior.expert,
-                      prior_strength=prior_strength)
+                      prior_strength=prior_strength, gate_silent=gate_silent)
 
     class _RouterOnly(nn.Module):  # the trainer optimizes (and averages) the router alone
         def __init__(self):
@@ -130,6 +136,8 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
                                   splits.valid or splits.train, seed=tcfg.seed)
     result.extra["weight_spread"] = spread
     extra = {} if prior is None else {"prior": prior.path.name, "prior_sha256": prior.sha256, "prior_strength": prior_strength}
+    if gate_silent:
+        extra["gate_silent"] = True
     save_router(router_out, ema_holder.router, experts, training_provenance(splits, tcfg, result, weight_spread=spread, **extra))
     return ema_holder.router, result
 
