@@ -198,7 +198,7 @@ def test_joint_training_can_start_from_separately_trained_experts(split_data, tr
 
 def test_joint_training_from_scratch_reads_the_state_fields_asked_for(split_data, trained_split_experts, tmp_path):
     """train --state-fields: every expert of the joint run records the fields; with --init they come from the
-    files, so asking for them too is one clear line and nothing is written."""
+    files, so asking for them too is one clear line and nothing is written. --gate-silent reaches the manifest."""
     from typer.testing import CliRunner
     from consensus_cli.cli.app import app
 
@@ -207,8 +207,9 @@ def test_joint_training_from_scratch_reads_the_state_fields_asked_for(split_data
                                         str(split_data), "--out-dir", str(out), "--size", "tiny", "-K", "1",
                                         "--steps", "5", "--batch-size", "16", "--quiet", *extra])
 
-    res = train(tmp_path / "run", "--state-fields", "ee_pos,joints")
+    res = train(tmp_path / "run", "--state-fields", "ee_pos,joints", "--gate-silent")
     assert res.exit_code == 0, res.output
+    assert load_policy(tmp_path / "run" / "policy.json").gate_silent
     for stem in ("features_a", "features_b"):
         assert load_expert(tmp_path / "run" / f"{stem}.st").expert.cfg.state_fields == ("ee_pos", "joints")
     a, b = trained_split_experts["a"][0], trained_split_experts["b"][0]

@@ -138,6 +138,8 @@ def train_cmd(
                                        "together); --size, -K, --views and --state-fields then come from the files."),
     state_fields: Optional[str] = typer.Option(None, "--state-fields", help="Robot-state fields every expert reads, "
                                                "comma-separated, as for train-expert \\[default: all]."),
+    gate_silent: bool = typer.Option(False, "--gate-silent", help="Train under the silence gate and write it into "
+                                     "the manifest (see compose --gate-silent). Extension."),
     quiet: bool = typer.Option(False, "--quiet"),
 ):
     from consensus_cli.training.train_composed import train_joint
@@ -151,7 +153,7 @@ def train_cmd(
                                    views=views, train_cfg=tcfg, sampler=_sampler(sampler, sampler_steps, eta),
                                    console=console, show_progress=not quiet,
                                    init=parse_csv(init) if init is not None else None,
-                                   state_fields=parse_csv(state_fields) or None)
+                                   state_fields=parse_csv(state_fields) or None, gate_silent=gate_silent)
     out.print(f"wrote {out_dir}/: one .st per expert, {'policy.router.st, ' if router == 'learned' else ''}{manifest.name} "
               f"({result.steps} steps, val loss {result.val_loss:.4f})")
     next_step(f"consensus rollout {manifest}")

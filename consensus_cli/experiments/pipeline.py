@@ -110,7 +110,7 @@ def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: in
 def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant: str, expert_loss_weight: float,
            size: str, K: int, steps: int, batch_size: int, lr: float, seed: int, sampler: str, sampler_steps: int,
            eta: float = 0.0, init: list[str] | None = None, noise_draws: int = 1,
-           state_fields: list[str] | None = None, show_progress: bool = False) -> dict:
+           state_fields: list[str] | None = None, gate_silent: bool = False, show_progress: bool = False) -> dict:
     from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.training.train_composed import train_joint
 
@@ -119,7 +119,8 @@ def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant:
                          expert_loss_weight=expert_loss_weight, size=size, num_subpolicies=K,
                          train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws),
                          sampler=SamplerConfig(sampler, sampler_steps, eta), show_progress=show_progress,
-                         init=[out / f for f in init] if init else None, state_fields=state_fields)
+                         init=[out / f for f in init] if init else None, state_fields=state_fields,
+                         gate_silent=gate_silent)
     (d / "train.state").unlink(missing_ok=True)
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss}
 
@@ -244,6 +245,8 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
                 sec["noise_draws"] = p.noise_draws
             if p.state_fields:  # likewise
                 sec["state_fields"] = p.state_fields
+            if p.gate_silent:  # likewise: trained under the gate it samples with
+                sec["gate_silent"] = True
             steps.append(Step(f"joint:{p.name}", "joint", {**sec, **sampler}, [DATA] + init, outs, _joint,
                               dict(name=p.name, **sec, **sampler, show_progress=show_progress)))
         prior = {"prior": p.prior, "prior_strength": p.prior_strength} if p.prior else {}  # only when set, so

@@ -83,7 +83,7 @@ class PolicySpec:
     weights: list[float] = field(default_factory=list)  # kind manual
     prior: str = ""  # kinds manual, router: a [[train]] entry with modality "state", divided out of the product
     prior_strength: float = 1.0
-    gate_silent: bool = False  # kinds manual, router: leave silent experts out of a chunk (extension)
+    gate_silent: bool = False  # kinds manual, router, joint: leave silent experts out of a chunk (extension)
     variant: str = "modality"  # router variant (router, joint)
     steps: int = 0  # router / joint training steps
     batch_size: int = 32
@@ -323,7 +323,8 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
                    f"names {p.prior!r}, which is not a state expert (modality = \"state\")")
             _check(0.0 <= p.prior_strength <= 1.0, f"{w}.prior_strength", f"must be in [0, 1], got {p.prior_strength}")
         if p.gate_silent:
-            _check(p.kind in ("manual", "router"), f"{w}.gate_silent", f"applies to manual and router policies, not {p.kind!r}")
+            _check(p.kind in ("manual", "router", "joint"), f"{w}.gate_silent",
+                   f"applies to manual, router and joint policies, not {p.kind!r}")
         _check(not p.init or p.kind == "joint", f"{w}.init", f"applies to joint policies, not {p.kind!r}")
         _check(p.noise_draws == 1 or p.kind == "joint", f"{w}.noise_draws", f"applies to joint policies, not {p.kind!r}")
         _check(p.noise_draws >= 1, f"{w}.noise_draws", f"must be >= 1, got {p.noise_draws}")

@@ -169,14 +169,15 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
                 train_cfg: TrainConfig | None = None, sampler: SamplerConfig = SamplerConfig("ddim", 16),
                 console: Console | None = None, show_progress: bool = True,
                 init: Sequence[str | os.PathLike] | None = None,
-                state_fields: Sequence[str] | None = None) -> tuple[Path, TrainResult]:
+                state_fields: Sequence[str] | None = None, gate_silent: bool = False) -> tuple[Path, TrainResult]:
     """Train all experts and the router end to end; write one .st per expert, the router and the manifest.
 
     ``init``: one expert file per modality, in the same order, to start from instead of a random
     initialisation (fine-tune separately trained experts together); the networks, their sizes and their
     normalization then come from those files, and ``size``, ``num_subpolicies``, ``views`` and
     ``state_fields`` must be left unset. ``state_fields``: the robot-state fields every expert reads
-    (empty: all), as ``train-expert --state-fields``."""
+    (empty: all), as ``train-expert --state-fields``. ``gate_silent``: train under the silence gate and
+    write it into the manifest (an extension, see policy/composed.py)."""
     tcfg = train_cfg or TrainConfig()
     if router not in ("learned", "equal"):
         raise ConsensusError(f"--router must be 'learned' or 'equal' for joint training, got '{router}'")
@@ -216,7 +217,8 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     r = (seeded_init(tcfg.seed, lambda: Router([e.embedding_dim for e in experts], [len(e.subpolicies) for e in experts],
                                                variant))
          if router == "learned" else None)
-    model = Consensus(experts, r, fixed_weights=None if r is not None else [1.0 / len(experts)] * len(experts))
+    model = Consensus(experts, r, fixed_weights=None if r is not None else [1.0 / len(experts)] * len(experts),
+                      gate_silent=gate_silent)
 
     def loss_fn(m, batch, gen):
         composed, own, w = m.losses(batch["obs"], batch["action"], gen, draws=tcfg.noise_draws)
@@ -230,6 +232,8 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     extra = {"init": [{"path": ef.path.name, "sha256": ef.sha256} for ef in starts]} if starts else {}
     if tcfg.noise_draws != 1:
         extra["noise_draws"] = tcfg.noise_draws
+    if gate_silent:
+        extra["gate_silent"] = True
     prov = training_provenance(splits, tcfg, result, joint=True, expert_loss_weight=expert_loss_weight, router=router,
                                **extra)
     files = []
@@ -242,10 +246,10 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
         rp = out_dir / "policy.router.st"
         save_router(rp, ema_model.router, files, prov)
         write_manifest(manifest, files, router_path=rp, router_variant=variant, sampler=sampler,
-                       n_action_steps=experts[0].cfg.n_action_steps)
+                       n_action_steps=experts[0].cfg.n_action_steps, gate_silent=gate_silent)
     else:
         write_manifest(manifest, files, weights=[1.0 / len(files)] * len(files), sampler=sampler,
-                       n_action_steps=experts[0].cfg.n_action_steps)
+                       n_action_steps=experts[0].cfg.n_action_steps, gate_silent=gate_silent)
     return manifest, result
 
 
