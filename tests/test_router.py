@@ -280,3 +280,21 @@ def test_composed_loss_under_the_silence_gate_leaves_silent_experts_out(regime_s
     torch.testing.assert_close(loss(equal[1], silent)[0], composed)  # fixed weights are gated too
     assert float(loss(equal[0], silent)[0]) > 10 * float(composed)  # without the gate, b's z = 0 pulls the sum off
 
+
+def test_silent_experts_reads_images_of_any_dtype():
+    """The gate's test for exact zeros: uint8 camera frames with content are not silent, zero tactile pads are
+    (a bitwise ~ on uint8 once called every expert silent, which switched the gate off in rollouts)."""
+    from types import SimpleNamespace
+
+    from consensus_cli.policy.composed import silent_experts
+
+    rgb, tac = SimpleNamespace(obs_keys=["rgb_left", "robot_state"]), SimpleNamespace(obs_keys=["tactile_left", "robot_state"])
+    obs = {"rgb_left": np.zeros((3, 2, 4, 4, 3), np.uint8), "tactile_left": np.zeros((3, 2, 12, 32), np.float32),
+           "robot_state": np.ones((3, 2, 16), np.float32)}
+    obs["rgb_left"][:2, 1, 0, 0, 0] = 255
+    obs["tactile_left"][1, 0, 5, 5] = 0.2
+    got = silent_experts([rgb, tac], obs)
+    assert got.tolist() == [[False, True], [False, False], [True, True]]
+    assert silent_experts([rgb, tac], {k: torch.from_numpy(v) for k, v in obs.items()}).tolist() == got.tolist()
+    assert silent_experts([rgb, tac], obs, keep=[True, False])[:, 1].tolist() == [False] * 3
+

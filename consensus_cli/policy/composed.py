@@ -99,7 +99,7 @@ def silent_experts(experts: Sequence[ModalityExpert], obs: dict, keep: Sequence[
     for i, e in enumerate(experts):
         own = [k for k in e.obs_keys if k != ROBOT_STATE_KEY]
         if own and (keep is None or keep[i]):
-            zero = [~torch.as_tensor(obs[k]).reshape(B, -1).any(1) for k in own]
+            zero = [torch.as_tensor(obs[k]).reshape(B, -1).eq(0).all(1) for k in own]  # any dtype (uint8 images)
             out[:, i] = torch.stack(zero).all(0).cpu()
     return out
 
