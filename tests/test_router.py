@@ -280,6 +280,15 @@ def test_composed_loss_under_the_silence_gate_leaves_silent_experts_out(regime_s
     torch.testing.assert_close(loss(equal[1], silent)[0], composed)  # fixed weights are gated too
     assert float(loss(equal[0], silent)[0]) > 10 * float(composed)  # without the gate, b's z = 0 pulls the sum off
 
+    class Prior(LatentExpert):  # any state expert: with b gated out, one expert is left and c = 0
+        def eps(self, a_k, k, conds):
+            return self.eps_subpolicies(a_k, k, conds)[0] + 1.0
+
+    prior = Prior("features_b")
+    with_prior = Consensus(models, router.eval(), prior=prior, gate_silent=True)
+    torch.testing.assert_close(loss(with_prior, silent)[0], composed)
+    assert float(loss(with_prior, obs)[0]) > 10 * float(composed)  # both in: c = 1 and the prior is divided out
+
 
 def test_silent_experts_reads_images_of_any_dtype():
     """The gate's test for exact zeros: uint8 camera frames with content are not silent, zero tactile pads are

@@ -64,14 +64,17 @@ class Consensus(nn.Module):
             w = self.router(embeddings, k=k)
         else:
             w = [wi.to(a_k.device).expand(a_k.shape[0], -1) for wi in self.fixed]
+        c: float | torch.Tensor = self.prior_c
         if self.gate_silent:
-            w = gate_weights(w, silent_experts(self.experts, obs).to(a_k.device).repeat(draws, 1))[0]
+            w, gated = gate_weights(w, silent_experts(self.experts, obs).to(a_k.device).repeat(draws, 1))
+            if self.prior_c > 0:  # as the policy samples: c = strength x (experts left - 1), per window
+                c = self.prior_c * (1.0 - gated.sum(-1).view(-1, 1, 1).float() / (len(self.experts) - 1))
         eps = sum(torch.einsum("bk,kbta->bta", wi, ei) for wi, ei in zip(w, eps_ij))  # sum_ij w_ij eps_ij
         if self.prior is not None and self.prior_c > 0:
             with torch.no_grad():
-                conds0 = [c.repeat(draws, 1) for c in self.prior.conditions(self.prior.normalize_obs(obs))]
+                conds0 = [c0.repeat(draws, 1) for c0 in self.prior.conditions(self.prior.normalize_obs(obs))]
                 eps0 = self.prior.eps(a_k, k, conds0)
-            eps = prior_corrected(eps, eps0, self.prior_c)
+            eps = prior_corrected(eps, eps0, c)
         composed = F.mse_loss(eps, noise)
         own = [sum(F.mse_loss(ei[j], noise) for j in range(ei.shape[0])) for ei in eps_ij]
         mean_w = torch.stack([wi.sum(-1).mean() for wi in w]).detach()
