@@ -236,3 +236,40 @@ def test_recipe_runs_on_another_task(tmp_path, one_thread):
     assert (out / "results" / "robustness" / "equal__snatch.json").is_file()
     report = (out / "report.md").read_text()
     assert "goat_inserted" in report and "puzzle_insertion" in report
+
+
+def test_interrupted_training_step_resumes_from_its_own_state_only(split_data, tmp_path, one_thread):
+    """A training step cut off part way continues from its saved state and ends where an uninterrupted run
+    ends; a state left by another section (key mismatch) is discarded and the step starts over."""
+    import dataclasses
+    import shutil
+
+    import torch
+
+    from consensus_cli.experiments.pipeline import DATA, _train, _train_cfg
+    from consensus_cli.policy.expert_file import load_expert
+    from consensus_cli.training.train_expert import train_expert
+
+    kw = dict(name="x", modality="features:features_a", steps=20, K=1, size="tiny", batch_size=16, lr=1e-3,
+              fusion="none", views="modality", seed=0)
+
+    def run_folder(name):
+        out = tmp_path / name
+        (out / "data").mkdir(parents=True)
+        shutil.copy(split_data, out / DATA)
+        return out
+
+    full = run_folder("full")
+    assert _train(full, **kw, resume_key="k")["resumed"] is False
+    for name, key, resumed in (("cut", "k", True), ("stale", "other", False)):
+        out = run_folder(name)
+        path = out / "experts" / "x.st"
+        cfg = dataclasses.replace(_train_cfg(20, 16, 1e-3, 0), stop_after=10)  # interrupted after 10 of 20 steps
+        train_expert(out / DATA, "features:features_a", path, size="tiny", num_subpolicies=1, train_cfg=cfg,
+                     show_progress=False)
+        (out / "experts" / "x.st.state.key").write_text("k")
+        assert _train(out, **kw, resume_key=key)["resumed"] is resumed
+        assert not (out / "experts" / "x.st.state").exists() and not (out / "experts" / "x.st.state.key").exists()
+        a, b = load_expert(full / "experts" / "x.st").expert, load_expert(path).expert
+        for (k, v1), v2 in zip(a.state_dict().items(), b.state_dict().values()):
+            torch.testing.assert_close(v2, v1, atol=1e-6, rtol=0, msg=k)

@@ -5,7 +5,9 @@ Every step writes its outputs under the run folder. ``steps.json`` is the ledger
 of its recipe section, the SHA-256 of every input and output, and its measured wall time. A step is
 skipped when its entry matches (same section, same inputs, outputs present and unchanged); otherwise
 it runs, its outputs change, and every step that reads them runs in turn. The ledger is rewritten
-after each step, so an interrupted run resumes where it stopped.
+after each step, so an interrupted run resumes where it stopped. A training step interrupted part way
+continues from its last saved state (``experts/<name>.st.state``, written every fifth of the run), when
+``<name>.st.state.key`` shows it was left by the same section and inputs.
 
 Layout of the run folder:
 
@@ -26,6 +28,7 @@ import concurrent.futures as cf
 import dataclasses
 import functools
 import multiprocessing as mp
+import json
 import os
 import time
 from dataclasses import dataclass, field
@@ -34,7 +37,7 @@ from typing import Callable, Sequence
 
 from consensus_cli.errors import ConsensusError
 from consensus_cli.experiments.recipe import PolicySpec, Recipe, section_hash
-from consensus_cli.fileio import sha256_file, write_json_atomic
+from consensus_cli.fileio import sha256_file, write_json_atomic, write_text_atomic
 
 LEDGER = "steps.json"
 LEDGER_VERSION = 1
@@ -80,15 +83,25 @@ def _train_cfg(steps: int, batch_size: int, lr: float, seed: int, noise_draws: i
 
 def _train(out: Path, *, name: str, modality: str, steps: int, K: int, size: str, batch_size: int, lr: float,
            fusion: str, views: str, seed: int, state_fields: list[str] | None = None, noise_draws: int = 1,
-           show_progress: bool = False) -> dict:
+           show_progress: bool = False, resume_key: str = "") -> dict:
     from consensus_cli.training.train_expert import train_expert
 
     path = out / "experts" / f"{name}.st"
+    state, key_file = Path(str(path) + ".state"), Path(str(path) + ".state.key")
+    # An interrupted training resumes from its last saved state (every fifth of the run), but only when that
+    # state was left by this very step (same section and inputs); anything else is stale and starts over.
+    resume = bool(resume_key) and state.is_file() and key_file.is_file() and key_file.read_text() == resume_key
+    if not resume:
+        state.unlink(missing_ok=True)
+        if resume_key:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_text_atomic(key_file, resume_key)
     _, res = train_expert(out / DATA, modality, path, size=size, num_subpolicies=K, views=views, fusion=fusion,
                           state_fields=state_fields, train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws),
-                          show_progress=show_progress)
-    Path(str(path) + ".state").unlink(missing_ok=True)  # the run is complete: no resume state to keep
-    return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss}
+                          show_progress=show_progress, resume=resume)
+    state.unlink(missing_ok=True)  # the run is complete: no resume state to keep
+    key_file.unlink(missing_ok=True)
+    return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss, "resumed": resume}
 
 
 def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: int, batch_size: int, lr: float,
@@ -343,6 +356,10 @@ class Ledger:
         outs = self.hashes(step.outputs)
         return all(outs.values()) and e.get("outputs") == outs
 
+    def run_key(self, step: Step) -> str:
+        """What the step's outputs will be up to date with: its section and its inputs' hashes."""
+        return json.dumps({"section": section_hash(step.section), "inputs": self.hashes(step.inputs)}, sort_keys=True)
+
     def record(self, step: Step, seconds: float, info: dict | None) -> None:
         self.data["steps"][step.id] = {
             "section": section_hash(step.section), "inputs": self.hashes(step.inputs),
@@ -394,6 +411,9 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
     outcomes: list[StepOutcome] = []
     t_all = time.perf_counter()
 
+    def kwargs_of(step: Step) -> dict:
+        return {**step.kwargs, "resume_key": ledger.run_key(step)} if step.kind == "train" else step.kwargs
+
     def run_one(step: Step) -> None:
         missing = [i for i in step.inputs if not (out / i).is_file()]
         if missing and step.kind != "report":  # the report marks missing results as not run
@@ -402,7 +422,7 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
         log(f"run   {step.id} ...")
         t0 = time.perf_counter()
         try:
-            info = step.action(out, **step.kwargs)
+            info = step.action(out, **kwargs_of(step))
         except ImportError as e:
             if step.kind != "importance":
                 raise
@@ -443,7 +463,7 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
             log(f"run   {', '.join(s.id for s in todo)} in {n} processes ...")
             t_group = time.perf_counter()
             with cf.ProcessPoolExecutor(n, mp_context=mp.get_context("spawn")) as pool:
-                futs = {pool.submit(_in_process, s.action, str(out), s.kwargs, threads): s for s in todo}
+                futs = {pool.submit(_in_process, s.action, str(out), kwargs_of(s), threads): s for s in todo}
                 for f in cf.as_completed(futs):
                     info, secs = f.result()
                     finish(futs[f], secs, info)
