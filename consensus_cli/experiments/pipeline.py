@@ -318,8 +318,6 @@ class Ledger:
     def __init__(self, out: Path, recipe: Recipe):
         self.path = out / LEDGER
         self.out = out
-        import json
-
         data = {}
         if self.path.is_file():
             try:
@@ -372,8 +370,6 @@ class Ledger:
 
 
 def _jsonable(x):
-    import json
-
     try:
         json.dumps(x)
         return x
