@@ -228,6 +228,15 @@ def _policy_files(p: PolicySpec) -> tuple[list[str], str | None]:
     return files, (f"policies/{p.name}/policy.router.st" if p.router == "learned" else None)
 
 
+# Options added after run folders existed, with their defaults: a section carries one only when it is set,
+# so those run folders stay up to date.
+LATER_OPTIONS = {"state_fields": [], "noise_draws": 1, "gate_silent": False}
+
+
+def _unless_default(sec: dict) -> dict:
+    return {k: v for k, v in sec.items() if k not in LATER_OPTIONS or v != LATER_OPTIONS[k]}
+
+
 def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
     steps: list[Step] = []
     c = recipe.collect
@@ -235,10 +244,7 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
                       _collect, dict(task=recipe.task, episodes=c.episodes, seed=c.seed, workers=c.workers,
                                      env=c.env, valid_fraction=c.valid_fraction)))
     for t in recipe.train:
-        sec = dataclasses.asdict(t)
-        for key, default in (("state_fields", []), ("noise_draws", 1)):
-            if sec[key] == default:  # only when set, so run folders from before these options stay up to date
-                del sec[key]
+        sec = _unless_default(dataclasses.asdict(t))
         steps.append(Step(f"train:{t.name}", "train", sec, [DATA], [f"experts/{t.name}.st"], _train,
                           dict(**dataclasses.asdict(t), show_progress=show_progress)))
     ev = recipe.evaluate
@@ -249,26 +255,20 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
         files, router = _policy_files(p)
         if p.kind == "joint":
             outs = files + ([router] if router else []) + [f"policies/{p.name}/policy.json"]
-            sec = {k: getattr(p, k) for k in ("modalities", "router", "variant", "expert_loss_weight", "size", "K",
-                                              "steps", "batch_size", "lr", "seed")}
+            sec = _unless_default({k: getattr(p, k) for k in (
+                "modalities", "router", "variant", "expert_loss_weight", "size", "K", "steps", "batch_size", "lr",
+                "seed", "noise_draws", "state_fields", "gate_silent")})  # gated: trained under the gate it samples with
             init = [f"experts/{e}.st" for e in p.init]
             if init:  # only when set, so older runs stay up to date
                 sec["init"] = init
-            if p.noise_draws != 1:  # likewise
-                sec["noise_draws"] = p.noise_draws
-            if p.state_fields:  # likewise
-                sec["state_fields"] = p.state_fields
-            if p.gate_silent:  # likewise: trained under the gate it samples with
-                sec["gate_silent"] = True
             steps.append(Step(f"joint:{p.name}", "joint", {**sec, **sampler}, [DATA] + init, outs, _joint,
                               dict(name=p.name, **sec, **sampler, show_progress=show_progress)))
         prior = {"prior": p.prior, "prior_strength": p.prior_strength} if p.prior else {}  # only when set, so
         prior_file = [f"experts/{p.prior}.st"] if p.prior else []                       # older runs stay up to date
         if p.kind == "router":
-            sec = {k: getattr(p, k) for k in ("experts", "variant", "steps", "batch_size", "lr", "seed")}
+            sec = _unless_default({k: getattr(p, k) for k in ("experts", "variant", "steps", "batch_size", "lr", "seed",
+                                                              "gate_silent")})  # gated: trained under the gate
             sec.update(prior)
-            if p.gate_silent:  # trained under the gate it samples with; only when set, so ungated runs stay up to date
-                sec["gate_silent"] = True
             steps.append(Step(f"router:{p.name}", "router", sec, [DATA] + files + prior_file, [router], _router,
                               dict(name=p.name, **sec, show_progress=show_progress)))
         weights = [1.0] if p.kind == "expert" else (list(p.weights) if p.kind == "manual" else None)
