@@ -170,10 +170,6 @@ class ComposedPolicy:
         return [all(k in obs_keys for k in e.obs_keys) and not (set(e.cfg.modalities) & self.failed)
                 for e in self.experts]
 
-    def silent(self, obs: dict[str, np.ndarray], keep: Sequence[bool]) -> Tensor:
-        """(B, N): expert i's own inputs are all exactly zero over sample b's observation window."""
-        return silent_experts(self.experts, obs, keep)
-
     def _subpolicy_weights(self, embeddings: list[Tensor | None], keep: list[bool], k: Tensor | None, B: int,
                            silent: Tensor | None = None):
         if self.router is None:
@@ -213,7 +209,7 @@ class ComposedPolicy:
         if self.gate_silent:  # the gate, fixed per chunk: silent experts, where an expert with weight is left
             ref = fixed if fixed is not None else self._subpolicy_weights(
                 embeddings, keep, torch.zeros(B, dtype=torch.long, device=self.device), B)
-            gated, silent = gate_weights(ref, self.silent(obs, keep).to(self.device))
+            gated, silent = gate_weights(ref, silent_experts(self.experts, obs, keep).to(self.device))
             fixed = gated if fixed is not None else None
         first: list = []
         in_use = torch.full((B,), float(sum(keep)), device=self.device)
