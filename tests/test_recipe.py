@@ -273,3 +273,38 @@ def test_interrupted_training_step_resumes_from_its_own_state_only(split_data, t
         a, b = load_expert(full / "experts" / "x.st").expert, load_expert(path).expert
         for (k, v1), v2 in zip(a.state_dict().items(), b.state_dict().values()):
             torch.testing.assert_close(v2, v1, atol=1e-6, rtol=0, msg=k)
+
+
+def test_interrupted_joint_training_step_resumes(split_data, tmp_path, one_thread):
+    """The same for joint training: cut after 10 of 20 steps, the step resumes and ends at the weights of an
+    uninterrupted run."""
+    import dataclasses
+    import shutil
+
+    import torch
+
+    from consensus_cli.diffusion import SamplerConfig
+    from consensus_cli.experiments.pipeline import DATA, _joint, _train_cfg
+    from consensus_cli.policy.expert_file import load_expert
+    from consensus_cli.training.train_composed import train_joint
+
+    mods = ["features:features_a", "features:features_b"]
+    kw = dict(name="j", modalities=mods, router="learned", variant="modality", expert_loss_weight=1.0, size="tiny",
+              K=1, steps=20, batch_size=16, lr=1e-3, seed=0, sampler="ddim", sampler_steps=4)
+    outs = {}
+    for name in ("full", "cut"):
+        out = outs[name] = tmp_path / name
+        (out / "data").mkdir(parents=True)
+        shutil.copy(split_data, out / DATA)
+    assert _joint(outs["full"], **kw, resume_key="k")["resumed"] is False
+    d = outs["cut"] / "policies" / "j"
+    train_joint(outs["cut"] / DATA, mods, d, size="tiny", num_subpolicies=1, sampler=SamplerConfig("ddim", 4),
+                train_cfg=dataclasses.replace(_train_cfg(20, 16, 1e-3, 0), stop_after=10), show_progress=False)
+    (d / "train.state.key").write_text("k")
+    assert _joint(outs["cut"], **kw, resume_key="k")["resumed"] is True
+    assert not (d / "train.state").exists() and not (d / "train.state.key").exists()
+    for stem in ("features_a", "features_b"):
+        a = load_expert(outs["full"] / "policies" / "j" / f"{stem}.st").expert
+        b = load_expert(d / f"{stem}.st").expert
+        for (k, v1), v2 in zip(a.state_dict().items(), b.state_dict().values()):
+            torch.testing.assert_close(v2, v1, atol=1e-6, rtol=0, msg=k)

@@ -6,8 +6,8 @@ of its recipe section, the SHA-256 of every input and output, and its measured w
 skipped when its entry matches (same section, same inputs, outputs present and unchanged); otherwise
 it runs, its outputs change, and every step that reads them runs in turn. The ledger is rewritten
 after each step, so an interrupted run resumes where it stopped. A training step interrupted part way
-continues from its last saved state (``experts/<name>.st.state``, written every fifth of the run), when
-``<name>.st.state.key`` shows it was left by the same section and inputs.
+continues from its last saved state (``experts/<name>.st.state``, ``policies/<name>/train.state``, written
+every fifth of the run), when the ``.key`` file beside it shows it was left by the same section and inputs.
 
 Layout of the run folder:
 
@@ -87,21 +87,32 @@ def _train(out: Path, *, name: str, modality: str, steps: int, K: int, size: str
     from consensus_cli.training.train_expert import train_expert
 
     path = out / "experts" / f"{name}.st"
-    state, key_file = Path(str(path) + ".state"), Path(str(path) + ".state.key")
-    # An interrupted training resumes from its last saved state (every fifth of the run), but only when that
-    # state was left by this very step (same section and inputs); anything else is stale and starts over.
-    resume = bool(resume_key) and state.is_file() and key_file.is_file() and key_file.read_text() == resume_key
-    if not resume:
-        state.unlink(missing_ok=True)
-        if resume_key:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            write_text_atomic(key_file, resume_key)
+    state = Path(str(path) + ".state")
+    resume = _resumable(state, resume_key)
     _, res = train_expert(out / DATA, modality, path, size=size, num_subpolicies=K, views=views, fusion=fusion,
                           state_fields=state_fields, train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws),
                           show_progress=show_progress, resume=resume)
-    state.unlink(missing_ok=True)  # the run is complete: no resume state to keep
-    key_file.unlink(missing_ok=True)
+    _finished(state)
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss, "resumed": resume}
+
+
+def _resumable(state: Path, resume_key: str) -> bool:
+    """Whether a training resumes from ``state``: only when a key file shows this very step (same section and
+    inputs) left it. Otherwise the stale state goes and the key is written for the run about to start."""
+    key_file = Path(str(state) + ".key")
+    if resume_key and state.is_file() and key_file.is_file() and key_file.read_text() == resume_key:
+        return True
+    state.unlink(missing_ok=True)
+    if resume_key:
+        state.parent.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(key_file, resume_key)
+    return False
+
+
+def _finished(state: Path) -> None:
+    """The training is complete: no resume state to keep."""
+    state.unlink(missing_ok=True)
+    Path(str(state) + ".key").unlink(missing_ok=True)
 
 
 def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: int, batch_size: int, lr: float,
@@ -123,19 +134,21 @@ def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: in
 def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant: str, expert_loss_weight: float,
            size: str, K: int, steps: int, batch_size: int, lr: float, seed: int, sampler: str, sampler_steps: int,
            eta: float = 0.0, init: list[str] | None = None, noise_draws: int = 1,
-           state_fields: list[str] | None = None, gate_silent: bool = False, show_progress: bool = False) -> dict:
+           state_fields: list[str] | None = None, gate_silent: bool = False, show_progress: bool = False,
+           resume_key: str = "") -> dict:
     from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.training.train_composed import train_joint
 
     d = out / "policies" / name
+    resume = _resumable(d / "train.state", resume_key)
     _, res = train_joint(out / DATA, modalities, d, router=router, variant=variant,
                          expert_loss_weight=expert_loss_weight, size=size, num_subpolicies=K,
                          train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws),
                          sampler=SamplerConfig(sampler, sampler_steps, eta), show_progress=show_progress,
                          init=[out / f for f in init] if init else None, state_fields=state_fields,
-                         gate_silent=gate_silent)
-    (d / "train.state").unlink(missing_ok=True)
-    return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss}
+                         gate_silent=gate_silent, resume=resume)
+    _finished(d / "train.state")
+    return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss, "resumed": resume}
 
 
 def _compose(out: Path, *, name: str, experts: list[str], weights: list[float] | None, router: str | None,
@@ -408,7 +421,7 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
     t_all = time.perf_counter()
 
     def kwargs_of(step: Step) -> dict:
-        return {**step.kwargs, "resume_key": ledger.run_key(step)} if step.kind == "train" else step.kwargs
+        return {**step.kwargs, "resume_key": ledger.run_key(step)} if step.kind in ("train", "joint") else step.kwargs
 
     def run_one(step: Step) -> None:
         missing = [i for i in step.inputs if not (out / i).is_file()]

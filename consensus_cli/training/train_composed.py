@@ -172,7 +172,8 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
                 train_cfg: TrainConfig | None = None, sampler: SamplerConfig = SamplerConfig("ddim", 16),
                 console: Console | None = None, show_progress: bool = True,
                 init: Sequence[str | os.PathLike] | None = None,
-                state_fields: Sequence[str] | None = None, gate_silent: bool = False) -> tuple[Path, TrainResult]:
+                state_fields: Sequence[str] | None = None, gate_silent: bool = False,
+                resume: bool = False) -> tuple[Path, TrainResult]:
     """Train all experts and the router end to end; write one .st per expert, the router and the manifest.
 
     ``init``: one expert file per modality, in the same order, to start from instead of a random
@@ -180,7 +181,8 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     normalization then come from those files, and ``size``, ``num_subpolicies``, ``views`` and
     ``state_fields`` must be left unset. ``state_fields``: the robot-state fields every expert reads
     (empty: all), as ``train-expert --state-fields``. ``gate_silent``: train under the silence gate and
-    write it into the manifest (an extension, see policy/composed.py)."""
+    write it into the manifest (an extension, see policy/composed.py). ``resume``: continue from the state
+    saved in ``out_dir/train.state`` by an interrupted run of the same training."""
     tcfg = train_cfg or TrainConfig()
     if router not in ("learned", "equal"):
         raise ConsensusError(f"--router must be 'learned' or 'equal' for joint training, got '{router}'")
@@ -230,7 +232,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
 
     trainer = Trainer(model, loss_fn, splits.train, splits.valid, tcfg, label=f"joint {'+'.join(names)}",
                       console=console, show_progress=show_progress)
-    ema_model, result = trainer.fit(state_path=out_dir / "train.state", resume=False)
+    ema_model, result = trainer.fit(state_path=out_dir / "train.state", resume=resume)
     out_dir.mkdir(parents=True, exist_ok=True)
     extra = {"init": [{"path": ef.path.name, "sha256": ef.sha256} for ef in starts]} if starts else {}
     if tcfg.noise_draws != 1:
