@@ -27,8 +27,8 @@ from __future__ import annotations
 import concurrent.futures as cf
 import dataclasses
 import functools
-import multiprocessing as mp
 import json
+import multiprocessing as mp
 import os
 import time
 from dataclasses import dataclass, field

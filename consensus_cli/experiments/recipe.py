@@ -240,7 +240,7 @@ def _check_state_fields(fields: list[str], where: str) -> None:
 def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     """Validate a parsed TOML document and return the typed recipe."""
     from consensus_cli.diffusion import SamplerConfig
-    from consensus_cli.policy.config import FUSIONS, NETWORK_SIZES, VIEWS, ExpertConfig
+    from consensus_cli.policy.config import FUSIONS, NETWORK_SIZES, VIEWS
     from consensus_cli.policy.modalities import get_modality
     from consensus_cli.sim import canonical_task
     from consensus_cli.sim.perturbations import parse_perturbations

@@ -178,8 +178,8 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
 
     ``init``: one expert file per modality, in the same order, to start from instead of a random
     initialisation (fine-tune separately trained experts together); the networks, their sizes and their
-    normalization then come from those files, and ``size``, ``num_subpolicies``, ``views`` and
-    ``state_fields`` must be left unset. ``state_fields``: the robot-state fields every expert reads
+    normalization then come from those files: ``size``, ``num_subpolicies`` and ``views`` are unused, and
+    ``state_fields`` is refused. ``state_fields``: the robot-state fields every expert reads
     (empty: all), as ``train-expert --state-fields``. ``gate_silent``: train under the silence gate and
     write it into the manifest (an extension, see policy/composed.py). ``resume``: continue from the state
     saved in ``out_dir/train.state`` by an interrupted run of the same training."""
