@@ -132,6 +132,12 @@ def test_image_encoder_crop_modes():
     torch.manual_seed(1)
     crops = enc.crop(img[:1].expand(64, -1, -1, -1))
     assert len({tuple(cr.flatten()[:5].tolist()) for cr in crops}) > 1
+    # and each random crop is the input's window at that offset, every channel and pixel in place
+    grid = torch.arange(2 * 3 * 28 * 32, dtype=torch.float32).view(2, 3, 28, 32)
+    for i, cr in enumerate(enc.crop(grid)):
+        top, left = divmod(int(cr[0, 0, 0]) - i * 3 * 28 * 32, 32)
+        assert cr.shape == (3, 20, 24)
+        assert torch.equal(cr, grid[i, :, top:top + 20, left:left + 24])
 
 
 def test_image_encoder_no_crop_and_bad_crop():
