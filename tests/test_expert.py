@@ -151,3 +151,51 @@ def test_noise_draws_train_and_are_recorded(split_data, tmp_path):
     assert load_expert(path).provenance["noise_draws"] == 3
     with pytest.raises(ConsensusError, match="--noise-draws must be >= 1"):
         TrainConfig(steps=5, noise_draws=0).check()
+
+
+def test_camera_dropout_blacks_out_one_camera_per_window():
+    from consensus_cli.data.augment import drop_cameras
+
+    obs = {"rgb_left": torch.full((64, 2, 4, 5, 3), 7, dtype=torch.uint8),
+           "rgb_right": torch.full((64, 2, 4, 5, 3), 9, dtype=torch.uint8), "robot_state": torch.ones(64, 2, 3)}
+    torch.manual_seed(0)
+    out, lost = drop_cameras(obs, ["rgb_left", "rgb_right"], 1.0)
+    assert set(lost.tolist()) == {0, 1}  # both cameras are dropped, one per window
+    for b, c in enumerate(lost.tolist()):
+        gone, kept = ("rgb_left", "rgb_right") if c == 0 else ("rgb_right", "rgb_left")
+        assert out[gone][b].eq(0).all() and torch.equal(out[kept][b], obs[kept][b])  # every frame of one camera
+    assert out["robot_state"] is obs["robot_state"]
+    assert obs["rgb_left"].eq(7).all() and obs["rgb_right"].eq(9).all()  # the caller's batch is untouched
+    out, lost = drop_cameras(obs, ["rgb_left", "rgb_right"], 0.25)
+    assert 0 < int((lost >= 0).sum()) < 64
+    assert drop_cameras(obs, ["rgb_left", "rgb_right"], 0.0)[0] is obs
+
+
+def test_camera_dropout_trains_is_recorded_and_refuses_what_cannot_apply(tmp_path):
+    from consensus_cli.data.synthetic import SyntheticConfig, write_synthetic
+    from consensus_cli.errors import ConsensusError
+    from consensus_cli.training.train_expert import train_expert
+    from consensus_cli.training.trainer import TrainConfig
+
+    data = tmp_path / "cams.h5"
+    write_synthetic(data, SyntheticConfig(sources={"rgb_left": "a", "rgb_right": "b", "tactile_left": "b"},
+                                          n_demos=4, length=12, image_shape=(24, 32, 3)), seed=0)
+    cfg = lambda: TrainConfig(steps=3, batch_size=4, seed=0)
+    a, b = tmp_path / "a.st", tmp_path / "b.st"
+    train_expert(data, "rgb", a, size="tiny", train_cfg=cfg(), camera_dropout=0.5, show_progress=False)
+    train_expert(data, "rgb", b, size="tiny", train_cfg=cfg(), camera_dropout=0.5, show_progress=False)
+    ea, eb = load_expert(a), load_expert(b)
+    assert ea.provenance["camera_dropout"] == 0.5
+    assert all(torch.equal(x, y) for x, y in zip(ea.expert.state_dict().values(), eb.expert.state_dict().values()))
+    plain = tmp_path / "plain.st"
+    train_expert(data, "rgb", plain, size="tiny", train_cfg=cfg(), show_progress=False)
+    assert "camera_dropout" not in load_expert(plain).provenance
+    assert not all(torch.equal(x, y) for x, y in zip(ea.expert.state_dict().values(),
+                                                     load_expert(plain).expert.state_dict().values()))
+    with pytest.raises(ConsensusError, match="reads 0"):
+        train_expert(data, "tactile", tmp_path / "t.st", size="tiny", train_cfg=cfg(), camera_dropout=0.2,
+                     show_progress=False)
+    with pytest.raises(ConsensusError, match=r"probability in \[0, 1\]"):
+        train_expert(data, "rgb", tmp_path / "x.st", size="tiny", train_cfg=cfg(), camera_dropout=1.5,
+                     show_progress=False)
+    assert not (tmp_path / "t.st").exists() and not (tmp_path / "x.st").exists()

@@ -7,7 +7,7 @@ train, how to compose them into named policies, and how to evaluate them.
 
     [collect]       episodes, seed, workers, valid_fraction, env = {...}
     [[train]]       name, modality, K, size, steps, batch_size, lr, fusion, views, seed, state_fields,
-                    noise_draws
+                    noise_draws, camera_dropout
     [[policy]]      name, kind = "expert" | "manual" | "router" | "joint", ... (joint: noise_draws, state_fields)
     [evaluate]      episodes, seed, workers, sampler, sampler_steps, eta, n_action_steps, policies, env
     [robustness]    policies, episodes, seed, [robustness.conditions] name = ["spec", ...]
@@ -72,6 +72,7 @@ class TrainSpec:
     seed: int = 0
     state_fields: list[str] = field(default_factory=list)  # robot-state fields read (empty: all)
     noise_draws: int = 1  # (noise, k) draws per window in each step
+    camera_dropout: float = 0.0  # probability that a training window loses one camera (rgb modalities)
 
 
 @dataclass
@@ -291,6 +292,9 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         _check(t.fusion in FUSIONS, f"{w}.fusion", f"must be one of {', '.join(FUSIONS)}, got {t.fusion!r}")
         _check(t.views in VIEWS, f"{w}.views", f"must be one of {', '.join(VIEWS)}, got {t.views!r}")
         _check(t.noise_draws >= 1, f"{w}.noise_draws", f"must be >= 1, got {t.noise_draws}")
+        _check(0.0 <= t.camera_dropout <= 1.0, f"{w}.camera_dropout", f"is a probability in [0, 1], got {t.camera_dropout}")
+        _check(t.camera_dropout == 0 or "rgb" in split_modality_spec(t.modality)[0].split("+"), f"{w}.camera_dropout",
+               f"drops cameras, but modality {t.modality!r} reads none")
         _check_state_fields(t.state_fields, f"{w}.state_fields")
         joined = "+" in t.modality
         _check(joined == (t.fusion != "none"), f"{w}.fusion",

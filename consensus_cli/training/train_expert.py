@@ -11,6 +11,7 @@ from typing import Sequence
 import numpy as np
 from rich.console import Console
 
+from consensus_cli.data.augment import check_camera_dropout, drop_cameras
 from consensus_cli.data.dataset import DemoDataset
 from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.data.sampler import WindowSampler
@@ -20,7 +21,7 @@ from consensus_cli.policy.checkpoint import EXPERT_KIND, file_kind, load_tensors
 from consensus_cli.policy.config import ExpertConfig
 from consensus_cli.policy.expert import ModalityExpert
 from consensus_cli.policy.expert_file import save_expert
-from consensus_cli.policy.modalities import get_modality
+from consensus_cli.policy.modalities import get_modality, modality_of_key
 from consensus_cli.training.trainer import TrainConfig, Trainer, TrainResult, seeded_init
 
 
@@ -98,19 +99,26 @@ def training_provenance(splits: DataSplits, tcfg: TrainConfig, result: TrainResu
             "val_loss": None if result.val_loss is None else round(result.val_loss, 6), **extra}
 
 
-def expert_loss(model: ModalityExpert, batch: dict, gen, draws: int = 1):
-    total, per = model.loss(batch["obs"], batch["action"], gen, draws=draws)
+def expert_loss(model: ModalityExpert, batch: dict, gen, draws: int = 1, camera_dropout: float = 0.0,
+                cameras: Sequence[str] = ()):
+    obs = batch["obs"]
+    if camera_dropout > 0 and model.training:  # validation always sees both cameras
+        obs, _ = drop_cameras(obs, cameras, camera_dropout)
+    total, per = model.loss(obs, batch["action"], gen, draws=draws)
     return total, {"subpolicy_losses": [round(float(x), 5) for x in per]}
 
 
 def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike, *, cfg: ExpertConfig | None = None,
                  size: str = "small", num_subpolicies: int = 2, views: str = "modality", fusion: str = "none",
                  obs_keys: Sequence[str] | None = None, state_fields: Sequence[str] | None = None,
-                 train_cfg: TrainConfig | None = None,
+                 train_cfg: TrainConfig | None = None, camera_dropout: float = 0.0,
                  action_stats: str | os.PathLike | None = None, resume: bool = False,
                  schedule: NoiseSchedule | None = None, console: Console | None = None,
                  show_progress: bool = True) -> tuple[ModalityExpert, TrainResult]:
-    """Train one expert on `data` and write it to `out` (atomically). Returns the EMA expert."""
+    """Train one expert on `data` and write it to `out` (atomically). Returns the EMA expert.
+
+    ``camera_dropout``: the probability that a training window loses one of its cameras (data/augment.py).
+    """
     train_cfg = train_cfg or TrainConfig()
     if fusion == "none" and "+" in modality:
         raise ConsensusError(f"modality '{modality}' joins several modalities: pass --fusion concat or --fusion moe")
@@ -118,6 +126,8 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
         raise ConsensusError(f"--fusion {fusion} fuses several modalities: join them with '+', e.g. rgb+tactile")
     with DemoDataset(data) as ds:
         keys = select_obs_keys(modality, ds.obs_keys, str(data), obs_keys)
+    cameras = [k for k in keys if modality_of_key(k) == "rgb"]
+    check_camera_dropout(camera_dropout, cameras)
     if cfg is None:
         k = 1 if fusion != "none" and num_subpolicies == 2 else num_subpolicies  # baselines: one policy
         cfg = ExpertConfig.with_size(size, modality=modality, obs_keys=keys, num_subpolicies=k, views=views, fusion=fusion,
@@ -130,12 +140,14 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
         stats = {**stats, "actions": read_action_stats(action_stats)}
         splits.provenance["action_stats_from"] = Path(action_stats).name
     expert = seeded_init(train_cfg.seed, lambda: ModalityExpert(cfg, splits.obs_shapes, stats, schedule or NoiseSchedule()))
-    loss_fn = functools.partial(expert_loss, draws=train_cfg.noise_draws)
+    loss_fn = functools.partial(expert_loss, draws=train_cfg.noise_draws, camera_dropout=camera_dropout, cameras=cameras)
     trainer = Trainer(expert, loss_fn, splits.train, splits.valid, train_cfg, label=f"expert {modality}",
                       console=console, show_progress=show_progress)
     state_path = Path(str(out) + ".state")
     ema_expert, result = trainer.fit(state_path=state_path, resume=resume)
     extra = {"noise_draws": train_cfg.noise_draws} if train_cfg.noise_draws != 1 else {}
+    if camera_dropout > 0:
+        extra["camera_dropout"] = camera_dropout
     provenance = training_provenance(splits, train_cfg, result, **extra,
                                      epochs=round(result.steps * train_cfg.batch_size / max(1, len(splits.train)), 2))
     save_expert(out, ema_expert, provenance)
