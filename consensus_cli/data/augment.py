@@ -47,6 +47,6 @@ def drop_cameras(obs: dict[str, Tensor], cameras: Sequence[str], p: float) -> tu
         rows = lost == c
         if bool(rows.any()):
             x = obs[key].clone()
-            x[rows] = 0
+            x[rows.to(x.device)] = 0
             out[key] = x
     return out, lost
