@@ -307,3 +307,35 @@ def test_silent_experts_reads_images_of_any_dtype():
     assert silent_experts([rgb, tac], {k: torch.from_numpy(v) for k, v in obs.items()}).tolist() == got.tolist()
     assert silent_experts([rgb, tac], obs, keep=[True, False])[:, 1].tolist() == [False] * 3
 
+
+
+def test_camera_dropout_in_router_and_joint_training(tmp_path):
+    from typer.testing import CliRunner
+    from consensus_cli.cli.app import app
+    from consensus_cli.data.synthetic import SyntheticConfig, write_synthetic
+    from consensus_cli.training.train_composed import train_joint, train_router
+    from consensus_cli.training.train_expert import train_expert
+
+    data = tmp_path / "cams.h5"
+    write_synthetic(data, SyntheticConfig(sources={"rgb_left": "a", "rgb_right": "a", "tactile_left": "b"},
+                                          n_demos=4, length=12, image_shape=(24, 32, 3)), seed=0)
+    cfg = lambda: TrainConfig(steps=2, batch_size=4, seed=0)
+    rgb, tac = tmp_path / "rgb.st", tmp_path / "tac.st"
+    for m, p in (("rgb", rgb), ("tactile", tac)):
+        train_expert(data, m, p, size="tiny", num_subpolicies=1, train_cfg=cfg(), show_progress=False)
+    routers = {}
+    for p in (0.0, 1.0):
+        path = tmp_path / f"r{p}.router.st"
+        train_router([rgb, tac], data, path, train_cfg=cfg(), camera_dropout=p, show_progress=False)
+        _, meta = load_router(path, [load_expert(rgb), load_expert(tac)])
+        assert meta["provenance"].get("camera_dropout") == (p or None)
+        routers[p] = load_router(path, [load_expert(rgb), load_expert(tac)])[0].state_dict()
+    assert not all(torch.equal(routers[0.0][k], routers[1.0][k]) for k in routers[0.0])  # it trained on other windows
+    manifest, _ = train_joint(data, ["rgb", "tactile"], tmp_path / "joint", size="tiny", num_subpolicies=1,
+                              train_cfg=cfg(), camera_dropout=0.3, show_progress=False)
+    assert load_expert(tmp_path / "joint" / "rgb.st").provenance["camera_dropout"] == 0.3
+    with pytest.raises(ConsensusError, match="reads 0"):  # the tactile expert alone has no camera to drop
+        train_router([tac], data, tmp_path / "t.router.st", train_cfg=cfg(), camera_dropout=0.5, show_progress=False)
+    res = CliRunner().invoke(app, ["compose", str(rgb), str(tac), "--weights", "0.5,0.5", "--camera-dropout", "0.2",
+                                   "--out", str(tmp_path / "m.json")])
+    assert res.exit_code != 0 and "--router learned" in res.output and not (tmp_path / "m.json").exists()

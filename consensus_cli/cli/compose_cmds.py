@@ -44,6 +44,8 @@ def compose_cmd(
     gate_silent: bool = typer.Option(False, "--gate-silent", help="Leave an expert out of a chunk while all its own inputs "
                                      "are exactly zero (tactile before contact); the other weights renormalize. With "
                                      "--router learned the router is trained under the gate. Extension."),
+    camera_dropout: float = typer.Option(0.0, "--camera-dropout", help="--router learned: training windows lose one "
+                                         "camera at this rate, as train-expert --camera-dropout. Extension."),
     steps: int = typer.Option(300, help="Router training steps (--router learned)."),
     batch_size: int = typer.Option(32, "--batch-size"),
     lr: float = typer.Option(1e-3, help="Router learning rate."),
@@ -58,6 +60,8 @@ def compose_cmd(
 
     if (weights is None) == (router is None):
         raise ConsensusError("give exactly one of --weights (e.g. 0.5,0.5 or equal) and --router (learned or a file)")
+    if camera_dropout and router != "learned":
+        raise ConsensusError("--camera-dropout is a router-training option: use it with --router learned")
     smp = _sampler(sampler, sampler_steps, eta)
     stats = None
     if action_stats is not None:
@@ -85,7 +89,8 @@ def compose_cmd(
         router_path = out_path.with_suffix(".router.st")
         tcfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device)
         files, r, result = train_router(experts, data, router_path, variant=variant, train_cfg=tcfg,
-                                        console=console, show_progress=not quiet, gate_silent=gate_silent, **pkw)
+                                        console=console, show_progress=not quiet, gate_silent=gate_silent,
+                                        camera_dropout=camera_dropout, **pkw)
         write_manifest(out_path, files, router_path=router_path, router_variant=variant, sampler=smp,
                        n_action_steps=n_action_steps, action_stats=stats, gate_silent=gate_silent, **pkw)
         from consensus_cli.training.train_composed import DEAD_ROUTER_SPREAD
@@ -140,6 +145,8 @@ def train_cmd(
                                                "comma-separated, as for train-expert \\[default: all]."),
     gate_silent: bool = typer.Option(False, "--gate-silent", help="Train under the silence gate and write it into "
                                      "the manifest (see compose --gate-silent). Extension."),
+    camera_dropout: float = typer.Option(0.0, "--camera-dropout", help="Training windows lose one camera at this "
+                                         "rate, as train-expert --camera-dropout. Extension."),
     quiet: bool = typer.Option(False, "--quiet"),
 ):
     from consensus_cli.training.train_composed import train_joint
@@ -153,7 +160,8 @@ def train_cmd(
                                    views=views, train_cfg=tcfg, sampler=_sampler(sampler, sampler_steps, eta),
                                    console=console, show_progress=not quiet,
                                    init=parse_csv(init) if init is not None else None,
-                                   state_fields=parse_csv(state_fields) or None, gate_silent=gate_silent)
+                                   state_fields=parse_csv(state_fields) or None, gate_silent=gate_silent,
+                                   camera_dropout=camera_dropout)
     out.print(f"wrote {out_dir}/: one .st per expert, {'policy.router.st, ' if router == 'learned' else ''}{manifest.name} "
               f"({result.steps} steps, val loss {result.val_loss:.4f})")
     next_step(f"consensus rollout {manifest}")

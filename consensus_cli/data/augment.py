@@ -14,9 +14,15 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
+from consensus_cli.data.keys import key_kind
 from consensus_cli.errors import ConsensusError
 
-__all__ = ["check_camera_dropout", "drop_cameras"]
+__all__ = ["camera_keys", "check_camera_dropout", "drop_cameras"]
+
+
+def camera_keys(keys: Sequence[str]) -> list[str]:
+    """The RGB camera keys among observation keys, in their order."""
+    return [k for k in keys if key_kind(k) == "rgb"]
 
 
 def check_camera_dropout(p: float, cameras: Sequence[str], what: str = "--camera-dropout") -> None:
@@ -33,8 +39,10 @@ def drop_cameras(obs: dict[str, Tensor], cameras: Sequence[str], p: float) -> tu
 
     ``obs`` maps keys to (B, n_obs, ...) tensors; the camera keys are replaced by copies (the batch the
     caller holds is not written to). Returns the new observation dict and the (B,) index of the camera
-    each window lost, -1 where it kept both.
+    each window lost, -1 where it kept both. Callers apply it to training batches only, never to validation.
     """
+    if p <= 0:  # off: no draws either, so torch's RNG stream is that of a run without the option
+        return obs, torch.full((len(next(iter(obs.values()))),), -1, dtype=torch.long)
     cameras = list(cameras)
     B = obs[cameras[0]].shape[0]
     hit = torch.rand(B) < p

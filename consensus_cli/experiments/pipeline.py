@@ -117,7 +117,7 @@ def _finished(state: Path) -> None:
 
 def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: int, batch_size: int, lr: float,
             seed: int, prior: str = "", prior_strength: float = 1.0, gate_silent: bool = False,
-            show_progress: bool = False) -> dict:
+            camera_dropout: float = 0.0, show_progress: bool = False) -> dict:
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.training.train_composed import train_router
 
@@ -125,7 +125,8 @@ def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: in
     pf = load_expert(out / "experts" / f"{prior}.st") if prior else None
     _, _, res = train_router(paths, out / DATA, out / "policies" / f"{name}.router.st", variant=variant,
                              train_cfg=_train_cfg(steps, batch_size, lr, seed), show_progress=show_progress,
-                             prior=pf, prior_strength=prior_strength, gate_silent=gate_silent)
+                             prior=pf, prior_strength=prior_strength, gate_silent=gate_silent,
+                             camera_dropout=camera_dropout)
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss,
             "weights": res.history[-1].get("weights") if res.history else None,
             "weight_spread": res.extra.get("weight_spread")}
@@ -134,8 +135,8 @@ def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: in
 def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant: str, expert_loss_weight: float,
            size: str, K: int, steps: int, batch_size: int, lr: float, seed: int, sampler: str, sampler_steps: int,
            eta: float = 0.0, init: list[str] | None = None, noise_draws: int = 1,
-           state_fields: list[str] | None = None, gate_silent: bool = False, show_progress: bool = False,
-           resume_key: str = "") -> dict:
+           state_fields: list[str] | None = None, gate_silent: bool = False, camera_dropout: float = 0.0,
+           show_progress: bool = False, resume_key: str = "") -> dict:
     from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.training.train_composed import train_joint
 
@@ -146,7 +147,7 @@ def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant:
                          train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws),
                          sampler=SamplerConfig(sampler, sampler_steps, eta), show_progress=show_progress,
                          init=[out / f for f in init] if init else None, state_fields=state_fields,
-                         gate_silent=gate_silent, resume=resume)
+                         gate_silent=gate_silent, camera_dropout=camera_dropout, resume=resume)
     _finished(d / "train.state")
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss, "resumed": resume}
 
@@ -270,7 +271,7 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
             outs = files + ([router] if router else []) + [f"policies/{p.name}/policy.json"]
             sec = _unless_default({k: getattr(p, k) for k in (
                 "modalities", "router", "variant", "expert_loss_weight", "size", "K", "steps", "batch_size", "lr",
-                "seed", "noise_draws", "state_fields", "gate_silent")})  # gated: trained under the gate it samples with
+                "seed", "noise_draws", "state_fields", "gate_silent", "camera_dropout")})  # gated: trained under the gate
             init = [f"experts/{e}.st" for e in p.init]
             if init:  # only when set, so older runs stay up to date
                 sec["init"] = init
@@ -280,7 +281,7 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
         prior_file = [f"experts/{p.prior}.st"] if p.prior else []                       # older runs stay up to date
         if p.kind == "router":
             sec = _unless_default({k: getattr(p, k) for k in ("experts", "variant", "steps", "batch_size", "lr", "seed",
-                                                              "gate_silent")})  # gated: trained under the gate
+                                                              "gate_silent", "camera_dropout")})  # gated: trained under the gate
             sec.update(prior)
             steps.append(Step(f"router:{p.name}", "router", sec, [DATA] + files + prior_file, [router], _router,
                               dict(name=p.name, **sec, show_progress=show_progress)))

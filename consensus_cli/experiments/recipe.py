@@ -8,7 +8,8 @@ train, how to compose them into named policies, and how to evaluate them.
     [collect]       episodes, seed, workers, valid_fraction, env = {...}
     [[train]]       name, modality, K, size, steps, batch_size, lr, fusion, views, seed, state_fields,
                     noise_draws, camera_dropout
-    [[policy]]      name, kind = "expert" | "manual" | "router" | "joint", ... (joint: noise_draws, state_fields)
+    [[policy]]      name, kind = "expert" | "manual" | "router" | "joint", ... (joint: noise_draws, state_fields;
+                    router, joint: camera_dropout)
     [evaluate]      episodes, seed, workers, sampler, sampler_steps, eta, n_action_steps, policies, env
     [robustness]    policies, episodes, seed, [robustness.conditions] name = ["spec", ...]
     [importance]    policy, noise_sigma, episodes, seed, draws, ema_alpha, stride, max_steps
@@ -85,6 +86,7 @@ class PolicySpec:
     prior: str = ""  # kinds manual, router: a [[train]] entry with modality "state", divided out of the product
     prior_strength: float = 1.0
     gate_silent: bool = False  # kinds manual, router, joint: leave silent experts out of a chunk (extension)
+    camera_dropout: float = 0.0  # kinds router, joint: training windows lose one camera at this rate (extension)
     variant: str = "modality"  # router variant (router, joint)
     steps: int = 0  # router / joint training steps
     batch_size: int = 32
@@ -329,6 +331,12 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         if p.gate_silent:
             _check(p.kind in ("manual", "router", "joint"), f"{w}.gate_silent",
                    f"applies to manual, router and joint policies, not {p.kind!r}")
+        if p.camera_dropout:
+            _check(p.kind in ("router", "joint"), f"{w}.camera_dropout", f"applies to router and joint policies, not {p.kind!r}")
+            _check(0.0 <= p.camera_dropout <= 1.0, f"{w}.camera_dropout", f"is a probability in [0, 1], got {p.camera_dropout}")
+            mods = p.modalities if p.kind == "joint" else [next(t for t in train if t.name == e).modality for e in p.experts]
+            _check("rgb" in [split_modality_spec(m)[0] for m in mods], f"{w}.camera_dropout",
+                   "drops cameras, but none of the policy's experts reads RGB")
         _check(not p.init or p.kind == "joint", f"{w}.init", f"applies to joint policies, not {p.kind!r}")
         _check(p.noise_draws == 1 or p.kind == "joint", f"{w}.noise_draws", f"applies to joint policies, not {p.kind!r}")
         _check(p.noise_draws >= 1, f"{w}.noise_draws", f"must be >= 1, got {p.noise_draws}")

@@ -11,7 +11,7 @@ from typing import Sequence
 import numpy as np
 from rich.console import Console
 
-from consensus_cli.data.augment import check_camera_dropout, drop_cameras
+from consensus_cli.data.augment import camera_keys, check_camera_dropout, drop_cameras
 from consensus_cli.data.dataset import DemoDataset
 from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.data.sampler import WindowSampler
@@ -21,7 +21,7 @@ from consensus_cli.policy.checkpoint import EXPERT_KIND, file_kind, load_tensors
 from consensus_cli.policy.config import ExpertConfig
 from consensus_cli.policy.expert import ModalityExpert
 from consensus_cli.policy.expert_file import save_expert
-from consensus_cli.policy.modalities import get_modality, modality_of_key
+from consensus_cli.policy.modalities import get_modality
 from consensus_cli.training.trainer import TrainConfig, Trainer, TrainResult, seeded_init
 
 
@@ -101,9 +101,7 @@ def training_provenance(splits: DataSplits, tcfg: TrainConfig, result: TrainResu
 
 def expert_loss(model: ModalityExpert, batch: dict, gen, draws: int = 1, camera_dropout: float = 0.0,
                 cameras: Sequence[str] = ()):
-    obs = batch["obs"]
-    if camera_dropout > 0 and model.training:  # validation always sees both cameras
-        obs, _ = drop_cameras(obs, cameras, camera_dropout)
+    obs = drop_cameras(batch["obs"], cameras, camera_dropout)[0] if model.training else batch["obs"]
     total, per = model.loss(obs, batch["action"], gen, draws=draws)
     return total, {"subpolicy_losses": [round(float(x), 5) for x in per]}
 
@@ -126,7 +124,7 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
         raise ConsensusError(f"--fusion {fusion} fuses several modalities: join them with '+', e.g. rgb+tactile")
     with DemoDataset(data) as ds:
         keys = select_obs_keys(modality, ds.obs_keys, str(data), obs_keys)
-    cameras = [k for k in keys if modality_of_key(k) == "rgb"]
+    cameras = camera_keys(keys)
     check_camera_dropout(camera_dropout, cameras)
     if cfg is None:
         k = 1 if fusion != "none" and num_subpolicies == 2 else num_subpolicies  # baselines: one policy
