@@ -23,6 +23,15 @@ def split_data(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def two_camera_data(tmp_path_factory):
+    """Two small cameras and a tactile pad, 4 short demos: for camera dropout."""
+    path = tmp_path_factory.mktemp("cams") / "cams.h5"
+    write_synthetic(path, SyntheticConfig(sources={"rgb_left": "a", "rgb_right": "b", "tactile_left": "b"},
+                                          n_demos=4, length=12, image_shape=(24, 32, 3)), seed=0)
+    return path
+
+
+@pytest.fixture(scope="session")
 def trained_split_experts(split_data, tmp_path_factory):
     """Tiny experts on features_a and features_b, trained a few hundred steps."""
     d = tmp_path_factory.mktemp("experts")

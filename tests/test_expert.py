@@ -171,15 +171,12 @@ def test_camera_dropout_blacks_out_one_camera_per_window():
     assert drop_cameras(obs, ["rgb_left", "rgb_right"], 0.0)[0] is obs
 
 
-def test_camera_dropout_trains_is_recorded_and_refuses_what_cannot_apply(tmp_path):
-    from consensus_cli.data.synthetic import SyntheticConfig, write_synthetic
+def test_camera_dropout_trains_is_recorded_and_refuses_what_cannot_apply(two_camera_data, tmp_path):
     from consensus_cli.errors import ConsensusError
     from consensus_cli.training.train_expert import train_expert
     from consensus_cli.training.trainer import TrainConfig
 
-    data = tmp_path / "cams.h5"
-    write_synthetic(data, SyntheticConfig(sources={"rgb_left": "a", "rgb_right": "b", "tactile_left": "b"},
-                                          n_demos=4, length=12, image_shape=(24, 32, 3)), seed=0)
+    data = two_camera_data
     cfg = lambda: TrainConfig(steps=3, batch_size=4, seed=0)
     a, b = tmp_path / "a.st", tmp_path / "b.st"
     train_expert(data, "rgb", a, size="tiny", train_cfg=cfg(), camera_dropout=0.5, show_progress=False)

@@ -308,17 +308,13 @@ def test_silent_experts_reads_images_of_any_dtype():
     assert silent_experts([rgb, tac], obs, keep=[True, False])[:, 1].tolist() == [False] * 3
 
 
-
-def test_camera_dropout_in_router_and_joint_training(tmp_path):
+def test_camera_dropout_in_router_and_joint_training(two_camera_data, tmp_path):
     from typer.testing import CliRunner
     from consensus_cli.cli.app import app
-    from consensus_cli.data.synthetic import SyntheticConfig, write_synthetic
     from consensus_cli.training.train_composed import train_joint, train_router
     from consensus_cli.training.train_expert import train_expert
 
-    data = tmp_path / "cams.h5"
-    write_synthetic(data, SyntheticConfig(sources={"rgb_left": "a", "rgb_right": "a", "tactile_left": "b"},
-                                          n_demos=4, length=12, image_shape=(24, 32, 3)), seed=0)
+    data = two_camera_data
     cfg = lambda: TrainConfig(steps=2, batch_size=4, seed=0)
     rgb, tac = tmp_path / "rgb.st", tmp_path / "tac.st"
     for m, p in (("rgb", rgb), ("tactile", tac)):
