@@ -33,7 +33,8 @@ from consensus_cli.policy.expert import ModalityExpert, to_tensors
 from consensus_cli.policy.expert_file import ExpertFile, load_expert, save_expert
 from consensus_cli.policy.manifest import check_compatible, write_manifest
 from consensus_cli.policy.router import Router, save_router
-from consensus_cli.training.train_expert import load_splits, select_obs_keys, split_modality_spec, training_provenance
+from consensus_cli.training.train_expert import (load_splits, options_set, select_obs_keys, split_modality_spec,
+                                                 training_provenance)
 from consensus_cli.training.trainer import TrainConfig, Trainer, TrainResult, seeded_init
 
 
@@ -147,10 +148,7 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
                                   splits.valid or splits.train, seed=tcfg.seed)
     result.extra["weight_spread"] = spread
     extra = {} if prior is None else {"prior": prior.path.name, "prior_sha256": prior.sha256, "prior_strength": prior_strength}
-    if gate_silent:
-        extra["gate_silent"] = True
-    if camera_dropout > 0:
-        extra["camera_dropout"] = camera_dropout
+    extra.update(options_set(gate_silent=gate_silent, camera_dropout=camera_dropout))
     save_router(router_out, ema_holder.router, experts, training_provenance(splits, tcfg, result, weight_spread=spread, **extra))
     return ema_holder.router, result
 
@@ -249,12 +247,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     ema_model, result = trainer.fit(state_path=out_dir / "train.state", resume=resume)
     out_dir.mkdir(parents=True, exist_ok=True)
     extra = {"init": [{"path": ef.path.name, "sha256": ef.sha256} for ef in starts]} if starts else {}
-    if tcfg.noise_draws != 1:
-        extra["noise_draws"] = tcfg.noise_draws
-    if gate_silent:
-        extra["gate_silent"] = True
-    if camera_dropout > 0:
-        extra["camera_dropout"] = camera_dropout
+    extra.update(options_set(noise_draws=tcfg.noise_draws, gate_silent=gate_silent, camera_dropout=camera_dropout))
     prov = training_provenance(splits, tcfg, result, joint=True, expert_loss_weight=expert_loss_weight, router=router,
                                **extra)
     files = []

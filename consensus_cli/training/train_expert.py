@@ -99,6 +99,15 @@ def training_provenance(splits: DataSplits, tcfg: TrainConfig, result: TrainResu
             "val_loss": None if result.val_loss is None else round(result.val_loss, 6), **extra}
 
 
+# Training options recorded in a file's provenance only when set, so files trained without them read as before.
+OPTION_DEFAULTS = {"noise_draws": 1, "gate_silent": False, "camera_dropout": 0.0}
+
+
+def options_set(**options) -> dict:
+    """The options (of OPTION_DEFAULTS) that differ from their defaults, for a provenance record."""
+    return {k: v for k, v in options.items() if v != OPTION_DEFAULTS[k]}
+
+
 def expert_loss(model: ModalityExpert, batch: dict, gen, draws: int = 1, camera_dropout: float = 0.0,
                 cameras: Sequence[str] = ()):
     obs = drop_cameras(batch["obs"], cameras, camera_dropout)[0] if model.training else batch["obs"]
@@ -143,9 +152,7 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
                       console=console, show_progress=show_progress)
     state_path = Path(str(out) + ".state")
     ema_expert, result = trainer.fit(state_path=state_path, resume=resume)
-    extra = {"noise_draws": train_cfg.noise_draws} if train_cfg.noise_draws != 1 else {}
-    if camera_dropout > 0:
-        extra["camera_dropout"] = camera_dropout
+    extra = options_set(noise_draws=train_cfg.noise_draws, camera_dropout=camera_dropout)
     provenance = training_provenance(splits, train_cfg, result, **extra,
                                      epochs=round(result.steps * train_cfg.batch_size / max(1, len(splits.train)), 2))
     save_expert(out, ema_expert, provenance)
