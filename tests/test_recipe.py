@@ -312,3 +312,96 @@ def test_interrupted_joint_training_step_resumes(split_data, tmp_path, one_threa
         b = load_expert(d / f"{stem}.st").expert
         for (k, v1), v2 in zip(a.state_dict().items(), b.state_dict().values()):
             torch.testing.assert_close(v2, v1, atol=1e-6, rtol=0, msg=k)
+
+
+RECEIPT_MINI = """
+name = "receipt_mini"
+task = "occluded-marker"
+workers = 2
+
+[collect]
+episodes = 2
+seed = 0
+
+[[train]]
+name = "state"
+modality = "state"
+K = 1
+size = "tiny"
+steps = 6
+batch_size = 4
+
+[[train]]
+name = "tactile"
+modality = "tactile"
+K = 1
+size = "tiny"
+steps = 6
+batch_size = 4
+
+[[policy]]
+name = "state_only"
+kind = "expert"
+expert = "state"
+
+[evaluate]
+episodes = 1
+seed = 1000
+"""
+
+
+def test_finished_worker_steps_survive_a_runner_that_stopped_before_recording_them(tmp_path, one_thread):
+    """Trainings in worker processes leave a receipt; a step whose receipt matches its section, inputs and
+    outputs is adopted, not trained again, when the runner died before writing it to the ledger. A receipt
+    from another section, or outputs changed since, is not trusted."""
+    from consensus_cli.experiments.pipeline import _in_process, build_steps, receipt_path, run_recipe
+    from consensus_cli.experiments.recipe import load_recipe
+
+    path = tmp_path / "r.toml"
+    path.write_text(RECEIPT_MINI)
+    recipe, out = load_recipe(path), tmp_path / "run"
+    quiet = dict(log=lambda msg: None)
+    # two trainings in two worker processes: both recorded, no receipt left behind
+    got = {o.id: o.status for o in run_recipe(recipe, out, only=["collect", "train"], **quiet)}
+    assert got == {"collect": "ran", "train:state": "ran", "train:tactile": "ran",
+                   "compose:state_only": "not-selected", "eval:state_only": "not-selected", "report": "not-selected"}
+    assert not list((out / "receipts").glob("*.json"))
+
+    # a worker finishes train:tactile but the runner never records it
+    step = next(s for s in build_steps(recipe) if s.id == "train:tactile")
+    ledger_path = out / "steps.json"
+    ledger = json.loads(ledger_path.read_text())
+
+    def lose_record_and_retrain(run_key: str):
+        del ledger["steps"]["train:tactile"]
+        ledger_path.write_text(json.dumps(ledger))
+        _in_process(step.action, str(out), step.kwargs, 1,
+                    {"step": step.id, "run_key": run_key, "outputs": step.outputs})
+        return json.loads(ledger_path.read_text()), (out / "experts" / "tactile.st").stat().st_mtime_ns
+
+    from consensus_cli.experiments.pipeline import Ledger
+
+    key = Ledger(out, recipe).run_key(step)
+    _, mtime = lose_record_and_retrain(key)
+    assert receipt_path(out, step.id).is_file()
+    got = {o.id: o.status for o in run_recipe(recipe, out, only=["train"], **quiet)}
+    assert got["train:tactile"] == "adopted" and got["train:state"] == "skipped"
+    assert (out / "experts" / "tactile.st").stat().st_mtime_ns == mtime, "adopted, not trained again"
+    entry = json.loads(ledger_path.read_text())["steps"]["train:tactile"]
+    assert entry["adopted"] is True and entry["info"]["steps"] == 6 and not receipt_path(out, step.id).exists()
+    assert {o.id: o.status for o in run_recipe(recipe, out, only=["train"], **quiet)}["train:tactile"] == "skipped"
+
+    # a receipt another section left is not trusted: the step trains again
+    ledger = json.loads(ledger_path.read_text())
+    lose_record_and_retrain(key.replace('"section": "', '"section": "0'))
+    got = {o.id: o.status for o in run_recipe(recipe, out, only=["train"], **quiet)}
+    assert got["train:tactile"] == "ran" and not receipt_path(out, step.id).exists()
+
+    # nor is one whose outputs changed after it was written
+    ledger = json.loads(ledger_path.read_text())
+    lose_record_and_retrain(key)
+    r = json.loads(receipt_path(out, step.id).read_text())
+    r["outputs"] = {k: "0" * 64 for k in r["outputs"]}
+    receipt_path(out, step.id).write_text(json.dumps(r))
+    got = {o.id: o.status for o in run_recipe(recipe, out, only=["train"], **quiet)}
+    assert got["train:tactile"] == "ran"

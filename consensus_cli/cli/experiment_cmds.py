@@ -43,7 +43,10 @@ def run_cmd(
     out.print(table)
     ran = sum(o.status == "ran" for o in outcomes)
     skipped = sum(o.status == "skipped" for o in outcomes)
-    out.print(f"{ran} steps ran, {skipped} skipped (up to date), in {wall:.1f} s; report: {out_dir / 'report.md'}")
+    adopted = sum(o.status == "adopted" for o in outcomes)
+    adopted_note = f", {adopted} adopted (finished by a worker, recorded from its receipt)" if adopted else ""
+    out.print(f"{ran} steps ran, {skipped} skipped (up to date){adopted_note}, in {wall:.1f} s; "
+              f"report: {out_dir / 'report.md'}")
     next_step(f"open {out_dir / 'report.md'}   |   consensus run {recipe} --out {out_dir} --only eval --force")
 
 
