@@ -314,40 +314,6 @@ def test_interrupted_joint_training_step_resumes(split_data, tmp_path, one_threa
             torch.testing.assert_close(v2, v1, atol=1e-6, rtol=0, msg=k)
 
 
-RECEIPT_MINI = """
-name = "receipt_mini"
-task = "occluded-marker"
-workers = 2
-
-[collect]
-episodes = 2
-seed = 0
-
-[[train]]
-name = "state"
-modality = "state"
-K = 1
-size = "tiny"
-steps = 6
-batch_size = 4
-
-[[train]]
-name = "tactile"
-modality = "tactile"
-K = 1
-size = "tiny"
-steps = 6
-batch_size = 4
-
-[[policy]]
-name = "state_only"
-kind = "expert"
-expert = "state"
-
-[evaluate]
-episodes = 1
-seed = 1000
-"""
 
 
 def test_finished_worker_steps_survive_a_runner_that_stopped_before_recording_them(tmp_path, one_thread):
@@ -358,13 +324,12 @@ def test_finished_worker_steps_survive_a_runner_that_stopped_before_recording_th
     from consensus_cli.experiments.recipe import load_recipe
 
     path = tmp_path / "r.toml"
-    path.write_text(RECEIPT_MINI)
+    path.write_text(MINI.read_text().replace("workers = 1", "workers = 2"))  # trainings in worker processes
     recipe, out = load_recipe(path), tmp_path / "run"
     quiet = dict(log=lambda msg: None)
     # two trainings in two worker processes: both recorded, no receipt left behind
     got = {o.id: o.status for o in run_recipe(recipe, out, only=["collect", "train"], **quiet)}
-    assert got == {"collect": "ran", "train:state": "ran", "train:tactile": "ran",
-                   "compose:state_only": "not-selected", "eval:state_only": "not-selected", "report": "not-selected"}
+    assert {k for k, v in got.items() if v == "ran"} == {"collect", "train:rgb", "train:tactile", "train:state"}
     assert not list((out / "receipts").glob("*.json"))
 
     # a worker finishes train:tactile but the runner never records it
@@ -388,7 +353,7 @@ def test_finished_worker_steps_survive_a_runner_that_stopped_before_recording_th
     assert got["train:tactile"] == "adopted" and got["train:state"] == "skipped"
     assert (out / "experts" / "tactile.st").stat().st_mtime_ns == mtime, "adopted, not trained again"
     entry = json.loads(ledger_path.read_text())["steps"]["train:tactile"]
-    assert entry["adopted"] is True and entry["info"]["steps"] == 6 and not receipt_path(out, step.id).exists()
+    assert entry["adopted"] is True and entry["info"]["steps"] == 20 and not receipt_path(out, step.id).exists()
     assert {o.id: o.status for o in run_recipe(recipe, out, only=["train"], **quiet)}["train:tactile"] == "skipped"
 
     # a receipt another section left is not trusted: the step trains again
