@@ -66,7 +66,9 @@ def inspect_manifest(path: Path):
         pr = m["prior"]
         rows.append(("prior", f"state  {pr.get('path')}  strength {pr.get('strength', 1.0)}  sha256 {str(pr.get('sha256', ''))[:16]}…"))
     if m.get("gate_silent"):
-        rows.append(("gate", "silent experts (all own inputs exactly zero) left out of the chunk"))
+        t = m.get("gate_threshold")
+        quiet = f"no own input above {t:g} in magnitude" if t else "all own inputs exactly zero"
+        rows.append(("gate", f"silent experts ({quiet}) left out of the chunk"))
     if m.get("action_stats"):
         rows.append(("action stats", m["action_stats"]))
     return _table(f"{path}", rows)

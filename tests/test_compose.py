@@ -214,12 +214,12 @@ def test_manifest_with_a_state_prior_round_trips_and_checks_the_prior(trained_sp
         ComposedPolicy([load_expert(pa), load_expert(pb)], weights=[0.5, 0.5], prior=load_expert(pa))
 
 
-def _gated_pair(gate: bool, prior: bool = False) -> ComposedPolicy:
+def _gated_pair(gate: bool, prior: bool = False, threshold: float = 0.0) -> ComposedPolicy:
     from pathlib import Path
     files = [ExpertFile(expert=GaussianExpert(mu, 0.2, key=k), path=Path(f"{k}.st"), sha256=k)
              for mu, k in ((-0.2, "features_x"), (0.3, "features_y"))]
     return ComposedPolicy(files, weights=[0.5, 0.5], sampler=SamplerConfig("ddpm"), gate_silent=gate,
-                          prior=_gaussian_prior(0.2, 0.2) if prior else None)
+                          prior=_gaussian_prior(0.2, 0.2) if prior else None, gate_threshold=threshold)
 
 
 def _half_silent(B: int, x_silent: bool = False) -> dict:
@@ -250,6 +250,28 @@ def test_silence_gate_leaves_out_an_expert_whose_inputs_are_all_zero(prior):
     assert abs(res.actions[: B // 2].mean() - both) < 0.01 and res.info["gated"] == []
 
 
+def test_silence_gate_threshold_keeps_a_noise_floor_gated_and_opens_on_contact():
+    """With --gate-threshold tau, inputs no larger than tau in magnitude count as silent: a pad reading a noise
+    floor stays gated, one that reads a real contact (1.0) opens; tau = 0 is the exact-zero gate."""
+    B = 800
+    obs = _half_silent(B)
+    rng = np.random.default_rng(0)
+    obs["features_y"][: B // 2] = rng.normal(0, 0.1, obs["features_y"][: B // 2].shape).clip(-0.3, 0.3)  # noise floor
+    obs["features_y"][B // 2:] = 1.0  # contact
+    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    res = _gated_pair(True, threshold=0.5).predict_chunk(obs, generator=gen())
+    np.testing.assert_allclose(res.weights[: B // 2], [[1.0, 0.0]] * (B // 2), atol=1e-6)
+    np.testing.assert_allclose(res.weights[B // 2:], [[0.5, 0.5]] * (B // 2), atol=1e-6)
+    assert abs(res.actions[: B // 2].mean() - (-0.2)) < 0.01
+    exact = _gated_pair(True).predict_chunk(obs, generator=gen())  # the noise opens the exact-zero gate
+    np.testing.assert_allclose(exact.weights, [[0.5, 0.5]] * B, atol=1e-6)
+    for bad, msg in ((-0.1, "finite number >= 0"), (float("nan"), "finite number >= 0")):
+        with pytest.raises(ConsensusError, match=msg):
+            _gated_pair(True, threshold=bad)
+    with pytest.raises(ConsensusError, match="add --gate-silent"):
+        _gated_pair(False, threshold=0.5)
+
+
 def test_silence_gate_round_trips_through_the_manifest(trained_split_experts, tmp_path):
     (pa, _, _), (pb, _, _) = trained_split_experts["a"], trained_split_experts["b"]
     m = tmp_path / "policy.json"
@@ -262,3 +284,18 @@ def test_silence_gate_round_trips_through_the_manifest(trained_split_experts, tm
     m.write_text(json.dumps(bad))
     with pytest.raises(ConsensusError, match="'gate_silent' must be true or false"):
         load_policy(m)
+    # the threshold: written only when set, read back, checked
+    files = [load_expert(pa), load_expert(pb)]
+    write_manifest(m, files, weights=[0.5, 0.5], gate_silent=True)
+    assert "gate_threshold" not in json.loads(m.read_text()) and load_policy(m).gate_threshold == 0.0
+    write_manifest(m, files, weights=[0.5, 0.5], gate_silent=True, gate_threshold=0.5)
+    assert json.loads(m.read_text())["gate_threshold"] == 0.5 and load_policy(m).gate_threshold == 0.5
+    with pytest.raises(ConsensusError, match="add --gate-silent"):
+        write_manifest(tmp_path / "other.json", files, weights=[0.5, 0.5], gate_threshold=0.5)
+    assert not (tmp_path / "other.json").exists()
+    for value, msg in (("high", "must be a number"), (-1, "finite number >= 0")):
+        bad = json.loads(m.read_text())
+        bad["gate_threshold"] = value
+        m.write_text(json.dumps(bad))
+        with pytest.raises(ConsensusError, match=msg):
+            load_policy(m)

@@ -44,6 +44,9 @@ def compose_cmd(
     gate_silent: bool = typer.Option(False, "--gate-silent", help="Leave an expert out of a chunk while all its own inputs "
                                      "are exactly zero (tactile before contact); the other weights renormalize. With "
                                      "--router learned the router is trained under the gate. Extension."),
+    gate_threshold: float = typer.Option(0.0, "--gate-threshold", help="--gate-silent: silent means no own input "
+                                         "exceeds this magnitude (raw units: tactile pads read [0, 1]), so a noise "
+                                         "floor does not open the gate; 0: exactly zero."),
     camera_dropout: float = typer.Option(0.0, "--camera-dropout", help="--router learned: training windows lose one "
                                          "camera at this rate, as train-expert --camera-dropout. Extension."),
     steps: int = typer.Option(300, help="Router training steps (--router learned)."),
@@ -53,7 +56,7 @@ def compose_cmd(
     device: str = typer.Option("cpu"),
     quiet: bool = typer.Option(False, "--quiet"),
 ):
-    from consensus_cli.policy.composed import check_prior
+    from consensus_cli.policy.composed import check_gate_threshold, check_prior
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.policy.manifest import check_compatible, normalize_weights, parse_weights, write_manifest
     from consensus_cli.training.train_expert import read_action_stats
@@ -62,6 +65,7 @@ def compose_cmd(
         raise ConsensusError("give exactly one of --weights (e.g. 0.5,0.5 or equal) and --router (learned or a file)")
     if camera_dropout and router != "learned":
         raise ConsensusError("--camera-dropout is a router-training option: use it with --router learned")
+    check_gate_threshold(gate_threshold, gate_silent)
     smp = _sampler(sampler, sampler_steps, eta)
     stats = None
     if action_stats is not None:
@@ -76,12 +80,13 @@ def compose_cmd(
     for note in check_compatible(files + ([prior_file] if prior_file else []), stats):
         out.print(f"[yellow]note:[/yellow] {note}")
     pkw = dict(prior=prior_file, prior_strength=prior_strength)
+    gkw = dict(gate_silent=gate_silent, gate_threshold=gate_threshold)
     if weights is not None:
         values, changed = normalize_weights(parse_weights(weights, len(files)), len(files))
         if changed:
             out.print(f"weights normalized to sum to one: {', '.join(f'{v:.4g}' for v in values)}")
         write_manifest(out_path, files, weights=values, sampler=smp, n_action_steps=n_action_steps, action_stats=stats,
-                       gate_silent=gate_silent, **pkw)
+                       **gkw, **pkw)
         desc = ", ".join(f"{f.modality} {v:.3g}" for f, v in zip(files, values))
     elif router == "learned":
         from consensus_cli.training.train_composed import train_router
@@ -89,10 +94,10 @@ def compose_cmd(
         router_path = out_path.with_suffix(".router.st")
         tcfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device)
         files, r, result = train_router(experts, data, router_path, variant=variant, train_cfg=tcfg,
-                                        console=console, show_progress=not quiet, gate_silent=gate_silent,
-                                        camera_dropout=camera_dropout, **pkw)
+                                        console=console, show_progress=not quiet, camera_dropout=camera_dropout,
+                                        **gkw, **pkw)
         write_manifest(out_path, files, router_path=router_path, router_variant=variant, sampler=smp,
-                       n_action_steps=n_action_steps, action_stats=stats, gate_silent=gate_silent, **pkw)
+                       n_action_steps=n_action_steps, action_stats=stats, **gkw, **pkw)
         from consensus_cli.training.train_composed import DEAD_ROUTER_SPREAD
 
         w = result.history[-1].get("weights") if result.history else None
@@ -108,12 +113,12 @@ def compose_cmd(
         router_path = Path(router)
         r, meta = load_router(router_path, files)
         write_manifest(out_path, files, router_path=router_path, router_variant=meta.get("variant"), sampler=smp,
-                       n_action_steps=n_action_steps, action_stats=stats, gate_silent=gate_silent, **pkw)
+                       n_action_steps=n_action_steps, action_stats=stats, **gkw, **pkw)
         desc = f"router {router_path} ({meta.get('variant')})"
     if prior_file is not None:
         desc += f"; prior {prior} at strength {prior_strength:g}"
     if gate_silent:
-        desc += "; silent experts gated out"
+        desc += "; silent experts gated out" + (f" (threshold {gate_threshold:g})" if gate_threshold else "")
     out.print(f"wrote {out_path}: {len(files)} experts ({', '.join(f.modality for f in files)}), {desc}")
     next_step(f"consensus rollout {out_path}   |   consensus importance {out_path} --noise-sigma 0.1")
 
@@ -145,6 +150,8 @@ def train_cmd(
                                                "comma-separated, as for train-expert \\[default: all]."),
     gate_silent: bool = typer.Option(False, "--gate-silent", help="Train under the silence gate and write it into "
                                      "the manifest (see compose --gate-silent). Extension."),
+    gate_threshold: float = typer.Option(0.0, "--gate-threshold", help="--gate-silent: the gate's threshold, as "
+                                         "compose --gate-threshold."),
     camera_dropout: float = typer.Option(0.0, "--camera-dropout", help="Training windows lose one camera at this "
                                          "rate, as train-expert --camera-dropout. Extension."),
     quiet: bool = typer.Option(False, "--quiet"),
@@ -161,7 +168,7 @@ def train_cmd(
                                    console=console, show_progress=not quiet,
                                    init=parse_csv(init) if init is not None else None,
                                    state_fields=parse_csv(state_fields) or None, gate_silent=gate_silent,
-                                   camera_dropout=camera_dropout)
+                                   gate_threshold=gate_threshold, camera_dropout=camera_dropout)
     out.print(f"wrote {out_dir}/: one .st per expert, {'policy.router.st, ' if router == 'learned' else ''}{manifest.name} "
               f"({result.steps} steps, val loss {result.val_loss:.4f})")
     next_step(f"consensus rollout {manifest}")

@@ -12,7 +12,9 @@ remaining weights renormalized.
 Silence gate (an extension, off unless a manifest sets "gate_silent"). An expert whose own inputs (all
 its keys but the robot state) are exactly zero over the whole observation window, as a tactile pad is
 before contact, is left out of that chunk's composition, per sample, and the remaining weights
-renormalize, just as for a missing sensor. A silent modality carries no evidence, but its expert still
+renormalize, just as for a missing sensor. With a threshold tau ("gate_threshold", raw units: tactile
+pads read [0, 1], images 0..255), silent means no input's magnitude exceeds tau: a sensor with a noise
+floor stays gated until a real contact (which drives pads to 1) opens it. A silent modality carries no evidence, but its expert still
 predicts a (state-only) action, and in the product that prediction pulls on the others. The gate reads
 the raw observations, so noise added to a normalized input (the importance analysis) does not open it.
 When every expert of a sample is silent, none is gated.
@@ -33,6 +35,7 @@ pulling the product towards the state-only average.
 
 from __future__ import annotations
 
+import math
 import os
 from collections import deque
 from dataclasses import dataclass, field
@@ -91,16 +94,30 @@ def gate_weights(weights: list[Tensor], silent: Tensor) -> tuple[list[Tensor], T
     return [wi / total.unsqueeze(-1) for wi in w], gate
 
 
-def silent_experts(experts: Sequence[ModalityExpert], obs: dict, keep: Sequence[bool] | None = None) -> Tensor:
-    """(B, N) bool: expert i reads only exact zeros in its own inputs (robot state aside) over sample b's
-    observation window. ``obs`` holds raw observations (arrays or tensors); experts not kept are never silent."""
+def check_gate_threshold(threshold: float, gate_silent: bool) -> float:
+    """The silence gate's threshold, validated: a finite number >= 0, and above 0 only with the gate on."""
+    t = float(threshold)
+    if not math.isfinite(t) or t < 0:
+        raise ConsensusError(f"--gate-threshold must be a finite number >= 0 (raw input units; tactile pads read "
+                             f"[0, 1]), got {threshold}")
+    if t > 0 and not gate_silent:
+        raise ConsensusError("--gate-threshold sets the silence gate's threshold: add --gate-silent, or drop it")
+    return t
+
+
+def silent_experts(experts: Sequence[ModalityExpert], obs: dict, keep: Sequence[bool] | None = None,
+                   threshold: float = 0.0) -> Tensor:
+    """(B, N) bool: expert i reads only exact zeros (with ``threshold``: magnitudes <= threshold) in its own
+    inputs (robot state aside) over sample b's observation window. ``obs`` holds raw observations (arrays or
+    tensors); experts not kept are never silent."""
     B = len(next(iter(obs.values())))
     out = torch.zeros(B, len(experts), dtype=torch.bool)
     for i, e in enumerate(experts):
         own = [k for k in e.obs_keys if k != ROBOT_STATE_KEY]
         if own and (keep is None or keep[i]):
-            zero = [torch.as_tensor(obs[k]).reshape(B, -1).eq(0).all(1) for k in own]  # any dtype (uint8 images)
-            out[:, i] = torch.stack(zero).all(0).cpu()
+            raw = [torch.as_tensor(obs[k]).reshape(B, -1) for k in own]  # any dtype (uint8 images)
+            quiet = [x.eq(0).all(1) if threshold <= 0 else x.float().abs().le(threshold).all(1) for x in raw]
+            out[:, i] = torch.stack(quiet).all(0).cpu()
     return out
 
 
@@ -119,7 +136,7 @@ class ComposedPolicy:
     def __init__(self, experts: Sequence[ExpertFile], weights: Sequence[float] | None = None, router=None,
                  sampler: SamplerConfig = SamplerConfig("ddim", 16), n_action_steps: int | None = None,
                  device: str = "cpu", manifest_path: Path | None = None, prior: ExpertFile | None = None,
-                 prior_strength: float = 1.0, gate_silent: bool = False):
+                 prior_strength: float = 1.0, gate_silent: bool = False, gate_threshold: float = 0.0):
         if not experts:
             raise ConsensusError("a composed policy needs at least one expert")
         if (weights is None) == (router is None):
@@ -141,6 +158,7 @@ class ComposedPolicy:
         self.prior = None if prior is None else prior.expert
         self.prior_strength = float(prior_strength)
         self.gate_silent = bool(gate_silent)
+        self.gate_threshold = check_gate_threshold(gate_threshold, self.gate_silent)
         self.sampler = sampler
         self.device = device
         self.manifest_path = manifest_path
@@ -209,7 +227,7 @@ class ComposedPolicy:
         if self.gate_silent:  # the gate, fixed per chunk: silent experts, where an expert with weight is left
             ref = fixed if fixed is not None else self._subpolicy_weights(
                 embeddings, keep, torch.zeros(B, dtype=torch.long, device=self.device), B)
-            gated, silent = gate_weights(ref, silent_experts(self.experts, obs, keep).to(self.device))
+            gated, silent = gate_weights(ref, silent_experts(self.experts, obs, keep, self.gate_threshold).to(self.device))
             fixed = gated if fixed is not None else None
         first: list = []
         in_use = torch.full((B,), float(sum(keep)), device=self.device)
