@@ -14,10 +14,10 @@ its keys but the robot state) are exactly zero over the whole observation window
 before contact, is left out of that chunk's composition, per sample, and the remaining weights
 renormalize, just as for a missing sensor. With a threshold tau ("gate_threshold", raw units: tactile
 pads read [0, 1], images 0..255), silent means no input's magnitude exceeds tau: a sensor with a noise
-floor stays gated until a real contact (which drives pads to 1) opens it. A silent modality carries no evidence, but its expert still
-predicts a (state-only) action, and in the product that prediction pulls on the others. The gate reads
-the raw observations, so noise added to a normalized input (the importance analysis) does not open it.
-When every expert of a sample is silent, none is gated.
+floor stays gated until a real contact (which drives pads to 1) opens it. A silent modality carries no
+evidence, but its expert still predicts a (state-only) action, and in the product that prediction pulls
+on the others. The gate reads the raw observations, so noise added to a normalized input (the importance
+analysis) does not open it. When every expert of a sample is silent, none is gated.
 
 Prior correction (an extension, off unless a manifest names a prior expert). Every modality expert
 also reads the robot state, so the product prod_i p_i(a | m_i, s) counts the state evidence p(a | s)
