@@ -38,6 +38,7 @@ def tiny_expert(tiny_data):
     res = run("train-expert", "--modality", "features", "--data", tiny_data, "--out", out, "--size", "tiny",
               "--steps", "2", "--batch-size", "4", "-K", "1", "--quiet")
     assert res.exit_code == 0, res.output
+    assert f"kept {out}.state" in " ".join(res.output.split()), "the leftover training state is named"
     return out
 
 

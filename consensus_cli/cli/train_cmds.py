@@ -57,6 +57,10 @@ def train_expert_cmd(
     val = "-" if result.val_loss is None else f"{result.val_loss:.4f}"
     out.print(f"wrote {out_path}: {modality} expert, K={len(expert.subpolicies)}, {count_parameters(expert):,} parameters, "
               f"{result.steps} steps, train loss {result.train_loss:.4f}, val loss {val}, {result.samples_per_s:.0f} samples/s")
+    state = Path(str(out_path) + ".state")
+    if state.is_file():
+        out.print(f"kept {state} ({state.stat().st_size / 2**20:.0f} MiB): the optimizer state, to train on with "
+                  f"--resume and more --steps; delete it when done")
     next_step(f"consensus compose {out_path} <other>.st --weights 0.5,0.5   (or: consensus rollout {out_path})")
 
 
