@@ -321,7 +321,7 @@ def test_interrupted_joint_training_step_resumes(split_data, tmp_path, one_threa
 def test_finished_worker_steps_survive_a_runner_that_stopped_before_recording_them(tmp_path, one_thread):
     """Trainings in worker processes leave a receipt; a step whose receipt matches its section, inputs and
     outputs is adopted, not trained again, when the runner died before writing it to the ledger. A receipt
-    from another section, or outputs changed since, is not trusted."""
+    from another section, or outputs changed since, is not trusted. Joint trainings and routers share a pool."""
     from consensus_cli.experiments.pipeline import _in_process, build_steps, receipt_path, run_recipe
     from consensus_cli.experiments.recipe import load_recipe
 
@@ -372,3 +372,10 @@ def test_finished_worker_steps_survive_a_runner_that_stopped_before_recording_th
     receipt_path(out, step.id).write_text(json.dumps(r))
     got = {o.id: o.status for o in run_recipe(recipe, out, only=["train"], **quiet)}
     assert got["train:tactile"] == "ran"
+
+    # joint trainings and routers read only the experts: one pool runs them together
+    got = {o.id: o.status for o in run_recipe(recipe, out, only=["joint", "router"], **quiet)}
+    assert got["joint:tuned"] == got["router:learned"] == "ran"
+    entries = json.loads(ledger_path.read_text())["steps"]
+    assert entries["joint:tuned"]["group"] == entries["router:learned"]["group"]
+    assert entries["joint:tuned"]["group"].startswith("joint+router x2")

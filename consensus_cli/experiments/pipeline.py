@@ -49,6 +49,9 @@ LEDGER_VERSION = 1
 DATA = "data/demos.h5"
 KIND_ORDER = ("collect", "train", "joint", "router", "compose", "eval", "robust", "importance", "report")
 PARALLEL_KINDS = ("train", "joint", "router")  # trainings, run in processes when recipe.workers >= 2
+# The order steps run in, stage by stage. Joint trainings and routers read only the data and the trained
+# experts, never each other, so they share a stage: one pool runs both, the (longer) joint trainings first.
+STAGES = (("collect",), ("train",), ("joint", "router"), ("compose",), ("eval",), ("robust",), ("importance",))
 
 
 @dataclass
@@ -510,9 +513,9 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
             return False
         return True
 
-    for kind in KIND_ORDER[:-1]:
-        todo = [s for s in steps if s.kind == kind and pending(s)]
-        if kind in PARALLEL_KINDS and recipe.workers >= 2 and len(todo) >= 2:
+    for stage in STAGES:
+        todo = sorted((s for s in steps if s.kind in stage and pending(s)), key=lambda s: stage.index(s.kind))
+        if set(stage) <= set(PARALLEL_KINDS) and recipe.workers >= 2 and len(todo) >= 2:
             n = min(recipe.workers, len(todo))
             threads = max(1, (os.cpu_count() or 1) // n)
             for s in todo:
@@ -529,7 +532,7 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
                     info, secs = f.result()
                     finish(futs[f], secs, info)
             # the steps overlapped: the report counts the group's wall time once, not the sum of its steps
-            group = {"group": f"{kind} x{len(todo)} @ {time.strftime('%H:%M:%S')}",
+            group = {"group": f"{'+'.join(stage)} x{len(todo)} @ {time.strftime('%H:%M:%S')}",
                      "group_wall_s": round(time.perf_counter() - t_group, 3)}
             for s in todo:
                 ledger.data["steps"][s.id].update(group)
