@@ -70,7 +70,8 @@ class Consensus(nn.Module):
             w = [wi.to(a_k.device).expand(a_k.shape[0], -1) for wi in self.fixed]
         c: float | torch.Tensor = self.prior_c
         if self.gate_silent:
-            w, gated = gate_weights(w, silent_experts(self.experts, obs, threshold=self.gate_threshold).to(a_k.device).repeat(draws, 1))
+            silent = silent_experts(self.experts, obs, threshold=self.gate_threshold).to(a_k.device)
+            w, gated = gate_weights(w, silent.repeat(draws, 1))
             if self.prior_c > 0:  # as the policy samples: c = strength x (experts left - 1), per window
                 c = self.prior_c * (1.0 - gated.sum(-1).view(-1, 1, 1).float() / (len(self.experts) - 1))
         eps = sum(torch.einsum("bk,kbta->bta", wi, ei) for wi, ei in zip(w, eps_ij))  # sum_ij w_ij eps_ij
