@@ -357,6 +357,11 @@ def test_finished_worker_steps_survive_a_runner_that_stopped_before_recording_th
     entry = json.loads(ledger_path.read_text())["steps"]["train:tactile"]
     assert entry["adopted"] is True and entry["info"]["steps"] == 20 and not receipt_path(out, step.id).exists()
     assert {o.id: o.status for o in run_recipe(recipe, out, only=["train"], **quiet)}["train:tactile"] == "skipped"
+    from consensus_cli.experiments.report import write_report
+
+    wall = write_report(recipe, out).read_text()  # its time ran beside others: listed, not summed as serial
+    assert "| train:tactile | " in wall and "(adopted from a worker's receipt; not in the total)" in wall
+    assert "**total** (wall, without the 1 adopted step(s))" in wall
 
     # a receipt another section left is not trusted: the step trains again
     ledger = json.loads(ledger_path.read_text())

@@ -317,7 +317,7 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
               "| step | wall time (s) | finished |", "|---|---|---|"]
     from consensus_cli.experiments.pipeline import build_steps
 
-    total, groups = 0.0, {}
+    total, groups, adopted = 0.0, {}, 0
     for step in build_steps(recipe):
         sid, e = step.id, ledger.get("steps", {}).get(step.id)
         if e is None:
@@ -326,12 +326,16 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
         if e.get("group"):  # ran in parallel with others: count the group's wall time once
             groups[e["group"]] = float(e["group_wall_s"])
             note = f" (in parallel: {e['group']}, {e['group_wall_s']:.1f} s for the group)"
+        elif e.get("adopted"):  # a worker's time beside others, its group unknown: not summed as if serial
+            adopted += 1
+            note = " (adopted from a worker's receipt; not in the total)"
         else:
             total += float(e.get("seconds") or 0.0)
             note = ""
         lines.append(f"| {sid} | {e.get('seconds', 0):.1f}{note} | {e.get('finished_at', '')} |")
     total += sum(groups.values())
-    lines += [f"| **total** (wall) | **{total:.1f}** ({total / 60:.1f} min) | |", "",
+    without = f", without the {adopted} adopted step(s)" if adopted else ""
+    lines += [f"| **total** (wall{without}) | **{total:.1f}** ({total / 60:.1f} min) | |", "",
               f"_Generated {time.strftime('%Y-%m-%d %H:%M:%S')}._", ""]
     path = out / "report.md"
     write_text_atomic(path, "\n".join(lines))
