@@ -227,7 +227,8 @@ class ComposedPolicy:
         if self.gate_silent:  # the gate, fixed per chunk: silent experts, where an expert with weight is left
             ref = fixed if fixed is not None else self._subpolicy_weights(
                 embeddings, keep, torch.zeros(B, dtype=torch.long, device=self.device), B)
-            gated, silent = gate_weights(ref, silent_experts(self.experts, obs, keep, self.gate_threshold).to(self.device))
+            quiet = silent_experts(self.experts, obs, keep, self.gate_threshold).to(self.device)
+            gated, silent = gate_weights(ref, quiet)
             fixed = gated if fixed is not None else None
         first: list = []
         in_use = torch.full((B,), float(sum(keep)), device=self.device)
