@@ -36,6 +36,9 @@ class GaussianExpert(nn.Module):
     def normalize_obs(self, obs):
         return {k: obs[k].float() for k in self.obs_keys}
 
+    def unnormalize_input(self, key, x):
+        return x
+
     def conditions(self, nobs):
         return [nobs[self.key].flatten(1)] * len(self.subpolicies)
 
@@ -270,6 +273,26 @@ def test_silence_gate_threshold_keeps_a_noise_floor_gated_and_opens_on_contact()
             _gated_pair(True, threshold=bad)
     with pytest.raises(ConsensusError, match="add --gate-silent"):
         _gated_pair(False, threshold=0.5)
+
+
+def test_silence_gate_sees_noise_added_to_the_normalized_input():
+    """The importance analysis perturbs normalized inputs; the gate reads them back in raw units, so a
+    perturbation opens the exact-zero gate (as sensor noise would) and stays below a threshold above it."""
+    B = 400
+    obs = _half_silent(B)
+    g = torch.Generator().manual_seed(0)
+
+    def noisy_y(key, x):
+        return x + 0.1 * torch.randn(x.shape, generator=g) if key == "features_y" else x
+
+    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    exact = _gated_pair(True).predict_chunk(obs, generator=gen(), transform=noisy_y)
+    np.testing.assert_allclose(exact.weights, [[0.5, 0.5]] * B, atol=1e-6)
+    assert exact.info["gated"] == []
+    floor = _gated_pair(True, threshold=0.5).predict_chunk(obs, generator=gen(), transform=noisy_y)
+    np.testing.assert_allclose(floor.weights[: B // 2], [[1.0, 0.0]] * (B // 2), atol=1e-6)
+    untouched = _gated_pair(True).predict_chunk(obs, generator=gen(), transform=lambda key, x: x)
+    np.testing.assert_allclose(untouched.weights[: B // 2], [[1.0, 0.0]] * (B // 2), atol=1e-6)
 
 
 def test_silence_gate_round_trips_through_the_manifest(trained_split_experts, tmp_path):

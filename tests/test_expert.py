@@ -196,3 +196,22 @@ def test_camera_dropout_trains_is_recorded_and_refuses_what_cannot_apply(two_cam
         train_expert(data, "rgb", tmp_path / "x.st", size="tiny", train_cfg=cfg(), camera_dropout=1.5,
                      show_progress=False)
     assert not (tmp_path / "t.st").exists() and not (tmp_path / "x.st").exists()
+
+
+@pytest.mark.parametrize("name, raw", [
+    ("rgb", np.random.default_rng(0).integers(0, 256, (2, 2, 6, 8, 3), dtype=np.uint8)),
+    ("tactile", np.random.default_rng(1).random((2, 2, 12, 32), dtype=np.float32)),
+    ("pointcloud", np.random.default_rng(2).normal(0, 0.3, (2, 2, 5, 3)).astype(np.float32)),
+])
+def test_modality_unnormalize_inverts_normalize(name, raw):
+    """The silence gate reads perturbed model inputs back in raw units: unnormalize must invert normalize."""
+    from consensus_cli.data.normalize import MinMaxNormalizer
+    from consensus_cli.policy.modalities import get_modality
+
+    flat = raw.reshape(-1, raw.shape[-1]).astype(np.float32)
+    norm = MinMaxNormalizer({"min": flat.min(0), "max": flat.max(0), "mean": flat.mean(0), "std": flat.std(0)})
+    mod = get_modality(name)
+    x = torch.from_numpy(raw)
+    back = mod.unnormalize(mod.normalize(x, norm), norm)
+    assert back.shape == x.shape
+    np.testing.assert_allclose(back.numpy(), raw.astype(np.float32), atol=1e-4)

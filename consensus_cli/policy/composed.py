@@ -16,8 +16,9 @@ renormalize, just as for a missing sensor. With a threshold tau ("gate_threshold
 pads read [0, 1], images 0..255), silent means no input's magnitude exceeds tau: a sensor with a noise
 floor stays gated until a real contact (which drives pads to 1) opens it. A silent modality carries no
 evidence, but its expert still predicts a (state-only) action, and in the product that prediction pulls
-on the others. The gate reads the raw observations, so noise added to a normalized input (the importance
-analysis) does not open it. When every expert of a sample is silent, none is gated.
+on the others. The gate reads what the experts read, in raw units: noise added to a normalized input (the
+importance analysis) is mapped back and can open it, as noise on the sensor itself does. When every expert
+of a sample is silent, none is gated.
 
 Prior correction (an extension, off unless a manifest names a prior expert). Every modality expert
 also reads the robot state, so the product prod_i p_i(a | m_i, s) counts the state evidence p(a | s)
@@ -212,13 +213,18 @@ class ComposedPolicy:
         tens = to_tensors({k: v for k, v in obs.items() if k in self.obs_keys}, self.device)
         B = next(iter(tens.values())).shape[0]
         conds: list[list[Tensor] | None] = []
+        gate_obs = dict(obs)  # what the gate reads: raw, or a transformed input mapped back to raw units
         for e, kp in zip(self.experts, keep):
             if not kp:
                 conds.append(None)
                 continue
             nobs = e.normalize_obs(tens)
             if transform is not None:
-                nobs = {key: transform(key, x) for key, x in nobs.items()}
+                moved = {key: transform(key, x) for key, x in nobs.items()}
+                for key in moved:
+                    if moved[key] is not nobs[key] and key != ROBOT_STATE_KEY:
+                        gate_obs[key] = e.unnormalize_input(key, moved[key])
+                nobs = moved
             conds.append(e.conditions(nobs))
         embeddings = [None if c is None else ModalityExpert.embedding(c) for c in conds]
         timestep_router = self.router is not None and self.router.per_step
@@ -227,7 +233,7 @@ class ComposedPolicy:
         if self.gate_silent:  # the gate, fixed per chunk: silent experts, where an expert with weight is left
             ref = fixed if fixed is not None else self._subpolicy_weights(
                 embeddings, keep, torch.zeros(B, dtype=torch.long, device=self.device), B)
-            quiet = silent_experts(self.experts, obs, keep, self.gate_threshold).to(self.device)
+            quiet = silent_experts(self.experts, gate_obs, keep, self.gate_threshold).to(self.device)
             gated, silent = gate_weights(ref, quiet)
             fixed = gated if fixed is not None else None
         first: list = []

@@ -113,6 +113,11 @@ class ModalityExpert(nn.Module):
                 out[key] = mod.normalize(x, self.normalizers[key] if key in self.normalizers else None)
         return out
 
+    def unnormalize_input(self, key: str, x: Tensor) -> Tensor:
+        """A normalized model input of ``key`` (B, n_obs, ...) back in raw units (float)."""
+        mod = get_modality(modality_of_key(key))
+        return mod.unnormalize(x, self.normalizers[key] if key in self.normalizers else None)
+
     def conditions(self, nobs: dict[str, Tensor]) -> list[Tensor]:
         """[e_i1, ..., e_iK]: each sub-policy's conditioning on its own view."""
         ctx = view_context(nobs, self.normalizers)

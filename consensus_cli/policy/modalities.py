@@ -67,6 +67,10 @@ class Modality:
         """Raw batch (B, n_obs, ...) -> the normalized float input the encoders read."""
         raise NotImplementedError
 
+    def unnormalize(self, x: Tensor, norm: MinMaxNormalizer | None) -> Tensor:
+        """The inverse of ``normalize``, in float raw units (what the silence gate reads)."""
+        return norm.unnormalize(x)
+
     def build_encoder(self, shape: tuple[int, ...], view: str, cfg) -> nn.Module:
         """An encoder mapping one normalized step (B, ...) (and a context dict) to (B, cfg.embed_dim)."""
         raise NotImplementedError
@@ -97,6 +101,9 @@ class RGB(Modality):
     def normalize(self, x, norm):
         return x.float().div(255.0).movedim(-1, -3)  # (B, n, H, W, C) uint8 -> (B, n, C, H, W) in [0, 1]
 
+    def unnormalize(self, x, norm):
+        return x.movedim(-3, -1).mul(255.0)
+
     def build_encoder(self, shape, view, cfg):
         if len(shape) != 3 or shape[-1] != 3:
             raise ConsensusError(f"rgb keys must be (H, W, 3) uint8 images, got shape {shape}")
@@ -123,6 +130,9 @@ class Tactile(Modality):
 
     def normalize(self, x, norm):
         return x.float()  # pressures are already in [0, 1]
+
+    def unnormalize(self, x, norm):
+        return x
 
     def build_encoder(self, shape, view, cfg):
         if len(shape) != 2:
