@@ -39,6 +39,25 @@ def test_collect_parallel_equals_serial():
     assert a.env_args["collection_seeds"] == {"start": 20, "stop": 22}
 
 
+def test_recovery_demonstrations_run_chosen_seeds_under_a_snatch(tmp_path):
+    """--perturb snatch: the scripted expert feels the empty grasp, searches on (here wrapping round to
+    slot 0) and still succeeds; the episode says it was perturbed, the dataset records the specs."""
+    plain = collect_demos("occluded-marker", 1, seed=3)
+    rec = collect_demos("occluded-marker", 1, seed=3, perturbations=["snatch"], perturb_fraction=1.0)
+    attrs = rec.episodes[0].attrs
+    assert attrs["perturbed"] is True and any("snatch marker to slot" in e for e in attrs["perturbation_events"])
+    assert attrs["probes"] > plain.episodes[0].attrs["probes"]  # the snatched slot was probed again, empty
+    assert len(rec.episodes[0]) > len(plain.episodes[0])
+    assert rec.env_args["recovery_perturbations"] == {"specs": ["snatch"], "fraction": 1.0, "kept_perturbed": 1}
+    assert "perturbed" not in plain.episodes[0].attrs and "recovery_perturbations" not in plain.env_args
+    for specs, frac, msg in ((["reposition"], 0.5, "runs every seed on its own"), (["snatch"], 0.0, r"in \(0, 1\]"),
+                             (["wobble"], 0.5, "unknown perturbation")):
+        with pytest.raises(ConsensusError, match=msg):
+            collect_demos("occluded-marker", 1, seed=3, perturbations=specs, perturb_fraction=frac)
+    r = CliRunner().invoke(_app(), ["collect", "--episodes", "1", "-p", "reposition", "--out", str(tmp_path / "d.h5")])
+    assert r.exit_code != 0 and "runs every seed on its own" in r.output and not (tmp_path / "d.h5").exists()
+
+
 def test_collect_cli_writes_dataset(tmp_path):
     from consensus_cli.data.dataset import DemoDataset
 

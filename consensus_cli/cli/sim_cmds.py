@@ -24,6 +24,11 @@ def collect(
     seed: int = typer.Option(0, "--seed", help="first seed; seeds seed, seed+1, ... are tried in order"),
     workers: int = typer.Option(1, "--workers", "-j", help="parallel processes (same result as serial)"),
     valid_fraction: float = typer.Option(0.1, "--valid-fraction", help="fraction of demos in the validation split"),
+    perturb: Optional[List[str]] = typer.Option(None, "--perturb", "-p",
+                                                help="recovery demonstrations (extension): run some seeds under this "
+                                                     "perturbation, as rollout's -p (e.g. snatch); repeatable"),
+    perturb_fraction: float = typer.Option(0.25, "--perturb-fraction",
+                                           help="fraction of the seeds run under --perturb (chosen by seed)"),
 ) -> None:
     """Run the scripted expert and write its successful episodes as a dataset."""
     from rich.console import Console
@@ -44,7 +49,8 @@ def collect(
             stats["ok" if ok else "fail"] += 1
             prog.update(bar, completed=min(stats["ok"], episodes), note=f"seed {s}, {stats['fail']} failed")
 
-        res = collect_demos(name, episodes, seed, workers=workers, progress=tick)
+        res = collect_demos(name, episodes, seed, workers=workers, progress=tick, perturbations=perturb,
+                            perturb_fraction=perturb_fraction)
     write_dataset(out, res.episodes, task=name, env_args=res.env_args, valid_fraction=valid_fraction, seed=seed)
     steps = sum(len(e) for e in res.episodes)
     times = [e.attrs["completion_time_s"] for e in res.episodes]
@@ -53,6 +59,9 @@ def collect(
         f"{res.tried[0]}..{res.tried[-1]} ({len(res.failed)} failed and skipped), "
         f"mean completion {sum(times) / len(times):.1f} s simulated"
     )
+    if perturb:
+        rec = res.env_args["recovery_perturbations"]
+        typer.echo(f"recovery demonstrations: {rec['kept_perturbed']} of {len(res.episodes)} ran under {', '.join(perturb)}")
     typer.echo(f"next: consensus train-expert {out} --modality rgb --out rgb.st")
 
 

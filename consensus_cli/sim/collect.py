@@ -6,6 +6,12 @@ and results are put back in seed order, so a parallel collection equals a serial
 The dataset's ``env_args`` hold the task, the env overrides, the full task / sim configs and the
 tried seed range (``collection_seeds``), which ``consensus rollout`` uses to refuse overlapping
 evaluation seeds.
+
+Recovery demonstrations (an extension, off by default): with ``perturbations`` (the rollout
+perturbation specs, e.g. ``snatch``) a fraction of the seeds, chosen by the seed alone, run under
+them, so the dataset shows the scripted expert recovering (after a snatch: feel the empty grasp,
+move on, search the slots again from the first). Each episode's attrs say whether it was perturbed
+and what happened; ``env_args`` record the specs and the fraction.
 """
 
 from __future__ import annotations
@@ -19,18 +25,48 @@ from consensus_cli.errors import ConsensusError
 _W: dict = {}
 
 
-def _init(task: str, env_kwargs: dict) -> None:
+def _init(task: str, env_kwargs: dict, perturbations: tuple = (), fraction: float = 1.0) -> None:
     from consensus_cli.sim import make_env
+    from consensus_cli.sim.perturbations import apply_perturbations
 
     _W["env"] = make_env(task, **env_kwargs)
+    _W["perturbed"] = apply_perturbations(_W["env"], list(perturbations)) if perturbations else None
+    _W["fraction"] = fraction
+
+
+def perturbed_seed(seed: int, fraction: float) -> bool:
+    """Whether seed ``seed`` is a recovery demonstration: a fixed draw per seed, independent of workers."""
+    import numpy as np
+
+    return bool(np.random.default_rng([int(seed), 0x5EED]).random() < fraction)
 
 
 def _run(seed: int) -> dict:
     from consensus_cli.sim.scripted import run_expert_episode
 
-    out = run_expert_episode(_W["env"], seed, record=True)
-    out.pop("info", None)
+    perturbed = _W.get("perturbed") is not None and perturbed_seed(seed, _W["fraction"])
+    out = run_expert_episode(_W["perturbed"] if perturbed else _W["env"], seed, record=True)
+    info = out.pop("info", None) or {}
+    if _W.get("perturbed") is not None:
+        events = [f"step {e['step']}: {e['event']}" for e in info.get("perturbation_events", [])]
+        out["expert_stats"] = {**out["expert_stats"], "perturbed": perturbed, "perturbation_events": events}
     return out
+
+
+def check_collect_perturbations(perturbations, fraction: float) -> list[str]:
+    """The recovery-demonstration specs, validated (parsed like rollout's ``-p``); returns them as given."""
+    from consensus_cli.sim.perturbations import parse_perturbations
+
+    specs = [str(s) for s in (perturbations or ())]
+    if not specs:
+        return []
+    if not 0.0 < fraction <= 1.0:
+        raise ConsensusError(f"--perturb-fraction must be in (0, 1], got {fraction}")
+    for pz in parse_perturbations(specs):
+        if pz.kind == "reposition":
+            raise ConsensusError("--perturb reposition carries the robot from one episode into the next, but "
+                                 "collection runs every seed on its own: use snatch, occlude-camera or a noise")
+    return specs
 
 
 @dataclass
@@ -42,8 +78,10 @@ class CollectResult:
 
 
 def collect_demos(task: str, episodes: int, seed: int = 0, *, workers: int = 1, env_kwargs: dict | None = None,
-                  progress: Callable[[int, bool], None] | None = None) -> CollectResult:
-    """Run the scripted expert until `episodes` successful demonstrations exist."""
+                  progress: Callable[[int, bool], None] | None = None, perturbations=None,
+                  perturb_fraction: float = 1.0) -> CollectResult:
+    """Run the scripted expert until `episodes` successful demonstrations exist; with ``perturbations``,
+    ``perturb_fraction`` of the seeds run under them (recovery demonstrations)."""
     from consensus_cli.data.dataset import Episode
     from consensus_cli.sim import canonical_task, make_env
 
@@ -54,6 +92,7 @@ def collect_demos(task: str, episodes: int, seed: int = 0, *, workers: int = 1, 
     if seed < 0:
         raise ConsensusError(f"--seed must be >= 0, got {seed}")
     task = canonical_task(task)
+    specs = check_collect_perturbations(perturbations, perturb_fraction)
     env_kwargs = dict(env_kwargs or {})
     env = make_env(task, **env_kwargs)
     max_tries = 2 * episodes + 10
@@ -65,9 +104,12 @@ def collect_demos(task: str, episodes: int, seed: int = 0, *, workers: int = 1, 
     try:
         if workers > 1:
             env.close()
-            pool = mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(task, env_kwargs))
+            pool = mp.get_context("spawn").Pool(workers, initializer=_init,
+                                                initargs=(task, env_kwargs, tuple(specs), perturb_fraction))
         else:
-            _W["env"] = env
+            from consensus_cli.sim.perturbations import apply_perturbations
+
+            _W.update(env=env, perturbed=apply_perturbations(env, specs) if specs else None, fraction=perturb_fraction)
         while len(kept) < episodes and len(tried) < max_tries:
             need = episodes - len(kept)
             batch = list(range(next_seed, next_seed + min(need, max_tries - len(tried))))
@@ -85,7 +127,8 @@ def collect_demos(task: str, episodes: int, seed: int = 0, *, workers: int = 1, 
         if pool is not None:
             pool.close()
             pool.join()
-        _W.pop("env", None)
+        for k in ("env", "perturbed", "fraction"):
+            _W.pop(k, None)
     if len(kept) < episodes:
         raise ConsensusError(
             f"only {len(kept)} of {len(tried)} scripted episodes succeeded (wanted {episodes}); check the env options"
@@ -106,6 +149,9 @@ def collect_demos(task: str, episodes: int, seed: int = 0, *, workers: int = 1, 
         "control_hz": 1.0 / probe.sim.control_dt_s,
         "action": "absolute TCP position (3), 6-D rotation (first two columns of R, 6), gripper 0=open..1=closed (1)",
     }
+    if specs:
+        env_args["recovery_perturbations"] = {"specs": specs, "fraction": float(perturb_fraction),
+                                              "kept_perturbed": sum(bool(r["expert_stats"]["perturbed"]) for r in kept)}
     probe.close()
     if workers == 1:
         env.close()
