@@ -104,11 +104,29 @@ def test_missing_section_is_named():
     (lambda d: d["importance"].update(max_steps=-1), "max_steps"),
     (lambda d: d["importance"].update(sigma=0.1), "unknown key 'sigma'"),
     (lambda d: d.update(task="open-drawer"), "task"),
+    (lambda d: d["collect"].update(perturb=["reposition"]), "collect.perturb"),
+    (lambda d: d["collect"].update(perturb=["snatch"], perturb_fraction=0.0), "perturb_fraction must be in (0, 1]"),
+    (lambda d: d["collect"].update(perturb="snatch"), "collect.perturb must be"),
 ])
 def test_impossible_values_name_the_field(edit, field):
     doc = mini_doc()
     edit(doc)
     assert field in _err(doc)
+
+
+def test_recovery_demonstrations_enter_the_collect_key_only_when_set():
+    """Recipes without collect.perturb keep the collect step's key (their runs resume); with it the key
+    changes, so the data is collected again, and the step passes the specs on."""
+    from consensus_cli.experiments.pipeline import build_steps
+
+    collect = lambda doc: next(s for s in build_steps(parse_recipe(doc, "mini")) if s.id == "collect")  # noqa: E731
+    plain = collect(mini_doc())
+    assert "perturb" not in plain.section and "perturb_fraction" not in plain.section
+    doc = mini_doc()
+    doc["collect"].update(perturb=["snatch"], perturb_fraction=0.5)
+    rec = collect(doc)
+    assert rec.section["perturb"] == ["snatch"] and rec.section["perturb_fraction"] == 0.5
+    assert rec.kwargs["perturb"] == ["snatch"] and rec.kwargs["perturb_fraction"] == 0.5
 
 
 def _statuses(out: Path) -> dict[str, str]:

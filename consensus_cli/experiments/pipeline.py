@@ -74,13 +74,18 @@ class StepOutcome:
 
 
 # --- the steps, as pure functions of (run folder, arguments) ------------------------------------
-def _collect(out: Path, *, task: str, episodes: int, seed: int, workers: int, env: dict, valid_fraction: float) -> dict:
+def _collect(out: Path, *, task: str, episodes: int, seed: int, workers: int, env: dict, valid_fraction: float,
+             perturb: list[str] | None = None, perturb_fraction: float = 0.25) -> dict:
     from consensus_cli.data.dataset import write_dataset
     from consensus_cli.sim.collect import collect_demos
 
-    res = collect_demos(task, episodes, seed, workers=workers, env_kwargs=env)
+    res = collect_demos(task, episodes, seed, workers=workers, env_kwargs=env, perturbations=perturb,
+                        perturb_fraction=perturb_fraction)
     write_dataset(out / DATA, res.episodes, task=task, env_args=res.env_args, valid_fraction=valid_fraction, seed=seed)
-    return {"demos": len(res.episodes), "failed_seeds": len(res.failed), "seeds": [res.tried[0], res.tried[-1]]}
+    info = {"demos": len(res.episodes), "failed_seeds": len(res.failed), "seeds": [res.tried[0], res.tried[-1]]}
+    if perturb:
+        info["recovery_demos"] = res.env_args["recovery_perturbations"]["kept_perturbed"]
+    return info
 
 
 def _train_cfg(steps: int, batch_size: int, lr: float, seed: int, noise_draws: int = 1):
@@ -265,9 +270,13 @@ def _unless_default(sec: dict) -> dict:
 def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
     steps: list[Step] = []
     c = recipe.collect
-    steps.append(Step("collect", "collect", {"task": recipe.task, **dataclasses.asdict(c), "workers": None}, [], [DATA],
+    section = {"task": recipe.task, **dataclasses.asdict(c), "workers": None}
+    if not c.perturb:  # without recovery demonstrations the key is what it was before they existed
+        section.pop("perturb"), section.pop("perturb_fraction")
+    steps.append(Step("collect", "collect", section, [], [DATA],
                       _collect, dict(task=recipe.task, episodes=c.episodes, seed=c.seed, workers=c.workers,
-                                     env=c.env, valid_fraction=c.valid_fraction)))
+                                     env=c.env, valid_fraction=c.valid_fraction, perturb=list(c.perturb),
+                                     perturb_fraction=c.perturb_fraction)))
     for t in recipe.train:
         sec = _unless_default(dataclasses.asdict(t))
         steps.append(Step(f"train:{t.name}", "train", sec, [DATA], [f"experts/{t.name}.st"], _train,

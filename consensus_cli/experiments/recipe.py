@@ -5,7 +5,8 @@ train, how to compose them into named policies, and how to evaluate them.
     task = "occluded-marker"
     workers = 2                       # parallel processes for independent trainings
 
-    [collect]       episodes, seed, workers, valid_fraction, env = {...}
+    [collect]       episodes, seed, workers, valid_fraction, env = {...},
+                    perturb = ["snatch"], perturb_fraction (recovery demonstrations, an extension)
     [[train]]       name, modality, K, size, steps, batch_size, lr, fusion, views, seed, state_fields,
                     noise_draws, camera_dropout
     [[policy]]      name, kind = "expert" | "manual" | "router" | "joint", ... (joint: noise_draws, state_fields;
@@ -54,6 +55,8 @@ class CollectSpec:
     workers: int = 1
     valid_fraction: float = 0.1
     env: dict = field(default_factory=dict)  # env config overrides
+    perturb: list[str] = field(default_factory=list)  # recovery demonstrations (extension): rollout specs
+    perturb_fraction: float = 0.25  # the fraction of seeds run under `perturb`
 
     def seed_range(self) -> range:
         """Every seed the collector may try (its worst case), so evaluation can stay clear of them."""
@@ -273,6 +276,12 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     _check(collect.seed >= 0, "collect.seed", f"must be >= 0, got {collect.seed}")
     _check(collect.workers >= 1, "collect.workers", f"must be >= 1, got {collect.workers}")
     _check(0.0 <= collect.valid_fraction < 1.0, "collect.valid_fraction", f"must be in [0, 1), got {collect.valid_fraction}")
+    try:
+        from consensus_cli.sim.collect import check_collect_perturbations
+
+        check_collect_perturbations(collect.perturb, collect.perturb_fraction)
+    except ConsensusError as e:
+        raise ConsensusError(f"collect.perturb: {str(e).replace('--perturb-fraction', 'perturb_fraction')}") from None
 
     if not isinstance(doc["train"], list) or not doc["train"]:
         raise ConsensusError("train: give at least one [[train]] entry")
