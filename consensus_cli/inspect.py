@@ -84,6 +84,10 @@ def inspect_dataset(path: Path):
                 ("steps", f"{sum(lengths)} total, {min(lengths)}-{max(lengths)} per demo"),
                 ("action dim", str(ds.action_dim))]
         rows += [(f"obs {k}", str(v)) for k, v in ds.obs_shapes.items()]
+        rec = ds.env_args.get("recovery_perturbations") if isinstance(ds.env_args, dict) else None
+        if rec:
+            rows.append(("recovery demos", f"{rec['kept_perturbed']} of {len(ds.demo_names)} ran under "
+                                           f"{', '.join(rec['specs'])} (fraction {rec['fraction']:g} of the seeds)"))
         rows.append(("env args", ds.env_args))
         return _table(f"{path}", rows)
 

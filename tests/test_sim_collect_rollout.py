@@ -50,6 +50,12 @@ def test_recovery_demonstrations_run_chosen_seeds_under_a_snatch(tmp_path):
     assert len(rec.episodes[0]) > len(plain.episodes[0])
     assert rec.env_args["recovery_perturbations"] == {"specs": ["snatch"], "fraction": 1.0, "kept_perturbed": 1}
     assert "perturbed" not in plain.episodes[0].attrs and "recovery_perturbations" not in plain.env_args
+    from consensus_cli.cli.app import app
+    from consensus_cli.data.dataset import write_dataset
+
+    write_dataset(tmp_path / "rec.h5", rec.episodes, task="occluded_marker", env_args=rec.env_args, valid_fraction=0.0, seed=3)
+    r = CliRunner().invoke(app, ["inspect", str(tmp_path / "rec.h5")], terminal_width=200)
+    assert r.exit_code == 0 and "1 of 1 ran under snatch" in r.output, r.output
     for specs, frac, msg in ((["reposition"], 0.5, "runs every seed on its own"), (["snatch"], 0.0, r"in \(0, 1\]"),
                              (["wobble"], 0.5, "unknown perturbation")):
         with pytest.raises(ConsensusError, match=msg):
