@@ -68,7 +68,9 @@ def inspect_manifest(path: Path):
     if m.get("gate_silent"):
         t = m.get("gate_threshold")
         quiet = f"no own input above {t:g} in magnitude" if t else "all own inputs exactly zero"
-        rows.append(("gate", f"silent experts ({quiet}) left out of the chunk"))
+        closed = m.get("gate_closed_width")
+        keep = f"; tactile kept in while the gripper is closed below {closed:g} m" if closed else ""
+        rows.append(("gate", f"silent experts ({quiet}) left out of the chunk{keep}"))
     if m.get("action_stats"):
         rows.append(("action stats", m["action_stats"]))
     return _table(f"{path}", rows)

@@ -275,6 +275,39 @@ def test_silence_gate_threshold_keeps_a_noise_floor_gated_and_opens_on_contact()
         _gated_pair(False, threshold=0.5)
 
 
+def test_silence_gate_keeps_touch_in_while_the_gripper_is_closed():
+    """--gate-closed-width w: silent pads in a grip closed below w are evidence (an empty grasp), so the tactile
+    expert stays in; with the fingers open it is gated as before; other modalities are gated regardless."""
+    from pathlib import Path
+    from consensus_cli.policy.config import ExpertConfig
+
+    tac = GaussianExpert(0.3, 0.2, key="tactile_y")
+    tac.cfg = ExpertConfig.with_size("tiny", modality="tactile", obs_keys=["tactile_y"], num_subpolicies=2)
+    files = [ExpertFile(expert=GaussianExpert(-0.2, 0.2, key="features_x"), path=Path("x.st"), sha256="x"),
+             ExpertFile(expert=tac, path=Path("t.st"), sha256="t")]
+    B = 200
+    state = np.zeros((B, 2, 16), np.float32)
+    state[:, :, 9] = 0.09  # fingers open ...
+    state[: B // 2, -1, 9] = 0.0  # ... except in the last frame of the first half: closed on nothing
+    obs = {"features_x": np.ones((B, 2, 1), np.float32), "tactile_y": np.zeros((B, 2, 1), np.float32),
+           "robot_state": state}
+    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    kw = dict(weights=[0.5, 0.5], sampler=SamplerConfig("ddpm"), gate_silent=True)
+    res = ComposedPolicy(files, gate_closed_width=0.005, **kw).predict_chunk(obs, generator=gen())
+    np.testing.assert_allclose(res.weights[: B // 2], [[0.5, 0.5]] * (B // 2), atol=1e-6)
+    np.testing.assert_allclose(res.weights[B // 2:], [[1.0, 0.0]] * (B // 2), atol=1e-6)
+    res = ComposedPolicy(files, **kw).predict_chunk(obs, generator=gen())  # off: gated whatever the grip
+    np.testing.assert_allclose(res.weights, [[1.0, 0.0]] * B, atol=1e-6)
+    obs["features_x"][:] = 0.0  # a silent non-tactile expert is gated even in a closed grip
+    res = ComposedPolicy(files, gate_closed_width=0.005, **kw).predict_chunk(obs, generator=gen())
+    np.testing.assert_allclose(res.weights[: B // 2], [[0.0, 1.0]] * (B // 2), atol=1e-6)
+    for bad, msg in ((-0.01, "finite number >= 0"), (float("nan"), "finite number >= 0")):
+        with pytest.raises(ConsensusError, match=msg):
+            ComposedPolicy(files, gate_closed_width=bad, **kw)
+    with pytest.raises(ConsensusError, match="add --gate-silent"):
+        ComposedPolicy(files, weights=[0.5, 0.5], gate_closed_width=0.005)
+
+
 def test_silence_gate_sees_noise_added_to_the_normalized_input():
     """The importance analysis perturbs normalized inputs; the gate reads them back in raw units, so a
     perturbation opens the exact-zero gate (as sensor noise would) and stays below a threshold above it."""
@@ -319,6 +352,19 @@ def test_silence_gate_round_trips_through_the_manifest(trained_split_experts, tm
     for value, msg in (("high", "must be a number"), (-1, "finite number >= 0")):
         bad = json.loads(m.read_text())
         bad["gate_threshold"] = value
+        m.write_text(json.dumps(bad))
+        with pytest.raises(ConsensusError, match=msg):
+            load_policy(m)
+    # the closed width, the same way
+    write_manifest(m, files, weights=[0.5, 0.5], gate_silent=True)
+    assert "gate_closed_width" not in json.loads(m.read_text()) and load_policy(m).gate_closed_width == 0.0
+    write_manifest(m, files, weights=[0.5, 0.5], gate_silent=True, gate_closed_width=0.005)
+    assert json.loads(m.read_text())["gate_closed_width"] == 0.005 and load_policy(m).gate_closed_width == 0.005
+    with pytest.raises(ConsensusError, match="add --gate-silent"):
+        write_manifest(tmp_path / "other.json", files, weights=[0.5, 0.5], gate_closed_width=0.005)
+    for value, msg in ((True, "must be a number"), (float("inf"), "finite number >= 0")):
+        bad = json.loads(m.read_text())
+        bad["gate_closed_width"] = value
         m.write_text(json.dumps(bad))
         with pytest.raises(ConsensusError, match=msg):
             load_policy(m)

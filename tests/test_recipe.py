@@ -96,6 +96,8 @@ def test_missing_section_is_named():
     (lambda d: d["policy"][0].update(gate_silent=True), "policy[0].gate_silent"),  # one expert: nothing to gate
     (lambda d: d["policy"][1].update(gate_threshold=0.5), "policy[1].gate_threshold"),  # no gate to set
     (lambda d: d["policy"][2].update(gate_threshold=-0.5), "policy[2].gate_threshold"),
+    (lambda d: d["policy"][1].update(gate_closed_width=0.005), "policy[1].gate_closed_width"),  # no gate
+    (lambda d: d["policy"][2].update(gate_silent=True, gate_closed_width=float("nan")), "policy[2].gate_closed_width"),
     (lambda d: d["evaluate"].update(seed=5), "evaluate.seed"),
     (lambda d: d["evaluate"].update(sampler="euler"), "evaluate.sampler"),
     (lambda d: d["robustness"]["conditions"].update(bad=["occlude-camera:rgb_top"]), "robustness.conditions.bad"),

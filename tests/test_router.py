@@ -144,10 +144,18 @@ def test_joint_training_writes_recomposable_experts_router_and_manifest(split_da
     assert res.exit_code == 0 and "normalized to sum to one: 0.25, 0.75" in res.output
     assert "silent experts gated out" in " ".join(res.output.split()) and load_policy(tmp_path / "manual.json").gate_silent
     res = CliRunner().invoke(app, ["compose", str(run / "features_a.st"), str(run / "features_b.st"), "--weights", "1,3",
-                                   "--out", str(tmp_path / "floor.json"), "--gate-silent", "--gate-threshold", "0.5"])
+                                   "--out", str(tmp_path / "floor.json"), "--gate-silent", "--gate-threshold", "0.5",
+                                   "--gate-closed-width", "0.005"])
     assert res.exit_code == 0 and "(threshold 0.5)" in res.output and load_policy(tmp_path / "floor.json").gate_threshold == 0.5
+    assert "touch kept in below 0.005 m" in " ".join(res.output.split())
+    assert load_policy(tmp_path / "floor.json").gate_closed_width == 0.005
+    res = CliRunner().invoke(app, ["inspect", str(tmp_path / "floor.json")], terminal_width=200)
+    assert "closed below 0.005 m" in res.output
     res = CliRunner().invoke(app, ["compose", str(run / "features_a.st"), str(run / "features_b.st"), "--weights", "1,3",
                                    "--out", str(tmp_path / "nogate.json"), "--gate-threshold", "0.5"])
+    assert res.exit_code == 2 and "add --gate-silent" in res.output and not (tmp_path / "nogate.json").exists()
+    res = CliRunner().invoke(app, ["compose", str(run / "features_a.st"), str(run / "features_b.st"), "--weights", "1,3",
+                                   "--out", str(tmp_path / "nogate.json"), "--gate-closed-width", "0.005"])
     assert res.exit_code == 2 and "add --gate-silent" in res.output and not (tmp_path / "nogate.json").exists()
     res = CliRunner().invoke(app, ["compose", str(run / "features_a.st"), str(run / "features_b.st"), "--router",
                                    str(run / "policy.router.st"), "--out", str(tmp_path / "bound.json")])
@@ -213,7 +221,8 @@ def test_joint_training_from_scratch_reads_the_state_fields_asked_for(split_data
                                         str(split_data), "--out-dir", str(out), "--size", "tiny", "-K", "1",
                                         "--steps", "5", "--batch-size", "16", "--quiet", *extra])
 
-    res = train(tmp_path / "run", "--state-fields", "ee_pos,joints", "--gate-silent", "--gate-threshold", "0.25")
+    res = train(tmp_path / "run", "--state-fields", "ee_pos,joints", "--gate-silent", "--gate-threshold", "0.25",
+                "--gate-closed-width", "0.004")
     assert res.exit_code == 0, res.output
     assert load_policy(tmp_path / "run" / "policy.json").gate_silent
     assert load_policy(tmp_path / "run" / "policy.json").gate_threshold == 0.25
@@ -221,6 +230,7 @@ def test_joint_training_from_scratch_reads_the_state_fields_asked_for(split_data
         ef = load_expert(tmp_path / "run" / f"{stem}.st")
         assert ef.expert.cfg.state_fields == ("ee_pos", "joints")
         assert ef.provenance["gate_silent"] is True and ef.provenance["gate_threshold"] == 0.25
+        assert ef.provenance["gate_closed_width"] == 0.004
     a, b = trained_split_experts["a"][0], trained_split_experts["b"][0]
     res = train(tmp_path / "bad", "--init", f"{a},{b}", "--state-fields", "ee_pos")
     assert res.exit_code != 0 and "cannot be combined with --init" in res.output, res.output

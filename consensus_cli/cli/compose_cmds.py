@@ -47,6 +47,9 @@ def compose_cmd(
     gate_threshold: float = typer.Option(0.0, "--gate-threshold", help="--gate-silent: silent means no own input "
                                          "exceeds this magnitude (raw units: tactile pads read [0, 1]), so a noise "
                                          "floor does not open the gate; 0: exactly zero."),
+    gate_closed_width: float = typer.Option(0.0, "--gate-closed-width", help="--gate-silent: never gate a tactile "
+                                            "expert while the gripper is closed below this width (m): silent pads "
+                                            "in a closed grip mean an empty grasp. 0: off."),
     camera_dropout: float = typer.Option(0.0, "--camera-dropout", help="--router learned: training windows lose one "
                                          "camera at this rate, as train-expert --camera-dropout. Extension."),
     steps: int = typer.Option(300, help="Router training steps (--router learned)."),
@@ -56,7 +59,7 @@ def compose_cmd(
     device: str = typer.Option("cpu"),
     quiet: bool = typer.Option(False, "--quiet"),
 ):
-    from consensus_cli.policy.composed import check_gate_threshold, check_prior
+    from consensus_cli.policy.composed import check_gate_closed_width, check_gate_threshold, check_prior
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.policy.manifest import check_compatible, normalize_weights, parse_weights, write_manifest
     from consensus_cli.training.train_expert import read_action_stats
@@ -66,6 +69,7 @@ def compose_cmd(
     if camera_dropout and router != "learned":
         raise ConsensusError("--camera-dropout is a router-training option: use it with --router learned")
     check_gate_threshold(gate_threshold, gate_silent)
+    check_gate_closed_width(gate_closed_width, gate_silent)
     smp = _sampler(sampler, sampler_steps, eta)
     stats = None
     if action_stats is not None:
@@ -80,7 +84,7 @@ def compose_cmd(
     for note in check_compatible(files + ([prior_file] if prior_file else []), stats):
         out.print(f"[yellow]note:[/yellow] {note}")
     pkw = dict(prior=prior_file, prior_strength=prior_strength)
-    gkw = dict(gate_silent=gate_silent, gate_threshold=gate_threshold)
+    gkw = dict(gate_silent=gate_silent, gate_threshold=gate_threshold, gate_closed_width=gate_closed_width)
     if weights is not None:
         values, changed = normalize_weights(parse_weights(weights, len(files)), len(files))
         if changed:
@@ -119,6 +123,7 @@ def compose_cmd(
         desc += f"; prior {prior} at strength {prior_strength:g}"
     if gate_silent:
         desc += "; silent experts gated out" + (f" (threshold {gate_threshold:g})" if gate_threshold else "")
+        desc += f"; touch kept in below {gate_closed_width:g} m of opening" if gate_closed_width else ""
     out.print(f"wrote {out_path}: {len(files)} experts ({', '.join(f.modality for f in files)}), {desc}")
     next_step(f"consensus rollout {out_path}   |   consensus importance {out_path} --noise-sigma 0.1")
 
@@ -152,6 +157,8 @@ def train_cmd(
                                      "the manifest (see compose --gate-silent). Extension."),
     gate_threshold: float = typer.Option(0.0, "--gate-threshold", help="--gate-silent: the gate's threshold, as "
                                          "compose --gate-threshold."),
+    gate_closed_width: float = typer.Option(0.0, "--gate-closed-width", help="--gate-silent: as compose "
+                                            "--gate-closed-width."),
     camera_dropout: float = typer.Option(0.0, "--camera-dropout", help="Training windows lose one camera at this "
                                          "rate, as train-expert --camera-dropout. Extension."),
     quiet: bool = typer.Option(False, "--quiet"),
@@ -168,7 +175,8 @@ def train_cmd(
                                    console=console, show_progress=not quiet,
                                    init=parse_csv(init) if init is not None else None,
                                    state_fields=parse_csv(state_fields) or None, gate_silent=gate_silent,
-                                   gate_threshold=gate_threshold, camera_dropout=camera_dropout)
+                                   gate_threshold=gate_threshold, gate_closed_width=gate_closed_width,
+                                   camera_dropout=camera_dropout)
     out.print(f"wrote {out_dir}/: one .st per expert, {'policy.router.st, ' if router == 'learned' else ''}{manifest.name} "
               f"({result.steps} steps, val loss {result.val_loss:.4f})")
     next_step(f"consensus rollout {manifest}")

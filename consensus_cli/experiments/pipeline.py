@@ -130,7 +130,8 @@ def _finished(state: Path) -> None:
 
 def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: int, batch_size: int, lr: float,
             seed: int, prior: str = "", prior_strength: float = 1.0, gate_silent: bool = False,
-            gate_threshold: float = 0.0, camera_dropout: float = 0.0, show_progress: bool = False) -> dict:
+            gate_threshold: float = 0.0, gate_closed_width: float = 0.0, camera_dropout: float = 0.0,
+            show_progress: bool = False) -> dict:
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.training.train_composed import train_router
 
@@ -139,7 +140,8 @@ def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: in
     _, _, res = train_router(paths, out / DATA, out / "policies" / f"{name}.router.st", variant=variant,
                              train_cfg=_train_cfg(steps, batch_size, lr, seed), show_progress=show_progress,
                              prior=pf, prior_strength=prior_strength, gate_silent=gate_silent,
-                             gate_threshold=gate_threshold, camera_dropout=camera_dropout)
+                             gate_threshold=gate_threshold, gate_closed_width=gate_closed_width,
+                             camera_dropout=camera_dropout)
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss,
             "weights": res.history[-1].get("weights") if res.history else None,
             "weight_spread": res.extra.get("weight_spread")}
@@ -149,7 +151,8 @@ def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant:
            size: str, K: int, steps: int, batch_size: int, lr: float, seed: int, sampler: str, sampler_steps: int,
            eta: float = 0.0, init: list[str] | None = None, noise_draws: int = 1,
            state_fields: list[str] | None = None, gate_silent: bool = False, gate_threshold: float = 0.0,
-           camera_dropout: float = 0.0, show_progress: bool = False, resume_key: str = "") -> dict:
+           gate_closed_width: float = 0.0, camera_dropout: float = 0.0, show_progress: bool = False,
+           resume_key: str = "") -> dict:
     from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.training.train_composed import train_joint
 
@@ -160,8 +163,8 @@ def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant:
                          train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws),
                          sampler=SamplerConfig(sampler, sampler_steps, eta), show_progress=show_progress,
                          init=[out / f for f in init] if init else None, state_fields=state_fields,
-                         gate_silent=gate_silent, gate_threshold=gate_threshold, camera_dropout=camera_dropout,
-                         resume=resume)
+                         gate_silent=gate_silent, gate_threshold=gate_threshold,
+                         gate_closed_width=gate_closed_width, camera_dropout=camera_dropout, resume=resume)
     _finished(d / "train.state")
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss, "resumed": resume}
 
@@ -169,7 +172,7 @@ def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant:
 def _compose(out: Path, *, name: str, experts: list[str], weights: list[float] | None, router: str | None,
              variant: str | None, sampler: str, sampler_steps: int, n_action_steps: int, eta: float = 0.0,
              prior: str | None = None, prior_strength: float = 1.0, gate_silent: bool = False,
-             gate_threshold: float = 0.0) -> dict:
+             gate_threshold: float = 0.0, gate_closed_width: float = 0.0) -> dict:
     from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.policy.manifest import check_compatible, normalize_weights, write_manifest
@@ -179,7 +182,8 @@ def _compose(out: Path, *, name: str, experts: list[str], weights: list[float] |
     check_compatible(files + ([pf] if pf else []))
     smp = SamplerConfig(sampler, sampler_steps, eta)
     path = out / "policies" / f"{name}.json"
-    pkw = dict(prior=pf, prior_strength=prior_strength, gate_silent=gate_silent, gate_threshold=gate_threshold)
+    pkw = dict(prior=pf, prior_strength=prior_strength, gate_silent=gate_silent, gate_threshold=gate_threshold,
+               gate_closed_width=gate_closed_width)
     if router is None:
         values, _ = normalize_weights(weights, len(files))
         write_manifest(path, files, weights=values, sampler=smp, n_action_steps=n_action_steps, **pkw)
@@ -260,7 +264,7 @@ def _policy_files(p: PolicySpec) -> tuple[list[str], str | None]:
 # Options added after run folders existed, with their defaults: a section carries one only when it is set,
 # so those run folders stay up to date.
 LATER_OPTIONS = {"state_fields": [], "noise_draws": 1, "gate_silent": False, "gate_threshold": 0.0,
-                 "camera_dropout": 0.0}
+                 "gate_closed_width": 0.0, "camera_dropout": 0.0}
 
 
 def _unless_default(sec: dict) -> dict:
@@ -291,7 +295,7 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
             outs = files + ([router] if router else []) + [f"policies/{p.name}/policy.json"]
             sec = _unless_default({k: getattr(p, k) for k in (
                 "modalities", "router", "variant", "expert_loss_weight", "size", "K", "steps", "batch_size", "lr",
-                "seed", "noise_draws", "state_fields", "gate_silent", "gate_threshold",
+                "seed", "noise_draws", "state_fields", "gate_silent", "gate_threshold", "gate_closed_width",
                 "camera_dropout")})  # gated: trained under the gate
             init = [f"experts/{e}.st" for e in p.init]
             if init:  # only when set, so older runs stay up to date
@@ -302,7 +306,7 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
         prior_file = [f"experts/{p.prior}.st"] if p.prior else []                       # older runs stay up to date
         if p.kind == "router":
             sec = _unless_default({k: getattr(p, k) for k in ("experts", "variant", "steps", "batch_size", "lr", "seed",
-                                                              "gate_silent", "gate_threshold",
+                                                              "gate_silent", "gate_threshold", "gate_closed_width",
                                                               "camera_dropout")})  # gated: trained under the gate
             sec.update(prior)
             steps.append(Step(f"router:{p.name}", "router", sec, [DATA] + files + prior_file, [router], _router,
@@ -316,8 +320,9 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
             comp.update(prior=prior_file[0], prior_strength=p.prior_strength)
         if p.gate_silent:  # only when set, so older runs stay up to date
             comp.update(gate_silent=True)
-        if p.gate_threshold:
-            comp.update(gate_threshold=p.gate_threshold)
+        for opt in ("gate_threshold", "gate_closed_width"):
+            if getattr(p, opt):
+                comp[opt] = getattr(p, opt)
         steps.append(Step(f"compose:{p.name}", "compose", comp, files + prior_file + ([router] if router else []),
                           [f"policies/{p.name}.json"], _compose, comp))
     ev_sec = {"task": recipe.task, "episodes": ev.episodes, "seed": ev.seed, "env": ev.env}

@@ -91,6 +91,7 @@ class PolicySpec:
     prior_strength: float = 1.0
     gate_silent: bool = False  # kinds manual, router, joint: leave silent experts out of a chunk (extension)
     gate_threshold: float = 0.0  # with gate_silent: silent = no own input above this magnitude (0: exactly zero)
+    gate_closed_width: float = 0.0  # with gate_silent: tactile stays in while the gripper is closed below this (m)
     camera_dropout: float = 0.0  # kinds router, joint: training windows lose one camera at this rate (extension)
     variant: str = "modality"  # router variant (router, joint)
     steps: int = 0  # router / joint training steps
@@ -342,10 +343,10 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         if p.gate_silent:
             _check(p.kind in ("manual", "router", "joint"), f"{w}.gate_silent",
                    f"applies to manual, router and joint policies, not {p.kind!r}")
-        _check(math.isfinite(p.gate_threshold) and p.gate_threshold >= 0, f"{w}.gate_threshold",
-               f"must be a finite number >= 0, got {p.gate_threshold}")
-        _check(not p.gate_threshold or p.gate_silent, f"{w}.gate_threshold", "sets the silence gate's threshold: "
-               "add gate_silent = true, or drop it")
+        for opt in ("gate_threshold", "gate_closed_width"):
+            v = getattr(p, opt)
+            _check(math.isfinite(v) and v >= 0, f"{w}.{opt}", f"must be a finite number >= 0, got {v}")
+            _check(not v or p.gate_silent, f"{w}.{opt}", "sets the silence gate: add gate_silent = true, or drop it")
         if p.camera_dropout:
             _check(p.kind in ("router", "joint"), f"{w}.camera_dropout", f"applies to router and joint policies, not {p.kind!r}")
             _check(0.0 <= p.camera_dropout <= 1.0, f"{w}.camera_dropout", f"is a probability in [0, 1], got {p.camera_dropout}")

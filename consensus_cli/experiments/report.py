@@ -40,6 +40,7 @@ def describe(p: PolicySpec, recipe: Recipe) -> str:
     prior = f", state prior divided out (strength {p.prior_strength:g})" if p.prior else ""
     prior += ", silent experts gated out" if p.gate_silent else ""
     prior += f" (threshold {p.gate_threshold:g})" if p.gate_silent and p.gate_threshold else ""
+    prior += f", touch kept in below {p.gate_closed_width:g} m of opening" if p.gate_silent and p.gate_closed_width else ""
     if p.kind == "expert":
         return tr(p.expert) + " alone"
     if p.kind == "manual":

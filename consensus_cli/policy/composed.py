@@ -14,7 +14,9 @@ its keys but the robot state) are exactly zero over the whole observation window
 before contact, is left out of that chunk's composition, per sample, and the remaining weights
 renormalize, just as for a missing sensor. With a threshold tau ("gate_threshold", raw units: tactile
 pads read [0, 1], images 0..255), silent means no input's magnitude exceeds tau: a sensor with a noise
-floor stays gated until a real contact (which drives pads to 1) opens it. A silent modality carries no
+floor stays gated until a real contact (which drives pads to 1) opens it. With a closed width w
+("gate_closed_width", metres), a tactile expert is never gated while the gripper is closed below w:
+silence in a closed grip is evidence (the grasp is empty), not a blind sensor. A silent modality carries no
 evidence, but its expert still predicts a (state-only) action, and in the product that prediction pulls
 on the others. The gate reads what the experts read, in raw units: noise added to a normalized input (the
 importance analysis) is mapped back and can open it, as noise on the sensor itself does. When every expert
@@ -47,7 +49,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from consensus_cli.data.keys import ROBOT_STATE_KEY
+from consensus_cli.data.keys import ROBOT_STATE_KEY, ROBOT_STATE_LAYOUT
 from consensus_cli.diffusion import SamplerConfig, sample
 from consensus_cli.errors import ConsensusError
 from consensus_cli.policy.expert import ModalityExpert, to_tensors
@@ -95,30 +97,48 @@ def gate_weights(weights: list[Tensor], silent: Tensor) -> tuple[list[Tensor], T
     return [wi / total.unsqueeze(-1) for wi in w], gate
 
 
+def _check_gate_option(value: float, gate_silent: bool, flag: str, what: str, units: str) -> float:
+    v = float(value)
+    if not math.isfinite(v) or v < 0:
+        raise ConsensusError(f"{flag} must be a finite number >= 0 ({units}), got {value}")
+    if v > 0 and not gate_silent:
+        raise ConsensusError(f"{flag} sets {what}: add --gate-silent, or drop it")
+    return v
+
+
 def check_gate_threshold(threshold: float, gate_silent: bool) -> float:
     """The silence gate's threshold, validated: a finite number >= 0, and above 0 only with the gate on."""
-    t = float(threshold)
-    if not math.isfinite(t) or t < 0:
-        raise ConsensusError(f"--gate-threshold must be a finite number >= 0 (raw input units; tactile pads read "
-                             f"[0, 1]), got {threshold}")
-    if t > 0 and not gate_silent:
-        raise ConsensusError("--gate-threshold sets the silence gate's threshold: add --gate-silent, or drop it")
-    return t
+    return _check_gate_option(threshold, gate_silent, "--gate-threshold", "the silence gate's threshold",
+                              "raw input units; tactile pads read [0, 1]")
+
+
+def check_gate_closed_width(width: float, gate_silent: bool) -> float:
+    """The gripper width (m) below which the gate keeps tactile experts in, validated like the threshold."""
+    return _check_gate_option(width, gate_silent, "--gate-closed-width", "when the gate keeps touch in",
+                              "metres of gripper opening; 0: off")
 
 
 def silent_experts(experts: Sequence[ModalityExpert], obs: dict, keep: Sequence[bool] | None = None,
-                   threshold: float = 0.0) -> Tensor:
+                   threshold: float = 0.0, closed_width: float = 0.0) -> Tensor:
     """(B, N) bool: expert i reads only exact zeros (with ``threshold``: magnitudes <= threshold) in its own
     inputs (robot state aside) over sample b's observation window. ``obs`` holds raw observations (arrays or
-    tensors); experts not kept are never silent."""
+    tensors); experts not kept are never silent. With ``closed_width``, a tactile expert is never silent
+    while the gripper's width in the window's last robot state is below it: pads that read nothing in a
+    closed grip say the grasp is empty."""
     B = len(next(iter(obs.values())))
     out = torch.zeros(B, len(experts), dtype=torch.bool)
+    closed = None
+    if closed_width > 0 and ROBOT_STATE_KEY in obs:
+        lo = ROBOT_STATE_LAYOUT["gripper_width"][0]
+        closed = torch.as_tensor(obs[ROBOT_STATE_KEY])[:, -1, lo].float().lt(closed_width).cpu()
     for i, e in enumerate(experts):
         own = [k for k in e.obs_keys if k != ROBOT_STATE_KEY]
         if own and (keep is None or keep[i]):
             raw = [torch.as_tensor(obs[k]).reshape(B, -1) for k in own]  # any dtype (uint8 images)
             quiet = [x.eq(0).all(1) if threshold <= 0 else x.float().abs().le(threshold).all(1) for x in raw]
             out[:, i] = torch.stack(quiet).all(0).cpu()
+            if closed is not None and e.cfg.modality == "tactile":
+                out[:, i] &= ~closed
     return out
 
 
@@ -137,7 +157,8 @@ class ComposedPolicy:
     def __init__(self, experts: Sequence[ExpertFile], weights: Sequence[float] | None = None, router=None,
                  sampler: SamplerConfig = SamplerConfig("ddim", 16), n_action_steps: int | None = None,
                  device: str = "cpu", manifest_path: Path | None = None, prior: ExpertFile | None = None,
-                 prior_strength: float = 1.0, gate_silent: bool = False, gate_threshold: float = 0.0):
+                 prior_strength: float = 1.0, gate_silent: bool = False, gate_threshold: float = 0.0,
+                 gate_closed_width: float = 0.0):
         if not experts:
             raise ConsensusError("a composed policy needs at least one expert")
         if (weights is None) == (router is None):
@@ -160,6 +181,7 @@ class ComposedPolicy:
         self.prior_strength = float(prior_strength)
         self.gate_silent = bool(gate_silent)
         self.gate_threshold = check_gate_threshold(gate_threshold, self.gate_silent)
+        self.gate_closed_width = check_gate_closed_width(gate_closed_width, self.gate_silent)
         self.sampler = sampler
         self.device = device
         self.manifest_path = manifest_path
@@ -233,7 +255,8 @@ class ComposedPolicy:
         if self.gate_silent:  # the gate, fixed per chunk: silent experts, where an expert with weight is left
             ref = fixed if fixed is not None else self._subpolicy_weights(
                 embeddings, keep, torch.zeros(B, dtype=torch.long, device=self.device), B)
-            quiet = silent_experts(self.experts, gate_obs, keep, self.gate_threshold).to(self.device)
+            quiet = silent_experts(self.experts, gate_obs, keep, self.gate_threshold,
+                                   self.gate_closed_width).to(self.device)
             gated, silent = gate_weights(ref, quiet)
             fixed = gated if fixed is not None else None
         first: list = []

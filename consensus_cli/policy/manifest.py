@@ -8,11 +8,13 @@
      "sampler": {"kind": "ddim", "steps": 16}, "n_action_steps": 8,
      "action_stats": null | {"source": "demos.h5", "min": [...], "max": [...]},
      "prior": absent | {"path": "state.st", "sha256": "...", "strength": 1.0},
-     "gate_silent": absent | true, "gate_threshold": absent | number > 0}
+     "gate_silent": absent | true, "gate_threshold": absent | number > 0,
+     "gate_closed_width": absent | number > 0}
 
 `prior` (an extension, see composed.py) names a state-only expert whose prediction is divided out of
 the product of the experts. `gate_silent` (an extension, see composed.py) leaves an expert out of a
-chunk while all its own inputs are exactly zero (with `gate_threshold`: no larger in magnitude than it).
+chunk while all its own inputs are exactly zero (with `gate_threshold`: no larger in magnitude than it;
+with `gate_closed_width`, a tactile expert stays in while the gripper is closed below that width).
 """
 
 from __future__ import annotations
@@ -106,11 +108,13 @@ def write_manifest(path: str | os.PathLike, experts: Sequence[ExpertFile], *, we
                    router_path: str | os.PathLike | None = None, router_variant: str | None = None,
                    sampler: SamplerConfig = SamplerConfig("ddim", 16), n_action_steps: int = 8,
                    action_stats: dict | None = None, prior: ExpertFile | None = None,
-                   prior_strength: float = 1.0, gate_silent: bool = False, gate_threshold: float = 0.0) -> dict:
-    from consensus_cli.policy.composed import check_gate_threshold
+                   prior_strength: float = 1.0, gate_silent: bool = False, gate_threshold: float = 0.0,
+                   gate_closed_width: float = 0.0) -> dict:
+    from consensus_cli.policy.composed import check_gate_closed_width, check_gate_threshold
 
     path = Path(path)
     gate_threshold = check_gate_threshold(gate_threshold, gate_silent)
+    gate_closed_width = check_gate_closed_width(gate_closed_width, gate_silent)
     base = path.parent if str(path.parent) else Path(".")
     if (weights is None) == (router_path is None):
         raise ConsensusError("a manifest needs manual weights or a router file")
@@ -131,6 +135,8 @@ def write_manifest(path: str | os.PathLike, experts: Sequence[ExpertFile], *, we
         manifest["gate_silent"] = True
     if gate_threshold > 0:
         manifest["gate_threshold"] = gate_threshold
+    if gate_closed_width > 0:
+        manifest["gate_closed_width"] = gate_closed_width
     write_json_atomic(path, manifest)
     return manifest
 
@@ -190,7 +196,7 @@ def apply_action_stats(experts: Sequence[ExpertFile], stats: dict) -> None:
 
 
 def load_manifest_policy(path: str | os.PathLike, device: str = "cpu"):
-    from consensus_cli.policy.composed import ComposedPolicy, check_gate_threshold
+    from consensus_cli.policy.composed import ComposedPolicy, check_gate_closed_width, check_gate_threshold
     from consensus_cli.policy.router import load_router
 
     m = read_manifest(path)
@@ -208,16 +214,17 @@ def load_manifest_policy(path: str | os.PathLike, device: str = "cpu"):
     gate = m.get("gate_silent", False)
     if not isinstance(gate, bool):
         raise ConsensusError(f"manifest '{path}': 'gate_silent' must be true or false, got {gate!r}")
-    threshold = m.get("gate_threshold", 0.0)
-    if isinstance(threshold, bool) or not isinstance(threshold, (int, float)):
-        raise ConsensusError(f"manifest '{path}': 'gate_threshold' must be a number, got {threshold!r}")
-    try:
-        threshold = check_gate_threshold(threshold, gate)
-    except ConsensusError as e:
-        raise ConsensusError(f"manifest '{path}': {e}") from None
+    gate_kw = {}
+    for key, check in (("gate_threshold", check_gate_threshold), ("gate_closed_width", check_gate_closed_width)):
+        value = m.get(key, 0.0)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConsensusError(f"manifest '{path}': '{key}' must be a number, got {value!r}")
+        try:
+            gate_kw[key] = check(value, gate)
+        except ConsensusError as e:
+            raise ConsensusError(f"manifest '{path}': {e}") from None
     kw = dict(sampler=sampler, n_action_steps=m.get("n_action_steps"), device=device, manifest_path=Path(path),
-              prior=prior, prior_strength=strength if prior is not None else 1.0, gate_silent=gate,
-              gate_threshold=threshold)
+              prior=prior, prior_strength=strength if prior is not None else 1.0, gate_silent=gate, **gate_kw)
     if w.get("mode") == "manual":
         values, _ = normalize_weights(w["values"], len(experts))
         return ComposedPolicy(experts, weights=values, **kw)

@@ -26,7 +26,8 @@ from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.diffusion import NoiseSchedule, SamplerConfig
 from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import sha256_file
-from consensus_cli.policy.composed import (check_gate_threshold, check_prior, gate_weights, manual_subpolicy_weights,
+from consensus_cli.policy.composed import (check_gate_closed_width, check_gate_threshold, check_prior, gate_weights,
+                                           manual_subpolicy_weights,
                                           prior_corrected, silent_experts)
 from consensus_cli.policy.config import ExpertConfig
 from consensus_cli.policy.expert import ModalityExpert, to_tensors
@@ -43,7 +44,7 @@ class Consensus(nn.Module):
 
     def __init__(self, experts: Sequence[ModalityExpert], router: Router | None, fixed_weights: Sequence[float] | None = None,
                  prior: ModalityExpert | None = None, prior_strength: float = 1.0, gate_silent: bool = False,
-                 gate_threshold: float = 0.0):
+                 gate_threshold: float = 0.0, gate_closed_width: float = 0.0):
         super().__init__()
         self.experts = nn.ModuleList(experts)
         self.router = router
@@ -52,6 +53,7 @@ class Consensus(nn.Module):
         self.prior_c = 0.0 if prior is None else float(prior_strength) * (len(experts) - 1)
         self.gate_silent = bool(gate_silent)  # train under the silence gate the policy will sample with
         self.gate_threshold = check_gate_threshold(gate_threshold, self.gate_silent)
+        self.gate_closed_width = check_gate_closed_width(gate_closed_width, self.gate_silent)
 
     def losses(self, obs: dict, actions: torch.Tensor, gen: torch.Generator, draws: int = 1):
         """(L_composed, [sum_j L_ij per expert], mean consensus weight per expert).
@@ -70,7 +72,8 @@ class Consensus(nn.Module):
             w = [wi.to(a_k.device).expand(a_k.shape[0], -1) for wi in self.fixed]
         c: float | torch.Tensor = self.prior_c
         if self.gate_silent:
-            silent = silent_experts(self.experts, obs, threshold=self.gate_threshold).to(a_k.device)
+            silent = silent_experts(self.experts, obs, threshold=self.gate_threshold,
+                                    closed_width=self.gate_closed_width).to(a_k.device)
             w, gated = gate_weights(w, silent.repeat(draws, 1))
             if self.prior_c > 0:  # as the policy samples: c = strength x (experts left - 1), per window
                 c = self.prior_c * (1.0 - gated.sum(-1).view(-1, 1, 1).float() / (len(self.experts) - 1))
@@ -90,6 +93,7 @@ def train_router(expert_paths: Sequence[str | os.PathLike], data: str | os.PathL
                  *, variant: str = "modality", train_cfg: TrainConfig | None = None, console: Console | None = None,
                  show_progress: bool = True, hidden: int = 128, prior: ExpertFile | None = None,
                  prior_strength: float = 1.0, gate_silent: bool = False, gate_threshold: float = 0.0,
+                     gate_closed_width: float = 0.0,
                  camera_dropout: float = 0.0) -> tuple[list[ExpertFile], Router, TrainResult]:
     """Fit a router on frozen experts by minimizing MSE(sum_i w_i eps_i, noise) over the dataset
     (with a prior: the prior-corrected composition of policy/composed.py; with ``gate_silent``: the
@@ -101,6 +105,7 @@ def train_router(expert_paths: Sequence[str | os.PathLike], data: str | os.PathL
     router, result = fit_router(experts, data, router_out, variant=variant, train_cfg=tcfg, console=console,
                                 show_progress=show_progress, hidden=hidden, prior=prior, prior_strength=prior_strength,
                                 gate_silent=gate_silent, gate_threshold=gate_threshold,
+                                    gate_closed_width=gate_closed_width,
                                 camera_dropout=camera_dropout)
     return experts, router, result
 
@@ -109,6 +114,7 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
                variant: str = "modality", train_cfg: TrainConfig | None = None, console: Console | None = None,
                show_progress: bool = True, hidden: int = 128, prior: ExpertFile | None = None,
                prior_strength: float = 1.0, gate_silent: bool = False, gate_threshold: float = 0.0,
+                   gate_closed_width: float = 0.0,
                camera_dropout: float = 0.0) -> tuple[Router, TrainResult]:
     """`train_router` on experts already loaded."""
     tcfg = train_cfg or TrainConfig(steps=300)
@@ -128,7 +134,8 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
     if prior is not None:
         prior.expert.requires_grad_(False).eval()
     model = Consensus([ef.expert for ef in experts], router, prior=None if prior is None else prior.expert,
-                      prior_strength=prior_strength, gate_silent=gate_silent, gate_threshold=gate_threshold)
+                      prior_strength=prior_strength, gate_silent=gate_silent, gate_threshold=gate_threshold,
+                      gate_closed_width=gate_closed_width)
 
     class _RouterOnly(nn.Module):  # the trainer optimizes (and averages) the router alone
         def __init__(self):
@@ -152,7 +159,8 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
                                   splits.valid or splits.train, seed=tcfg.seed)
     result.extra["weight_spread"] = spread
     extra = {} if prior is None else {"prior": prior.path.name, "prior_sha256": prior.sha256, "prior_strength": prior_strength}
-    extra.update(options_set(gate_silent=gate_silent, gate_threshold=gate_threshold, camera_dropout=camera_dropout))
+    extra.update(options_set(gate_silent=gate_silent, gate_threshold=gate_threshold,
+                             gate_closed_width=gate_closed_width, camera_dropout=camera_dropout))
     save_router(router_out, ema_holder.router, experts, training_provenance(splits, tcfg, result, weight_spread=spread, **extra))
     return ema_holder.router, result
 
@@ -185,6 +193,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
                 console: Console | None = None, show_progress: bool = True,
                 init: Sequence[str | os.PathLike] | None = None,
                 state_fields: Sequence[str] | None = None, gate_silent: bool = False, gate_threshold: float = 0.0,
+                    gate_closed_width: float = 0.0,
                 camera_dropout: float = 0.0, resume: bool = False) -> tuple[Path, TrainResult]:
     """Train all experts and the router end to end; write one .st per expert, the router and the manifest.
 
@@ -238,7 +247,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
                                                variant))
          if router == "learned" else None)
     model = Consensus(experts, r, fixed_weights=None if r is not None else [1.0 / len(experts)] * len(experts),
-                      gate_silent=gate_silent, gate_threshold=gate_threshold)
+                      gate_silent=gate_silent, gate_threshold=gate_threshold, gate_closed_width=gate_closed_width)
 
     def loss_fn(m, batch, gen):
         obs = drop_cameras(batch["obs"], cameras, camera_dropout)[0] if m.training else batch["obs"]
@@ -252,6 +261,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     out_dir.mkdir(parents=True, exist_ok=True)
     extra = {"init": [{"path": ef.path.name, "sha256": ef.sha256} for ef in starts]} if starts else {}
     extra.update(options_set(noise_draws=tcfg.noise_draws, gate_silent=gate_silent, gate_threshold=gate_threshold,
+                             gate_closed_width=gate_closed_width,
                              camera_dropout=camera_dropout))
     prov = training_provenance(splits, tcfg, result, joint=True, expert_loss_weight=expert_loss_weight, router=router,
                                **extra)
@@ -266,11 +276,11 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
         save_router(rp, ema_model.router, files, prov)
         write_manifest(manifest, files, router_path=rp, router_variant=variant, sampler=sampler,
                        n_action_steps=experts[0].cfg.n_action_steps, gate_silent=gate_silent,
-                       gate_threshold=gate_threshold)
+                       gate_threshold=gate_threshold, gate_closed_width=gate_closed_width)
     else:
         write_manifest(manifest, files, weights=[1.0 / len(files)] * len(files), sampler=sampler,
                        n_action_steps=experts[0].cfg.n_action_steps, gate_silent=gate_silent,
-                       gate_threshold=gate_threshold)
+                       gate_threshold=gate_threshold, gate_closed_width=gate_closed_width)
     return manifest, result
 
 
