@@ -340,31 +340,20 @@ def test_silence_gate_round_trips_through_the_manifest(trained_split_experts, tm
     m.write_text(json.dumps(bad))
     with pytest.raises(ConsensusError, match="'gate_silent' must be true or false"):
         load_policy(m)
-    # the threshold: written only when set, read back, checked
+    # the threshold and the closed width: written only when set, read back, checked
     files = [load_expert(pa), load_expert(pb)]
-    write_manifest(m, files, weights=[0.5, 0.5], gate_silent=True)
-    assert "gate_threshold" not in json.loads(m.read_text()) and load_policy(m).gate_threshold == 0.0
-    write_manifest(m, files, weights=[0.5, 0.5], gate_silent=True, gate_threshold=0.5)
-    assert json.loads(m.read_text())["gate_threshold"] == 0.5 and load_policy(m).gate_threshold == 0.5
-    with pytest.raises(ConsensusError, match="add --gate-silent"):
-        write_manifest(tmp_path / "other.json", files, weights=[0.5, 0.5], gate_threshold=0.5)
-    assert not (tmp_path / "other.json").exists()
-    for value, msg in (("high", "must be a number"), (-1, "finite number >= 0")):
-        bad = json.loads(m.read_text())
-        bad["gate_threshold"] = value
-        m.write_text(json.dumps(bad))
-        with pytest.raises(ConsensusError, match=msg):
-            load_policy(m)
-    # the closed width, the same way
-    write_manifest(m, files, weights=[0.5, 0.5], gate_silent=True)
-    assert "gate_closed_width" not in json.loads(m.read_text()) and load_policy(m).gate_closed_width == 0.0
-    write_manifest(m, files, weights=[0.5, 0.5], gate_silent=True, gate_closed_width=0.005)
-    assert json.loads(m.read_text())["gate_closed_width"] == 0.005 and load_policy(m).gate_closed_width == 0.005
-    with pytest.raises(ConsensusError, match="add --gate-silent"):
-        write_manifest(tmp_path / "other.json", files, weights=[0.5, 0.5], gate_closed_width=0.005)
-    for value, msg in ((True, "must be a number"), (float("inf"), "finite number >= 0")):
-        bad = json.loads(m.read_text())
-        bad["gate_closed_width"] = value
-        m.write_text(json.dumps(bad))
-        with pytest.raises(ConsensusError, match=msg):
-            load_policy(m)
+    for key, value, bads in (("gate_threshold", 0.5, (("high", "must be a number"), (-1, "finite number >= 0"))),
+                             ("gate_closed_width", 0.005, ((True, "must be a number"), (float("inf"), "finite number >= 0")))):
+        write_manifest(m, files, weights=[0.5, 0.5], gate_silent=True)
+        assert key not in json.loads(m.read_text()) and getattr(load_policy(m), key) == 0.0
+        write_manifest(m, files, weights=[0.5, 0.5], gate_silent=True, **{key: value})
+        assert json.loads(m.read_text())[key] == value and getattr(load_policy(m), key) == value
+        with pytest.raises(ConsensusError, match="add --gate-silent"):
+            write_manifest(tmp_path / "other.json", files, weights=[0.5, 0.5], **{key: value})
+        assert not (tmp_path / "other.json").exists()
+        for bad_value, msg in bads:
+            bad = json.loads(m.read_text())
+            bad[key] = bad_value
+            m.write_text(json.dumps(bad))
+            with pytest.raises(ConsensusError, match=msg):
+                load_policy(m)
