@@ -25,11 +25,12 @@ from consensus_cli.errors import ConsensusError
 _W: dict = {}
 
 
-def _init(task: str, env_kwargs: dict, perturbations: tuple = (), fraction: float = 1.0) -> None:
+def _init(task: str, env_kwargs: dict, perturbations: tuple = (), fraction: float = 1.0, env=None) -> None:
+    """This process's env (made here unless given) and, for recovery demonstrations, its perturbed view."""
     from consensus_cli.sim import make_env
     from consensus_cli.sim.perturbations import apply_perturbations
 
-    _W["env"] = make_env(task, **env_kwargs)
+    _W["env"] = env if env is not None else make_env(task, **env_kwargs)
     _W["perturbed"] = apply_perturbations(_W["env"], list(perturbations)) if perturbations else None
     _W["fraction"] = fraction
 
@@ -79,7 +80,7 @@ class CollectResult:
 
 def collect_demos(task: str, episodes: int, seed: int = 0, *, workers: int = 1, env_kwargs: dict | None = None,
                   progress: Callable[[int, bool], None] | None = None, perturbations=None,
-                  perturb_fraction: float = 1.0) -> CollectResult:
+                  perturb_fraction: float = 0.25) -> CollectResult:
     """Run the scripted expert until `episodes` successful demonstrations exist; with ``perturbations``,
     ``perturb_fraction`` of the seeds run under them (recovery demonstrations)."""
     from consensus_cli.data.dataset import Episode
@@ -107,9 +108,7 @@ def collect_demos(task: str, episodes: int, seed: int = 0, *, workers: int = 1, 
             pool = mp.get_context("spawn").Pool(workers, initializer=_init,
                                                 initargs=(task, env_kwargs, tuple(specs), perturb_fraction))
         else:
-            from consensus_cli.sim.perturbations import apply_perturbations
-
-            _W.update(env=env, perturbed=apply_perturbations(env, specs) if specs else None, fraction=perturb_fraction)
+            _init(task, env_kwargs, tuple(specs), perturb_fraction, env=env)
         while len(kept) < episodes and len(tried) < max_tries:
             need = episodes - len(kept)
             batch = list(range(next_seed, next_seed + min(need, max_tries - len(tried))))
