@@ -276,7 +276,8 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
     c = recipe.collect
     section = {"task": recipe.task, **dataclasses.asdict(c), "workers": None}
     if not c.perturb:  # without recovery demonstrations the key is what it was before they existed
-        section.pop("perturb"), section.pop("perturb_fraction")
+        for key in ("perturb", "perturb_fraction"):
+            del section[key]
     steps.append(Step("collect", "collect", section, [], [DATA],
                       _collect, dict(task=recipe.task, episodes=c.episodes, seed=c.seed, workers=c.workers,
                                      env=c.env, valid_fraction=c.valid_fraction, perturb=list(c.perturb),

@@ -280,9 +280,9 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     try:
         from consensus_cli.sim.collect import check_collect_perturbations
 
-        check_collect_perturbations(collect.perturb, collect.perturb_fraction)
+        check_collect_perturbations(collect.perturb, collect.perturb_fraction, fraction_name="perturb_fraction")
     except ConsensusError as e:
-        raise ConsensusError(f"collect.perturb: {str(e).replace('--perturb-fraction', 'perturb_fraction')}") from None
+        raise ConsensusError(f"collect.perturb: {e}") from None
 
     if not isinstance(doc["train"], list) or not doc["train"]:
         raise ConsensusError("train: give at least one [[train]] entry")

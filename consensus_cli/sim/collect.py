@@ -54,15 +54,16 @@ def _run(seed: int) -> dict:
     return out
 
 
-def check_collect_perturbations(perturbations, fraction: float) -> list[str]:
-    """The recovery-demonstration specs, validated (parsed like rollout's ``-p``); returns them as given."""
+def check_collect_perturbations(perturbations, fraction: float, fraction_name: str = "--perturb-fraction") -> list[str]:
+    """The recovery-demonstration specs, validated (parsed like rollout's ``-p``); returns them as given.
+    ``fraction_name`` names the fraction in the message (a recipe calls it ``perturb_fraction``)."""
     from consensus_cli.sim.perturbations import parse_perturbations
 
     specs = [str(s) for s in (perturbations or ())]
     if not specs:
         return []
     if not 0.0 < fraction <= 1.0:
-        raise ConsensusError(f"--perturb-fraction must be in (0, 1], got {fraction}")
+        raise ConsensusError(f"{fraction_name} must be in (0, 1], got {fraction}")
     for pz in parse_perturbations(specs):
         if pz.kind == "reposition":
             raise ConsensusError("--perturb reposition carries the robot from one episode into the next, but "
