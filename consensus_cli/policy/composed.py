@@ -54,6 +54,7 @@ from consensus_cli.diffusion import SamplerConfig, sample
 from consensus_cli.errors import ConsensusError
 from consensus_cli.policy.expert import ModalityExpert, to_tensors
 from consensus_cli.policy.expert_file import ExpertFile, load_expert
+from consensus_cli.policy.modalities import MODALITIES
 
 # perturbation hook used by the importance analysis: (obs key, normalized input) -> perturbed input
 InputTransform = Callable[[str, Tensor], Tensor]
@@ -122,9 +123,9 @@ def silent_experts(experts: Sequence[ModalityExpert], obs: dict, keep: Sequence[
                    threshold: float = 0.0, closed_width: float = 0.0) -> Tensor:
     """(B, N) bool: expert i reads only exact zeros (with ``threshold``: magnitudes <= threshold) in its own
     inputs (robot state aside) over sample b's observation window. ``obs`` holds raw observations (arrays or
-    tensors); experts not kept are never silent. With ``closed_width``, a tactile expert is never silent
-    while the gripper's width in the window's last robot state is below it: pads that read nothing in a
-    closed grip say the grasp is empty."""
+    tensors); experts not kept are never silent. With ``closed_width``, an expert of a modality that senses
+    the grasp (``Modality.senses_grasp``: tactile) is never silent while the gripper's width in the window's
+    last robot state is below it: pads that read nothing in a closed grip say the grasp is empty."""
     B = len(next(iter(obs.values())))
     out = torch.zeros(B, len(experts), dtype=torch.bool)
     closed = None
@@ -137,7 +138,7 @@ def silent_experts(experts: Sequence[ModalityExpert], obs: dict, keep: Sequence[
             raw = [torch.as_tensor(obs[k]).reshape(B, -1) for k in own]  # any dtype (uint8 images)
             quiet = [x.eq(0).all(1) if threshold <= 0 else x.float().abs().le(threshold).all(1) for x in raw]
             out[:, i] = torch.stack(quiet).all(0).cpu()
-            if closed is not None and e.cfg.modality == "tactile":
+            if closed is not None and getattr(MODALITIES.get(e.cfg.modality), "senses_grasp", False):
                 out[:, i] &= ~closed
     return out
 

@@ -52,6 +52,7 @@ class Modality:
     views: tuple[str, ...] = ("a", "b")
     uses_stats: bool = False  # whether min-max stats of this modality's keys are needed
     keyless: bool = False  # reads no keys of its own (the robot-state expert)
+    senses_grasp: bool = False  # reads contact in the grip: silence while the gripper is closed means empty
 
     def owns(self, key: str) -> bool:
         return key_kind(key) == self.name
@@ -127,6 +128,7 @@ class _TactileView(nn.Module):
 class Tactile(Modality):
     name = "tactile"
     views = ("coarse", "fine")
+    senses_grasp = True
 
     def normalize(self, x, norm):
         return x.float()  # pressures are already in [0, 1]
