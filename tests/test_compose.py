@@ -11,7 +11,7 @@ from conftest import latent_batch
 from consensus_cli.data.normalize import MinMaxNormalizer
 from consensus_cli.diffusion import NoiseSchedule, SamplerConfig
 from consensus_cli.errors import ConsensusError
-from consensus_cli.policy.composed import ComposedPolicy, load_policy
+from consensus_cli.policy.composed import ComposedPolicy, SilenceGate, load_policy
 from consensus_cli.policy.config import ExpertConfig
 from consensus_cli.policy.expert_file import ExpertFile, load_expert
 from consensus_cli.policy.manifest import check_compatible, normalize_weights, write_manifest
@@ -221,8 +221,9 @@ def _gated_pair(gate: bool, prior: bool = False, threshold: float = 0.0) -> Comp
     from pathlib import Path
     files = [ExpertFile(expert=GaussianExpert(mu, 0.2, key=k), path=Path(f"{k}.st"), sha256=k)
              for mu, k in ((-0.2, "features_x"), (0.3, "features_y"))]
-    return ComposedPolicy(files, weights=[0.5, 0.5], sampler=SamplerConfig("ddpm"), gate_silent=gate,
-                          prior=_gaussian_prior(0.2, 0.2) if prior else None, gate_threshold=threshold)
+    return ComposedPolicy(files, weights=[0.5, 0.5], sampler=SamplerConfig("ddpm"),
+                          gate=SilenceGate.from_options(gate, threshold),
+                          prior=_gaussian_prior(0.2, 0.2) if prior else None)
 
 
 def _half_silent(B: int, x_silent: bool = False) -> dict:
@@ -292,20 +293,21 @@ def test_silence_gate_keeps_touch_in_while_the_gripper_is_closed():
     obs = {"features_x": np.ones((B, 2, 1), np.float32), "tactile_y": np.zeros((B, 2, 1), np.float32),
            "robot_state": state}
     gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
-    kw = dict(weights=[0.5, 0.5], sampler=SamplerConfig("ddpm"), gate_silent=True)
-    res = ComposedPolicy(files, gate_closed_width=0.005, **kw).predict_chunk(obs, generator=gen())
+    kw = dict(weights=[0.5, 0.5], sampler=SamplerConfig("ddpm"))
+    closed = SilenceGate.from_options(True, closed_width=0.005)
+    res = ComposedPolicy(files, gate=closed, **kw).predict_chunk(obs, generator=gen())
     np.testing.assert_allclose(res.weights[: B // 2], [[0.5, 0.5]] * (B // 2), atol=1e-6)
     np.testing.assert_allclose(res.weights[B // 2:], [[1.0, 0.0]] * (B // 2), atol=1e-6)
-    res = ComposedPolicy(files, **kw).predict_chunk(obs, generator=gen())  # off: gated whatever the grip
+    res = ComposedPolicy(files, gate=SilenceGate(), **kw).predict_chunk(obs, generator=gen())  # off: gated whatever the grip
     np.testing.assert_allclose(res.weights, [[1.0, 0.0]] * B, atol=1e-6)
     obs["features_x"][:] = 0.0  # a silent non-tactile expert is gated even in a closed grip
-    res = ComposedPolicy(files, gate_closed_width=0.005, **kw).predict_chunk(obs, generator=gen())
+    res = ComposedPolicy(files, gate=closed, **kw).predict_chunk(obs, generator=gen())
     np.testing.assert_allclose(res.weights[: B // 2], [[0.0, 1.0]] * (B // 2), atol=1e-6)
     for bad, msg in ((-0.01, "finite number >= 0"), (float("nan"), "finite number >= 0")):
         with pytest.raises(ConsensusError, match=msg):
-            ComposedPolicy(files, gate_closed_width=bad, **kw)
+            SilenceGate.from_options(True, closed_width=bad)
     with pytest.raises(ConsensusError, match="add --gate-silent"):
-        ComposedPolicy(files, weights=[0.5, 0.5], gate_closed_width=0.005)
+        SilenceGate.from_options(False, closed_width=0.005)
 
 
 def test_silence_gate_sees_noise_added_to_the_normalized_input():
@@ -333,7 +335,7 @@ def test_silence_gate_round_trips_through_the_manifest(trained_split_experts, tm
     m = tmp_path / "policy.json"
     write_manifest(m, [load_expert(pa), load_expert(pb)], weights=[0.5, 0.5])
     assert "gate_silent" not in json.loads(m.read_text()) and not load_policy(m).gate_silent
-    write_manifest(m, [load_expert(pa), load_expert(pb)], weights=[0.5, 0.5], gate_silent=True)
+    write_manifest(m, [load_expert(pa), load_expert(pb)], weights=[0.5, 0.5], gate=SilenceGate())
     assert json.loads(m.read_text())["gate_silent"] is True and load_policy(m).gate_silent
     bad = json.loads(m.read_text())
     bad["gate_silent"] = "yes"
@@ -342,14 +344,16 @@ def test_silence_gate_round_trips_through_the_manifest(trained_split_experts, tm
         load_policy(m)
     # the threshold and the closed width: written only when set, read back, checked
     files = [load_expert(pa), load_expert(pb)]
-    for key, value, bads in (("gate_threshold", 0.5, (("high", "must be a number"), (-1, "finite number >= 0"))),
-                             ("gate_closed_width", 0.005, ((True, "must be a number"), (float("inf"), "finite number >= 0")))):
-        write_manifest(m, files, weights=[0.5, 0.5], gate_silent=True)
+    for key, option, value, bads in (
+            ("gate_threshold", "threshold", 0.5, (("high", "must be a number"), (-1, "finite number >= 0"))),
+            ("gate_closed_width", "closed_width", 0.005, ((True, "must be a number"), (float("inf"), "finite number >= 0")))):
+        write_manifest(m, files, weights=[0.5, 0.5], gate=SilenceGate())
         assert key not in json.loads(m.read_text()) and getattr(load_policy(m), key) == 0.0
-        write_manifest(m, files, weights=[0.5, 0.5], gate_silent=True, **{key: value})
+        write_manifest(m, files, weights=[0.5, 0.5], gate=SilenceGate.from_options(True, **{option: value}))
         assert json.loads(m.read_text())[key] == value and getattr(load_policy(m), key) == value
         with pytest.raises(ConsensusError, match="add --gate-silent"):
-            write_manifest(tmp_path / "other.json", files, weights=[0.5, 0.5], **{key: value})
+            write_manifest(tmp_path / "other.json", files, weights=[0.5, 0.5],
+                           gate=SilenceGate.from_options(False, **{option: value}))
         assert not (tmp_path / "other.json").exists()
         for bad_value, msg in bads:
             bad = json.loads(m.read_text())

@@ -14,7 +14,7 @@ from consensus_cli.policy.config import ExpertConfig
 from consensus_cli.policy.expert import ModalityExpert
 from consensus_cli.policy.expert_file import ExpertFile
 from consensus_cli.errors import ConsensusError
-from consensus_cli.policy.composed import load_policy
+from consensus_cli.policy.composed import SilenceGate, load_policy
 from consensus_cli.policy.expert_file import load_expert
 from consensus_cli.policy.router import Router, load_router
 from consensus_cli.training.train_composed import fit_router
@@ -271,7 +271,7 @@ def test_composed_loss_with_noise_draws_is_the_mean_over_draws(regime_setup):
 
 
 def test_composed_loss_under_the_silence_gate_leaves_silent_experts_out(regime_setup):
-    """Consensus(gate_silent=True): on windows where features_b reads only zeros the composed loss is expert a's
+    """Consensus(gate=SilenceGate()): on windows where features_b reads only zeros the composed loss is expert a's
     own loss (b's weight gated to zero, a's renormalized to one); where b reads something, nothing changes."""
     from consensus_cli.data.dataset import DemoDataset
     from consensus_cli.data.sampler import WindowSampler
@@ -288,14 +288,14 @@ def test_composed_loss_under_the_silence_gate_leaves_silent_experts_out(regime_s
     def loss(model, o):
         return model.losses(o, actions, torch.Generator().manual_seed(5), draws=2)
 
-    ungated, gated = Consensus(models, router.eval()), Consensus(models, router.eval(), gate_silent=True)
+    ungated, gated = Consensus(models, router.eval()), Consensus(models, router.eval(), gate=SilenceGate())
     torch.testing.assert_close(loss(gated, obs)[0], loss(ungated, obs)[0])
     silent = dict(obs, features_b=torch.zeros_like(obs["features_b"]))
     composed, _, mean_w = loss(gated, silent)
     alone = Consensus(models[:1], None, fixed_weights=[1.0])
     torch.testing.assert_close(composed, loss(alone, obs)[0])
     torch.testing.assert_close(mean_w, torch.tensor([1.0, 0.0]))
-    equal = [Consensus(models, None, fixed_weights=[0.5, 0.5], gate_silent=g) for g in (False, True)]
+    equal = [Consensus(models, None, fixed_weights=[0.5, 0.5], gate=g) for g in (None, SilenceGate())]
     torch.testing.assert_close(loss(equal[1], silent)[0], composed)  # fixed weights are gated too
     assert float(loss(equal[0], silent)[0]) > 10 * float(composed)  # without the gate, b's z = 0 pulls the sum off
 
@@ -304,7 +304,7 @@ def test_composed_loss_under_the_silence_gate_leaves_silent_experts_out(regime_s
             return self.eps_subpolicies(a_k, k, conds)[0] + 1.0
 
     prior = Prior("features_b")
-    with_prior = Consensus(models, router.eval(), prior=prior, gate_silent=True)
+    with_prior = Consensus(models, router.eval(), prior=prior, gate=SilenceGate())
     torch.testing.assert_close(loss(with_prior, silent)[0], composed)
     assert float(loss(with_prior, obs)[0]) > 10 * float(composed)  # both in: c = 1 and the prior is divided out
 

@@ -59,7 +59,7 @@ def compose_cmd(
     device: str = typer.Option("cpu"),
     quiet: bool = typer.Option(False, "--quiet"),
 ):
-    from consensus_cli.policy.composed import check_gate_closed_width, check_gate_threshold, check_prior
+    from consensus_cli.policy.composed import SilenceGate, check_prior
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.policy.manifest import check_compatible, normalize_weights, parse_weights, write_manifest
     from consensus_cli.training.train_expert import read_action_stats
@@ -68,8 +68,7 @@ def compose_cmd(
         raise ConsensusError("give exactly one of --weights (e.g. 0.5,0.5 or equal) and --router (learned or a file)")
     if camera_dropout and router != "learned":
         raise ConsensusError("--camera-dropout is a router-training option: use it with --router learned")
-    check_gate_threshold(gate_threshold, gate_silent)
-    check_gate_closed_width(gate_closed_width, gate_silent)
+    gate = SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width)
     smp = _sampler(sampler, sampler_steps, eta)
     stats = None
     if action_stats is not None:
@@ -84,7 +83,7 @@ def compose_cmd(
     for note in check_compatible(files + ([prior_file] if prior_file else []), stats):
         out.print(f"[yellow]note:[/yellow] {note}")
     pkw = dict(prior=prior_file, prior_strength=prior_strength)
-    gkw = dict(gate_silent=gate_silent, gate_threshold=gate_threshold, gate_closed_width=gate_closed_width)
+    gkw = dict(gate=gate)
     if weights is not None:
         values, changed = normalize_weights(parse_weights(weights, len(files)), len(files))
         if changed:
@@ -121,9 +120,8 @@ def compose_cmd(
         desc = f"router {router_path} ({meta.get('variant')})"
     if prior_file is not None:
         desc += f"; prior {prior} at strength {prior_strength:g}"
-    if gate_silent:
-        desc += "; silent experts gated out" + (f" (threshold {gate_threshold:g})" if gate_threshold else "")
-        desc += f"; touch kept in below {gate_closed_width:g} m of opening" if gate_closed_width else ""
+    if gate is not None:
+        desc += "; " + gate.describe()
     out.print(f"wrote {out_path}: {len(files)} experts ({', '.join(f.modality for f in files)}), {desc}")
     next_step(f"consensus rollout {out_path}   |   consensus importance {out_path} --noise-sigma 0.1")
 
@@ -163,8 +161,10 @@ def train_cmd(
                                          "rate, as train-expert --camera-dropout. Extension."),
     quiet: bool = typer.Option(False, "--quiet"),
 ):
+    from consensus_cli.policy.composed import SilenceGate
     from consensus_cli.training.train_composed import train_joint
 
+    gate = SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width)
     if steps is None and epochs is None:
         steps = 600
     tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
@@ -174,8 +174,7 @@ def train_cmd(
                                    views=views, train_cfg=tcfg, sampler=_sampler(sampler, sampler_steps, eta),
                                    console=console, show_progress=not quiet,
                                    init=parse_csv(init) if init is not None else None,
-                                   state_fields=parse_csv(state_fields) or None, gate_silent=gate_silent,
-                                   gate_threshold=gate_threshold, gate_closed_width=gate_closed_width,
+                                   state_fields=parse_csv(state_fields) or None, gate=gate,
                                    camera_dropout=camera_dropout)
     out.print(f"wrote {out_dir}/: one .st per expert, {'policy.router.st, ' if router == 'learned' else ''}{manifest.name} "
               f"({result.steps} steps, val loss {result.val_loss:.4f})")

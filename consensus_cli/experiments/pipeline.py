@@ -132,6 +132,7 @@ def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: in
             seed: int, prior: str = "", prior_strength: float = 1.0, gate_silent: bool = False,
             gate_threshold: float = 0.0, gate_closed_width: float = 0.0, camera_dropout: float = 0.0,
             show_progress: bool = False) -> dict:
+    from consensus_cli.policy.composed import SilenceGate
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.training.train_composed import train_router
 
@@ -139,8 +140,8 @@ def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: in
     pf = load_expert(out / "experts" / f"{prior}.st") if prior else None
     _, _, res = train_router(paths, out / DATA, out / "policies" / f"{name}.router.st", variant=variant,
                              train_cfg=_train_cfg(steps, batch_size, lr, seed), show_progress=show_progress,
-                             prior=pf, prior_strength=prior_strength, gate_silent=gate_silent,
-                             gate_threshold=gate_threshold, gate_closed_width=gate_closed_width,
+                             prior=pf, prior_strength=prior_strength,
+                             gate=SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width),
                              camera_dropout=camera_dropout)
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss,
             "weights": res.history[-1].get("weights") if res.history else None,
@@ -154,6 +155,7 @@ def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant:
            gate_closed_width: float = 0.0, camera_dropout: float = 0.0, show_progress: bool = False,
            resume_key: str = "") -> dict:
     from consensus_cli.diffusion import SamplerConfig
+    from consensus_cli.policy.composed import SilenceGate
     from consensus_cli.training.train_composed import train_joint
 
     d = out / "policies" / name
@@ -163,8 +165,8 @@ def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant:
                          train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws),
                          sampler=SamplerConfig(sampler, sampler_steps, eta), show_progress=show_progress,
                          init=[out / f for f in init] if init else None, state_fields=state_fields,
-                         gate_silent=gate_silent, gate_threshold=gate_threshold,
-                         gate_closed_width=gate_closed_width, camera_dropout=camera_dropout, resume=resume)
+                         gate=SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width),
+                         camera_dropout=camera_dropout, resume=resume)
     _finished(d / "train.state")
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss, "resumed": resume}
 
@@ -174,6 +176,7 @@ def _compose(out: Path, *, name: str, experts: list[str], weights: list[float] |
              prior: str | None = None, prior_strength: float = 1.0, gate_silent: bool = False,
              gate_threshold: float = 0.0, gate_closed_width: float = 0.0) -> dict:
     from consensus_cli.diffusion import SamplerConfig
+    from consensus_cli.policy.composed import SilenceGate
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.policy.manifest import check_compatible, normalize_weights, write_manifest
 
@@ -182,8 +185,8 @@ def _compose(out: Path, *, name: str, experts: list[str], weights: list[float] |
     check_compatible(files + ([pf] if pf else []))
     smp = SamplerConfig(sampler, sampler_steps, eta)
     path = out / "policies" / f"{name}.json"
-    pkw = dict(prior=pf, prior_strength=prior_strength, gate_silent=gate_silent, gate_threshold=gate_threshold,
-               gate_closed_width=gate_closed_width)
+    pkw = dict(prior=pf, prior_strength=prior_strength,
+               gate=SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width))
     if router is None:
         values, _ = normalize_weights(weights, len(files))
         write_manifest(path, files, weights=values, sampler=smp, n_action_steps=n_action_steps, **pkw)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from consensus_cli.experiments.recipe import PolicySpec, Recipe, TargetSpec
 from consensus_cli.fileio import atomic_path, write_text_atomic
+from consensus_cli.policy.composed import SilenceGate
 
 
 def result_path(policy: str, condition: str | None = None) -> str:
@@ -38,9 +39,8 @@ def describe(p: PolicySpec, recipe: Recipe) -> str:
         return f"{t.modality} expert (K={t.K})"
 
     prior = f", state prior divided out (strength {p.prior_strength:g})" if p.prior else ""
-    prior += ", silent experts gated out" if p.gate_silent else ""
-    prior += f" (threshold {p.gate_threshold:g})" if p.gate_silent and p.gate_threshold else ""
-    prior += f", touch kept in below {p.gate_closed_width:g} m of opening" if p.gate_silent and p.gate_closed_width else ""
+    gate = SilenceGate.from_options(p.gate_silent, p.gate_threshold, p.gate_closed_width)
+    prior += ", " + gate.describe() if gate is not None else ""
     if p.kind == "expert":
         return tr(p.expert) + " alone"
     if p.kind == "manual":

@@ -107,16 +107,44 @@ def _check_gate_option(value: float, gate_silent: bool, flag: str, what: str, un
     return v
 
 
-def check_gate_threshold(threshold: float, gate_silent: bool) -> float:
-    """The silence gate's threshold, validated: a finite number >= 0, and above 0 only with the gate on."""
-    return _check_gate_option(threshold, gate_silent, "--gate-threshold", "the silence gate's threshold",
-                              "raw input units; tactile pads read [0, 1]")
+@dataclass(frozen=True)
+class SilenceGate:
+    """The silence gate's settings (an extension, see the module docstring): ``threshold`` in raw input units
+    (0: exactly zero), ``closed_width`` in metres of gripper opening (0: off). A policy or a training run
+    without the gate holds None; build one from the command-line options with :meth:`from_options`."""
+
+    threshold: float = 0.0
+    closed_width: float = 0.0
+
+    @classmethod
+    def from_options(cls, gate_silent: bool, threshold: float = 0.0, closed_width: float = 0.0) -> "SilenceGate | None":
+        """The gate asked for, validated; None without ``gate_silent`` (then its options must stay unset)."""
+        t = _check_gate_option(threshold, gate_silent, "--gate-threshold", "the silence gate's threshold",
+                               "raw input units; tactile pads read [0, 1]")
+        w = _check_gate_option(closed_width, gate_silent, "--gate-closed-width", "when the gate keeps touch in",
+                               "metres of gripper opening; 0: off")
+        return cls(t, w) if gate_silent else None
+
+    def options(self) -> dict:
+        """What manifests and provenance record: the gate, and each setting only when set."""
+        out: dict = {"gate_silent": True}
+        if self.threshold > 0:
+            out["gate_threshold"] = self.threshold
+        if self.closed_width > 0:
+            out["gate_closed_width"] = self.closed_width
+        return out
+
+    def silent(self, experts: Sequence[ModalityExpert], obs: dict, keep: Sequence[bool] | None = None) -> Tensor:
+        return silent_experts(experts, obs, keep, self.threshold, self.closed_width)
+
+    def describe(self) -> str:
+        out = "silent experts gated out" + (f" (threshold {self.threshold:g})" if self.threshold else "")
+        return out + (f", touch kept in below {self.closed_width:g} m of opening" if self.closed_width else "")
 
 
-def check_gate_closed_width(width: float, gate_silent: bool) -> float:
-    """The gripper width (m) below which the gate keeps tactile experts in, validated like the threshold."""
-    return _check_gate_option(width, gate_silent, "--gate-closed-width", "when the gate keeps touch in",
-                              "metres of gripper opening; 0: off")
+def gate_options(gate: SilenceGate | None) -> dict:
+    """``gate.options()``, or nothing without a gate."""
+    return gate.options() if gate is not None else {}
 
 
 def silent_experts(experts: Sequence[ModalityExpert], obs: dict, keep: Sequence[bool] | None = None,
@@ -158,8 +186,7 @@ class ComposedPolicy:
     def __init__(self, experts: Sequence[ExpertFile], weights: Sequence[float] | None = None, router=None,
                  sampler: SamplerConfig = SamplerConfig("ddim", 16), n_action_steps: int | None = None,
                  device: str = "cpu", manifest_path: Path | None = None, prior: ExpertFile | None = None,
-                 prior_strength: float = 1.0, gate_silent: bool = False, gate_threshold: float = 0.0,
-                 gate_closed_width: float = 0.0):
+                 prior_strength: float = 1.0, gate: SilenceGate | None = None):
         if not experts:
             raise ConsensusError("a composed policy needs at least one expert")
         if (weights is None) == (router is None):
@@ -180,9 +207,7 @@ class ComposedPolicy:
         check_prior(prior, prior_strength)
         self.prior = None if prior is None else prior.expert
         self.prior_strength = float(prior_strength)
-        self.gate_silent = bool(gate_silent)
-        self.gate_threshold = check_gate_threshold(gate_threshold, self.gate_silent)
-        self.gate_closed_width = check_gate_closed_width(gate_closed_width, self.gate_silent)
+        self.gate = gate
         self.sampler = sampler
         self.device = device
         self.manifest_path = manifest_path
@@ -207,6 +232,18 @@ class ComposedPolicy:
         return load_manifest_policy(path, device)
 
     # --- consensus weights --------------------------------------------------------------------------
+    @property
+    def gate_silent(self) -> bool:
+        return self.gate is not None
+
+    @property
+    def gate_threshold(self) -> float:
+        return self.gate.threshold if self.gate is not None else 0.0
+
+    @property
+    def gate_closed_width(self) -> float:
+        return self.gate.closed_width if self.gate is not None else 0.0
+
     def available(self, obs_keys: set[str]) -> list[bool]:
         """Expert i is usable when all its keys are present and its modality is not flagged failed."""
         return [all(k in obs_keys for k in e.obs_keys) and not (set(e.cfg.modalities) & self.failed)
@@ -253,11 +290,10 @@ class ComposedPolicy:
         timestep_router = self.router is not None and self.router.per_step
         fixed = None if timestep_router else self._subpolicy_weights(embeddings, keep, None, B)
         silent = None
-        if self.gate_silent:  # the gate, fixed per chunk: silent experts, where an expert with weight is left
+        if self.gate is not None:  # the gate, fixed per chunk: silent experts, where an expert with weight is left
             ref = fixed if fixed is not None else self._subpolicy_weights(
                 embeddings, keep, torch.zeros(B, dtype=torch.long, device=self.device), B)
-            quiet = silent_experts(self.experts, gate_obs, keep, self.gate_threshold,
-                                   self.gate_closed_width).to(self.device)
+            quiet = self.gate.silent(self.experts, gate_obs, keep).to(self.device)
             gated, silent = gate_weights(ref, quiet)
             fixed = gated if fixed is not None else None
         first: list = []

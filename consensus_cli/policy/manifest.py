@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 import torch
@@ -30,6 +30,9 @@ import torch
 from consensus_cli.diffusion import SamplerConfig
 from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import sha256_file, write_json_atomic
+
+if TYPE_CHECKING:
+    from consensus_cli.policy.composed import SilenceGate
 from consensus_cli.policy.expert_file import ExpertFile, load_expert
 
 MANIFEST_KIND = "consensus-manifest"
@@ -108,13 +111,10 @@ def write_manifest(path: str | os.PathLike, experts: Sequence[ExpertFile], *, we
                    router_path: str | os.PathLike | None = None, router_variant: str | None = None,
                    sampler: SamplerConfig = SamplerConfig("ddim", 16), n_action_steps: int = 8,
                    action_stats: dict | None = None, prior: ExpertFile | None = None,
-                   prior_strength: float = 1.0, gate_silent: bool = False, gate_threshold: float = 0.0,
-                   gate_closed_width: float = 0.0) -> dict:
-    from consensus_cli.policy.composed import check_gate_closed_width, check_gate_threshold
+                   prior_strength: float = 1.0, gate: SilenceGate | None = None) -> dict:
+    from consensus_cli.policy.composed import gate_options
 
     path = Path(path)
-    gate_threshold = check_gate_threshold(gate_threshold, gate_silent)
-    gate_closed_width = check_gate_closed_width(gate_closed_width, gate_silent)
     base = path.parent if str(path.parent) else Path(".")
     if (weights is None) == (router_path is None):
         raise ConsensusError("a manifest needs manual weights or a router file")
@@ -131,12 +131,7 @@ def write_manifest(path: str | os.PathLike, experts: Sequence[ExpertFile], *, we
     }
     if prior is not None:
         manifest["prior"] = {"path": _rel(prior.path, base), "sha256": prior.sha256, "strength": float(prior_strength)}
-    if gate_silent:
-        manifest["gate_silent"] = True
-    if gate_threshold > 0:
-        manifest["gate_threshold"] = gate_threshold
-    if gate_closed_width > 0:
-        manifest["gate_closed_width"] = gate_closed_width
+    manifest.update(gate_options(gate))
     write_json_atomic(path, manifest)
     return manifest
 
@@ -196,7 +191,7 @@ def apply_action_stats(experts: Sequence[ExpertFile], stats: dict) -> None:
 
 
 def load_manifest_policy(path: str | os.PathLike, device: str = "cpu"):
-    from consensus_cli.policy.composed import ComposedPolicy, check_gate_closed_width, check_gate_threshold
+    from consensus_cli.policy.composed import ComposedPolicy, SilenceGate
     from consensus_cli.policy.router import load_router
 
     m = read_manifest(path)
@@ -214,17 +209,16 @@ def load_manifest_policy(path: str | os.PathLike, device: str = "cpu"):
     gate = m.get("gate_silent", False)
     if not isinstance(gate, bool):
         raise ConsensusError(f"manifest '{path}': 'gate_silent' must be true or false, got {gate!r}")
-    gate_kw = {}
-    for key, check in (("gate_threshold", check_gate_threshold), ("gate_closed_width", check_gate_closed_width)):
-        value = m.get(key, 0.0)
+    settings = {key: m.get(key, 0.0) for key in ("gate_threshold", "gate_closed_width")}
+    for key, value in settings.items():
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConsensusError(f"manifest '{path}': '{key}' must be a number, got {value!r}")
-        try:
-            gate_kw[key] = check(value, gate)
-        except ConsensusError as e:
-            raise ConsensusError(f"manifest '{path}': {e}") from None
+    try:
+        gate = SilenceGate.from_options(gate, settings["gate_threshold"], settings["gate_closed_width"])
+    except ConsensusError as e:
+        raise ConsensusError(f"manifest '{path}': {e}") from None
     kw = dict(sampler=sampler, n_action_steps=m.get("n_action_steps"), device=device, manifest_path=Path(path),
-              prior=prior, prior_strength=strength if prior is not None else 1.0, gate_silent=gate, **gate_kw)
+              prior=prior, prior_strength=strength if prior is not None else 1.0, gate=gate)
     if w.get("mode") == "manual":
         values, _ = normalize_weights(w["values"], len(experts))
         return ComposedPolicy(experts, weights=values, **kw)

@@ -26,9 +26,8 @@ from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.diffusion import NoiseSchedule, SamplerConfig
 from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import sha256_file
-from consensus_cli.policy.composed import (check_gate_closed_width, check_gate_threshold, check_prior, gate_weights,
-                                           manual_subpolicy_weights,
-                                          prior_corrected, silent_experts)
+from consensus_cli.policy.composed import (SilenceGate, check_prior, gate_options, gate_weights,
+                                          manual_subpolicy_weights, prior_corrected)
 from consensus_cli.policy.config import ExpertConfig
 from consensus_cli.policy.expert import ModalityExpert, to_tensors
 from consensus_cli.policy.expert_file import ExpertFile, load_expert, save_expert
@@ -43,17 +42,14 @@ class Consensus(nn.Module):
     """Experts + router (or fixed weights) as one module, for training on the composed loss."""
 
     def __init__(self, experts: Sequence[ModalityExpert], router: Router | None, fixed_weights: Sequence[float] | None = None,
-                 prior: ModalityExpert | None = None, prior_strength: float = 1.0, gate_silent: bool = False,
-                 gate_threshold: float = 0.0, gate_closed_width: float = 0.0):
+                 prior: ModalityExpert | None = None, prior_strength: float = 1.0, gate: SilenceGate | None = None):
         super().__init__()
         self.experts = nn.ModuleList(experts)
         self.router = router
         self.fixed = None if fixed_weights is None else manual_subpolicy_weights(fixed_weights, experts)
         self.prior = prior  # frozen state expert divided out of the product (see policy/composed.py)
         self.prior_c = 0.0 if prior is None else float(prior_strength) * (len(experts) - 1)
-        self.gate_silent = bool(gate_silent)  # train under the silence gate the policy will sample with
-        self.gate_threshold = check_gate_threshold(gate_threshold, self.gate_silent)
-        self.gate_closed_width = check_gate_closed_width(gate_closed_width, self.gate_silent)
+        self.gate = gate  # train under the silence gate the policy will sample with
 
     def losses(self, obs: dict, actions: torch.Tensor, gen: torch.Generator, draws: int = 1):
         """(L_composed, [sum_j L_ij per expert], mean consensus weight per expert).
@@ -71,9 +67,8 @@ class Consensus(nn.Module):
         else:
             w = [wi.to(a_k.device).expand(a_k.shape[0], -1) for wi in self.fixed]
         c: float | torch.Tensor = self.prior_c
-        if self.gate_silent:
-            silent = silent_experts(self.experts, obs, threshold=self.gate_threshold,
-                                    closed_width=self.gate_closed_width).to(a_k.device)
+        if self.gate is not None:
+            silent = self.gate.silent(self.experts, obs).to(a_k.device)
             w, gated = gate_weights(w, silent.repeat(draws, 1))
             if self.prior_c > 0:  # as the policy samples: c = strength x (experts left - 1), per window
                 c = self.prior_c * (1.0 - gated.sum(-1).view(-1, 1, 1).float() / (len(self.experts) - 1))
@@ -92,11 +87,10 @@ class Consensus(nn.Module):
 def train_router(expert_paths: Sequence[str | os.PathLike], data: str | os.PathLike, router_out: str | os.PathLike,
                  *, variant: str = "modality", train_cfg: TrainConfig | None = None, console: Console | None = None,
                  show_progress: bool = True, hidden: int = 128, prior: ExpertFile | None = None,
-                 prior_strength: float = 1.0, gate_silent: bool = False, gate_threshold: float = 0.0,
-                     gate_closed_width: float = 0.0,
+                 prior_strength: float = 1.0, gate: SilenceGate | None = None,
                  camera_dropout: float = 0.0) -> tuple[list[ExpertFile], Router, TrainResult]:
     """Fit a router on frozen experts by minimizing MSE(sum_i w_i eps_i, noise) over the dataset
-    (with a prior: the prior-corrected composition of policy/composed.py; with ``gate_silent``: the
+    (with a prior: the prior-corrected composition of policy/composed.py; with a ``gate``: the
     weights gated as the policy will gate them, so silent windows train only the other experts' weights;
     with ``camera_dropout``: training windows lose a camera at that rate, as train-expert's, so the router
     sees what one blacked-out camera does to the experts)."""
@@ -104,17 +98,14 @@ def train_router(expert_paths: Sequence[str | os.PathLike], data: str | os.PathL
     experts = [load_expert(p, tcfg.device) for p in expert_paths]
     router, result = fit_router(experts, data, router_out, variant=variant, train_cfg=tcfg, console=console,
                                 show_progress=show_progress, hidden=hidden, prior=prior, prior_strength=prior_strength,
-                                gate_silent=gate_silent, gate_threshold=gate_threshold,
-                                    gate_closed_width=gate_closed_width,
-                                camera_dropout=camera_dropout)
+                                gate=gate, camera_dropout=camera_dropout)
     return experts, router, result
 
 
 def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_out: str | os.PathLike, *,
                variant: str = "modality", train_cfg: TrainConfig | None = None, console: Console | None = None,
                show_progress: bool = True, hidden: int = 128, prior: ExpertFile | None = None,
-               prior_strength: float = 1.0, gate_silent: bool = False, gate_threshold: float = 0.0,
-                   gate_closed_width: float = 0.0,
+               prior_strength: float = 1.0, gate: SilenceGate | None = None,
                camera_dropout: float = 0.0) -> tuple[Router, TrainResult]:
     """`train_router` on experts already loaded."""
     tcfg = train_cfg or TrainConfig(steps=300)
@@ -134,8 +125,7 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
     if prior is not None:
         prior.expert.requires_grad_(False).eval()
     model = Consensus([ef.expert for ef in experts], router, prior=None if prior is None else prior.expert,
-                      prior_strength=prior_strength, gate_silent=gate_silent, gate_threshold=gate_threshold,
-                      gate_closed_width=gate_closed_width)
+                      prior_strength=prior_strength, gate=gate)
 
     class _RouterOnly(nn.Module):  # the trainer optimizes (and averages) the router alone
         def __init__(self):
@@ -159,8 +149,7 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
                                   splits.valid or splits.train, seed=tcfg.seed)
     result.extra["weight_spread"] = spread
     extra = {} if prior is None else {"prior": prior.path.name, "prior_sha256": prior.sha256, "prior_strength": prior_strength}
-    extra.update(options_set(gate_silent=gate_silent, gate_threshold=gate_threshold,
-                             gate_closed_width=gate_closed_width, camera_dropout=camera_dropout))
+    extra.update(options_set(**gate_options(gate), camera_dropout=camera_dropout))
     save_router(router_out, ema_holder.router, experts, training_provenance(splits, tcfg, result, weight_spread=spread, **extra))
     return ema_holder.router, result
 
@@ -192,8 +181,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
                 train_cfg: TrainConfig | None = None, sampler: SamplerConfig = SamplerConfig("ddim", 16),
                 console: Console | None = None, show_progress: bool = True,
                 init: Sequence[str | os.PathLike] | None = None,
-                state_fields: Sequence[str] | None = None, gate_silent: bool = False, gate_threshold: float = 0.0,
-                    gate_closed_width: float = 0.0,
+                state_fields: Sequence[str] | None = None, gate: SilenceGate | None = None,
                 camera_dropout: float = 0.0, resume: bool = False) -> tuple[Path, TrainResult]:
     """Train all experts and the router end to end; write one .st per expert, the router and the manifest.
 
@@ -201,8 +189,8 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     initialisation (fine-tune separately trained experts together); the networks, their sizes and their
     normalization then come from those files: ``size``, ``num_subpolicies`` and ``views`` are unused, and
     ``state_fields`` is refused. ``state_fields``: the robot-state fields every expert reads
-    (empty: all), as ``train-expert --state-fields``. ``gate_silent``: train under the silence gate and
-    write it into the manifest (an extension, see policy/composed.py), ``gate_threshold`` its threshold. ``camera_dropout``: training windows
+    (empty: all), as ``train-expert --state-fields``. ``gate``: train under the silence gate and
+    write it into the manifest (an extension, see policy/composed.py). ``camera_dropout``: training windows
     lose one camera at that rate (data/augment.py). ``resume``: continue from the state
     saved in ``out_dir/train.state`` by an interrupted run of the same training."""
     tcfg = train_cfg or TrainConfig()
@@ -247,7 +235,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
                                                variant))
          if router == "learned" else None)
     model = Consensus(experts, r, fixed_weights=None if r is not None else [1.0 / len(experts)] * len(experts),
-                      gate_silent=gate_silent, gate_threshold=gate_threshold, gate_closed_width=gate_closed_width)
+                      gate=gate)
 
     def loss_fn(m, batch, gen):
         obs = drop_cameras(batch["obs"], cameras, camera_dropout)[0] if m.training else batch["obs"]
@@ -260,8 +248,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     ema_model, result = trainer.fit(state_path=out_dir / "train.state", resume=resume)
     out_dir.mkdir(parents=True, exist_ok=True)
     extra = {"init": [{"path": ef.path.name, "sha256": ef.sha256} for ef in starts]} if starts else {}
-    extra.update(options_set(noise_draws=tcfg.noise_draws, gate_silent=gate_silent, gate_threshold=gate_threshold,
-                             gate_closed_width=gate_closed_width,
+    extra.update(options_set(noise_draws=tcfg.noise_draws, **gate_options(gate),
                              camera_dropout=camera_dropout))
     prov = training_provenance(splits, tcfg, result, joint=True, expert_loss_weight=expert_loss_weight, router=router,
                                **extra)
@@ -275,12 +262,10 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
         rp = out_dir / "policy.router.st"
         save_router(rp, ema_model.router, files, prov)
         write_manifest(manifest, files, router_path=rp, router_variant=variant, sampler=sampler,
-                       n_action_steps=experts[0].cfg.n_action_steps, gate_silent=gate_silent,
-                       gate_threshold=gate_threshold, gate_closed_width=gate_closed_width)
+                       n_action_steps=experts[0].cfg.n_action_steps, gate=gate)
     else:
         write_manifest(manifest, files, weights=[1.0 / len(files)] * len(files), sampler=sampler,
-                       n_action_steps=experts[0].cfg.n_action_steps, gate_silent=gate_silent,
-                       gate_threshold=gate_threshold, gate_closed_width=gate_closed_width)
+                       n_action_steps=experts[0].cfg.n_action_steps, gate=gate)
     return manifest, result
 
 
