@@ -281,7 +281,7 @@ class ComposedPolicy:
             nobs = e.normalize_obs(tens)
             if transform is not None:
                 moved = {key: transform(key, x) for key, x in nobs.items()}
-                for key in moved:
+                for key in moved if self.gate is not None else ():  # only a gate reads them back
                     if moved[key] is not nobs[key] and key != ROBOT_STATE_KEY:
                         gate_obs[key] = e.unnormalize_input(key, moved[key])
                 nobs = moved
