@@ -1,5 +1,7 @@
 """offline-eval: the action error of sampled chunks against held-out demonstrations."""
 
+import json
+
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -32,6 +34,7 @@ def test_offline_eval_cli_and_bad_split(split_data, trained_split_experts, tmp_p
                                    "--sampler", "ddim", "--eta", "1", "--out", str(tmp_path / "e.json")])
     assert res.exit_code == 0, res.output
     assert "position error mean" in res.output and (tmp_path / "e.json").is_file()
+    assert "first_chunk" in json.loads((tmp_path / "e.json").read_text())
     with pytest.raises(ConsensusError, match="test"):
         offline_action_error(path, split_data, split="test")
 
@@ -82,3 +85,60 @@ def test_grasp_decisions_score_the_gripper_where_a_grasp_is_kept_or_dropped():
     assert good["released"]["predicted_open"] == pytest.approx(good["released"]["demonstrated_open"])
     assert 0 < good["released"]["demonstrated_open"] < 1
     assert bad["held"]["predicted_open"] == 1.0 and bad["released"]["predicted_open"] == 1.0
+
+
+def test_rotation_error_is_the_geodesic_angle_and_degenerate_rows_are_nan():
+    import math
+
+    from consensus_cli.evaluation.offline import rotation_error_deg
+
+    def yaw6(deg):
+        c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+        return np.array([c, s, 0.0, -s, c, 0.0])  # the first two columns of Rz(yaw)
+
+    err = rotation_error_deg(np.stack([yaw6(10), yaw6(-20), yaw6(0)]), np.stack([yaw6(-20), yaw6(-20), np.zeros(6)]))
+    assert err[0] == pytest.approx(30.0, abs=1e-6) and err[1] == pytest.approx(0.0, abs=1e-4)
+    assert np.isnan(err[2])
+    flip = np.array([1.0, 0, 0, 0, -1.0, 0])  # a half turn about x
+    assert rotation_error_deg(flip, yaw6(0)) == pytest.approx(180.0, abs=1e-4)
+
+
+def test_first_chunk_orientation_scores_a_state_copier_at_the_hold_baseline():
+    """Episodes turn to their target yaw in the first action; a policy that copies the state's orientation
+    is perfect after the first step but scores the hold baseline on each episode's first window."""
+    import math
+
+    from consensus_cli.data.dataset import Episode
+    from consensus_cli.data.keys import ROBOT_STATE_KEY
+    from consensus_cli.data.sampler import WindowSampler
+    from consensus_cli.evaluation.offline import first_chunk_orientation
+
+    def yaw6(deg):
+        c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+        return np.array([c, s, 0.0, -s, c, 0.0], np.float32)
+
+    eps = []
+    for target in (-15.0, 15.0):
+        T = 20
+        act = np.zeros((T, 10), np.float32)
+        act[:, 3:9] = yaw6(target)
+        state = np.zeros((T, 16), np.float32)
+        state[0, 3:9] = yaw6(0.0)  # starts at yaw 0, at the target from the second frame on
+        state[1:, 3:9] = yaw6(target)
+        eps.append(Episode(obs={ROBOT_STATE_KEY: state}, actions=act, rewards=np.zeros(T, np.float32),
+                           dones=np.zeros(T, bool)))
+
+    class Copier:
+        n_action_steps = 8
+
+        def predict_chunk(self, obs, generator=None):
+            rs = obs[ROBOT_STATE_KEY]
+            out = np.zeros((rs.shape[0], 16, 10), np.float32)
+            out[:, :, 3:9] = rs[:, -1:, 3:9]
+            return type("R", (), {"actions": out})
+
+    ws = WindowSampler(eps, [ROBOT_STATE_KEY], 16, 2, 8)
+    r = first_chunk_orientation(Copier(), ws, eps, None)
+    assert r["episodes"] == 2
+    assert r["orientation_error_deg"] == pytest.approx(15.0, abs=1e-3)
+    assert r["hold_start_orientation_deg"] == pytest.approx(15.0, abs=1e-3)

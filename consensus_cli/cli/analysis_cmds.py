@@ -71,6 +71,12 @@ def offline_eval_cmd(
     out.print(f"  position error mean {pe['mean'] * 100:.2f} cm, median {pe['median'] * 100:.2f} cm, p90 {pe['p90'] * 100:.2f} cm"
               f"  (holding still: {r['hold_baseline_m'] * 100:.2f} cm)")
     out.print(f"  gripper command error {r['gripper_error']:.3f}")
+    fc = r["first_chunk"]
+    if r["orientation_error_deg"] is not None and fc["orientation_error_deg"] is not None:
+        hold = fc["hold_start_orientation_deg"]
+        out.print(f"  orientation error mean {r['orientation_error_deg']:.1f} deg; first chunk of each of the "
+                  f"{fc['episodes']} episodes {fc['orientation_error_deg']:.1f} deg"
+                  + (f" (holding the start orientation: {hold:.1f} deg)" if hold is not None else ""))
     for kind, d in r.get("grasp_decisions", {}).items():
         if d["windows"]:
             out.print(f"  grasps {kind} ({d['runs']} runs, {d['windows']} windows): commands open "

@@ -15,6 +15,15 @@ while closed, e.g. the lift) to the run's end. Runs are *released* when the demo
 *held* when it stays closed to the end of the episode (the final grasp). For each kind the report gives the fraction of executed actions the policy
 commands open, next to the demonstrations' fraction. A policy that drops what it should lift shows a high
 predicted-open fraction on held runs.
+
+Orientation, and the first chunk of each episode. The orientation error is the geodesic angle (degrees)
+between the sampled and the demonstrated gripper rotation. It is also scored on each episode's first
+window alone, next to what holding the start orientation would score there. A scripted expert that turns
+the gripper to its target in the first action leaves one window per episode where the target must be read
+from the scene; in every later window the current orientation (robot state) is the answer. A policy that
+copies its state scores well over all windows but near the "hold" baseline on the first ones, and then
+keeps the wrong orientation for the whole episode: the copycat cue that `--state-fields ee_pos,gripper_width`
+removes (README, "Training options for a CPU budget").
 """
 
 from __future__ import annotations
@@ -27,7 +36,7 @@ import numpy as np
 import torch
 
 from consensus_cli.data.dataset import DemoDataset, Episode
-from consensus_cli.data.keys import ACTION_LAYOUT
+from consensus_cli.data.keys import ACTION_LAYOUT, ROBOT_STATE_KEY, ROBOT_STATE_LAYOUT
 from consensus_cli.data.sampler import WindowSampler
 from consensus_cli.diffusion import SamplerConfig
 from consensus_cli.errors import ConsensusError
@@ -55,26 +64,78 @@ def offline_action_error(policy_path: str | os.PathLike, data: str | os.PathLike
     rng = np.random.default_rng(seed)
     idx = np.sort(rng.choice(len(ws), size=min(windows, len(ws)), replace=False))
     gen = torch.Generator().manual_seed(seed)
-    pos_err, grip_err, hold_err = [], [], []
+    pos_err, grip_err, hold_err, rot_err = [], [], [], []
     p0, p1 = ACTION_LAYOUT["ee_pos"]
     g0, g1 = ACTION_LAYOUT["gripper"]
+    r0, r1 = ACTION_LAYOUT["ee_rot6d"]
+    sl = slice(n_obs - 1, n_obs - 1 + n_act)  # the actions executed from the current step on
     for start in range(0, len(idx), batch_size):
         b = ws.batch(idx[start:start + batch_size])
         pred = policy.predict_chunk(b["obs"], generator=gen).actions
         gt = b["action"]
-        sl = slice(n_obs - 1, n_obs - 1 + n_act)  # the actions executed from the current step on
         pos_err.append(np.linalg.norm(pred[:, sl, p0:p1] - gt[:, sl, p0:p1], axis=-1).ravel())
         grip_err.append(np.abs(pred[:, sl, g0:g1] - gt[:, sl, g0:g1]).ravel())
         hold_err.append(np.linalg.norm(gt[:, n_obs - 1:n_obs, p0:p1] - gt[:, sl, p0:p1], axis=-1).ravel())
-    pe, ge, he = (np.concatenate(x) for x in (pos_err, grip_err, hold_err))
-    extra = {}
+        rot_err.append(rotation_error_deg(pred[:, sl, r0:r1], gt[:, sl, r0:r1]).ravel())
+    pe, ge, he, re = (np.concatenate(x) for x in (pos_err, grip_err, hold_err, rot_err))
+    extra = {"orientation_error_deg": _nanmean(re)}
     if decisions:
         predict = lambda obs: policy.predict_chunk(obs, generator=gen).actions
         extra["grasp_decisions"] = grasp_decisions(predict, ws, eps, n_act, batch_size=batch_size)
+    extra["first_chunk"] = first_chunk_orientation(policy, ws, eps, gen, batch_size=batch_size)  # after: same draws as before
     return {"policy": str(policy_path), "data": str(data), "split": split, "windows": int(len(idx)), "seed": seed,
             "sampler": asdict(policy.sampler), "n_action_steps": n_act,
             "position_error_m": {"mean": float(pe.mean()), "median": float(np.median(pe)), "p90": float(np.quantile(pe, 0.9))},
             "gripper_error": float(ge.mean()), "hold_baseline_m": float(he.mean()), **extra}
+
+
+def rotations_from_rot6d(r6: np.ndarray) -> np.ndarray:
+    """(..., 6) rot6d (two columns, as the actions and the robot state carry them) -> (..., 3, 3) by
+    Gram-Schmidt; NaN where the columns are degenerate."""
+    r6 = np.asarray(r6, dtype=np.float64)
+    a, b = r6[..., :3], r6[..., 3:6]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x = a / np.linalg.norm(a, axis=-1, keepdims=True)
+        b = b - x * (x * b).sum(-1, keepdims=True)
+        y = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    R = np.stack([x, y, np.cross(x, y)], axis=-1)
+    bad = (np.linalg.norm(a, axis=-1) < 1e-6) | ~np.isfinite(R).all(axis=(-2, -1))
+    R[bad] = np.nan
+    return R
+
+
+def rotation_error_deg(pred6: np.ndarray, gt6: np.ndarray) -> np.ndarray:
+    """Geodesic angle in degrees between two (..., 6) rot6d arrays; NaN where either is degenerate."""
+    Ra, Rb = rotations_from_rot6d(pred6), rotations_from_rot6d(gt6)
+    cos = (np.einsum("...ij,...ij->...", Ra, Rb) - 1.0) / 2.0  # trace(Ra^T Rb) = 1 + 2 cos(angle)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def _nanmean(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if x.size else None
+
+
+def first_chunk_orientation(policy, ws: WindowSampler, episodes: Sequence[Episode], gen: torch.Generator,
+                            batch_size: int = 64) -> dict:
+    """Orientation error of the executed actions on each episode's first window, and the same error for
+    holding the orientation the episode starts in (robot state), which a policy that copies its state scores."""
+    if len(ws) != sum(len(ep) for ep in episodes):
+        raise RuntimeError("first_chunk_orientation needs one window per frame (WindowSampler's default padding)")
+    idx = np.concatenate([[0], np.cumsum([len(ep) for ep in episodes])[:-1]])  # each episode's frame 0
+    r0, r1 = ACTION_LAYOUT["ee_rot6d"]
+    s0, s1 = ROBOT_STATE_LAYOUT["ee_rot6d"]
+    sl = slice(ws.n_obs_steps - 1, ws.n_obs_steps - 1 + policy.n_action_steps)
+    err, hold = [], []
+    for start in range(0, len(idx), batch_size):
+        b = ws.batch(idx[start:start + batch_size])
+        gt = b["action"][:, sl, r0:r1]
+        err.append(rotation_error_deg(policy.predict_chunk(b["obs"], generator=gen).actions[:, sl, r0:r1], gt).mean(1))
+        if ROBOT_STATE_KEY in b["obs"]:
+            now = b["obs"][ROBOT_STATE_KEY][:, -1:, s0:s1]
+            hold.append(rotation_error_deg(np.broadcast_to(now, gt.shape), gt).mean(1))
+    return {"episodes": int(len(idx)), "orientation_error_deg": _nanmean(np.concatenate(err)),
+            "hold_start_orientation_deg": _nanmean(np.concatenate(hold)) if hold else None}
 
 
 def closed_runs(actions: np.ndarray, threshold: float = 0.5, still_m: float = 1e-4) -> list[tuple[int, int, int, str]]:
