@@ -116,13 +116,19 @@ def _nanmean(x: np.ndarray) -> float | None:
     return float(x.mean()) if x.size else None
 
 
+def first_windows(ws: WindowSampler, episodes: Sequence[Episode]) -> np.ndarray:
+    """Index of each episode's first window (current frame 0) in ``ws``, which samples ``episodes`` in
+    order with one window per frame (WindowSampler's default padding); frame t of episode e is first[e] + t."""
+    if len(ws) != sum(len(ep) for ep in episodes):
+        raise RuntimeError("this score needs one window per frame (WindowSampler's default padding)")
+    return np.concatenate([[0], np.cumsum([len(ep) for ep in episodes])[:-1]])
+
+
 def first_chunk_orientation(policy, ws: WindowSampler, episodes: Sequence[Episode], gen: torch.Generator,
                             batch_size: int = 64) -> dict:
     """Orientation error of the executed actions on each episode's first window, and the same error for
     holding the orientation the episode starts in (robot state), which a policy that copies its state scores."""
-    if len(ws) != sum(len(ep) for ep in episodes):
-        raise RuntimeError("first_chunk_orientation needs one window per frame (WindowSampler's default padding)")
-    idx = np.concatenate([[0], np.cumsum([len(ep) for ep in episodes])[:-1]])  # each episode's frame 0
+    idx = first_windows(ws, episodes)
     r0, r1 = ACTION_LAYOUT["ee_rot6d"]
     s0, s1 = ROBOT_STATE_LAYOUT["ee_rot6d"]
     sl = slice(ws.n_obs_steps - 1, ws.n_obs_steps - 1 + policy.n_action_steps)
@@ -166,10 +172,8 @@ def grasp_decisions(predict: Callable[[dict], np.ndarray], ws: WindowSampler, ep
     chunks (B, horizon, A); ``n_act`` actions from the current step count as executed."""
     g0 = ACTION_LAYOUT["gripper"][0]
     n_obs = ws.n_obs_steps
-    if len(ws) != sum(len(ep) for ep in episodes):
-        raise RuntimeError("grasp_decisions needs one window per frame (WindowSampler's default padding)")
+    first = first_windows(ws, episodes)
     idx, kinds, runs = [], [], {"held": 0, "released": 0}
-    first = np.concatenate([[0], np.cumsum([len(ep) for ep in episodes])[:-1]])  # one window per frame
     for e, ep in enumerate(episodes):
         for a, d, b, kind in closed_runs(ep.actions):
             runs[kind] += 1
