@@ -70,7 +70,13 @@ def test_collect_cli_writes_dataset(tmp_path):
     out = tmp_path / "demos.h5"
     r = CliRunner().invoke(_app(), ["collect", "--task", "occluded-marker", "--episodes", "1", "--seed", "4", "--out", str(out)])
     assert r.exit_code == 0, r.output
-    assert "train-expert" in r.output
+    hint = next(line for line in r.output.splitlines() if line.startswith("next: consensus train-expert"))
+    args = hint.removeprefix("next: consensus ").split()
+    args[args.index("--out") + 1] = str(tmp_path / "rgb.st")
+    from consensus_cli.cli.app import app
+
+    r = CliRunner().invoke(app, [*args, "--steps", "1", "--size", "tiny", "--quiet"])
+    assert r.exit_code == 0 and (tmp_path / "rgb.st").exists(), r.output  # the hint runs as printed
     with DemoDataset(out) as ds:
         assert ds.collection_seeds == [4]
         ep = ds.read_episode(ds.demo_names[0], with_states=True)

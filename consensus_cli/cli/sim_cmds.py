@@ -62,7 +62,8 @@ def collect(
     if perturb:
         rec = res.env_args["recovery_perturbations"]
         typer.echo(f"recovery demonstrations: {rec['kept_perturbed']} of {len(res.episodes)} ran under {', '.join(perturb)}")
-    typer.echo(f"next: consensus train-expert {out} --modality rgb --out rgb.st")
+    data = "" if str(out) == "demos.h5" else f" --data {out}"
+    typer.echo(f"next: consensus train-expert --modality rgb{data} --out rgb.st")
 
 
 def render(
