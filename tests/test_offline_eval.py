@@ -101,6 +101,13 @@ def test_rotation_error_is_the_geodesic_angle_and_degenerate_rows_are_nan():
     assert np.isnan(err[2])
     flip = np.array([1.0, 0, 0, 0, -1.0, 0])  # a half turn about x
     assert rotation_error_deg(flip, yaw6(0)) == pytest.approx(180.0, abs=1e-4)
+    parallel = np.array([1.0, 0, 0, 2.0, 0, 0])  # the second column along the first: no rotation
+    assert np.isnan(rotation_error_deg(parallel, yaw6(0)))
+
+    from consensus_cli.sim.robot import matrices_from_rot6d, matrix_from_rot6d  # one Gram-Schmidt for both
+
+    assert matrix_from_rot6d(parallel) is None and matrix_from_rot6d(np.zeros(6)) is None
+    assert np.allclose(matrix_from_rot6d(yaw6(30)), matrices_from_rot6d(yaw6(30)[None])[0])
 
 
 def test_first_chunk_orientation_scores_a_state_copier_at_the_hold_baseline():

@@ -41,6 +41,7 @@ from consensus_cli.data.sampler import WindowSampler
 from consensus_cli.diffusion import SamplerConfig
 from consensus_cli.errors import ConsensusError
 from consensus_cli.policy.composed import load_policy
+from consensus_cli.sim.robot import matrices_from_rot6d
 
 
 def offline_action_error(policy_path: str | os.PathLike, data: str | os.PathLike, *, split: str = "valid",
@@ -89,24 +90,9 @@ def offline_action_error(policy_path: str | os.PathLike, data: str | os.PathLike
             "gripper_error": float(ge.mean()), "hold_baseline_m": float(he.mean()), **extra}
 
 
-def rotations_from_rot6d(r6: np.ndarray) -> np.ndarray:
-    """(..., 6) rot6d (two columns, as the actions and the robot state carry them) -> (..., 3, 3) by
-    Gram-Schmidt; NaN where the columns are degenerate."""
-    r6 = np.asarray(r6, dtype=np.float64)
-    a, b = r6[..., :3], r6[..., 3:6]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        x = a / np.linalg.norm(a, axis=-1, keepdims=True)
-        b = b - x * (x * b).sum(-1, keepdims=True)
-        y = b / np.linalg.norm(b, axis=-1, keepdims=True)
-    R = np.stack([x, y, np.cross(x, y)], axis=-1)
-    bad = (np.linalg.norm(a, axis=-1) < 1e-6) | ~np.isfinite(R).all(axis=(-2, -1))
-    R[bad] = np.nan
-    return R
-
-
 def rotation_error_deg(pred6: np.ndarray, gt6: np.ndarray) -> np.ndarray:
     """Geodesic angle in degrees between two (..., 6) rot6d arrays; NaN where either is degenerate."""
-    Ra, Rb = rotations_from_rot6d(pred6), rotations_from_rot6d(gt6)
+    Ra, Rb = matrices_from_rot6d(pred6), matrices_from_rot6d(gt6)
     cos = (np.einsum("...ij,...ij->...", Ra, Rb) - 1.0) / 2.0  # trace(Ra^T Rb) = 1 + 2 cos(angle)
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 

@@ -169,7 +169,8 @@ class ManipulationEnv(gym.Env):
         seed_q = np.array(rb.HOME_SEED_JOINTS)
         if start_tcp is not None:  # (pos, rot6d[, seed joints]): start where a previous execution ended
             pos = np.asarray(start_tcp[0], dtype=np.float64)
-            R = rb.matrix_from_rot6d(np.asarray(start_tcp[1])) if rb.matrix_from_rot6d(np.asarray(start_tcp[1])) is not None else R
+            R0 = rb.matrix_from_rot6d(np.asarray(start_tcp[1]))
+            R = R if R0 is None else R0
             if len(start_tcp) > 2:
                 seed_q = np.asarray(start_tcp[2], dtype=np.float64)
         q = self.robot.reset_to_pose(pos, R, seed_q)

@@ -224,21 +224,27 @@ def rot6d_from_matrix(R: np.ndarray) -> np.ndarray:
     return np.concatenate([R[:, 0], R[:, 1]]).astype(np.float64)
 
 
-def matrix_from_rot6d(r6: np.ndarray) -> np.ndarray | None:
-    """Gram-Schmidt the two columns back into a rotation; None when they are degenerate."""
+def matrices_from_rot6d(r6: np.ndarray) -> np.ndarray:
+    """(..., 6) rot6d (two columns, as the actions and the robot state carry them) -> (..., 3, 3) by
+    Gram-Schmidt; NaN where the columns are degenerate (near zero, parallel or not finite)."""
     r6 = np.asarray(r6, dtype=np.float64)
-    a, b = r6[:3], r6[3:6]
-    na = np.linalg.norm(a)
-    if not np.isfinite(na) or na < 1e-6:
-        return None
-    x = a / na
-    b = b - x * np.dot(x, b)
-    nb = np.linalg.norm(b)
-    if not np.isfinite(nb) or nb < 1e-6:
-        return None
-    y = b / nb
-    z = np.cross(x, y)
-    return np.stack([x, y, z], axis=1)
+    a, b = r6[..., :3], r6[..., 3:6]
+    na = np.linalg.norm(a, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x = a / na
+        b = b - x * (x * b).sum(-1, keepdims=True)
+        nb = np.linalg.norm(b, axis=-1, keepdims=True)
+        y = b / nb
+    R = np.stack([x, y, np.cross(x, y)], axis=-1)
+    bad = (na[..., 0] < 1e-6) | (nb[..., 0] < 1e-6) | ~np.isfinite(R).all(axis=(-2, -1))
+    R[bad] = np.nan
+    return R
+
+
+def matrix_from_rot6d(r6: np.ndarray) -> np.ndarray | None:
+    """One rotation from rot6d; None when the columns are degenerate."""
+    R = matrices_from_rot6d(np.asarray(r6)[:6])
+    return None if np.isnan(R).any() else R
 
 
 def quat_from_matrix(R: np.ndarray) -> tuple[float, float, float, float]:
