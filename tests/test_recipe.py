@@ -67,6 +67,9 @@ def test_missing_section_is_named():
 
 @pytest.mark.parametrize("edit, field", [
     (lambda d: d["train"][0].update(steps=0), "train[0].steps"),
+    (lambda d: d["train"][0].update(name="rgb/1"), "train[0].name must be letters"),  # names become file names
+    (lambda d: d["train"][1].update(name=d["train"][0]["name"]), "train[1].name '"),  # ... used once
+    (lambda d: d["policy"][1].update(name=d["policy"][0]["name"]), "policy[1].name '"),
     (lambda d: d["train"][0].update(size="huge"), "train[0].size"),
     (lambda d: d["train"][0].update(lr="fast"), "train[0].lr"),
     (lambda d: d["train"][0].update(modality="sonar"), "train[0].modality"),

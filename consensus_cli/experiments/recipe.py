@@ -236,6 +236,13 @@ def _check(cond: bool, where: str, msg: str) -> None:
         raise ConsensusError(f"{where} {msg}")
 
 
+def _check_name(name: str, seen: set[str], where: str) -> None:
+    """An entry's name becomes a file name and a report key: letters, digits, '_' or '-', used once."""
+    _check(name.replace("_", "").replace("-", "").isalnum(), where, f"must be letters, digits, '_' or '-', got {name!r}")
+    _check(name not in seen, where, f"'{name}' is used twice")
+    seen.add(name)
+
+
 def _check_state_fields(fields: list[str], where: str) -> None:
     from consensus_cli.policy.config import ExpertConfig
 
@@ -290,9 +297,7 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     seen: set[str] = set()
     for i, t in enumerate(train):
         w = f"train[{i}]"
-        _check(t.name.replace("_", "").replace("-", "").isalnum(), f"{w}.name", f"must be letters, digits, '_' or '-', got {t.name!r}")
-        _check(t.name not in seen, f"{w}.name", f"'{t.name}' is used twice")
-        seen.add(t.name)
+        _check_name(t.name, seen, f"{w}.name")
         for m in split_modality_spec(t.modality)[0].split("+"):
             try:
                 get_modality(m)
@@ -321,9 +326,7 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     pnames: set[str] = set()
     for i, p in enumerate(policies):
         w = f"policy[{i}]"
-        _check(p.name.replace("_", "").replace("-", "").isalnum(), f"{w}.name", f"must be letters, digits, '_' or '-', got {p.name!r}")
-        _check(p.name not in pnames, f"{w}.name", f"'{p.name}' is used twice")
-        pnames.add(p.name)
+        _check_name(p.name, pnames, f"{w}.name")
         _check(p.kind in POLICY_KINDS, f"{w}.kind", f"must be one of {', '.join(POLICY_KINDS)}, got {p.kind!r}")
         if p.kind == "expert":
             _check(p.expert in seen, f"{w}.expert", f"must name a [[train]] entry ({', '.join(sorted(seen))}), got {p.expert!r}")
