@@ -107,7 +107,13 @@ def test_rotation_error_is_the_geodesic_angle_and_degenerate_rows_are_nan():
     from consensus_cli.sim.robot import matrices_from_rot6d, matrix_from_rot6d  # one Gram-Schmidt for both
 
     assert matrix_from_rot6d(parallel) is None and matrix_from_rot6d(np.zeros(6)) is None
-    assert np.allclose(matrix_from_rot6d(yaw6(30)), matrices_from_rot6d(yaw6(30)[None])[0])
+    rng = np.random.default_rng(0)
+    for r6 in rng.normal(size=(50, 6)):  # bit for bit as the per-step formula, so old rollouts replay exactly
+        x = r6[:3] / np.linalg.norm(r6[:3])
+        b = r6[3:] - x * np.dot(x, r6[3:])
+        y = b / np.linalg.norm(b)
+        ref = np.stack([x, y, np.cross(x, y)], axis=1)
+        assert np.array_equal(matrix_from_rot6d(r6), ref) and np.array_equal(matrices_from_rot6d(r6[None])[0], ref)
 
 
 def test_first_chunk_orientation_scores_a_state_copier_at_the_hold_baseline():

@@ -227,13 +227,16 @@ def rot6d_from_matrix(R: np.ndarray) -> np.ndarray:
 def matrices_from_rot6d(r6: np.ndarray) -> np.ndarray:
     """(..., 6) rot6d (two columns, as the actions and the robot state carry them) -> (..., 3, 3) by
     Gram-Schmidt; NaN where the columns are degenerate (near zero, parallel or not finite)."""
+    def dot(u, v):  # row-wise, as np.dot sums (bit for bit: rollouts replay the same actions)
+        return (u[..., None, :] @ v[..., :, None])[..., 0]
+
     r6 = np.asarray(r6, dtype=np.float64)
     a, b = r6[..., :3], r6[..., 3:6]
-    na = np.linalg.norm(a, axis=-1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
+        na = np.sqrt(dot(a, a))
         x = a / na
-        b = b - x * (x * b).sum(-1, keepdims=True)
-        nb = np.linalg.norm(b, axis=-1, keepdims=True)
+        b = b - x * dot(x, b)
+        nb = np.sqrt(dot(b, b))
         y = b / nb
     R = np.stack([x, y, np.cross(x, y)], axis=-1)
     bad = (na[..., 0] < 1e-6) | (nb[..., 0] < 1e-6) | ~np.isfinite(R).all(axis=(-2, -1))
