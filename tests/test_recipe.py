@@ -104,6 +104,7 @@ def test_missing_section_is_named():
     (lambda d: d["evaluate"].update(seed=5), "evaluate.seed"),
     (lambda d: d["evaluate"].update(sampler="euler"), "evaluate.sampler"),
     (lambda d: d["robustness"]["conditions"].update(bad=["occlude-camera:rgb_top"]), "robustness.conditions.bad"),
+    (lambda d: d["robustness"]["conditions"].update({"no good": ["snatch"]}), "conditions.no good must be letters"),
     (lambda d: d["importance"].update(policy="nobody"), "importance.policy"),
     (lambda d: d["importance"].update(noise_sigma=0.0), "noise_sigma"),
     (lambda d: d["importance"].update(max_steps=-1), "max_steps"),

@@ -413,9 +413,10 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         for pn in rob.policies:
             _check(pn in evaluated, "robustness.policies", f"names {pn!r}, which is not evaluated ({', '.join(sorted(evaluated))})")
         _check(rob.episodes >= 0, "robustness.episodes", f"must be >= 0 (0: as many as [evaluate]), got {rob.episodes}")
+        cnames: set[str] = set()
         for cname, specs in rob.conditions.items():
             w = f"robustness.conditions.{cname}"
-            _check(cname.replace("_", "").replace("-", "").isalnum(), w, "name must be letters, digits, '_' or '-'")
+            _check_name(cname, cnames, w)
             specs = [specs] if isinstance(specs, str) else specs
             specs = _coerce(specs, list[str], w)
             _check(len(specs) >= 1, w, "needs at least one perturbation spec")
