@@ -33,4 +33,5 @@ def parse_csv(text: str | None) -> list[str]:
 
 
 def next_step(msg: str) -> None:
-    out.print(f"[dim]next:[/dim] {msg}")
+    """The command to run next, on one line however narrow the terminal (so it can be copied as printed)."""
+    out.print(f"[dim]next:[/dim] {msg}", soft_wrap=True)

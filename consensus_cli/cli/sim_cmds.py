@@ -8,7 +8,7 @@ from typing import List, Optional
 
 import typer
 
-from consensus_cli.cli.common import guarded
+from consensus_cli.cli.common import guarded, next_step
 from consensus_cli.errors import ConsensusError
 from consensus_cli.sim.registry import TASKS
 
@@ -63,7 +63,7 @@ def collect(
         rec = res.env_args["recovery_perturbations"]
         typer.echo(f"recovery demonstrations: {rec['kept_perturbed']} of {len(res.episodes)} ran under {', '.join(perturb)}")
     data = "" if str(out) == "demos.h5" else f" --data {out}"
-    typer.echo(f"next: consensus train-expert --modality rgb{data} --out rgb.st")
+    next_step(f"consensus train-expert --modality rgb{data} --out rgb.st")
 
 
 def render(
