@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from consensus_cli.cli.common import guarded, next_step, out
+from consensus_cli.cli.common import DEFAULT_DATA, guarded, next_step, out
 
 
 def register(app: typer.Typer) -> None:
@@ -49,7 +49,7 @@ def importance_cmd(
 
 def offline_eval_cmd(
     policy: Path = typer.Argument(Path("policy.json"), help="Manifest (.json) or expert file (.st)."),
-    data: Path = typer.Option(Path("demos.h5"), help="Dataset with the demonstrations to compare against."),
+    data: Path = typer.Option(DEFAULT_DATA, help="Dataset with the demonstrations to compare against."),
     split: str = typer.Option("valid", help="valid or train."),
     windows: int = typer.Option(64, help="Observation windows to sample (seeded)."),
     seed: int = typer.Option(0),
@@ -88,7 +88,7 @@ def offline_eval_cmd(
 
 
 def modality_probe_cmd(
-    data: Path = typer.Argument(Path("demos.h5"), help="Dataset with train and valid splits."),
+    data: Path = typer.Argument(DEFAULT_DATA, help="Dataset with train and valid splits."),
     lookahead: int = typer.Option(8, help="Predict the gripper command this many steps ahead."),
     steps: int = typer.Option(400, help="Full-batch Adam steps per classifier."),
     hidden: int = typer.Option(64, help="Hidden units of each classifier."),

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 from typing import Callable
 
 import typer
 from rich.console import Console
 
 from consensus_cli.errors import ConsensusError
+
+DEFAULT_DATA = Path("demos.h5")  # what collect writes and every command that reads demonstrations opens
 
 console = Console(stderr=True)
 out = Console()

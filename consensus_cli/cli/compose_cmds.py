@@ -7,7 +7,7 @@ from typing import List, Optional
 
 import typer
 
-from consensus_cli.cli.common import console, guarded, next_step, out, parse_csv
+from consensus_cli.cli.common import DEFAULT_DATA, console, guarded, next_step, out, parse_csv
 from consensus_cli.errors import ConsensusError
 from consensus_cli.training.trainer import TrainConfig
 
@@ -31,7 +31,7 @@ def compose_cmd(
     weights: Optional[str] = typer.Option(None, help="Manual consensus weights, e.g. 0.5,0.5, or 'equal'."),
     router: Optional[str] = typer.Option(None, help="'learned' to train a router on --data, or a router file to bind."),
     variant: str = typer.Option("modality", help="Router variant: modality (paper), subpolicy (public code), timestep."),
-    data: Path = typer.Option(Path("demos.h5"), help="Dataset for --router learned."),
+    data: Path = typer.Option(DEFAULT_DATA, help="Dataset for --router learned."),
     out_path: Path = typer.Option(Path("policy.json"), "--out", help="Manifest to write."),
     sampler: str = typer.Option("ddim", help="ddpm or ddim."),
     sampler_steps: int = typer.Option(16, "--sampler-steps", help="Denoising steps for ddim (ddpm runs all)."),
@@ -128,7 +128,7 @@ def compose_cmd(
 
 def train_cmd(
     modalities: str = typer.Option(..., "--modalities", help="Comma-separated modalities, e.g. rgb,tactile."),
-    data: Path = typer.Option(Path("demos.h5"), "--data"),
+    data: Path = typer.Option(DEFAULT_DATA, "--data"),
     out_dir: Path = typer.Option(Path("run"), "--out-dir", help="Folder for the expert files, router and manifest."),
     router: str = typer.Option("learned", help="learned (router trained jointly) or equal (fixed equal weights)."),
     variant: str = typer.Option("modality", help="Router variant: modality, subpolicy, timestep."),

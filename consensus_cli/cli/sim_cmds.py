@@ -8,7 +8,7 @@ from typing import List, Optional
 
 import typer
 
-from consensus_cli.cli.common import guarded, next_step
+from consensus_cli.cli.common import DEFAULT_DATA, guarded, next_step
 from consensus_cli.errors import ConsensusError
 from consensus_cli.sim.registry import TASKS
 
@@ -20,7 +20,7 @@ def collect(
     task: str = typer.Option("occluded-marker", "--task", help=f"task: {TASK_NAMES}"),
     episodes: int = typer.Option(DEFAULT_COLLECT_EPISODES, "--episodes", "-n",
                                  help=f"successful demonstrations to keep (default {DEFAULT_COLLECT_EPISODES}; the paper used 80 for the marker, 60 for the spoon, 50 for the puzzle)"),
-    out: Path = typer.Option(Path("demos.h5"), "--out", "-o", help="dataset to write (HDF5, robomimic layout)"),
+    out: Path = typer.Option(DEFAULT_DATA, "--out", "-o", help="dataset to write (HDF5, robomimic layout)"),
     seed: int = typer.Option(0, "--seed", help="first seed; seeds seed, seed+1, ... are tried in order"),
     workers: int = typer.Option(1, "--workers", "-j", help="parallel processes (same result as serial)"),
     valid_fraction: float = typer.Option(0.1, "--valid-fraction", help="fraction of demos in the validation split"),
@@ -62,7 +62,7 @@ def collect(
     if perturb:
         rec = res.env_args["recovery_perturbations"]
         typer.echo(f"recovery demonstrations: {rec['kept_perturbed']} of {len(res.episodes)} ran under {', '.join(perturb)}")
-    data = "" if str(out) == "demos.h5" else f" --data {out}"
+    data = "" if out == DEFAULT_DATA else f" --data {out}"
     next_step(f"consensus train-expert --modality rgb{data} --out rgb.st")
 
 

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from consensus_cli.cli.common import console, guarded, next_step, out, parse_csv
+from consensus_cli.cli.common import DEFAULT_DATA, console, guarded, next_step, out, parse_csv
 from consensus_cli.training.trainer import TrainConfig
 
 
@@ -18,7 +18,7 @@ def register(app: typer.Typer) -> None:
 
 def train_expert_cmd(
     modality: str = typer.Option(..., "--modality", "-m", help="rgb, tactile, pointcloud, features, or e.g. rgb+tactile with --fusion."),
-    data: Path = typer.Option(Path("demos.h5"), "--data", help="Demonstration dataset (HDF5)."),
+    data: Path = typer.Option(DEFAULT_DATA, "--data", help="Demonstration dataset (HDF5)."),
     out_path: Optional[Path] = typer.Option(None, "--out", help="Expert file to write \\[default: <modality>.st]."),
     size: str = typer.Option("small", help="Network size: tiny, small, paper, paper-baseline."),
     subpolicies: int = typer.Option(2, "--subpolicies", "-K", help="Sub-policies K per expert (fusion baselines: 1)."),
