@@ -35,6 +35,9 @@ def train_expert_cmd(
                                     "once: more denoising targets per step for little extra time on images."),
     camera_dropout: float = typer.Option(0.0, "--camera-dropout", help="Probability that a training window loses one "
                                          "camera (all its frames black), so the expert learns to act on the other; 0: off."),
+    tactile_noise: float = typer.Option(0.0, "--tactile-noise", help="Gaussian noise on the tactile pads of each "
+                                        "training window, its level drawn from U(0, SIGMA): a sensor's noise floor, so "
+                                        "noise is not read as touch; 0: off. Extension."),
     seed: int = typer.Option(0),
     device: str = typer.Option("cpu", help="cpu or cuda."),
     resume: bool = typer.Option(False, "--resume", help="Continue from <out>.state (saved during training)."),
@@ -51,7 +54,7 @@ def train_expert_cmd(
     expert, result = train_expert(data, modality, out_path, size=size, num_subpolicies=subpolicies, views=views,
                                   fusion=fusion, obs_keys=parse_csv(obs_keys) or None,
                                   state_fields=parse_csv(state_fields) or None, train_cfg=tcfg,
-                                  camera_dropout=camera_dropout,
+                                  camera_dropout=camera_dropout, tactile_noise=tactile_noise,
                                   action_stats=action_stats, resume=resume, console=console, show_progress=not quiet)
     from consensus_cli.networks import count_parameters
     val = "-" if result.val_loss is None else f"{result.val_loss:.4f}"

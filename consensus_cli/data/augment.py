@@ -3,8 +3,17 @@
 Camera dropout: with probability p, a training window loses one of its cameras, chosen uniformly; every
 frame of that camera in the window is black (all zeros), which is what a camera covered by an opaque card
 or a dead camera gives. An RGB expert trained this way has seen windows where only the other camera
-tells it where things are. Draws come from torch's global RNG, which the trainer seeds and saves in its
-resumable state, so an augmented run is as deterministic, and as resumable, as a plain one.
+tells it where things are.
+
+Tactile noise: every taxel of every frame of a window gets Gaussian noise N(0, s^2), with s drawn per window
+uniformly from [0, sigma], so the expert sees pads from noise-free to a full noise floor. Simulated pads read
+exactly zero until contact, where a real pad reads its noise floor. A tactile encoder (GroupNorm, nearly
+scale-free) trained on exact zeros reads a faint noise as if it were a touch; trained this way it learns
+that noise is not contact. The noise is added in the expert's input space (pressures in [0, 1]), unclipped,
+as the perturbation-importance analysis adds it.
+
+Draws come from torch's global RNG, which the trainer seeds and saves in its resumable state, so an
+augmented run is as deterministic, and as resumable, as a plain one.
 """
 
 from __future__ import annotations
@@ -17,12 +26,18 @@ from torch import Tensor
 from consensus_cli.data.keys import key_kind
 from consensus_cli.errors import ConsensusError
 
-__all__ = ["camera_keys", "check_camera_dropout", "drop_cameras"]
+__all__ = ["camera_keys", "tactile_keys", "check_camera_dropout", "check_tactile_noise", "drop_cameras",
+           "add_tactile_noise"]
 
 
 def camera_keys(keys: Sequence[str]) -> list[str]:
     """The RGB camera keys among observation keys, in their order."""
     return [k for k in keys if key_kind(k) == "rgb"]
+
+
+def tactile_keys(keys: Sequence[str]) -> list[str]:
+    """The tactile pad keys among observation keys, in their order."""
+    return [k for k in keys if key_kind(k) == "tactile"]
 
 
 def check_camera_dropout(p: float, cameras: Sequence[str], what: str = "--camera-dropout") -> None:
@@ -58,3 +73,30 @@ def drop_cameras(obs: dict[str, Tensor], cameras: Sequence[str], p: float) -> tu
             x[rows.to(x.device)] = 0
             out[key] = x
     return out, lost
+
+
+def check_tactile_noise(sigma: float, pads: Sequence[str], what: str = "--tactile-noise") -> None:
+    """One clear line when tactile noise cannot apply: sigma negative or not finite, or no pad to add it to."""
+    if not (sigma >= 0 and sigma < float("inf")):
+        raise ConsensusError(f"{what} is a noise level >= 0 (pressures are in [0, 1]), got {sigma}")
+    if sigma > 0 and not pads:
+        raise ConsensusError(f"{what} adds noise to tactile pads, but the expert reads none; leave it at 0 "
+                             f"or train a tactile modality")
+
+
+def add_tactile_noise(obs: dict[str, Tensor], pads: Sequence[str], sigma: float) -> dict[str, Tensor]:
+    """Gaussian noise on every tactile pad of a batch, its level drawn per window from U(0, sigma).
+
+    ``obs`` maps keys to (B, n_obs, H, W) tensors; the pad keys are replaced by noisy copies (the caller's
+    batch is not written to). Training batches only, never validation.
+    """
+    if sigma <= 0 or not pads:  # off: no draws, so torch's RNG stream is that of a run without the option
+        return obs
+    B = obs[pads[0]].shape[0]
+    level = torch.rand(B) * sigma
+    out = dict(obs)
+    for key in pads:
+        x = obs[key].float()
+        scale = level.to(x.device).reshape(B, *([1] * (x.dim() - 1)))
+        out[key] = x + scale * torch.randn(x.shape).to(x.device)
+    return out

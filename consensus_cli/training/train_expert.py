@@ -11,7 +11,8 @@ from typing import Sequence
 import numpy as np
 from rich.console import Console
 
-from consensus_cli.data.augment import camera_keys, check_camera_dropout, drop_cameras
+from consensus_cli.data.augment import (add_tactile_noise, camera_keys, check_camera_dropout, check_tactile_noise,
+                                        drop_cameras, tactile_keys)
 from consensus_cli.data.dataset import DemoDataset
 from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.data.sampler import WindowSampler
@@ -101,7 +102,7 @@ def training_provenance(splits: DataSplits, tcfg: TrainConfig, result: TrainResu
 
 # Training options recorded in a file's provenance only when set, so files trained without them read as before.
 OPTION_DEFAULTS = {"noise_draws": 1, "gate_silent": False, "gate_threshold": 0.0, "gate_closed_width": 0.0,
-                   "camera_dropout": 0.0}
+                   "camera_dropout": 0.0, "tactile_noise": 0.0}
 
 
 def options_set(**options) -> dict:
@@ -110,8 +111,10 @@ def options_set(**options) -> dict:
 
 
 def expert_loss(model: ModalityExpert, batch: dict, gen, draws: int = 1, camera_dropout: float = 0.0,
-                cameras: Sequence[str] = ()):
-    obs = drop_cameras(batch["obs"], cameras, camera_dropout)[0] if model.training else batch["obs"]
+                cameras: Sequence[str] = (), tactile_noise: float = 0.0, pads: Sequence[str] = ()):
+    obs = batch["obs"]
+    if model.training:
+        obs = add_tactile_noise(drop_cameras(obs, cameras, camera_dropout)[0], pads, tactile_noise)
     total, per = model.loss(obs, batch["action"], gen, draws=draws)
     return total, {"subpolicy_losses": [round(float(x), 5) for x in per]}
 
@@ -119,13 +122,14 @@ def expert_loss(model: ModalityExpert, batch: dict, gen, draws: int = 1, camera_
 def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike, *, cfg: ExpertConfig | None = None,
                  size: str = "small", num_subpolicies: int = 2, views: str = "modality", fusion: str = "none",
                  obs_keys: Sequence[str] | None = None, state_fields: Sequence[str] | None = None,
-                 train_cfg: TrainConfig | None = None, camera_dropout: float = 0.0,
+                 train_cfg: TrainConfig | None = None, camera_dropout: float = 0.0, tactile_noise: float = 0.0,
                  action_stats: str | os.PathLike | None = None, resume: bool = False,
                  schedule: NoiseSchedule | None = None, console: Console | None = None,
                  show_progress: bool = True) -> tuple[ModalityExpert, TrainResult]:
     """Train one expert on `data` and write it to `out` (atomically). Returns the EMA expert.
 
-    ``camera_dropout``: the probability that a training window loses one of its cameras (data/augment.py).
+    ``camera_dropout``: the probability that a training window loses one of its cameras; ``tactile_noise``: the
+    highest level of the Gaussian noise added to the tactile pads of a training window (both data/augment.py).
     """
     train_cfg = train_cfg or TrainConfig()
     if fusion == "none" and "+" in modality:
@@ -136,6 +140,8 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
         keys = select_obs_keys(modality, ds.obs_keys, str(data), obs_keys)
     cameras = camera_keys(keys)
     check_camera_dropout(camera_dropout, cameras)
+    pads = tactile_keys(keys)
+    check_tactile_noise(tactile_noise, pads)
     if cfg is None:
         k = 1 if fusion != "none" and num_subpolicies == 2 else num_subpolicies  # baselines: one policy
         cfg = ExpertConfig.with_size(size, modality=modality, obs_keys=keys, num_subpolicies=k, views=views, fusion=fusion,
@@ -148,12 +154,13 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
         stats = {**stats, "actions": read_action_stats(action_stats)}
         splits.provenance["action_stats_from"] = Path(action_stats).name
     expert = seeded_init(train_cfg.seed, lambda: ModalityExpert(cfg, splits.obs_shapes, stats, schedule or NoiseSchedule()))
-    loss_fn = functools.partial(expert_loss, draws=train_cfg.noise_draws, camera_dropout=camera_dropout, cameras=cameras)
+    loss_fn = functools.partial(expert_loss, draws=train_cfg.noise_draws, camera_dropout=camera_dropout, cameras=cameras,
+                                tactile_noise=tactile_noise, pads=pads)
     trainer = Trainer(expert, loss_fn, splits.train, splits.valid, train_cfg, label=f"expert {modality}",
                       console=console, show_progress=show_progress)
     state_path = Path(str(out) + ".state")
     ema_expert, result = trainer.fit(state_path=state_path, resume=resume)
-    extra = options_set(noise_draws=train_cfg.noise_draws, camera_dropout=camera_dropout)
+    extra = options_set(noise_draws=train_cfg.noise_draws, camera_dropout=camera_dropout, tactile_noise=tactile_noise)
     provenance = training_provenance(splits, train_cfg, result, **extra,
                                      epochs=round(result.steps * train_cfg.batch_size / max(1, len(splits.train)), 2))
     save_expert(out, ema_expert, provenance)
