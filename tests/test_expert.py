@@ -198,6 +198,43 @@ def test_camera_dropout_trains_is_recorded_and_refuses_what_cannot_apply(two_cam
     assert not (tmp_path / "t.st").exists() and not (tmp_path / "x.st").exists()
 
 
+def test_tactile_noise_levels_vary_per_window_and_leave_the_rest_alone():
+    from consensus_cli.data.augment import add_tactile_noise
+
+    obs = {"tactile_left": torch.zeros(256, 2, 12, 32), "tactile_right": torch.zeros(256, 2, 12, 32),
+           "robot_state": torch.ones(256, 2, 3)}
+    torch.manual_seed(0)
+    out = add_tactile_noise(obs, ["tactile_left", "tactile_right"], 0.2)
+    std = out["tactile_left"].flatten(1).std(dim=1)  # one noise level per window, the same on both pads
+    assert 0 < float(std.min()) < 0.02 and 0.18 < float(std.max()) < 0.21
+    torch.testing.assert_close(std, out["tactile_right"].flatten(1).std(dim=1), atol=0.01, rtol=0.05)
+    assert abs(float(out["tactile_left"].mean())) < 0.002  # unclipped: mean-zero on a silent pad
+    assert out["robot_state"] is obs["robot_state"] and obs["tactile_left"].eq(0).all()  # the caller's batch untouched
+    assert add_tactile_noise(obs, ["tactile_left"], 0.0) is obs
+
+
+def test_tactile_noise_trains_is_recorded_and_refuses_what_cannot_apply(two_camera_data, tmp_path):
+    from consensus_cli.errors import ConsensusError
+    from consensus_cli.training.train_expert import train_expert
+    from consensus_cli.training.trainer import TrainConfig
+
+    data = two_camera_data
+    cfg = lambda: TrainConfig(steps=3, batch_size=4, seed=0)
+    a, b, plain = tmp_path / "a.st", tmp_path / "b.st", tmp_path / "plain.st"
+    for path, sigma in ((a, 0.2), (b, 0.2), (plain, 0.0)):
+        train_expert(data, "tactile", path, size="tiny", train_cfg=cfg(), tactile_noise=sigma, show_progress=False)
+    ea, eb, ep = load_expert(a), load_expert(b), load_expert(plain)
+    assert ea.provenance["tactile_noise"] == 0.2 and "tactile_noise" not in ep.provenance
+    assert all(torch.equal(x, y) for x, y in zip(ea.expert.state_dict().values(), eb.expert.state_dict().values()))
+    assert not all(torch.equal(x, y) for x, y in zip(ea.expert.state_dict().values(), ep.expert.state_dict().values()))
+    with pytest.raises(ConsensusError, match="reads none"):
+        train_expert(data, "rgb", tmp_path / "r.st", size="tiny", train_cfg=cfg(), tactile_noise=0.1, show_progress=False)
+    with pytest.raises(ConsensusError, match="noise level >= 0"):
+        train_expert(data, "tactile", tmp_path / "x.st", size="tiny", train_cfg=cfg(), tactile_noise=float("nan"),
+                     show_progress=False)
+    assert not (tmp_path / "r.st").exists() and not (tmp_path / "x.st").exists()
+
+
 @pytest.mark.parametrize("name, raw", [
     ("rgb", np.random.default_rng(0).integers(0, 256, (2, 2, 6, 8, 3), dtype=np.uint8)),
     ("tactile", np.random.default_rng(1).random((2, 2, 12, 32), dtype=np.float32)),

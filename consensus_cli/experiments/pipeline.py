@@ -96,7 +96,8 @@ def _train_cfg(steps: int, batch_size: int, lr: float, seed: int, noise_draws: i
 
 def _train(out: Path, *, name: str, modality: str, steps: int, K: int, size: str, batch_size: int, lr: float,
            fusion: str, views: str, seed: int, state_fields: list[str] | None = None, noise_draws: int = 1,
-           camera_dropout: float = 0.0, show_progress: bool = False, resume_key: str = "") -> dict:
+           camera_dropout: float = 0.0, tactile_noise: float = 0.0, show_progress: bool = False,
+           resume_key: str = "") -> dict:
     from consensus_cli.training.train_expert import train_expert
 
     path = out / "experts" / f"{name}.st"
@@ -104,7 +105,8 @@ def _train(out: Path, *, name: str, modality: str, steps: int, K: int, size: str
     resume = _resumable(state, resume_key)
     _, res = train_expert(out / DATA, modality, path, size=size, num_subpolicies=K, views=views, fusion=fusion,
                           state_fields=state_fields, train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws),
-                          camera_dropout=camera_dropout, show_progress=show_progress, resume=resume)
+                          camera_dropout=camera_dropout, tactile_noise=tactile_noise, show_progress=show_progress,
+                          resume=resume)
     _finished(state)
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss, "resumed": resume}
 
@@ -267,7 +269,7 @@ def _policy_files(p: PolicySpec) -> tuple[list[str], str | None]:
 # Options added after run folders existed, with their defaults: a section carries one only when it is set,
 # so those run folders stay up to date.
 LATER_OPTIONS = {"state_fields": [], "noise_draws": 1, "gate_silent": False, "gate_threshold": 0.0,
-                 "gate_closed_width": 0.0, "camera_dropout": 0.0}
+                 "gate_closed_width": 0.0, "camera_dropout": 0.0, "tactile_noise": 0.0}
 
 
 def _unless_default(sec: dict) -> dict:

@@ -8,7 +8,7 @@ train, how to compose them into named policies, and how to evaluate them.
     [collect]       episodes, seed, workers, valid_fraction, env = {...},
                     perturb = ["snatch"], perturb_fraction (recovery demonstrations, an extension)
     [[train]]       name, modality, K, size, steps, batch_size, lr, fusion, views, seed, state_fields,
-                    noise_draws, camera_dropout
+                    noise_draws, camera_dropout, tactile_noise
     [[policy]]      name, kind = "expert" | "manual" | "router" | "joint", ... (joint: noise_draws, state_fields;
                     router, joint: camera_dropout)
     [evaluate]      episodes, seed, workers, sampler, sampler_steps, eta, n_action_steps, policies, env
@@ -78,6 +78,7 @@ class TrainSpec:
     state_fields: list[str] = field(default_factory=list)  # robot-state fields read (empty: all)
     noise_draws: int = 1  # (noise, k) draws per window in each step
     camera_dropout: float = 0.0  # probability that a training window loses one camera (rgb modalities)
+    tactile_noise: float = 0.0  # highest level of the Gaussian noise on a training window's tactile pads (extension)
 
 
 @dataclass
@@ -314,6 +315,9 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         _check(0.0 <= t.camera_dropout <= 1.0, f"{w}.camera_dropout", f"is a probability in [0, 1], got {t.camera_dropout}")
         _check(t.camera_dropout == 0 or "rgb" in split_modality_spec(t.modality)[0].split("+"), f"{w}.camera_dropout",
                f"drops cameras, but modality {t.modality!r} reads none")
+        _check(0.0 <= t.tactile_noise < float("inf"), f"{w}.tactile_noise", f"is a noise level >= 0, got {t.tactile_noise}")
+        _check(t.tactile_noise == 0 or "tactile" in split_modality_spec(t.modality)[0].split("+"), f"{w}.tactile_noise",
+               f"adds noise to tactile pads, but modality {t.modality!r} reads none")
         _check_state_fields(t.state_fields, f"{w}.state_fields")
         joined = "+" in t.modality
         _check(joined == (t.fusion != "none"), f"{w}.fusion",
