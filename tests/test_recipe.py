@@ -82,6 +82,9 @@ def test_missing_section_is_named():
     (lambda d: d["train"][0].update(tactile_noise=0.1), "train[0].tactile_noise"),  # rgb: no pad
     (lambda d: d["train"][1].update(tactile_noise=-0.1), "train[1].tactile_noise"),
     (lambda d: d["policy"][2].update(camera_dropout=2.0), "policy[2].camera_dropout"),
+    (lambda d: d["policy"][1].update(tactile_noise=0.1), "policy[1].tactile_noise"),  # manual: nothing trains
+    (lambda d: d["policy"][2].update(tactile_noise=-0.1), "policy[2].tactile_noise"),
+    (lambda d: d["policy"][2].update(experts=["rgb"], prior="", tactile_noise=0.1), "policy[2].tactile_noise"),  # no pad
     (lambda d: d["policy"][3].update(noise_draws=0), "policy[3].noise_draws"),
     (lambda d: d["policy"][2].update(noise_draws=2), "policy[2].noise_draws"),  # joint policies only
     (lambda d: d["train"][0].update(state_fields=["ee_pos", "ee_pos"]), "train[0].state_fields"),

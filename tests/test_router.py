@@ -354,3 +354,42 @@ def test_camera_dropout_in_router_and_joint_training(two_camera_data, tmp_path):
     res = CliRunner().invoke(app, ["compose", str(rgb), str(tac), "--weights", "0.5,0.5", "--camera-dropout", "0.2",
                                    "--out", str(tmp_path / "m.json")])
     assert res.exit_code != 0 and "--router learned" in res.output and not (tmp_path / "m.json").exists()
+
+
+def test_tactile_noise_in_router_and_joint_training(two_camera_data, tmp_path):
+    from typer.testing import CliRunner
+    from consensus_cli.cli.app import app
+    from consensus_cli.training.train_composed import train_joint, train_router
+    from consensus_cli.training.train_expert import train_expert
+
+    data = two_camera_data
+    cfg = lambda: TrainConfig(steps=2, batch_size=4, seed=0)
+    rgb, tac = tmp_path / "rgb.st", tmp_path / "tac.st"
+    for m, p in (("rgb", rgb), ("tactile", tac)):
+        train_expert(data, m, p, size="tiny", num_subpolicies=1, train_cfg=cfg(), show_progress=False)
+    files = lambda: [load_expert(rgb), load_expert(tac)]
+    routers = {}
+    for sigma in (0.0, 0.5, 0.5):
+        path = tmp_path / f"r{len(routers)}.router.st"
+        train_router([rgb, tac], data, path, train_cfg=cfg(), tactile_noise=sigma, show_progress=False)
+        r, meta = load_router(path, files())
+        assert meta["provenance"].get("tactile_noise") == (sigma or None)
+        routers[len(routers)] = r.state_dict()
+    assert not all(torch.equal(routers[0][k], routers[1][k]) for k in routers[0])  # it trained on other windows
+    assert all(torch.equal(routers[1][k], routers[2][k]) for k in routers[1])  # and the same ones twice: seeded
+    train_joint(data, ["rgb", "tactile"], tmp_path / "joint", size="tiny", num_subpolicies=1, train_cfg=cfg(),
+                tactile_noise=0.2, show_progress=False)
+    assert load_expert(tmp_path / "joint" / "tactile.st").provenance["tactile_noise"] == 0.2
+    with pytest.raises(ConsensusError, match="reads none"):  # the RGB expert alone has no pad to add noise to
+        train_router([rgb], data, tmp_path / "x.router.st", train_cfg=cfg(), tactile_noise=0.5, show_progress=False)
+    with pytest.raises(ConsensusError, match="noise level"):
+        train_joint(data, ["rgb", "tactile"], tmp_path / "j2", size="tiny", train_cfg=cfg(), tactile_noise=float("nan"),
+                    show_progress=False)
+    res = CliRunner().invoke(app, ["compose", str(rgb), str(tac), "--weights", "0.5,0.5", "--tactile-noise", "0.2",
+                                   "--out", str(tmp_path / "m.json")])
+    assert res.exit_code != 0 and "--router learned" in res.output and not (tmp_path / "m.json").exists()
+    res = CliRunner().invoke(app, ["compose", str(rgb), str(tac), "--router", "learned", "--data", str(data),
+                                   "--steps", "2", "--batch-size", "4", "--tactile-noise", "0.2", "--quiet",
+                                   "--out", str(tmp_path / "n.json")])
+    assert res.exit_code == 0, res.output
+    assert load_router(tmp_path / "n.router.st", files())[1]["provenance"]["tactile_noise"] == 0.2

@@ -52,6 +52,8 @@ def compose_cmd(
                                             "in a closed grip mean an empty grasp. 0: off."),
     camera_dropout: float = typer.Option(0.0, "--camera-dropout", help="--router learned: training windows lose one "
                                          "camera at this rate, as train-expert --camera-dropout. Extension."),
+    tactile_noise: float = typer.Option(0.0, "--tactile-noise", help="--router learned: training windows' pads get "
+                                        "noise up to this level, as train-expert --tactile-noise. Extension."),
     steps: int = typer.Option(300, help="Router training steps (--router learned)."),
     batch_size: int = typer.Option(32, "--batch-size"),
     lr: float = typer.Option(1e-3, help="Router learning rate."),
@@ -68,6 +70,8 @@ def compose_cmd(
         raise ConsensusError("give exactly one of --weights (e.g. 0.5,0.5 or equal) and --router (learned or a file)")
     if camera_dropout and router != "learned":
         raise ConsensusError("--camera-dropout is a router-training option: use it with --router learned")
+    if tactile_noise and router != "learned":
+        raise ConsensusError("--tactile-noise is a router-training option: use it with --router learned")
     gate = SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width)
     smp = _sampler(sampler, sampler_steps, eta)
     stats = None
@@ -98,6 +102,7 @@ def compose_cmd(
         tcfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device)
         files, r, result = train_router(experts, data, router_path, variant=variant, train_cfg=tcfg,
                                         console=console, show_progress=not quiet, camera_dropout=camera_dropout,
+                                        tactile_noise=tactile_noise,
                                         **gkw, **pkw)
         write_manifest(out_path, files, router_path=router_path, router_variant=variant, sampler=smp,
                        n_action_steps=n_action_steps, action_stats=stats, **gkw, **pkw)
@@ -159,6 +164,8 @@ def train_cmd(
                                             "--gate-closed-width."),
     camera_dropout: float = typer.Option(0.0, "--camera-dropout", help="Training windows lose one camera at this "
                                          "rate, as train-expert --camera-dropout. Extension."),
+    tactile_noise: float = typer.Option(0.0, "--tactile-noise", help="Training windows' pads get noise up to this "
+                                        "level, as train-expert --tactile-noise. Extension."),
     quiet: bool = typer.Option(False, "--quiet"),
 ):
     from consensus_cli.policy.composed import SilenceGate
@@ -175,7 +182,7 @@ def train_cmd(
                                    console=console, show_progress=not quiet,
                                    init=parse_csv(init) if init is not None else None,
                                    state_fields=parse_csv(state_fields) or None, gate=gate,
-                                   camera_dropout=camera_dropout)
+                                   camera_dropout=camera_dropout, tactile_noise=tactile_noise)
     out.print(f"wrote {out_dir}/: one .st per expert, {'policy.router.st, ' if router == 'learned' else ''}{manifest.name} "
               f"({result.steps} steps, val loss {result.val_loss:.4f})")
     next_step(f"consensus rollout {manifest}")

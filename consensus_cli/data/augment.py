@@ -27,7 +27,7 @@ from consensus_cli.data.keys import key_kind
 from consensus_cli.errors import ConsensusError
 
 __all__ = ["camera_keys", "tactile_keys", "check_camera_dropout", "check_tactile_noise", "drop_cameras",
-           "add_tactile_noise"]
+           "add_tactile_noise", "augment_training"]
 
 
 def camera_keys(keys: Sequence[str]) -> list[str]:
@@ -100,3 +100,11 @@ def add_tactile_noise(obs: dict[str, Tensor], pads: Sequence[str], sigma: float)
         scale = level.to(x.device).reshape(B, *([1] * (x.dim() - 1)))
         out[key] = x + scale * torch.randn(x.shape).to(x.device)
     return out
+
+
+def augment_training(obs: dict[str, Tensor], cameras: Sequence[str] = (), camera_dropout: float = 0.0,
+                     pads: Sequence[str] = (), tactile_noise: float = 0.0) -> dict[str, Tensor]:
+    """A training batch's observations with both augmentations applied: camera dropout, then tactile noise.
+    Every trainer (experts, routers, joint policies) augments through this one function, so the draws, and
+    their order in torch's RNG stream, are the same whichever trains."""
+    return add_tactile_noise(drop_cameras(obs, cameras, camera_dropout)[0], pads, tactile_noise)

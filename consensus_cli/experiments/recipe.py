@@ -10,7 +10,7 @@ train, how to compose them into named policies, and how to evaluate them.
     [[train]]       name, modality, K, size, steps, batch_size, lr, fusion, views, seed, state_fields,
                     noise_draws, camera_dropout, tactile_noise
     [[policy]]      name, kind = "expert" | "manual" | "router" | "joint", ... (joint: noise_draws, state_fields;
-                    router, joint: camera_dropout)
+                    router, joint: camera_dropout, tactile_noise)
     [evaluate]      episodes, seed, workers, sampler, sampler_steps, eta, n_action_steps, policies, env
     [robustness]    policies, episodes, seed, [robustness.conditions] name = ["spec", ...]
     [importance]    policy, noise_sigma, episodes, seed, draws, ema_alpha, stride, max_steps
@@ -94,6 +94,7 @@ class PolicySpec:
     gate_threshold: float = 0.0  # with gate_silent: silent = no own input above this magnitude (0: exactly zero)
     gate_closed_width: float = 0.0  # with gate_silent: tactile stays in while the gripper is closed below this (m)
     camera_dropout: float = 0.0  # kinds router, joint: training windows lose one camera at this rate (extension)
+    tactile_noise: float = 0.0  # kinds router, joint: noise up to this level on training windows' pads (extension)
     variant: str = "modality"  # router variant (router, joint)
     steps: int = 0  # router / joint training steps
     batch_size: int = 32
@@ -360,6 +361,12 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
             mods = p.modalities if p.kind == "joint" else [next(t for t in train if t.name == e).modality for e in p.experts]
             _check("rgb" in [split_modality_spec(m)[0] for m in mods], f"{w}.camera_dropout",
                    "drops cameras, but none of the policy's experts reads RGB")
+        if p.tactile_noise:
+            _check(p.kind in ("router", "joint"), f"{w}.tactile_noise", f"applies to router and joint policies, not {p.kind!r}")
+            _check(0.0 <= p.tactile_noise < float("inf"), f"{w}.tactile_noise", f"is a noise level >= 0, got {p.tactile_noise}")
+            mods = p.modalities if p.kind == "joint" else [next(t for t in train if t.name == e).modality for e in p.experts]
+            _check("tactile" in [m for spec in mods for m in split_modality_spec(spec)[0].split("+")], f"{w}.tactile_noise",
+                   "adds noise to tactile pads, but none of the policy's experts reads them")
         _check(not p.init or p.kind == "joint", f"{w}.init", f"applies to joint policies, not {p.kind!r}")
         _check(p.noise_draws == 1 or p.kind == "joint", f"{w}.noise_draws", f"applies to joint policies, not {p.kind!r}")
         _check(p.noise_draws >= 1, f"{w}.noise_draws", f"must be >= 1, got {p.noise_draws}")

@@ -20,7 +20,8 @@ import torch.nn.functional as F
 from rich.console import Console
 from torch import nn
 
-from consensus_cli.data.augment import camera_keys, check_camera_dropout, drop_cameras
+from consensus_cli.data.augment import (augment_training, camera_keys, check_camera_dropout, check_tactile_noise,
+                                        tactile_keys)
 from consensus_cli.data.dataset import DemoDataset
 from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.diffusion import NoiseSchedule, SamplerConfig
@@ -88,17 +89,18 @@ def train_router(expert_paths: Sequence[str | os.PathLike], data: str | os.PathL
                  *, variant: str = "modality", train_cfg: TrainConfig | None = None, console: Console | None = None,
                  show_progress: bool = True, hidden: int = 128, prior: ExpertFile | None = None,
                  prior_strength: float = 1.0, gate: SilenceGate | None = None,
-                 camera_dropout: float = 0.0) -> tuple[list[ExpertFile], Router, TrainResult]:
+                 camera_dropout: float = 0.0, tactile_noise: float = 0.0) -> tuple[list[ExpertFile], Router, TrainResult]:
     """Fit a router on frozen experts by minimizing MSE(sum_i w_i eps_i, noise) over the dataset
     (with a prior: the prior-corrected composition of policy/composed.py; with a ``gate``: the
     weights gated as the policy will gate them, so silent windows train only the other experts' weights;
     with ``camera_dropout``: training windows lose a camera at that rate, as train-expert's, so the router
-    sees what one blacked-out camera does to the experts)."""
+    sees what one blacked-out camera does to the experts; with ``tactile_noise``: the pads of training windows
+    get noise up to that level, as train-expert's, so the router sees what a noise floor does to them)."""
     tcfg = train_cfg or TrainConfig(steps=300)
     experts = [load_expert(p, tcfg.device) for p in expert_paths]
     router, result = fit_router(experts, data, router_out, variant=variant, train_cfg=tcfg, console=console,
                                 show_progress=show_progress, hidden=hidden, prior=prior, prior_strength=prior_strength,
-                                gate=gate, camera_dropout=camera_dropout)
+                                gate=gate, camera_dropout=camera_dropout, tactile_noise=tactile_noise)
     return experts, router, result
 
 
@@ -106,14 +108,15 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
                variant: str = "modality", train_cfg: TrainConfig | None = None, console: Console | None = None,
                show_progress: bool = True, hidden: int = 128, prior: ExpertFile | None = None,
                prior_strength: float = 1.0, gate: SilenceGate | None = None,
-               camera_dropout: float = 0.0) -> tuple[Router, TrainResult]:
+               camera_dropout: float = 0.0, tactile_noise: float = 0.0) -> tuple[Router, TrainResult]:
     """`train_router` on experts already loaded."""
     tcfg = train_cfg or TrainConfig(steps=300)
     check_prior(prior, prior_strength)
     check_compatible(list(experts) + ([prior] if prior is not None else []))
     keys = sorted({k for ef in experts for k in ef.expert.obs_keys if k != ROBOT_STATE_KEY})
-    cameras = camera_keys(keys)
+    cameras, pads = camera_keys(keys), tactile_keys(keys)
     check_camera_dropout(camera_dropout, cameras)
+    check_tactile_noise(tactile_noise, pads)
     cfg0 = experts[0].expert.cfg
     splits = load_splits(data, keys, ExpertConfig(modality=cfg0.modality, obs_keys=keys, horizon=cfg0.horizon,
                                                   n_obs_steps=cfg0.n_obs_steps, n_action_steps=cfg0.n_action_steps,
@@ -138,7 +141,7 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
         model.router = m.router
         for e in model.experts:
             e.eval()  # frozen experts: centre crops, no dropout of any kind
-        obs = drop_cameras(batch["obs"], cameras, camera_dropout)[0] if m.training else batch["obs"]
+        obs = augment_training(batch["obs"], cameras, camera_dropout, pads, tactile_noise) if m.training else batch["obs"]
         composed, _, w = model.losses(obs, batch["action"], gen, draws=tcfg.noise_draws)
         return composed, {"weights": [round(float(x), 4) for x in w]}
 
@@ -149,7 +152,7 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
                                   splits.valid or splits.train, seed=tcfg.seed)
     result.extra["weight_spread"] = spread
     extra = {} if prior is None else {"prior": prior.path.name, "prior_sha256": prior.sha256, "prior_strength": prior_strength}
-    extra.update(options_set(**gate_options(gate), camera_dropout=camera_dropout))
+    extra.update(options_set(**gate_options(gate), camera_dropout=camera_dropout, tactile_noise=tactile_noise))
     save_router(router_out, ema_holder.router, experts, training_provenance(splits, tcfg, result, weight_spread=spread, **extra))
     return ema_holder.router, result
 
@@ -182,7 +185,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
                 console: Console | None = None, show_progress: bool = True,
                 init: Sequence[str | os.PathLike] | None = None,
                 state_fields: Sequence[str] | None = None, gate: SilenceGate | None = None,
-                camera_dropout: float = 0.0, resume: bool = False) -> tuple[Path, TrainResult]:
+                camera_dropout: float = 0.0, tactile_noise: float = 0.0, resume: bool = False) -> tuple[Path, TrainResult]:
     """Train all experts and the router end to end; write one .st per expert, the router and the manifest.
 
     ``init``: one expert file per modality, in the same order, to start from instead of a random
@@ -191,7 +194,8 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     ``state_fields`` is refused. ``state_fields``: the robot-state fields every expert reads
     (empty: all), as ``train-expert --state-fields``. ``gate``: train under the silence gate and
     write it into the manifest (an extension, see policy/composed.py). ``camera_dropout``: training windows
-    lose one camera at that rate (data/augment.py). ``resume``: continue from the state
+    lose one camera at that rate; ``tactile_noise``: their pads get noise up to that level (both
+    data/augment.py). ``resume``: continue from the state
     saved in ``out_dir/train.state`` by an interrupted run of the same training."""
     tcfg = train_cfg or TrainConfig()
     if router not in ("learned", "equal"):
@@ -206,8 +210,10 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     out_dir = Path(out_dir)
     with DemoDataset(data) as ds:
         keys_per = [select_obs_keys(m, ds.obs_keys, str(data)) for m in modalities]
-    cameras = camera_keys([k for ks in keys_per for k in ks])
+    all_keys = [k for ks in keys_per for k in ks]
+    cameras, pads = camera_keys(all_keys), tactile_keys(all_keys)
     check_camera_dropout(camera_dropout, cameras)
+    check_tactile_noise(tactile_noise, pads)
     names = [m if ":" not in m else "_".join(split_modality_spec(m)[1]) for m in modalities]  # file stems
     if len(set(names)) != len(names):
         raise ConsensusError(f"--modalities names a modality twice ({modalities}); give each expert its own keys, "
@@ -238,7 +244,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
                       gate=gate)
 
     def loss_fn(m, batch, gen):
-        obs = drop_cameras(batch["obs"], cameras, camera_dropout)[0] if m.training else batch["obs"]
+        obs = augment_training(batch["obs"], cameras, camera_dropout, pads, tactile_noise) if m.training else batch["obs"]
         composed, own, w = m.losses(obs, batch["action"], gen, draws=tcfg.noise_draws)
         total = composed + expert_loss_weight * sum(own)
         return total, {"composed": round(float(composed.detach()), 5), "weights": [round(float(x), 4) for x in w]}
@@ -249,7 +255,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     out_dir.mkdir(parents=True, exist_ok=True)
     extra = {"init": [{"path": ef.path.name, "sha256": ef.sha256} for ef in starts]} if starts else {}
     extra.update(options_set(noise_draws=tcfg.noise_draws, **gate_options(gate),
-                             camera_dropout=camera_dropout))
+                             camera_dropout=camera_dropout, tactile_noise=tactile_noise))
     prov = training_provenance(splits, tcfg, result, joint=True, expert_loss_weight=expert_loss_weight, router=router,
                                **extra)
     files = []

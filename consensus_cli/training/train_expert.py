@@ -11,8 +11,8 @@ from typing import Sequence
 import numpy as np
 from rich.console import Console
 
-from consensus_cli.data.augment import (add_tactile_noise, camera_keys, check_camera_dropout, check_tactile_noise,
-                                        drop_cameras, tactile_keys)
+from consensus_cli.data.augment import (augment_training, camera_keys, check_camera_dropout, check_tactile_noise,
+                                        tactile_keys)
 from consensus_cli.data.dataset import DemoDataset
 from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.data.sampler import WindowSampler
@@ -114,7 +114,7 @@ def expert_loss(model: ModalityExpert, batch: dict, gen, draws: int = 1, camera_
                 cameras: Sequence[str] = (), tactile_noise: float = 0.0, pads: Sequence[str] = ()):
     obs = batch["obs"]
     if model.training:
-        obs = add_tactile_noise(drop_cameras(obs, cameras, camera_dropout)[0], pads, tactile_noise)
+        obs = augment_training(obs, cameras, camera_dropout, pads, tactile_noise)
     total, per = model.loss(obs, batch["action"], gen, draws=draws)
     return total, {"subpolicy_losses": [round(float(x), 5) for x in per]}
 
