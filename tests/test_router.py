@@ -327,17 +327,24 @@ def test_silent_experts_reads_images_of_any_dtype():
     assert silent_experts([rgb, tac], obs, keep=[True, False])[:, 1].tolist() == [False] * 3
 
 
+def _tiny_rgb_and_tactile(data, tmp_path, cfg):
+    """Two tiny one-sub-policy experts, rgb.st and tac.st, trained on ``data``."""
+    from consensus_cli.training.train_expert import train_expert
+
+    rgb, tac = tmp_path / "rgb.st", tmp_path / "tac.st"
+    for m, p in (("rgb", rgb), ("tactile", tac)):
+        train_expert(data, m, p, size="tiny", num_subpolicies=1, train_cfg=cfg(), show_progress=False)
+    return rgb, tac
+
+
 def test_camera_dropout_in_router_and_joint_training(two_camera_data, tmp_path):
     from typer.testing import CliRunner
     from consensus_cli.cli.app import app
     from consensus_cli.training.train_composed import train_joint, train_router
-    from consensus_cli.training.train_expert import train_expert
 
     data = two_camera_data
     cfg = lambda: TrainConfig(steps=2, batch_size=4, seed=0)
-    rgb, tac = tmp_path / "rgb.st", tmp_path / "tac.st"
-    for m, p in (("rgb", rgb), ("tactile", tac)):
-        train_expert(data, m, p, size="tiny", num_subpolicies=1, train_cfg=cfg(), show_progress=False)
+    rgb, tac = _tiny_rgb_and_tactile(data, tmp_path, cfg)
     routers = {}
     for p in (0.0, 1.0):
         path = tmp_path / f"r{p}.router.st"
@@ -360,13 +367,10 @@ def test_tactile_noise_in_router_and_joint_training(two_camera_data, tmp_path):
     from typer.testing import CliRunner
     from consensus_cli.cli.app import app
     from consensus_cli.training.train_composed import train_joint, train_router
-    from consensus_cli.training.train_expert import train_expert
 
     data = two_camera_data
     cfg = lambda: TrainConfig(steps=2, batch_size=4, seed=0)
-    rgb, tac = tmp_path / "rgb.st", tmp_path / "tac.st"
-    for m, p in (("rgb", rgb), ("tactile", tac)):
-        train_expert(data, m, p, size="tiny", num_subpolicies=1, train_cfg=cfg(), show_progress=False)
+    rgb, tac = _tiny_rgb_and_tactile(data, tmp_path, cfg)
     files = lambda: [load_expert(rgb), load_expert(tac)]
     routers = {}
     for sigma in (0.0, 0.5, 0.5):
