@@ -27,7 +27,7 @@ from consensus_cli.data.keys import key_kind
 from consensus_cli.errors import ConsensusError
 
 __all__ = ["camera_keys", "tactile_keys", "check_camera_dropout", "check_tactile_noise", "drop_cameras",
-           "add_tactile_noise", "augment_training"]
+           "add_tactile_noise", "augmented_keys", "augment_training"]
 
 
 def camera_keys(keys: Sequence[str]) -> list[str]:
@@ -100,6 +100,16 @@ def add_tactile_noise(obs: dict[str, Tensor], pads: Sequence[str], sigma: float)
         scale = level.to(x.device).reshape(B, *([1] * (x.dim() - 1)))
         out[key] = x + scale * torch.randn(x.shape).to(x.device)
     return out
+
+
+def augmented_keys(keys: Sequence[str], camera_dropout: float = 0.0,
+                   tactile_noise: float = 0.0) -> tuple[list[str], list[str]]:
+    """The (cameras, pads) among a trainer's observation keys, after one clear line if either augmentation
+    cannot apply to them (check_camera_dropout, check_tactile_noise)."""
+    cameras, pads = camera_keys(keys), tactile_keys(keys)
+    check_camera_dropout(camera_dropout, cameras)
+    check_tactile_noise(tactile_noise, pads)
+    return cameras, pads
 
 
 def augment_training(obs: dict[str, Tensor], cameras: Sequence[str] = (), camera_dropout: float = 0.0,

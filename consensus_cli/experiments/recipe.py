@@ -355,17 +355,17 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
             v = getattr(p, opt)
             _check(math.isfinite(v) and v >= 0, f"{w}.{opt}", f"must be a finite number >= 0, got {v}")
             _check(not v or p.gate_silent, f"{w}.{opt}", "sets the silence gate: add gate_silent = true, or drop it")
+        expert_specs = p.modalities if p.kind == "joint" else [next((t.modality for t in train if t.name == e), "") for e in p.experts]
+        reads = {m for spec in expert_specs for m in split_modality_spec(spec)[0].split("+")}  # the modalities its experts read
         if p.camera_dropout:
             _check(p.kind in ("router", "joint"), f"{w}.camera_dropout", f"applies to router and joint policies, not {p.kind!r}")
             _check(0.0 <= p.camera_dropout <= 1.0, f"{w}.camera_dropout", f"is a probability in [0, 1], got {p.camera_dropout}")
-            mods = p.modalities if p.kind == "joint" else [next(t for t in train if t.name == e).modality for e in p.experts]
-            _check("rgb" in [split_modality_spec(m)[0] for m in mods], f"{w}.camera_dropout",
+            _check("rgb" in reads, f"{w}.camera_dropout",
                    "drops cameras, but none of the policy's experts reads RGB")
         if p.tactile_noise:
             _check(p.kind in ("router", "joint"), f"{w}.tactile_noise", f"applies to router and joint policies, not {p.kind!r}")
             _check(0.0 <= p.tactile_noise < float("inf"), f"{w}.tactile_noise", f"is a noise level >= 0, got {p.tactile_noise}")
-            mods = p.modalities if p.kind == "joint" else [next(t for t in train if t.name == e).modality for e in p.experts]
-            _check("tactile" in [m for spec in mods for m in split_modality_spec(spec)[0].split("+")], f"{w}.tactile_noise",
+            _check("tactile" in reads, f"{w}.tactile_noise",
                    "adds noise to tactile pads, but none of the policy's experts reads them")
         _check(not p.init or p.kind == "joint", f"{w}.init", f"applies to joint policies, not {p.kind!r}")
         _check(p.noise_draws == 1 or p.kind == "joint", f"{w}.noise_draws", f"applies to joint policies, not {p.kind!r}")

@@ -20,8 +20,7 @@ import torch.nn.functional as F
 from rich.console import Console
 from torch import nn
 
-from consensus_cli.data.augment import (augment_training, camera_keys, check_camera_dropout, check_tactile_noise,
-                                        tactile_keys)
+from consensus_cli.data.augment import augment_training, augmented_keys
 from consensus_cli.data.dataset import DemoDataset
 from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.diffusion import NoiseSchedule, SamplerConfig
@@ -114,9 +113,7 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
     check_prior(prior, prior_strength)
     check_compatible(list(experts) + ([prior] if prior is not None else []))
     keys = sorted({k for ef in experts for k in ef.expert.obs_keys if k != ROBOT_STATE_KEY})
-    cameras, pads = camera_keys(keys), tactile_keys(keys)
-    check_camera_dropout(camera_dropout, cameras)
-    check_tactile_noise(tactile_noise, pads)
+    cameras, pads = augmented_keys(keys, camera_dropout, tactile_noise)
     cfg0 = experts[0].expert.cfg
     splits = load_splits(data, keys, ExpertConfig(modality=cfg0.modality, obs_keys=keys, horizon=cfg0.horizon,
                                                   n_obs_steps=cfg0.n_obs_steps, n_action_steps=cfg0.n_action_steps,
@@ -210,10 +207,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     out_dir = Path(out_dir)
     with DemoDataset(data) as ds:
         keys_per = [select_obs_keys(m, ds.obs_keys, str(data)) for m in modalities]
-    all_keys = [k for ks in keys_per for k in ks]
-    cameras, pads = camera_keys(all_keys), tactile_keys(all_keys)
-    check_camera_dropout(camera_dropout, cameras)
-    check_tactile_noise(tactile_noise, pads)
+    cameras, pads = augmented_keys([k for ks in keys_per for k in ks], camera_dropout, tactile_noise)
     names = [m if ":" not in m else "_".join(split_modality_spec(m)[1]) for m in modalities]  # file stems
     if len(set(names)) != len(names):
         raise ConsensusError(f"--modalities names a modality twice ({modalities}); give each expert its own keys, "

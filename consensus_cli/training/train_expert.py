@@ -11,8 +11,7 @@ from typing import Sequence
 import numpy as np
 from rich.console import Console
 
-from consensus_cli.data.augment import (augment_training, camera_keys, check_camera_dropout, check_tactile_noise,
-                                        tactile_keys)
+from consensus_cli.data.augment import augment_training, augmented_keys
 from consensus_cli.data.dataset import DemoDataset
 from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.data.sampler import WindowSampler
@@ -138,10 +137,7 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
         raise ConsensusError(f"--fusion {fusion} fuses several modalities: join them with '+', e.g. rgb+tactile")
     with DemoDataset(data) as ds:
         keys = select_obs_keys(modality, ds.obs_keys, str(data), obs_keys)
-    cameras = camera_keys(keys)
-    check_camera_dropout(camera_dropout, cameras)
-    pads = tactile_keys(keys)
-    check_tactile_noise(tactile_noise, pads)
+    cameras, pads = augmented_keys(keys, camera_dropout, tactile_noise)
     if cfg is None:
         k = 1 if fusion != "none" and num_subpolicies == 2 else num_subpolicies  # baselines: one policy
         cfg = ExpertConfig.with_size(size, modality=modality, obs_keys=keys, num_subpolicies=k, views=views, fusion=fusion,
