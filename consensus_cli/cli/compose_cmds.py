@@ -68,10 +68,9 @@ def compose_cmd(
 
     if (weights is None) == (router is None):
         raise ConsensusError("give exactly one of --weights (e.g. 0.5,0.5 or equal) and --router (learned or a file)")
-    if camera_dropout and router != "learned":
-        raise ConsensusError("--camera-dropout is a router-training option: use it with --router learned")
-    if tactile_noise and router != "learned":
-        raise ConsensusError("--tactile-noise is a router-training option: use it with --router learned")
+    for flag, value in (("--camera-dropout", camera_dropout), ("--tactile-noise", tactile_noise)):
+        if value and router != "learned":
+            raise ConsensusError(f"{flag} is a router-training option: use it with --router learned")
     gate = SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width)
     smp = _sampler(sampler, sampler_steps, eta)
     stats = None
