@@ -22,10 +22,11 @@ def mini_doc() -> dict:
     return tomllib.loads(MINI.read_text())
 
 
-@pytest.mark.parametrize("name", ["mini", "quickstart", "occluded_marker", "puzzle_insertion", "spoon_reorientation"])
+@pytest.mark.parametrize("name", sorted(p.stem for p in RECIPES.glob("*.toml")))
 def test_shipped_recipes_parse(name):
     r = load_recipe(RECIPES / f"{name}.toml")
-    assert r.task == (name if name in ("puzzle_insertion", "spoon_reorientation") else "occluded_marker")
+    task = next((t for t in ("puzzle_insertion", "spoon_reorientation") if name.startswith(t)), "occluded_marker")
+    assert r.task == task
     assert r.eval_policies(), "every recipe evaluates something"
     tried = r.collect.seed_range()
     assert not set(range(r.evaluate.seed, r.evaluate.seed + r.evaluate.episodes)) & set(tried)
@@ -173,6 +174,8 @@ def test_mini_recipe_end_to_end_resumes_and_reruns_only_dependents(tmp_path, one
     assert (out / "plots" / "success.png").read_bytes()[:4] == b"\x89PNG"
     assert "| method |" in report and "| condition |" in report and "**total**" in report
     assert "## Targets" in report and "equal weights above RGB only" in report
+    wall = next(line for line in report.splitlines() if line.startswith("| the miniature recipe finishes"))
+    assert "min | <= 30 min | yes |" in wall, wall  # every step ran: the wall-time target is measured
     first = _statuses(out)
     assert first["collect"] == "ran" and first["report"] == "ran"
 

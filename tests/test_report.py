@@ -75,3 +75,43 @@ def test_bad_targets_name_the_field(edit, words):
     doc["target"][0].update(edit)
     with pytest.raises(ConsensusError, match=words.replace("[", r"\[").replace("]", r"\]")):
         parse_recipe(doc)
+
+
+@pytest.mark.parametrize("edit, words", [
+    ({"kind": "wall-time", "at_least": None}, "target[0].value"),  # a wall-time target has no value
+    ({"kind": "wall-time", "value": "", "over": "", "at_least": None}, "target[0].at_most"),
+    ({"kind": "wall-time", "value": "", "over": "", "at_least": None, "at_most": 0}, "target[0].at_most"),
+    ({"at_most": 45}, "target[0].at_most"),  # a success target takes at_least
+    ({"at_least": None}, "target[0].at_least is missing"),
+])
+def test_bad_wall_time_targets_name_the_field(edit, words):
+    doc = tomllib.loads(MINI.read_text())
+    t = doc["target"][0]
+    t.update({k: v for k, v in edit.items() if v is not None})
+    for k in [k for k, v in edit.items() if v is None]:
+        t.pop(k, None)
+    with pytest.raises(ConsensusError, match=words.replace("[", r"\[").replace("]", r"\]")):
+        parse_recipe(doc)
+
+
+def test_wall_time_target_sums_the_steps_and_counts_a_parallel_group_once(tmp_path):
+    doc = tomllib.loads(MINI.read_text())
+    doc["target"] = [{"claim": "the recipe in <= 1 min", "kind": "wall-time", "at_most": 1.0}]
+    recipe = parse_recipe(doc)
+    from consensus_cli.experiments.pipeline import build_steps
+
+    steps = build_steps(recipe)
+    (t,) = recipe.targets
+    e = evaluate_target(t, tmp_path, recipe)  # nothing ran yet: not met, not passed
+    assert e["met"] is None and e["value"] is None and "not run" in e["detail"]
+    trainings = [s.id for s in steps if s.kind == "train"]
+    assert len(trainings) >= 2
+    ledger = {"steps": {s.id: {"seconds": 10.0} for s in steps}}
+    for sid in trainings:  # these ran side by side: their group took 12 s of wall time, not 10 s each
+        ledger["steps"][sid].update(group="train x2 @ 12:00:00", group_wall_s=12.0)
+    (tmp_path / "steps.json").write_text(json.dumps(ledger))
+    e = evaluate_target(t, tmp_path, recipe)
+    want = 10.0 * (len(steps) - len(trainings)) + 12.0
+    assert e["value"] == pytest.approx(want / 60) and e["met"] is (want <= 60)
+    t.at_most = want / 60 - 0.01
+    assert evaluate_target(t, tmp_path, recipe)["met"] is False

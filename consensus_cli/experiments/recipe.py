@@ -14,14 +14,16 @@ train, how to compose them into named policies, and how to evaluate them.
     [evaluate]      episodes, seed, workers, sampler, sampler_steps, eta, n_action_steps, policies, env
     [robustness]    policies, episodes, seed, [robustness.conditions] name = ["spec", ...]
     [importance]    policy, noise_sigma, episodes, seed, draws, ema_alpha, stride, max_steps
-    [[target]]      claim, kind = "success" | "importance", value, over, at_least
+    [[target]]      claim, kind = "success" | "importance" | "wall-time", value, over, at_least, at_most
 
 A target states one of the paper's claims so the report can say, from the measured numbers, whether it
 holds. ``kind = "success"``: ``value`` and ``over`` are ``policy`` or ``policy@condition`` (a robustness
 condition), and the claim is success(value) - success(over) >= at_least (``over`` empty: success(value)
 >= at_least); a condition is compared with the unperturbed run on the same seeds. ``kind =
 "importance"``: ``value`` and ``over`` are ``modality@pre`` or ``modality@post`` (before / after first
-contact), and the claim is importance(value) / importance(over) >= at_least.
+contact), and the claim is importance(value) / importance(over) >= at_least. ``kind = "wall-time"``: the
+recipe's measured wall time (every step's, parallel groups counted once, as the report's table sums them)
+is at most ``at_most`` minutes; it has no ``value``, ``over`` or ``at_least``.
 
 Every key is checked: an unknown key, a missing section or an impossible value raises a
 ConsensusError that names the field (e.g. ``train[1].steps``).
@@ -35,6 +37,7 @@ import json
 import math
 import os
 import tomllib
+import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -138,16 +141,17 @@ class ImportanceSpec(ImportanceConfig):
     policy: str = ""
 
 
-TARGET_KINDS = ("success", "importance")
+TARGET_KINDS = ("success", "importance", "wall-time")
 
 
 @dataclass
 class TargetSpec:
     claim: str  # the paper's claim in words, e.g. "learned router above concatenation by >= 15 points"
-    kind: str  # success | importance
-    value: str  # success: policy[@condition]; importance: modality@pre|post
-    at_least: float
+    kind: str  # success | importance | wall-time
+    value: str = ""  # success: policy[@condition]; importance: modality@pre|post; wall-time: none
+    at_least: float | None = None  # success, importance: the bound
     over: str = ""  # the reference it is compared with (difference for success, ratio for importance)
+    at_most: float | None = None  # wall-time: the bound, in minutes
 
 
 @dataclass
@@ -199,6 +203,9 @@ def _type_name(tp) -> str:
 
 def _coerce(value, tp, where: str):
     origin = typing.get_origin(tp)
+    if origin is types.UnionType:  # `X | None`: TOML has no null, so a given value is an X
+        (inner,) = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _coerce(value, inner, where)
     if origin is list:
         (inner,) = typing.get_args(tp)
         if not isinstance(value, list):
@@ -472,6 +479,16 @@ def _parse_targets(raw_targets, recipe: Recipe) -> list[TargetSpec]:
         w = f"target[{i}]"
         tg = _build(TargetSpec, t, w)
         _check(tg.kind in TARGET_KINDS, f"{w}.kind", f"must be one of {', '.join(TARGET_KINDS)}, got {tg.kind!r}")
+        if tg.kind == "wall-time":
+            for fld in ("value", "over", "at_least"):
+                _check(getattr(tg, fld) in ("", None), f"{w}.{fld}", "is not used by a wall-time target: give at_most (minutes)")
+            _check(tg.at_most is not None and tg.at_most > 0, f"{w}.at_most",
+                   "is required for a wall-time target: the bound in minutes, > 0")
+            targets.append(tg)
+            continue
+        _check(tg.at_most is None, f"{w}.at_most", f"is for wall-time targets; a {tg.kind} target takes at_least")
+        _check(bool(tg.value), f"{w}.value", "is missing: it is required")
+        _check(tg.at_least is not None and math.isfinite(tg.at_least), f"{w}.at_least", "is missing: it is required")
         for fld in ("value", "over"):
             ref = getattr(tg, fld)
             if not ref and fld == "over":

@@ -136,11 +136,24 @@ def _success_ref(out: Path, ref: str) -> tuple[str, dict | None]:
     return rel, _load(out, rel)
 
 
-def evaluate_target(t: TargetSpec, out: Path) -> dict:
+def evaluate_target(t: TargetSpec, out: Path, recipe: Recipe | None = None) -> dict:
     """{'value': measured number or None, 'met': bool or None, 'detail': how it was computed, 'sources': [...]}.
 
     'met' is None when an input was not produced, and also (with 'untestable': True) for a bound on a loss
-    (``at_least <= 0``) against a policy that never succeeded on the shared seeds."""
+    (``at_least <= 0``) against a policy that never succeeded on the shared seeds. A wall-time target needs
+    the recipe (its steps) and is None until every step has run with a known time."""
+    if t.kind == "wall-time":
+        if recipe is None:
+            raise ValueError("a wall-time target is evaluated against its recipe's steps")
+        wt = wall_time(recipe, _load(out, "steps.json") or {"steps": {}})
+        v = wt["total_s"] / 60
+        src = ["steps.json"]
+        if wt["not_run"] or wt["adopted"]:
+            why = (f"{len(wt['not_run'])} step(s) not run ({', '.join(wt['not_run'][:3])}{', ...' if len(wt['not_run']) > 3 else ''})"
+                   if wt["not_run"] else f"{wt['adopted']} step(s) adopted, their time unknown")
+            return {"value": None, "met": None, "detail": f"{why}: {v:.1f} min so far", "sources": src}
+        return {"value": v, "met": v <= t.at_most + 1e-9, "sources": src,
+                "detail": f"every step's wall time, parallel groups once: {wt['total_s']:.0f} s = {v:.1f} min"}
     if t.kind == "success":
         rel_v, rv = _success_ref(out, t.value)
         if rv is None:
@@ -187,6 +200,30 @@ def evaluate_target(t: TargetSpec, out: Path) -> dict:
 def _subtasks(r: dict) -> str:
     st = r.get("subtask_rates") or {}
     return ", ".join(f"{k} {v:.2f}" for k, v in st.items()) or "–"
+
+
+def wall_time(recipe: Recipe, ledger: dict) -> dict:
+    """The recipe's measured wall time from its ledger (steps.json): steps that ran in parallel count once,
+    as their group's wall time. {'total_s', 'rows': [(step id, ledger entry or None, note)], 'not_run':
+    ids without an entry, 'adopted': how many steps' times are unknown (adopted from a worker's receipt)}."""
+    from consensus_cli.experiments.pipeline import build_steps
+
+    total, groups, adopted, rows, not_run = 0.0, {}, 0, [], []
+    for step in build_steps(recipe):
+        e = ledger.get("steps", {}).get(step.id)
+        note = ""
+        if e is None:
+            not_run.append(step.id)
+        elif e.get("group"):  # ran in parallel with others: count the group's wall time once
+            groups[e["group"]] = float(e["group_wall_s"])
+            note = f" (in parallel: {e['group']}, {e['group_wall_s']:.1f} s for the group)"
+        elif e.get("adopted"):  # a worker's time beside others, its group unknown: not summed as if serial
+            adopted += 1
+            note = " (adopted from a worker's receipt; not in the total)"
+        else:
+            total += float(e.get("seconds") or 0.0)
+        rows.append((step.id, e, note))
+    return {"total_s": total + sum(groups.values()), "rows": rows, "not_run": not_run, "adopted": adopted}
 
 
 def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
@@ -302,12 +339,14 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
         lines += ["## Targets (the paper's claims, as measured here)", "",
                   "| claim | measured | threshold | met | how | source |", "|---|---|---|---|---|---|"]
         for t in recipe.targets:
-            e = evaluate_target(t, out)
-            val = "–" if e["value"] is None else (f"{e['value']:+.2f}" if t.kind == "success" and t.over else f"{e['value']:.2f}")
-            op = ("ratio >=" if t.kind == "importance" else "difference >=" if t.over else ">=")
+            e = evaluate_target(t, out, recipe)
+            val = "–" if e["value"] is None else (f"{e['value']:+.2f}" if t.kind == "success" and t.over else
+                                                  f"{e['value']:.1f} min" if t.kind == "wall-time" else f"{e['value']:.2f}")
+            op = ("<=" if t.kind == "wall-time" else "ratio >=" if t.kind == "importance" else "difference >=" if t.over else ">=")
+            bound = f"{t.at_most:g} min" if t.kind == "wall-time" else f"{t.at_least:g}"
             met = "untestable" if e.get("untestable") else {True: "yes", False: "**no**", None: "not run"}[e["met"]]
             src = ", ".join(f"[{x}]({x})" for x in e["sources"])
-            lines.append(f"| {t.claim} | {val} | {op} {t.at_least:g} | {met} | {e['detail']} | {src} |")
+            lines.append(f"| {t.claim} | {val} | {op} {bound} | {met} | {e['detail']} | {src} |")
         lines.append("")
 
     # wall time
@@ -316,26 +355,11 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
               f"{os.environ.get('OMP_NUM_THREADS', 'unset')}, {recipe.workers} training process(es)); "
               "source: [steps.json](steps.json). The report step itself is not counted.", "",
               "| step | wall time (s) | finished |", "|---|---|---|"]
-    from consensus_cli.experiments.pipeline import build_steps
-
-    total, groups, adopted = 0.0, {}, 0
-    for step in build_steps(recipe):
-        sid, e = step.id, ledger.get("steps", {}).get(step.id)
-        if e is None:
-            lines.append(f"| {sid} | not run | |")
-            continue
-        if e.get("group"):  # ran in parallel with others: count the group's wall time once
-            groups[e["group"]] = float(e["group_wall_s"])
-            note = f" (in parallel: {e['group']}, {e['group_wall_s']:.1f} s for the group)"
-        elif e.get("adopted"):  # a worker's time beside others, its group unknown: not summed as if serial
-            adopted += 1
-            note = " (adopted from a worker's receipt; not in the total)"
-        else:
-            total += float(e.get("seconds") or 0.0)
-            note = ""
-        lines.append(f"| {sid} | {e.get('seconds', 0):.1f}{note} | {e.get('finished_at', '')} |")
-    total += sum(groups.values())
-    without = f", without the {adopted} adopted step(s)" if adopted else ""
+    wt = wall_time(recipe, ledger)
+    for sid, e, note in wt["rows"]:
+        lines.append(f"| {sid} | not run | |" if e is None else f"| {sid} | {e.get('seconds', 0):.1f}{note} | {e.get('finished_at', '')} |")
+    total = wt["total_s"]
+    without = f", without the {wt['adopted']} adopted step(s)" if wt["adopted"] else ""
     lines += [f"| **total** (wall{without}) | **{total:.1f}** ({total / 60:.1f} min) | |", "",
               f"_Generated {time.strftime('%Y-%m-%d %H:%M:%S')}._", ""]
     path = out / "report.md"
