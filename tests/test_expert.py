@@ -205,10 +205,17 @@ def test_tactile_noise_levels_vary_per_window_and_leave_the_rest_alone():
            "robot_state": torch.ones(256, 2, 3)}
     torch.manual_seed(0)
     out = add_tactile_noise(obs, ["tactile_left", "tactile_right"], 0.2)
-    std = out["tactile_left"].flatten(1).std(dim=1)  # one noise level per window, the same on both pads
-    assert 0 < float(std.min()) < 0.02 and 0.18 < float(std.max()) < 0.21
+    # clipped to [0, 1] as a pad reads it: on a silent pad the noise is rectified, its spread sqrt((1 - 1/pi)/2) s
+    left = out["tactile_left"]
+    assert float(left.min()) == 0.0 and float(left.max()) <= 1.0
+    assert 0.45 < float(left.eq(0).float().mean()) < 0.55  # half the taxels read zero
+    std = left.flatten(1).std(dim=1)  # one noise level per window, the same on both pads
+    assert 0 < float(std.min()) < 0.02 and 0.10 < float(std.max()) < 0.14
     torch.testing.assert_close(std, out["tactile_right"].flatten(1).std(dim=1), atol=0.01, rtol=0.05)
-    assert abs(float(out["tactile_left"].mean())) < 0.002  # unclipped: mean-zero on a silent pad
+    mean = left.flatten(1).mean(dim=1)
+    torch.testing.assert_close(mean, std / (torch.pi - 1) ** 0.5, atol=0.004, rtol=0.05)  # mean / sd of max(z, 0)
+    pressed = add_tactile_noise({"tactile_left": torch.ones(64, 2, 12, 32)}, ["tactile_left"], 0.2)["tactile_left"]
+    assert float(pressed.max()) == 1.0 and float(pressed.min()) < 1.0  # full contact stays in range
     assert out["robot_state"] is obs["robot_state"] and obs["tactile_left"].eq(0).all()  # the caller's batch untouched
     assert add_tactile_noise(obs, ["tactile_left"], 0.0) is obs
 

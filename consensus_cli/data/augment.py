@@ -9,8 +9,11 @@ Tactile noise: every taxel of every frame of a window gets Gaussian noise N(0, s
 uniformly from [0, sigma], so the expert sees pads from noise-free to a full noise floor. Simulated pads read
 exactly zero until contact, where a real pad reads its noise floor. A tactile encoder (GroupNorm, nearly
 scale-free) trained on exact zeros reads a faint noise as if it were a touch; trained this way it learns
-that noise is not contact. The noise is added in the expert's input space (pressures in [0, 1]), unclipped,
-as the perturbation-importance analysis adds it.
+that noise is not contact. The noise is added in the expert's input space (pressures in [0, 1]) and clipped
+to that range, as the sensor (and the `tactile-noise` robustness condition) gives it: a pad reads no negative
+pressure, so a noise floor on a silent pad is rectified (mean about 0.4 s, half its taxels at zero). Mean-zero
+noise is a different pattern once an encoder normalizes its input: a concatenation baseline trained with it
+(run 12 in the README) still failed under the clipped condition (5/30).
 
 Draws come from torch's global RNG, which the trainer seeds and saves in its resumable state, so an
 augmented run is as deterministic, and as resumable, as a plain one.
@@ -85,7 +88,8 @@ def check_tactile_noise(sigma: float, pads: Sequence[str], what: str = "--tactil
 
 
 def add_tactile_noise(obs: dict[str, Tensor], pads: Sequence[str], sigma: float) -> dict[str, Tensor]:
-    """Gaussian noise on every tactile pad of a batch, its level drawn per window from U(0, sigma).
+    """Gaussian noise on every tactile pad of a batch, its level drawn per window from U(0, sigma), clipped
+    to the pads' range [0, 1].
 
     ``obs`` maps keys to (B, n_obs, H, W) tensors; the pad keys are replaced by noisy copies (the caller's
     batch is not written to). Training batches only, never validation.
@@ -98,7 +102,7 @@ def add_tactile_noise(obs: dict[str, Tensor], pads: Sequence[str], sigma: float)
     for key in pads:
         x = obs[key].float()
         scale = level.to(x.device).reshape(B, *([1] * (x.dim() - 1)))
-        out[key] = x + scale * torch.randn(x.shape).to(x.device)
+        out[key] = (x + scale * torch.randn(x.shape).to(x.device)).clamp_(0.0, 1.0)
     return out
 
 
