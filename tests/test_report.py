@@ -115,3 +115,15 @@ def test_wall_time_target_sums_the_steps_and_counts_a_parallel_group_once(tmp_pa
     assert e["value"] == pytest.approx(want / 60) and e["met"] is (want <= 60)
     t.at_most = want / 60 - 0.01
     assert evaluate_target(t, tmp_path, recipe)["met"] is False
+
+
+def test_success_plot_takes_a_policy_that_never_succeeded(tmp_path):
+    """0/50 gives a Wilson interval whose lower end is 0 (not a rounding error above the rate), and the bar plot
+    draws it: a budget run where every method failed once crashed its report here."""
+    from consensus_cli.evaluation.rollout import wilson_interval
+    from consensus_cli.experiments.report import _bar_plot
+
+    assert wilson_interval(0, 50)[0] == 0.0 and wilson_interval(50, 50)[1] == 1.0
+    cis = [wilson_interval(0, 50), wilson_interval(50, 50), (6.9e-18, 0.07)]  # the last as an older file has it
+    _bar_plot(tmp_path / "s.png", ["none", "all", "old"], [0.0, 1.0, 0.0], cis, "success")
+    assert (tmp_path / "s.png").read_bytes()[:4] == b"\x89PNG"

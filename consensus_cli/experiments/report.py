@@ -84,7 +84,8 @@ def _bar_plot(path: Path, labels: list[str], rates: list[float], cis: list[tuple
 
     fig, ax = plt.subplots(figsize=(max(4.0, 1.1 * len(labels) + 1.5), 3.4), dpi=110)
     x = range(len(labels))
-    err = [[r - lo for r, (lo, _) in zip(rates, cis)], [hi - r for r, (_, hi) in zip(rates, cis)]]
+    # clipped at 0: at 0 or n successes a Wilson bound can sit a rounding error past the rate
+    err = [[max(0.0, r - lo) for r, (lo, _) in zip(rates, cis)], [max(0.0, hi - r) for r, (_, hi) in zip(rates, cis)]]
     ax.bar(x, rates, yerr=err, capsize=4, color="#4c72b0", edgecolor="black", linewidth=0.5)
     for i, r in enumerate(rates):
         ax.text(i, r + 0.02, f"{r:.2f}", ha="center", va="bottom", fontsize=8)
