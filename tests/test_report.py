@@ -83,6 +83,7 @@ def test_bad_targets_name_the_field(edit, words):
     ({"kind": "wall-time", "value": "", "over": "", "at_least": None, "at_most": 0}, "target[0].at_most"),
     ({"at_most": 45}, "target[0].at_most"),  # a success target takes at_least
     ({"at_least": None}, "target[0].at_least is missing"),
+    ({"at_least": float("nan")}, "target[0].at_least must be a finite number"),
 ])
 def test_bad_wall_time_targets_name_the_field(edit, words):
     doc = tomllib.loads(MINI.read_text())

@@ -488,7 +488,8 @@ def _parse_targets(raw_targets, recipe: Recipe) -> list[TargetSpec]:
             continue
         _check(tg.at_most is None, f"{w}.at_most", f"is for wall-time targets; a {tg.kind} target takes at_least")
         _check(bool(tg.value), f"{w}.value", "is missing: it is required")
-        _check(tg.at_least is not None and math.isfinite(tg.at_least), f"{w}.at_least", "is missing: it is required")
+        _check(tg.at_least is not None, f"{w}.at_least", "is missing: it is required")
+        _check(math.isfinite(tg.at_least), f"{w}.at_least", f"must be a finite number, got {tg.at_least}")
         for fld in ("value", "over"):
             ref = getattr(tg, fld)
             if not ref and fld == "over":
