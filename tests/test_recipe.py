@@ -74,6 +74,9 @@ def test_missing_section_is_named():
     (lambda d: d["train"][0].update(size="huge"), "train[0].size"),
     (lambda d: d["train"][0].update(lr="fast"), "train[0].lr"),
     (lambda d: d["train"][0].update(modality="sonar"), "train[0].modality"),
+    (lambda d: d["train"][0].update(modality="rgb:rgb_lft"), "train[0].modality names 'rgb_lft'"),  # a misspelt camera
+    (lambda d: d["train"][0].update(modality="rgb:tactile_left"), "train[0].modality names 'tactile_left'"),  # not rgb
+    (lambda d: d["train"][0].update(modality="rgb:"), "train[0].modality names no keys"),
     (lambda d: d["train"][1].update(fusion="concat"), "train[1].fusion"),
     (lambda d: d["train"][0].update(state_fields=["width"]), "train[0].state_fields"),
     (lambda d: d["train"][0].update(noise_draws=0), "train[0].noise_draws"),
@@ -124,6 +127,15 @@ def test_impossible_values_name_the_field(edit, field):
     doc = mini_doc()
     edit(doc)
     assert field in _err(doc)
+
+
+def test_a_modality_restricted_to_one_camera_parses():
+    doc = mini_doc()
+    doc["policy"] = [p for p in doc["policy"] if p["kind"] != "joint"]  # a joint rgb policy cannot start from it
+    doc["train"][0]["modality"] = "rgb:rgb_left"
+    assert parse_recipe(doc, "mini.toml").train[0].modality == "rgb:rgb_left"
+    doc["train"][0]["modality"] = "rgb:rgb_left;rgb_right"
+    parse_recipe(doc, "mini.toml")
 
 
 def test_recovery_demonstrations_enter_the_collect_key_only_when_set():

@@ -58,6 +58,7 @@ def test_registration_keys_and_determinism(task, gym_id, alias, bad_option, coup
     b, _ = env.reset(seed=4)
     c, _ = env.reset(seed=5)
     assert set(a) == {"rgb_left", "rgb_right", "tactile_left", "tactile_right", "pointcloud", "robot_state"}
+    assert set(a) == set(env.sim.observation_keys()) == set(env.observation_space.spaces)  # what recipes check against
     for k in a:
         assert np.array_equal(a[k], b[k]), k
     assert not np.array_equal(a["rgb_left"], c["rgb_left"])

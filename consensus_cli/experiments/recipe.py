@@ -261,6 +261,25 @@ def _check_state_fields(fields: list[str], where: str) -> None:
         raise ConsensusError(f"{where}: {e}") from None
 
 
+def _check_modality_keys(spec: str, collect: CollectSpec, where: str) -> None:
+    """A modality restricted to some keys ('rgb:rgb_left') names keys the collected demonstrations will hold,
+    so a misspelt camera is refused when the recipe is read, not when its training starts."""
+    from consensus_cli.data.keys import key_kind
+    from consensus_cli.sim.env import SimConfig
+    from consensus_cli.training.train_expert import split_modality_spec
+
+    modality, keys = split_modality_spec(spec)
+    if keys is None:
+        return
+    _check(bool(keys), where, f"names no keys after ':' in {spec!r}: list them separated by ';', e.g. 'rgb:rgb_left'")
+    if "camera" in collect.env:  # other cameras than the default pair: their names are known once collected
+        return
+    owned = [k for k in SimConfig().observation_keys() if key_kind(k) in modality.split("+")]
+    bad = [k for k in keys if k not in owned]
+    _check(not bad, where, f"names {', '.join(map(repr, bad))}, not among the {modality} observations the collection "
+           f"writes ({', '.join(owned) or 'none'})")
+
+
 # --- the recipe ---------------------------------------------------------------------------------
 def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     """Validate a parsed TOML document and return the typed recipe."""
@@ -312,6 +331,7 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
                 get_modality(m)
             except ConsensusError as e:
                 raise ConsensusError(f"{w}.modality: {e}") from None
+        _check_modality_keys(t.modality, collect, f"{w}.modality")
         _check(t.steps >= 1, f"{w}.steps", f"must be >= 1, got {t.steps}")
         _check(t.K >= 1, f"{w}.K", f"must be >= 1, got {t.K}")
         _check(t.batch_size >= 1, f"{w}.batch_size", f"must be >= 1, got {t.batch_size}")

@@ -53,6 +53,10 @@ class SimConfig:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    def observation_keys(self) -> tuple[str, ...]:
+        """The observation keys an env with these settings returns (and a collection writes)."""
+        return tuple(c.name for c in self.camera.cameras) + TACTILE_KEYS + ("pointcloud", "robot_state")
+
 
 def split_overrides(task_label: str, config: Any, sim: "SimConfig | None", renderer: str | None,
                     overrides: dict) -> tuple[Any, "SimConfig"]:
