@@ -70,6 +70,7 @@ def inspect_manifest(path: Path):
         quiet = f"no own input above {t:g} in magnitude" if t else "all own inputs exactly zero"
         closed = m.get("gate_closed_width")
         keep = f"; tactile kept in while the gripper is closed below {closed:g} m" if closed else ""
+        keep += "; a camera expert out while any of its cameras is black" if m.get("gate_dead_camera") else ""
         rows.append(("gate", f"silent experts ({quiet}) left out of the chunk{keep}"))
     if m.get("action_stats"):
         rows.append(("action stats", m["action_stats"]))

@@ -294,7 +294,7 @@ def test_silence_gate_keeps_touch_in_while_the_gripper_is_closed():
            "robot_state": state}
     gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
     kw = dict(weights=[0.5, 0.5], sampler=SamplerConfig("ddpm"))
-    closed = SilenceGate.from_options(True, closed_width=0.005)
+    closed = SilenceGate.from_options(True, gate_closed_width=0.005)
     res = ComposedPolicy(files, gate=closed, **kw).predict_chunk(obs, generator=gen())
     np.testing.assert_allclose(res.weights[: B // 2], [[0.5, 0.5]] * (B // 2), atol=1e-6)
     np.testing.assert_allclose(res.weights[B // 2:], [[1.0, 0.0]] * (B // 2), atol=1e-6)
@@ -305,9 +305,41 @@ def test_silence_gate_keeps_touch_in_while_the_gripper_is_closed():
     np.testing.assert_allclose(res.weights[: B // 2], [[0.0, 1.0]] * (B // 2), atol=1e-6)
     for bad, msg in ((-0.01, "finite number >= 0"), (float("nan"), "finite number >= 0")):
         with pytest.raises(ConsensusError, match=msg):
-            SilenceGate.from_options(True, closed_width=bad)
+            SilenceGate.from_options(True, gate_closed_width=bad)
     with pytest.raises(ConsensusError, match="add --gate-silent"):
-        SilenceGate.from_options(False, closed_width=0.005)
+        SilenceGate.from_options(False, gate_closed_width=0.005)
+
+
+def test_dead_camera_gate_hands_over_to_the_live_cameras_expert(tmp_path):
+    """--gate-dead-camera: a two-camera expert sits out while one of its cameras is black, so a one-camera
+    expert with a small weight takes over; without the option it stays in (only all-black is silent)."""
+    from pathlib import Path
+
+    both = GaussianExpert(-0.2, 0.2, key="rgb_left")
+    both.obs_keys = ["rgb_left", "rgb_right", "robot_state"]
+    both.obs_shapes = {"rgb_left": (1,), "rgb_right": (1,), "robot_state": (16,)}
+    files = [ExpertFile(expert=both, path=Path("rgb.st"), sha256="b"),
+             ExpertFile(expert=GaussianExpert(0.3, 0.2, key="rgb_right"), path=Path("rgb_r.st"), sha256="r")]
+    B = 300
+    left = np.ones((B, 2, 1), np.float32)
+    left[: B // 3] = 0.0  # the left camera black in the first third ...
+    right = np.ones((B, 2, 1), np.float32)
+    right[B // 3: 2 * B // 3] = left[B // 3: 2 * B // 3] = 0.0  # ... both black in the second
+    obs = {"rgb_left": left, "rgb_right": right, "robot_state": np.zeros((B, 2, 16), np.float32)}
+    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    kw = dict(weights=[0.9, 0.1], sampler=SamplerConfig("ddpm"))
+    dead = SilenceGate.from_options(True, gate_dead_camera=True)
+    res = ComposedPolicy(files, gate=dead, **kw).predict_chunk(obs, generator=gen())
+    third = B // 3
+    np.testing.assert_allclose(res.weights[:third], [[0.0, 1.0]] * third, atol=1e-6)
+    np.testing.assert_allclose(res.weights[third:], [[0.9, 0.1]] * (B - third), atol=1e-6)  # all silent: none gated
+    assert abs(res.actions[:third].mean() - 0.3) < 0.02
+    plain = ComposedPolicy(files, gate=SilenceGate(), **kw).predict_chunk(obs, generator=gen())
+    np.testing.assert_allclose(plain.weights, [[0.9, 0.1]] * B, atol=1e-6)
+    assert "black" in dead.describe() and dead.options()["gate_dead_camera"] is True
+    assert "gate_dead_camera" not in SilenceGate().options()
+    with pytest.raises(ConsensusError, match="add --gate-silent"):
+        SilenceGate.from_options(False, gate_dead_camera=True)
 
 
 def test_silence_gate_sees_noise_added_to_the_normalized_input():
@@ -345,8 +377,8 @@ def test_silence_gate_round_trips_through_the_manifest(trained_split_experts, tm
     # the threshold and the closed width: written only when set, read back, checked
     files = [load_expert(pa), load_expert(pb)]
     for key, option, value, bads in (
-            ("gate_threshold", "threshold", 0.5, (("high", "must be a number"), (-1, "finite number >= 0"))),
-            ("gate_closed_width", "closed_width", 0.005, ((True, "must be a number"), (float("inf"), "finite number >= 0")))):
+            ("gate_threshold", "gate_threshold", 0.5, (("high", "must be a number"), (-1, "finite number >= 0"))),
+            ("gate_closed_width", "gate_closed_width", 0.005, ((True, "must be a number"), (float("inf"), "finite number >= 0")))):
         write_manifest(m, files, weights=[0.5, 0.5], gate=SilenceGate())
         assert key not in json.loads(m.read_text()) and getattr(load_policy(m), key) == 0.0
         write_manifest(m, files, weights=[0.5, 0.5], gate=SilenceGate.from_options(True, **{option: value}))
@@ -361,3 +393,16 @@ def test_silence_gate_round_trips_through_the_manifest(trained_split_experts, tm
             m.write_text(json.dumps(bad))
             with pytest.raises(ConsensusError, match=msg):
                 load_policy(m)
+    # the dead-camera rule: written only when set, read back, checked
+    write_manifest(m, files, weights=[0.5, 0.5], gate=SilenceGate.from_options(True, gate_dead_camera=True))
+    assert json.loads(m.read_text())["gate_dead_camera"] is True and load_policy(m).gate_dead_camera
+    bad = json.loads(m.read_text())
+    bad["gate_dead_camera"] = "yes"
+    m.write_text(json.dumps(bad))
+    with pytest.raises(ConsensusError, match="'gate_dead_camera' must be true or false"):
+        load_policy(m)
+    del bad["gate_silent"]
+    bad["gate_dead_camera"] = True
+    m.write_text(json.dumps(bad))
+    with pytest.raises(ConsensusError, match="add --gate-silent"):
+        load_policy(m)

@@ -50,6 +50,9 @@ def compose_cmd(
     gate_closed_width: float = typer.Option(0.0, "--gate-closed-width", help="--gate-silent: never gate a tactile "
                                             "expert while the gripper is closed below this width (m): silent pads "
                                             "in a closed grip mean an empty grasp. 0: off."),
+    gate_dead_camera: bool = typer.Option(False, "--gate-dead-camera", help="--gate-silent: an expert that reads "
+                                          "images also sits out while any one of its cameras is black (covered or "
+                                          "dead), so a one-camera expert can stand in for a two-camera one."),
     camera_dropout: float = typer.Option(0.0, "--camera-dropout", help="--router learned: training windows lose one "
                                          "camera at this rate, as train-expert --camera-dropout. Extension."),
     tactile_noise: float = typer.Option(0.0, "--tactile-noise", help="--router learned: training windows' pads get "
@@ -71,7 +74,7 @@ def compose_cmd(
     for flag, value in (("--camera-dropout", camera_dropout), ("--tactile-noise", tactile_noise)):
         if value and router != "learned":
             raise ConsensusError(f"{flag} is a router-training option: use it with --router learned")
-    gate = SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width)
+    gate = SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera)
     smp = _sampler(sampler, sampler_steps, eta)
     stats = None
     if action_stats is not None:
@@ -161,6 +164,8 @@ def train_cmd(
                                          "compose --gate-threshold."),
     gate_closed_width: float = typer.Option(0.0, "--gate-closed-width", help="--gate-silent: as compose "
                                             "--gate-closed-width."),
+    gate_dead_camera: bool = typer.Option(False, "--gate-dead-camera", help="--gate-silent: as compose "
+                                          "--gate-dead-camera."),
     camera_dropout: float = typer.Option(0.0, "--camera-dropout", help="Training windows lose one camera at this "
                                          "rate, as train-expert --camera-dropout. Extension."),
     tactile_noise: float = typer.Option(0.0, "--tactile-noise", help="Training windows' pads get noise up to this "
@@ -170,7 +175,7 @@ def train_cmd(
     from consensus_cli.policy.composed import SilenceGate
     from consensus_cli.training.train_composed import train_joint
 
-    gate = SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width)
+    gate = SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera)
     if steps is None and epochs is None:
         steps = 600
     tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,

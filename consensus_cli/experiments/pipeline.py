@@ -132,8 +132,8 @@ def _finished(state: Path) -> None:
 
 def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: int, batch_size: int, lr: float,
             seed: int, prior: str = "", prior_strength: float = 1.0, gate_silent: bool = False,
-            gate_threshold: float = 0.0, gate_closed_width: float = 0.0, camera_dropout: float = 0.0,
-            tactile_noise: float = 0.0, show_progress: bool = False) -> dict:
+            gate_threshold: float = 0.0, gate_closed_width: float = 0.0, gate_dead_camera: bool = False,
+            camera_dropout: float = 0.0, tactile_noise: float = 0.0, show_progress: bool = False) -> dict:
     from consensus_cli.policy.composed import SilenceGate
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.training.train_composed import train_router
@@ -143,7 +143,7 @@ def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: in
     _, _, res = train_router(paths, out / DATA, out / "policies" / f"{name}.router.st", variant=variant,
                              train_cfg=_train_cfg(steps, batch_size, lr, seed), show_progress=show_progress,
                              prior=pf, prior_strength=prior_strength,
-                             gate=SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width),
+                             gate=SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera),
                              camera_dropout=camera_dropout, tactile_noise=tactile_noise)
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss,
             "weights": res.history[-1].get("weights") if res.history else None,
@@ -154,8 +154,8 @@ def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant:
            size: str, K: int, steps: int, batch_size: int, lr: float, seed: int, sampler: str, sampler_steps: int,
            eta: float = 0.0, init: list[str] | None = None, noise_draws: int = 1,
            state_fields: list[str] | None = None, gate_silent: bool = False, gate_threshold: float = 0.0,
-           gate_closed_width: float = 0.0, camera_dropout: float = 0.0, tactile_noise: float = 0.0,
-           show_progress: bool = False, resume_key: str = "") -> dict:
+           gate_closed_width: float = 0.0, gate_dead_camera: bool = False, camera_dropout: float = 0.0,
+           tactile_noise: float = 0.0, show_progress: bool = False, resume_key: str = "") -> dict:
     from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.policy.composed import SilenceGate
     from consensus_cli.training.train_composed import train_joint
@@ -167,7 +167,7 @@ def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant:
                          train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws),
                          sampler=SamplerConfig(sampler, sampler_steps, eta), show_progress=show_progress,
                          init=[out / f for f in init] if init else None, state_fields=state_fields,
-                         gate=SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width),
+                         gate=SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera),
                          camera_dropout=camera_dropout, tactile_noise=tactile_noise, resume=resume)
     _finished(d / "train.state")
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss, "resumed": resume}
@@ -176,7 +176,7 @@ def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant:
 def _compose(out: Path, *, name: str, experts: list[str], weights: list[float] | None, router: str | None,
              variant: str | None, sampler: str, sampler_steps: int, n_action_steps: int, eta: float = 0.0,
              prior: str | None = None, prior_strength: float = 1.0, gate_silent: bool = False,
-             gate_threshold: float = 0.0, gate_closed_width: float = 0.0) -> dict:
+             gate_threshold: float = 0.0, gate_closed_width: float = 0.0, gate_dead_camera: bool = False) -> dict:
     from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.policy.composed import SilenceGate
     from consensus_cli.policy.expert_file import load_expert
@@ -188,7 +188,7 @@ def _compose(out: Path, *, name: str, experts: list[str], weights: list[float] |
     smp = SamplerConfig(sampler, sampler_steps, eta)
     path = out / "policies" / f"{name}.json"
     pkw = dict(prior=pf, prior_strength=prior_strength,
-               gate=SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width))
+               gate=SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera))
     if router is None:
         values, _ = normalize_weights(weights, len(files))
         write_manifest(path, files, weights=values, sampler=smp, n_action_steps=n_action_steps, **pkw)
@@ -269,7 +269,7 @@ def _policy_files(p: PolicySpec) -> tuple[list[str], str | None]:
 # Options added after run folders existed, with their defaults: a section carries one only when it is set,
 # so those run folders stay up to date.
 LATER_OPTIONS = {"state_fields": [], "noise_draws": 1, "gate_silent": False, "gate_threshold": 0.0,
-                 "gate_closed_width": 0.0, "camera_dropout": 0.0, "tactile_noise": 0.0}
+                 "gate_closed_width": 0.0, "gate_dead_camera": False, "camera_dropout": 0.0, "tactile_noise": 0.0}
 
 
 def _unless_default(sec: dict) -> dict:
@@ -302,7 +302,7 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
             sec = _unless_default({k: getattr(p, k) for k in (
                 "modalities", "router", "variant", "expert_loss_weight", "size", "K", "steps", "batch_size", "lr",
                 "seed", "noise_draws", "state_fields", "gate_silent", "gate_threshold", "gate_closed_width",
-                "camera_dropout", "tactile_noise")})  # gated: trained under the gate
+                "gate_dead_camera", "camera_dropout", "tactile_noise")})  # gated: trained under the gate
             init = [f"experts/{e}.st" for e in p.init]
             if init:  # only when set, so older runs stay up to date
                 sec["init"] = init
@@ -313,7 +313,7 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
         if p.kind == "router":
             sec = _unless_default({k: getattr(p, k) for k in ("experts", "variant", "steps", "batch_size", "lr", "seed",
                                                               "gate_silent", "gate_threshold", "gate_closed_width",
-                                                              "camera_dropout", "tactile_noise")})  # gated: trained under the gate
+                                                              "gate_dead_camera", "camera_dropout", "tactile_noise")})  # gated: trained under the gate
             sec.update(prior)
             steps.append(Step(f"router:{p.name}", "router", sec, [DATA] + files + prior_file, [router], _router,
                               dict(name=p.name, **sec, show_progress=show_progress)))
@@ -326,7 +326,7 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
             comp.update(prior=prior_file[0], prior_strength=p.prior_strength)
         if p.gate_silent:  # only when set, so older runs stay up to date
             comp.update(gate_silent=True)
-        for opt in ("gate_threshold", "gate_closed_width"):
+        for opt in ("gate_threshold", "gate_closed_width", "gate_dead_camera"):
             if getattr(p, opt):
                 comp[opt] = getattr(p, opt)
         steps.append(Step(f"compose:{p.name}", "compose", comp, files + prior_file + ([router] if router else []),

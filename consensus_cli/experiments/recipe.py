@@ -96,6 +96,7 @@ class PolicySpec:
     gate_silent: bool = False  # kinds manual, router, joint: leave silent experts out of a chunk (extension)
     gate_threshold: float = 0.0  # with gate_silent: silent = no own input above this magnitude (0: exactly zero)
     gate_closed_width: float = 0.0  # with gate_silent: tactile stays in while the gripper is closed below this (m)
+    gate_dead_camera: bool = False  # with gate_silent: a camera expert sits out while any one of its cameras is black
     camera_dropout: float = 0.0  # kinds router, joint: training windows lose one camera at this rate (extension)
     tactile_noise: float = 0.0  # kinds router, joint: noise up to this level on training windows' pads (extension)
     variant: str = "modality"  # router variant (router, joint)
@@ -384,6 +385,9 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
             _check(not v or p.gate_silent, f"{w}.{opt}", "sets the silence gate: add gate_silent = true, or drop it")
         expert_specs = p.modalities if p.kind == "joint" else [next((t.modality for t in train if t.name == e), "") for e in p.experts]
         reads = {m for spec in expert_specs for m in split_modality_spec(spec)[0].split("+")}  # the modalities its experts read
+        if p.gate_dead_camera:
+            _check(p.gate_silent, f"{w}.gate_dead_camera", "sets the silence gate: add gate_silent = true, or drop it")
+            _check("rgb" in reads, f"{w}.gate_dead_camera", "gates camera experts, but none of the policy's experts reads RGB")
         if p.camera_dropout:
             _check(p.kind in ("router", "joint"), f"{w}.camera_dropout", f"applies to router and joint policies, not {p.kind!r}")
             _check(0.0 <= p.camera_dropout <= 1.0, f"{w}.camera_dropout", f"is a probability in [0, 1], got {p.camera_dropout}")

@@ -39,7 +39,7 @@ def describe(p: PolicySpec, recipe: Recipe) -> str:
         return f"{t.modality} expert (K={t.K})"
 
     prior = f", state prior divided out (strength {p.prior_strength:g})" if p.prior else ""
-    gate = SilenceGate.from_options(p.gate_silent, p.gate_threshold, p.gate_closed_width)
+    gate = SilenceGate.from_options(p.gate_silent, p.gate_threshold, p.gate_closed_width, p.gate_dead_camera)
     prior += ", " + gate.describe() if gate is not None else ""
     if p.kind == "expert":
         return tr(p.expert) + " alone"

@@ -16,7 +16,10 @@ renormalize, just as for a missing sensor. With a threshold tau ("gate_threshold
 pads read [0, 1], images 0..255), silent means no input's magnitude exceeds tau: a sensor with a noise
 floor stays gated until a real contact (which drives pads to 1) opens it. With a closed width w
 ("gate_closed_width", metres), a tactile expert is never gated while the gripper is closed below w:
-silence in a closed grip is evidence (the grasp is empty), not a blind sensor. A silent modality carries no
+silence in a closed grip is evidence (the grasp is empty), not a blind sensor. With "gate_dead_camera", an
+expert that reads images also sits out while any one of its cameras is silent (black: covered or dead), not
+only when all are: a two-camera expert with one camera black is out of its training distribution, so an
+expert of the other camera alone (a backup with a small weight) can take over. A silent modality carries no
 evidence, but its expert still predicts a (state-only) action, and in the product that prediction pulls
 on the others. The gate reads what the experts read, in raw units: noise added to a normalized input (the
 importance analysis) is mapped back and can open it, as noise on the sensor itself does. When every expert
@@ -49,7 +52,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from consensus_cli.data.keys import ROBOT_STATE_KEY, ROBOT_STATE_LAYOUT
+from consensus_cli.data.keys import ROBOT_STATE_KEY, ROBOT_STATE_LAYOUT, is_image_key
 from consensus_cli.diffusion import SamplerConfig, sample
 from consensus_cli.errors import ConsensusError
 from consensus_cli.policy.expert import ModalityExpert, to_tensors
@@ -115,15 +118,21 @@ class SilenceGate:
 
     threshold: float = 0.0
     closed_width: float = 0.0
+    dead_camera: bool = False
 
     @classmethod
-    def from_options(cls, gate_silent: bool, threshold: float = 0.0, closed_width: float = 0.0) -> "SilenceGate | None":
+    def from_options(cls, gate_silent: bool, gate_threshold: float = 0.0, gate_closed_width: float = 0.0,
+                     gate_dead_camera: bool = False) -> "SilenceGate | None":
         """The gate asked for, validated; None without ``gate_silent`` (then its options must stay unset)."""
-        t = _check_gate_option(threshold, gate_silent, "--gate-threshold", "the silence gate's threshold",
+        t = _check_gate_option(gate_threshold, gate_silent, "--gate-threshold", "the silence gate's threshold",
                                "raw input units; tactile pads read [0, 1]")
-        w = _check_gate_option(closed_width, gate_silent, "--gate-closed-width", "when the gate keeps touch in",
+        w = _check_gate_option(gate_closed_width, gate_silent, "--gate-closed-width", "when the gate keeps touch in",
                                "metres of gripper opening; 0: off")
-        return cls(t, w) if gate_silent else None
+        if not isinstance(gate_dead_camera, bool):
+            raise ConsensusError(f"--gate-dead-camera is true or false, got {gate_dead_camera!r}")
+        if gate_dead_camera and not gate_silent:
+            raise ConsensusError("--gate-dead-camera sets when the gate drops a camera expert: add --gate-silent, or drop it")
+        return cls(t, w, gate_dead_camera) if gate_silent else None
 
     def options(self) -> dict:
         """What manifests and provenance record: the gate, and each setting only when set."""
@@ -132,14 +141,17 @@ class SilenceGate:
             out["gate_threshold"] = self.threshold
         if self.closed_width > 0:
             out["gate_closed_width"] = self.closed_width
+        if self.dead_camera:
+            out["gate_dead_camera"] = True
         return out
 
     def silent(self, experts: Sequence[ModalityExpert], obs: dict, keep: Sequence[bool] | None = None) -> Tensor:
-        return silent_experts(experts, obs, keep, self.threshold, self.closed_width)
+        return silent_experts(experts, obs, keep, self.threshold, self.closed_width, self.dead_camera)
 
     def describe(self) -> str:
         out = "silent experts gated out" + (f" (threshold {self.threshold:g})" if self.threshold else "")
-        return out + (f", touch kept in below {self.closed_width:g} m of opening" if self.closed_width else "")
+        out += f", touch kept in below {self.closed_width:g} m of opening" if self.closed_width else ""
+        return out + (", a camera expert out while any of its cameras is black" if self.dead_camera else "")
 
 
 def gate_options(gate: SilenceGate | None) -> dict:
@@ -148,12 +160,13 @@ def gate_options(gate: SilenceGate | None) -> dict:
 
 
 def silent_experts(experts: Sequence[ModalityExpert], obs: dict, keep: Sequence[bool] | None = None,
-                   threshold: float = 0.0, closed_width: float = 0.0) -> Tensor:
+                   threshold: float = 0.0, closed_width: float = 0.0, dead_camera: bool = False) -> Tensor:
     """(B, N) bool: expert i reads only exact zeros (with ``threshold``: magnitudes <= threshold) in its own
     inputs (robot state aside) over sample b's observation window. ``obs`` holds raw observations (arrays or
     tensors); experts not kept are never silent. With ``closed_width``, an expert of a modality that senses
     the grasp (``Modality.senses_grasp``: tactile) is never silent while the gripper's width in the window's
-    last robot state is below it: pads that read nothing in a closed grip say the grasp is empty."""
+    last robot state is below it: pads that read nothing in a closed grip say the grasp is empty. With
+    ``dead_camera``, one silent image key (a black camera) is enough to make an expert silent."""
     B = len(next(iter(obs.values())))
     out = torch.zeros(B, len(experts), dtype=torch.bool)
     closed = None
@@ -164,8 +177,11 @@ def silent_experts(experts: Sequence[ModalityExpert], obs: dict, keep: Sequence[
         own = [k for k in e.obs_keys if k != ROBOT_STATE_KEY]
         if own and (keep is None or keep[i]):
             raw = [torch.as_tensor(obs[k]).reshape(B, -1) for k in own]  # any dtype (uint8 images)
-            quiet = [x.eq(0).all(1) if threshold <= 0 else x.float().abs().le(threshold).all(1) for x in raw]
-            out[:, i] = torch.stack(quiet).all(0).cpu()
+            quiet = torch.stack([x.eq(0).all(1) if threshold <= 0 else x.float().abs().le(threshold).all(1) for x in raw])
+            out[:, i] = quiet.all(0).cpu()
+            cams = [j for j, k in enumerate(own) if is_image_key(k)]
+            if dead_camera and cams:
+                out[:, i] |= quiet[cams].any(0).cpu()
             if closed is not None and getattr(MODALITIES.get(e.cfg.modality), "senses_grasp", False):
                 out[:, i] &= ~closed
     return out
@@ -243,6 +259,10 @@ class ComposedPolicy:
     @property
     def gate_closed_width(self) -> float:
         return self.gate.closed_width if self.gate is not None else 0.0
+
+    @property
+    def gate_dead_camera(self) -> bool:
+        return self.gate is not None and self.gate.dead_camera
 
     def available(self, obs_keys: set[str]) -> list[bool]:
         """Expert i is usable when all its keys are present and its modality is not flagged failed."""

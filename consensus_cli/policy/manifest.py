@@ -9,12 +9,13 @@
      "action_stats": null | {"source": "demos.h5", "min": [...], "max": [...]},
      "prior": absent | {"path": "state.st", "sha256": "...", "strength": 1.0},
      "gate_silent": absent | true, "gate_threshold": absent | number > 0,
-     "gate_closed_width": absent | number > 0}
+     "gate_closed_width": absent | number > 0, "gate_dead_camera": absent | true}
 
 `prior` (an extension, see composed.py) names a state-only expert whose prediction is divided out of
 the product of the experts. `gate_silent` (an extension, see composed.py) leaves an expert out of a
 chunk while all its own inputs are exactly zero (with `gate_threshold`: no larger in magnitude than it;
-with `gate_closed_width`, a tactile expert stays in while the gripper is closed below that width).
+with `gate_closed_width`, a tactile expert stays in while the gripper is closed below that width; with
+`gate_dead_camera`, a camera expert sits out while any one of its cameras is black).
 """
 
 from __future__ import annotations
@@ -213,8 +214,11 @@ def load_manifest_policy(path: str | os.PathLike, device: str = "cpu"):
     for key, value in settings.items():
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConsensusError(f"manifest '{path}': '{key}' must be a number, got {value!r}")
+    dead = m.get("gate_dead_camera", False)
+    if not isinstance(dead, bool):
+        raise ConsensusError(f"manifest '{path}': 'gate_dead_camera' must be true or false, got {dead!r}")
     try:
-        gate = SilenceGate.from_options(gate, settings["gate_threshold"], settings["gate_closed_width"])
+        gate = SilenceGate.from_options(gate, settings["gate_threshold"], settings["gate_closed_width"], dead)
     except ConsensusError as e:
         raise ConsensusError(f"manifest '{path}': {e}") from None
     kw = dict(sampler=sampler, n_action_steps=m.get("n_action_steps"), device=device, manifest_path=Path(path),
