@@ -362,6 +362,16 @@ def test_silence_gate_sees_noise_added_to_the_normalized_input():
     np.testing.assert_allclose(untouched.weights[: B // 2], [[1.0, 0.0]] * (B // 2), atol=1e-6)
 
 
+def _refused_on_load(m, msg: str, **edits) -> None:
+    """The manifest at m, edited (a value of None deletes the key), fails to load with msg."""
+    bad = json.loads(m.read_text())
+    for key, value in edits.items():
+        bad.pop(key) if value is None else bad.__setitem__(key, value)
+    m.write_text(json.dumps(bad))
+    with pytest.raises(ConsensusError, match=msg):
+        load_policy(m)
+
+
 def test_silence_gate_round_trips_through_the_manifest(trained_split_experts, tmp_path):
     (pa, _, _), (pb, _, _) = trained_split_experts["a"], trained_split_experts["b"]
     m = tmp_path / "policy.json"
@@ -369,40 +379,22 @@ def test_silence_gate_round_trips_through_the_manifest(trained_split_experts, tm
     assert "gate_silent" not in json.loads(m.read_text()) and not load_policy(m).gate_silent
     write_manifest(m, [load_expert(pa), load_expert(pb)], weights=[0.5, 0.5], gate=SilenceGate())
     assert json.loads(m.read_text())["gate_silent"] is True and load_policy(m).gate_silent
-    bad = json.loads(m.read_text())
-    bad["gate_silent"] = "yes"
-    m.write_text(json.dumps(bad))
-    with pytest.raises(ConsensusError, match="'gate_silent' must be true or false"):
-        load_policy(m)
-    # the threshold and the closed width: written only when set, read back, checked
+    _refused_on_load(m, "'gate_silent' must be true or false", gate_silent="yes")
+    # the threshold, the closed width and the dead-camera rule: written only when set, read back, checked
     files = [load_expert(pa), load_expert(pb)]
-    for key, option, value, bads in (
-            ("gate_threshold", "gate_threshold", 0.5, (("high", "must be a number"), (-1, "finite number >= 0"))),
-            ("gate_closed_width", "gate_closed_width", 0.005, ((True, "must be a number"), (float("inf"), "finite number >= 0")))):
+    for key, value, bads in (
+            ("gate_threshold", 0.5, (("high", "must be a number"), (-1, "finite number >= 0"))),
+            ("gate_closed_width", 0.005, ((True, "must be a number"), (float("inf"), "finite number >= 0"))),
+            ("gate_dead_camera", True, (("yes", "must be true or false"), (1, "must be true or false")))):
         write_manifest(m, files, weights=[0.5, 0.5], gate=SilenceGate())
-        assert key not in json.loads(m.read_text()) and getattr(load_policy(m), key) == 0.0
-        write_manifest(m, files, weights=[0.5, 0.5], gate=SilenceGate.from_options(True, **{option: value}))
+        assert key not in json.loads(m.read_text()) and not getattr(load_policy(m), key)
+        write_manifest(m, files, weights=[0.5, 0.5], gate=SilenceGate.from_options(True, **{key: value}))
         assert json.loads(m.read_text())[key] == value and getattr(load_policy(m), key) == value
         with pytest.raises(ConsensusError, match="add --gate-silent"):
             write_manifest(tmp_path / "other.json", files, weights=[0.5, 0.5],
-                           gate=SilenceGate.from_options(False, **{option: value}))
+                           gate=SilenceGate.from_options(False, **{key: value}))
         assert not (tmp_path / "other.json").exists()
+        _refused_on_load(m, "add --gate-silent", gate_silent=None)
         for bad_value, msg in bads:
-            bad = json.loads(m.read_text())
-            bad[key] = bad_value
-            m.write_text(json.dumps(bad))
-            with pytest.raises(ConsensusError, match=msg):
-                load_policy(m)
-    # the dead-camera rule: written only when set, read back, checked
-    write_manifest(m, files, weights=[0.5, 0.5], gate=SilenceGate.from_options(True, gate_dead_camera=True))
-    assert json.loads(m.read_text())["gate_dead_camera"] is True and load_policy(m).gate_dead_camera
-    bad = json.loads(m.read_text())
-    bad["gate_dead_camera"] = "yes"
-    m.write_text(json.dumps(bad))
-    with pytest.raises(ConsensusError, match="'gate_dead_camera' must be true or false"):
-        load_policy(m)
-    del bad["gate_silent"]
-    bad["gate_dead_camera"] = True
-    m.write_text(json.dumps(bad))
-    with pytest.raises(ConsensusError, match="add --gate-silent"):
-        load_policy(m)
+            write_manifest(m, files, weights=[0.5, 0.5], gate=SilenceGate.from_options(True, **{key: value}))
+            _refused_on_load(m, msg, **{key: bad_value})
