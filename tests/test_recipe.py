@@ -155,6 +155,25 @@ def test_recovery_demonstrations_enter_the_collect_key_only_when_set():
     assert rec.kwargs["perturb"] == ["snatch"] and rec.kwargs["perturb_fraction"] == 0.5
 
 
+def test_dead_camera_gate_enters_the_router_and_compose_keys_only_when_set():
+    """A policy with gate_dead_camera trains its router and writes its manifest with it; one without keeps
+    the keys it had before the option existed, so its run folders stay up to date."""
+    from consensus_cli.experiments.pipeline import build_steps
+
+    def steps(doc):
+        return {s.id: s for s in build_steps(parse_recipe(doc, "mini"))}
+
+    plain = steps(mini_doc())
+    assert "gate_dead_camera" not in plain["router:learned"].section
+    assert "gate_dead_camera" not in plain["compose:learned"].section
+    doc = mini_doc()
+    doc["policy"][2]["gate_dead_camera"] = True
+    dead = steps(doc)
+    assert dead["router:learned"].section["gate_dead_camera"] is True
+    assert dead["router:learned"].kwargs["gate_dead_camera"] is True
+    assert dead["compose:learned"].kwargs["gate_dead_camera"] is True
+
+
 def _statuses(out: Path) -> dict[str, str]:
     return json.loads((out / "steps.json").read_text())["last_run"]
 
