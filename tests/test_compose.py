@@ -340,6 +340,10 @@ def test_dead_camera_gate_hands_over_to_the_live_cameras_expert(tmp_path):
     assert "gate_dead_camera" not in SilenceGate().options()
     with pytest.raises(ConsensusError, match="add --gate-silent"):
         SilenceGate.from_options(False, gate_dead_camera=True)
+    ComposedPolicy(files[1:], gate=dead, weights=[1.0], sampler=SamplerConfig("ddpm"))  # one camera is enough
+    files[1].expert.obs_keys = ["features_x", "robot_state"]
+    with pytest.raises(ConsensusError, match="none of the experts reads a camera"):
+        ComposedPolicy(files[1:], gate=dead, weights=[1.0], sampler=SamplerConfig("ddpm"))
 
 
 def test_silence_gate_sees_noise_added_to_the_normalized_input():
@@ -380,12 +384,12 @@ def test_silence_gate_round_trips_through_the_manifest(trained_split_experts, tm
     write_manifest(m, [load_expert(pa), load_expert(pb)], weights=[0.5, 0.5], gate=SilenceGate())
     assert json.loads(m.read_text())["gate_silent"] is True and load_policy(m).gate_silent
     _refused_on_load(m, "'gate_silent' must be true or false", gate_silent="yes")
-    # the threshold, the closed width and the dead-camera rule: written only when set, read back, checked
+    # the threshold and the closed width: written only when set, read back, checked (the dead-camera rule:
+    # tests/test_router.py, on camera experts)
     files = [load_expert(pa), load_expert(pb)]
     for key, value, bads in (
             ("gate_threshold", 0.5, (("high", "must be a number"), (-1, "finite number >= 0"))),
-            ("gate_closed_width", 0.005, ((True, "must be a number"), (float("inf"), "finite number >= 0"))),
-            ("gate_dead_camera", True, (("yes", "must be true or false"), (1, "must be true or false")))):
+            ("gate_closed_width", 0.005, ((True, "must be a number"), (float("inf"), "finite number >= 0")))):
         write_manifest(m, files, weights=[0.5, 0.5], gate=SilenceGate())
         assert key not in json.loads(m.read_text()) and not getattr(load_policy(m), key)
         write_manifest(m, files, weights=[0.5, 0.5], gate=SilenceGate.from_options(True, **{key: value}))

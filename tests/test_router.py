@@ -363,6 +363,48 @@ def test_camera_dropout_in_router_and_joint_training(two_camera_data, tmp_path):
     assert res.exit_code != 0 and "--router learned" in res.output and not (tmp_path / "m.json").exists()
 
 
+def test_dead_camera_gate_trains_routers_and_round_trips(two_camera_data, tmp_path):
+    """--gate-dead-camera: routers and joint policies train under it and record it, the manifest carries it,
+    a bad value is one clear line, and without a camera expert it is refused, nothing written."""
+    import json
+    from typer.testing import CliRunner
+    from consensus_cli.cli.app import app
+    from consensus_cli.policy.composed import SilenceGate
+    from consensus_cli.training.train_composed import train_joint, train_router
+
+    data = two_camera_data
+    cfg = lambda: TrainConfig(steps=2, batch_size=4, seed=0)
+    rgb, tac = _tiny_rgb_and_tactile(data, tmp_path, cfg)
+    dead = SilenceGate.from_options(True, gate_dead_camera=True)
+    path = tmp_path / "d.router.st"
+    train_router([rgb, tac], data, path, train_cfg=cfg(), gate=dead, show_progress=False)
+    assert load_router(path, [load_expert(rgb), load_expert(tac)])[1]["provenance"]["gate_dead_camera"] is True
+    train_joint(data, ["rgb", "tactile"], tmp_path / "joint", size="tiny", num_subpolicies=1, train_cfg=cfg(),
+                gate=dead, show_progress=False)
+    assert load_policy(tmp_path / "joint" / "policy.json").gate_dead_camera
+    m = tmp_path / "m.json"
+    res = CliRunner().invoke(app, ["compose", str(rgb), str(tac), "--weights", "0.5,0.5", "--gate-silent",
+                                   "--gate-dead-camera", "--out", str(m)])
+    assert res.exit_code == 0 and "any of its cameras is black" in " ".join(res.output.split()), res.output
+    assert json.loads(m.read_text())["gate_dead_camera"] is True and load_policy(m).gate_dead_camera
+    res = CliRunner().invoke(app, ["inspect", str(m)], terminal_width=200)
+    assert "any of its cameras is black" in " ".join(res.output.replace("│", " ").split())
+    bad = json.loads(m.read_text())
+    bad["gate_dead_camera"] = 1
+    m.write_text(json.dumps(bad))
+    with pytest.raises(ConsensusError, match="'gate_dead_camera' must be true or false"):
+        load_policy(m)
+    res = CliRunner().invoke(app, ["compose", str(tac), "--weights", "1", "--gate-silent", "--gate-dead-camera",
+                                   "--out", str(tmp_path / "t.json")])
+    assert res.exit_code != 0 and "none of the experts reads a camera" in res.output and not (tmp_path / "t.json").exists()
+    res = CliRunner().invoke(app, ["compose", str(rgb), str(tac), "--weights", "0.5,0.5", "--gate-dead-camera",
+                                   "--out", str(tmp_path / "t.json")])
+    assert res.exit_code != 0 and "add --gate-silent" in res.output and not (tmp_path / "t.json").exists()
+    with pytest.raises(ConsensusError, match="none of the experts reads a camera"):
+        train_router([tac], data, tmp_path / "t.router.st", train_cfg=cfg(), gate=dead, show_progress=False)
+    assert not (tmp_path / "t.router.st").exists()
+
+
 def test_tactile_noise_in_router_and_joint_training(two_camera_data, tmp_path):
     from typer.testing import CliRunner
     from consensus_cli.cli.app import app

@@ -145,6 +145,12 @@ class SilenceGate:
             out["gate_dead_camera"] = True
         return out
 
+    def check_experts(self, experts: Sequence[ModalityExpert]) -> None:
+        """The dead-camera rule needs an expert that reads a camera; anything else is refused, not ignored."""
+        if self.dead_camera and not any(is_image_key(k) for e in experts for k in e.obs_keys):
+            raise ConsensusError("--gate-dead-camera leaves out camera experts, but none of the experts reads a "
+                                 "camera: drop it")
+
     def silent(self, experts: Sequence[ModalityExpert], obs: dict, keep: Sequence[bool] | None = None) -> Tensor:
         return silent_experts(experts, obs, keep, self.threshold, self.closed_width, self.dead_camera)
 
@@ -224,6 +230,8 @@ class ComposedPolicy:
         self.prior = None if prior is None else prior.expert
         self.prior_strength = float(prior_strength)
         self.gate = gate
+        if gate is not None:
+            gate.check_experts(self.experts)
         self.sampler = sampler
         self.device = device
         self.manifest_path = manifest_path

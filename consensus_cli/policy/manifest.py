@@ -115,6 +115,8 @@ def write_manifest(path: str | os.PathLike, experts: Sequence[ExpertFile], *, we
                    prior_strength: float = 1.0, gate: SilenceGate | None = None) -> dict:
     from consensus_cli.policy.composed import gate_options
 
+    if gate is not None:
+        gate.check_experts([ef.expert for ef in experts])
     path = Path(path)
     base = path.parent if str(path.parent) else Path(".")
     if (weights is None) == (router_path is None):

@@ -50,6 +50,8 @@ class Consensus(nn.Module):
         self.prior = prior  # frozen state expert divided out of the product (see policy/composed.py)
         self.prior_c = 0.0 if prior is None else float(prior_strength) * (len(experts) - 1)
         self.gate = gate  # train under the silence gate the policy will sample with
+        if gate is not None:
+            gate.check_experts(experts)
 
     def losses(self, obs: dict, actions: torch.Tensor, gen: torch.Generator, draws: int = 1):
         """(L_composed, [sum_j L_ij per expert], mean consensus weight per expert).

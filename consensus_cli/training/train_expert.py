@@ -101,7 +101,7 @@ def training_provenance(splits: DataSplits, tcfg: TrainConfig, result: TrainResu
 
 # Training options recorded in a file's provenance only when set, so files trained without them read as before.
 OPTION_DEFAULTS = {"noise_draws": 1, "gate_silent": False, "gate_threshold": 0.0, "gate_closed_width": 0.0,
-                   "camera_dropout": 0.0, "tactile_noise": 0.0}
+                   "gate_dead_camera": False, "camera_dropout": 0.0, "tactile_noise": 0.0}
 
 
 def options_set(**options) -> dict:
