@@ -111,6 +111,8 @@ def test_missing_section_is_named():
     (lambda d: d["policy"][1].update(gate_closed_width=0.005), "policy[1].gate_closed_width"),  # no gate
     (lambda d: d["policy"][1].update(gate_dead_camera=True), "policy[1].gate_dead_camera"),  # no gate
     (lambda d: d["policy"][2].update(gate_silent=True, gate_dead_camera="yes"), "policy[2].gate_dead_camera"),
+    (lambda d: d["policy"][1].update(experts=["tactile", "state"], gate_silent=True, gate_dead_camera=True),
+     "policy[1].gate_dead_camera gates camera experts"),  # no camera expert to leave out
     (lambda d: d["policy"][2].update(gate_silent=True, gate_closed_width=float("nan")), "policy[2].gate_closed_width"),
     (lambda d: d["evaluate"].update(seed=5), "evaluate.seed"),
     (lambda d: d["evaluate"].update(sampler="euler"), "evaluate.sampler"),

@@ -382,12 +382,12 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         for opt in ("gate_threshold", "gate_closed_width"):
             v = getattr(p, opt)
             _check(math.isfinite(v) and v >= 0, f"{w}.{opt}", f"must be a finite number >= 0, got {v}")
-            _check(not v or p.gate_silent, f"{w}.{opt}", "sets the silence gate: add gate_silent = true, or drop it")
+        for opt in ("gate_threshold", "gate_closed_width", "gate_dead_camera"):
+            _check(not getattr(p, opt) or p.gate_silent, f"{w}.{opt}", "sets the silence gate: add gate_silent = true, or drop it")
         expert_specs = p.modalities if p.kind == "joint" else [next((t.modality for t in train if t.name == e), "") for e in p.experts]
         reads = {m for spec in expert_specs for m in split_modality_spec(spec)[0].split("+")}  # the modalities its experts read
-        if p.gate_dead_camera:
-            _check(p.gate_silent, f"{w}.gate_dead_camera", "sets the silence gate: add gate_silent = true, or drop it")
-            _check("rgb" in reads, f"{w}.gate_dead_camera", "gates camera experts, but none of the policy's experts reads RGB")
+        _check(not p.gate_dead_camera or "rgb" in reads, f"{w}.gate_dead_camera",
+               "gates camera experts, but none of the policy's experts reads RGB")
         if p.camera_dropout:
             _check(p.kind in ("router", "joint"), f"{w}.camera_dropout", f"applies to router and joint policies, not {p.kind!r}")
             _check(0.0 <= p.camera_dropout <= 1.0, f"{w}.camera_dropout", f"is a probability in [0, 1], got {p.camera_dropout}")
