@@ -65,3 +65,12 @@ def run_expert_until(env, expert, obs, phase: str, max_steps: int = 120):
         if expert.phase == phase or term or trunc:
             return obs, info
     raise AssertionError(f"the expert never reached phase {phase!r} (now {expert.phase!r})")
+
+
+@pytest.fixture
+def one_thread():
+    """Training and rollouts single-threaded: the 2 shared cores are busy enough."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -180,17 +180,6 @@ def _statuses(out: Path) -> dict[str, str]:
     return json.loads((out / "steps.json").read_text())["last_run"]
 
 
-@pytest.fixture
-def one_thread():
-    """Training and rollouts single-threaded: the 2 shared cores are busy enough."""
-    import torch
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_mini_recipe_end_to_end_resumes_and_reruns_only_dependents(tmp_path, one_thread):
     runner = CliRunner()
     out = tmp_path / "run"

@@ -4,6 +4,7 @@ train, how to compose them into named policies, and how to evaluate them.
     name = "occluded_marker"
     task = "occluded-marker"
     workers = 2                       # parallel processes for independent trainings
+    replicates = 3                    # optional: every training and evaluation repeated with 3 training seeds
 
     [collect]       episodes, seed, workers, valid_fraction, env = {...},
                     perturb = ["snatch"], perturb_fraction (recovery demonstrations, an extension)
@@ -24,6 +25,12 @@ condition), and the claim is success(value) - success(over) >= at_least (``over`
 contact), and the claim is importance(value) / importance(over) >= at_least. ``kind = "wall-time"``: the
 recipe's measured wall time (every step's, parallel groups counted once, as the report's table sums them)
 is at most ``at_most`` minutes; it has no ``value``, ``over`` or ``at_least``.
+
+``replicates = N`` repeats the experiment over N training seeds on the same demonstrations and evaluation
+seeds: every [[train]] entry and every [[policy]] gets N - 1 replicas named ``<name>-r1`` ... (trained with
+seed + 1, ...; a replica policy binds the replica experts), each evaluated and run under the robustness
+conditions like the original; the importance analysis stays on the original policy. The report gives
+each method's success per training seed and its mean, and success targets compare the means.
 
 Every key is checked: an unknown key, a missing section or an impossible value raises a
 ConsensusError that names the field (e.g. ``train[1].steps``).
@@ -168,6 +175,7 @@ class Recipe:
     targets: list[TargetSpec] = field(default_factory=list)
     description: str = ""
     workers: int = 1  # parallel processes for independent trainings
+    replicates: int = 1  # training seeds: entries named <name>-r1 ... repeat each training and evaluation
     path: str = ""
     raw: dict = field(default_factory=dict, repr=False)
 
@@ -184,6 +192,44 @@ class Recipe:
         if self.robustness is None or not self.robustness.conditions:
             return []
         return list(self.robustness.policies) or self.eval_policies()
+
+    def replicas(self, name: str) -> list[str]:
+        """A [[train]] or [[policy]] name and its replicas' names, in replicate order (just the name when
+        the recipe has one replicate)."""
+        return [name] + [replica_name(name, r) for r in range(1, self.replicates)]
+
+    def originals(self, names: list[str]) -> list[str]:
+        """The names in ``names`` that are not replicas, in order."""
+        replicas = {replica_name(n, r) for n in names for r in range(1, self.replicates)}
+        return [n for n in names if n not in replicas]
+
+
+def replica_name(name: str, r: int) -> str:
+    """The name of replicate ``r`` (0: the entry itself) of a [[train]] or [[policy]] entry."""
+    return name if r == 0 else f"{name}-r{r}"
+
+
+def _replicate(recipe: "Recipe") -> None:
+    """Add the replicas of every training and policy (in replicate order, so the first replicate's steps run
+    first), their evaluations and their robustness runs."""
+    n = recipe.replicates
+    if n == 1:
+        return
+
+    def rn(names: list[str], r: int) -> list[str]:
+        return [replica_name(x, r) for x in names]
+
+    base_train, base_policies = list(recipe.train), list(recipe.policies)
+    for r in range(1, n):
+        recipe.train += [dataclasses.replace(t, name=replica_name(t.name, r), seed=t.seed + r) for t in base_train]
+        recipe.policies += [dataclasses.replace(
+            p, name=replica_name(p.name, r), expert=replica_name(p.expert, r) if p.expert else "",
+            experts=rn(p.experts, r), prior=replica_name(p.prior, r) if p.prior else "", init=rn(p.init, r),
+            seed=p.seed + r) for p in base_policies]
+    if recipe.evaluate.policies:
+        recipe.evaluate.policies = [replica_name(x, r) for r in range(n) for x in recipe.evaluate.policies]
+    if recipe.robustness is not None and recipe.robustness.policies:
+        recipe.robustness.policies = [replica_name(x, r) for r in range(n) for x in recipe.robustness.policies]
 
 
 def section_hash(obj: Any) -> str:
@@ -291,7 +337,7 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     from consensus_cli.sim.perturbations import parse_perturbations
     from consensus_cli.training.train_expert import split_modality_spec
 
-    top_allowed = {"name", "task", "description", "workers", "collect", "train", "policy", "evaluate",
+    top_allowed = {"name", "task", "description", "workers", "replicates", "collect", "train", "policy", "evaluate",
                    "robustness", "importance", "target"}
     unknown = sorted(set(doc) - top_allowed)
     if unknown:
@@ -307,6 +353,8 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         raise ConsensusError(f"task: {e}") from None
     workers = _coerce(doc.get("workers", 1), int, "workers")
     _check(workers >= 1, "workers", f"must be >= 1, got {workers}")
+    replicates = _coerce(doc.get("replicates", 1), int, "replicates")
+    _check(replicates >= 1, "replicates", f"must be >= 1 (the number of training seeds), got {replicates}")
 
     collect = _build(CollectSpec, doc["collect"], "collect")
     _check(collect.episodes >= 1, "collect.episodes", f"must be >= 1, got {collect.episodes}")
@@ -436,6 +484,15 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
                            f"names {e!r} (modality {t.modality!r}{', fusion ' + t.fusion if t.fusion != 'none' else ''}) "
                            f"in the place of modality {m!r}: list modality experts in the order of modalities")
 
+    for where, entries in (("train", train), ("policy", policies)):  # a name like another entry's replica's
+        owned = {e.name for e in entries}                                # would share its files
+        for i, e in enumerate(entries):
+            head, sep, tail = e.name.rpartition("-r")
+            if sep and tail.isdigit() and head in owned and 1 <= int(tail) < replicates:
+                them = f"it {head}-r1" if replicates == 2 else f"them {head}-r1 ... {head}-r{replicates - 1}"
+                raise ConsensusError(f"{where}[{i}].name {e.name!r} is the name of replicate {tail} of {head!r} "
+                                     f"(replicates = {replicates} names {them}): rename it")
+
     ev = _build(EvalSpec, doc["evaluate"], "evaluate")
     _check(ev.episodes >= 1, "evaluate.episodes", f"must be >= 1, got {ev.episodes}")
     _check(ev.workers >= 1, "evaluate.workers", f"must be >= 1, got {ev.workers}")
@@ -486,8 +543,9 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
 
     recipe = Recipe(name=name, task=task, collect=collect, train=train, policies=policies, evaluate=ev,
                     robustness=rob, importance=imp, description=_coerce(doc.get("description", ""), str, "description"),
-                    workers=workers, path=source, raw=doc)
+                    workers=workers, replicates=replicates, path=source, raw=doc)
     recipe.targets = _parse_targets(doc.get("target", []), recipe)
+    _replicate(recipe)
     return recipe
 
 

@@ -12,7 +12,7 @@ import os
 import time
 from pathlib import Path
 
-from consensus_cli.experiments.recipe import PolicySpec, Recipe, TargetSpec
+from consensus_cli.experiments.recipe import PolicySpec, Recipe, TargetSpec, replica_name
 from consensus_cli.fileio import atomic_path, write_text_atomic
 from consensus_cli.policy.composed import SilenceGate
 
@@ -76,7 +76,8 @@ def _success(r: dict) -> str:
     return f"{r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] ({k}/{n})"
 
 
-def _bar_plot(path: Path, labels: list[str], rates: list[float], cis: list[tuple[float, float]], title: str) -> None:
+def _bar_plot(path: Path, labels: list[str], rates: list[float], cis: list[tuple[float, float]], title: str,
+              ylabel: str = "success rate (95% CI)") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -92,7 +93,7 @@ def _bar_plot(path: Path, labels: list[str], rates: list[float], cis: list[tuple
     ax.set_xticks(list(x))
     ax.set_xticklabels(labels, rotation=20, ha="right", fontsize=8)
     ax.set_ylim(0, 1.08)
-    ax.set_ylabel("success rate (95% CI)")
+    ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -127,6 +128,68 @@ def _grouped_plot(path: Path, policies: list[str], conditions: list[str], rate) 
     plt.close(fig)
 
 
+def _grouped(recipe: Recipe, names: list[str]) -> list[str]:
+    """Policy names with each one's replicas right after it (the recipe runs them replicate by replicate)."""
+    return [x for n in recipe.originals(names) for x in recipe.replicas(n) if x in names]
+
+
+def _replicate_summary(recipe: Recipe, base: dict[str, dict]) -> dict:
+    """The results over training seeds: per method, each replicate's successes, their mean and range."""
+    n = recipe.replicates
+    lines = [f"### Over {n} training seeds", "",
+             f"Each method trained and evaluated {n} times, with training seeds seed, seed + 1, ... (the replicas "
+             f"`<name>-r1` ... of the table above) on the same demonstrations and evaluation seeds. Range: lowest "
+             "and highest success over the seeds; a difference between methods smaller than the range is a "
+             "difference between trainings as much as between methods.", "",
+             "| method | success per training seed | mean | range | avg time (s), mean |", "|---|---|---|---|---|"]
+    labels, means, ranges = [], [], []
+    for name in recipe.originals(recipe.eval_policies()):
+        runs = [base.get(x) for x in recipe.replicas(name)]
+        each = ", ".join("–" if r is None else f"{round(r['success_rate'] * r['episodes'])}/{r['episodes']}" for r in runs)
+        done = [r for r in runs if r is not None]
+        if len(done) < len(runs):
+            lines.append(f"| {name} | {each} | {len(done)} of {n} run | – | – |")
+            continue
+        v = [r["success_rate"] for r in done]
+        m = sum(v) / len(v)
+        labels.append(name)
+        means.append(m)
+        ranges.append((min(v), max(v)))
+        tm = sum(r["mean_completion_time_s"] for r in done) / len(done)
+        lines.append(f"| {name} | {each} | {m:.2f} | {min(v):.2f}-{max(v):.2f} | {tm:.1f} |")
+    return {"lines": lines + [""], "labels": labels, "means": means, "ranges": ranges}
+
+
+def _mean_rates(recipe: Recipe, pols: list[str], conds: list[str], rates: dict) -> tuple[list[str], dict]:
+    """(original policies, their mean success per condition over the replicates that ran it)."""
+    originals = recipe.originals(pols)
+    means = {}
+    for name in originals:
+        for c in conds:
+            v = [rates[(x, c)] for x in recipe.replicas(name) if (x, c) in rates]
+            if v:
+                means[(name, c)] = sum(v) / len(v)
+    return originals, means
+
+
+def _robust_summary(recipe: Recipe, pols: list[str], conds: list[str], rates: dict, deltas: dict) -> list[str]:
+    """Robustness over training seeds: per condition and policy, each replicate's success and the mean change."""
+    lines = ["", f"Over {recipe.replicates} training seeds (success per seed; mean change against the same replicas "
+             "unperturbed, on the seeds both ran):", "",
+             "| condition | policy | success per training seed | mean | mean change |", "|---|---|---|---|---|"]
+    for c in conds:
+        for name in recipe.originals(pols):
+            reps = recipe.replicas(name)
+            v = [rates.get((x, c)) for x in reps]
+            d = [deltas.get((x, c)) for x in reps]
+            each = ", ".join("–" if x is None else f"{x:.2f}" for x in v)
+            if any(x is None for x in v):
+                lines.append(f"| {c} | {name} | {each} | – | – |")
+                continue
+            ch = "–" if any(x is None for x in d) else f"{sum(d) / len(d):+.2f}"
+            lines.append(f"| {c} | {name} | {each} | {sum(v) / len(v):.2f} | {ch} |")
+    return lines
+
 def _per_seed(r: dict) -> dict[int, bool]:
     return {int(e["seed"]): bool(e["success"]) for e in r.get("per_episode", [])}
 
@@ -156,30 +219,10 @@ def evaluate_target(t: TargetSpec, out: Path, recipe: Recipe | None = None) -> d
         return {"value": v, "met": v <= t.at_most + 1e-9, "sources": src,
                 "detail": f"every step's wall time, parallel groups once: {wt['total_s']:.0f} s = {v:.1f} min"}
     if t.kind == "success":
-        rel_v, rv = _success_ref(out, t.value)
-        if rv is None:
-            return {"value": None, "met": None, "detail": f"{t.value} not run", "sources": [rel_v]}
-        if not t.over:
-            v = float(rv["success_rate"])
-            return {"value": v, "met": v >= t.at_least, "detail": f"success({t.value}) = {v:.2f} over {rv['episodes']} episodes",
-                    "sources": [rel_v]}
-        rel_o, ro = _success_ref(out, t.over)
-        if ro is None:
-            return {"value": None, "met": None, "detail": f"{t.over} not run", "sources": [rel_v, rel_o]}
-        sv, so = _per_seed(rv), _per_seed(ro)
-        common = sorted(set(sv) & set(so))
-        if common:  # compare on the same configurations (e.g. a 10-episode condition vs the 50-episode run)
-            a, b = (sum(d[k] for k in common) / len(common) for d in (sv, so))
-            n = f"the {len(common)} seeds both ran"
-        else:
-            a, b = float(rv["success_rate"]), float(ro["success_rate"])
-            n = "different seeds"
-        v = a - b
-        detail = f"success({t.value}) {a:.2f} - success({t.over}) {b:.2f} = {v:+.2f} on {n}"
-        if t.at_least <= 0 and b == 0:  # "loses at most X": a policy that never succeeds has nothing to lose
-            return {"value": v, "met": None, "untestable": True, "sources": [rel_v, rel_o],
-                    "detail": f"{detail}; {t.over} succeeded on none of them, so there is nothing to lose"}
-        return {"value": v, "met": v >= t.at_least - 1e-9, "detail": detail, "sources": [rel_v, rel_o]}
+        n = recipe.replicates if recipe is not None else 1
+        if n == 1:
+            return _success_target(t, out, t.value, t.over)
+        return _replicated_target(t, out, recipe)
     rel = "importance/importance.json"
     s = _load(out, rel)
     if s is None:
@@ -196,6 +239,58 @@ def evaluate_target(t: TargetSpec, out: Path, recipe: Recipe | None = None) -> d
     v = a / b
     return {"value": v, "met": v >= t.at_least, "detail": f"importance {t.value} {a:.4f} / {t.over} {b:.4f} = {v:.2f}",
             "sources": [rel]}
+
+
+def _success_target(t: TargetSpec, out: Path, value: str, over: str) -> dict:
+    """A success target on one pair of references (policy or policy@condition)."""
+    rel_v, rv = _success_ref(out, value)
+    if rv is None:
+        return {"value": None, "met": None, "detail": f"{value} not run", "sources": [rel_v]}
+    if not over:
+        v = float(rv["success_rate"])
+        return {"value": v, "met": v >= t.at_least, "detail": f"success({value}) = {v:.2f} over {rv['episodes']} episodes",
+                "sources": [rel_v]}
+    rel_o, ro = _success_ref(out, over)
+    if ro is None:
+        return {"value": None, "met": None, "detail": f"{over} not run", "sources": [rel_v, rel_o]}
+    sv, so = _per_seed(rv), _per_seed(ro)
+    common = sorted(set(sv) & set(so))
+    if common:  # compare on the same configurations (e.g. a 10-episode condition vs the 50-episode run)
+        a, b = (sum(d[k] for k in common) / len(common) for d in (sv, so))
+        n = f"the {len(common)} seeds both ran"
+    else:
+        a, b = float(rv["success_rate"]), float(ro["success_rate"])
+        n = "different seeds"
+    v = a - b
+    detail = f"success({value}) {a:.2f} - success({over}) {b:.2f} = {v:+.2f} on {n}"
+    if t.at_least <= 0 and b == 0:  # "loses at most X": a policy that never succeeds has nothing to lose
+        return {"value": v, "met": None, "untestable": True, "sources": [rel_v, rel_o],
+                "detail": f"{detail}; {over} succeeded on none of them, so there is nothing to lose"}
+    return {"value": v, "met": v >= t.at_least - 1e-9, "detail": detail, "sources": [rel_v, rel_o]}
+
+
+def _replicated_target(t: TargetSpec, out: Path, recipe: Recipe) -> dict:
+    """A success target over training seeds: each replicate's value as for one, and the claim judged on their mean."""
+    def ref(x: str, r: int) -> str:
+        name, at, cond = x.partition("@")
+        return replica_name(name, r) + at + cond if x else ""
+
+    per = [_success_target(t, out, ref(t.value, r), ref(t.over, r)) for r in range(recipe.replicates)]
+    sources = [x for e in per for x in e["sources"]]
+    done = [e["value"] for e in per if e["value"] is not None]
+    if len(done) < len(per):
+        return {"value": None, "met": None, "sources": sources,
+                "detail": f"{len(done)} of {len(per)} training seeds run: " + "; ".join(e["detail"] for e in per)}
+    v = sum(done) / len(done)
+    each = ", ".join(f"{x:+.2f}" if t.over else f"{x:.2f}" for x in done)
+    detail = f"mean over {len(done)} training seeds ({each})"
+    lost = [str(r) for r, e in enumerate(per) if e.get("untestable")]
+    if lost:
+        return {"value": v, "met": None, "untestable": True, "sources": sources,
+                "detail": f"{detail}; {t.over} succeeded on none of the shared seeds in replicate(s) {', '.join(lost)}, "
+                          "so there is nothing to lose"}
+    return {"value": v, "met": v >= t.at_least - 1e-9, "detail": f"{detail}; the first: {per[0]['detail']}",
+            "sources": sources}
 
 
 def _subtasks(r: dict) -> str:
@@ -249,7 +344,7 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
     labels, rates, cis = [], [], []
     base: dict[str, dict] = {}
     limit = None
-    for name in recipe.eval_policies():
+    for name in _grouped(recipe, recipe.eval_policies()):
         rel = result_path(name)
         r = _load(out, rel)
         what = describe(recipe.policy(name), recipe)
@@ -266,9 +361,18 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
     lines += ["", "Success: Wilson 95% interval. Avg time: mean completion time in simulated seconds, "
               f"failures counted as the time limit ({limit if limit is not None else '?'} s). "
               "Parameters: all experts plus the router. Sub-tasks: fraction of episodes that achieved each stage.", ""]
+    if recipe.replicates > 1:
+        summary = _replicate_summary(recipe, base)
+        lines += summary["lines"]
+        labels, rates, cis = summary["labels"], summary["means"], summary["ranges"]
     if labels:
-        _bar_plot(out / "plots" / "success.png", labels, rates, cis,
-                  f"{recipe.task}: success per method ({ev.episodes} episodes)")
+        if recipe.replicates > 1:
+            _bar_plot(out / "plots" / "success.png", labels, rates, cis,
+                      f"{recipe.task}: mean success over {recipe.replicates} training seeds ({ev.episodes} episodes each)",
+                      ylabel="success rate (mean; bars: range over seeds)")
+        else:
+            _bar_plot(out / "plots" / "success.png", labels, rates, cis,
+                      f"{recipe.task}: success per method ({ev.episodes} episodes)")
         lines += ["![success per method](plots/success.png)", ""]
 
     # robustness
@@ -281,7 +385,8 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
                   "| condition | perturbations | policy | success (95% CI) | delta vs unperturbed | source |",
                   "|---|---|---|---|---|---|"]
         rates_rc: dict[tuple[str, str], float] = {}
-        pols = recipe.robust_policies()
+        deltas_rc: dict[tuple[str, str], float] = {}  # against the same policy unperturbed, on the seeds both ran
+        pols = _grouped(recipe, recipe.robust_policies())
         for cond, specs in rob.conditions.items():
             for name in pols:
                 rel = result_path(name, cond)
@@ -299,12 +404,17 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
                         d = (sum(sr[k] for k in common) - sum(sb[k] for k in common)) / len(common)
                         delta = f"{d:+.2f} ({sum(sb[k] for k in common)}/{len(common)} unperturbed on these seeds)"
                     else:
-                        delta = f"{r['success_rate'] - b['success_rate']:+.2f}"
+                        d = r["success_rate"] - b["success_rate"]
+                        delta = f"{d:+.2f}"
+                    deltas_rc[(name, cond)] = d
                 lines.append(f"| {cond} | `{' '.join(specs)}` | {name} | {_success(r)} | {delta} | [{rel}]({rel}) |")
         for name in pols:
             if name in base:
                 rates_rc[(name, "unperturbed")] = base[name]["success_rate"]
         conds = ["unperturbed"] + list(rob.conditions)
+        if recipe.replicates > 1:
+            lines += _robust_summary(recipe, pols, list(rob.conditions), rates_rc, deltas_rc)
+            pols, rates_rc = _mean_rates(recipe, pols, conds, rates_rc)
         _grouped_plot(out / "plots" / "robustness.png", pols, conds, lambda p, c: rates_rc.get((p, c)))
         lines += ["", "![robustness](plots/robustness.png)", ""]
 
