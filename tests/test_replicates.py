@@ -16,6 +16,8 @@ from consensus_cli.experiments.pipeline import build_steps
 from consensus_cli.experiments.recipe import TargetSpec, parse_recipe, section_hash
 from consensus_cli.experiments.report import evaluate_target, write_report
 
+from test_recipe import PUZZLE_MINI  # tests/ is on the path under pytest
+
 MINI = Path(__file__).resolve().parents[1] / "recipes" / "mini.toml"
 
 
@@ -110,42 +112,8 @@ def test_report_gives_each_method_per_seed_and_its_mean(tmp_path):
     assert (tmp_path / "plots" / "success.png").read_bytes()[:4] == b"\x89PNG"
 
 
-REPLICATED = """
-name = "rep"
-task = "occluded-marker"
-replicates = 2
-[collect]
-episodes = 3
-[[train]]
-name = "rgb"
-modality = "rgb"
-size = "tiny"
-steps = 10
-batch_size = 4
-[[train]]
-name = "tactile"
-modality = "tactile"
-size = "tiny"
-steps = 10
-batch_size = 4
-[[policy]]
-name = "rgb_only"
-kind = "expert"
-expert = "rgb"
-[[policy]]
-name = "equal"
-kind = "manual"
-experts = ["rgb", "tactile"]
-weights = [0.5, 0.5]
-[evaluate]
-episodes = 2
-seed = 1000
-sampler_steps = 4
-env = { time_limit_s = 2.0 }
-[robustness]
-policies = ["equal"]
-[robustness.conditions]
-occluded = ["occlude-camera:rgb_left@5"]
+# the puzzle miniature of test_recipe.py, repeated over two training seeds, with a target to judge on the means
+REPLICATED = PUZZLE_MINI.replace("workers = 1\n", "workers = 1\nreplicates = 2\n", 1) + """
 [[target]]
 claim = "equal weights above RGB only"
 kind = "success"
@@ -166,7 +134,8 @@ def test_a_replicated_recipe_runs_end_to_end(tmp_path, one_thread):
     m = json.loads((out / "policies" / "equal-r1.json").read_text())
     assert [e["path"] for e in m["experts"]] == ["../experts/rgb-r1.st", "../experts/tactile-r1.st"]
     for name in ("equal-r1", "rgb_only-r1"):
-        assert json.loads((out / "results" / f"{name}.json").read_text())["seeds"] == [1000, 1002]
-    assert (out / "results" / "robustness" / "equal-r1__occluded.json").is_file()
+        assert json.loads((out / "results" / f"{name}.json").read_text())["episodes"] == 1
+    assert (out / "results" / "robustness" / "equal-r1__snatch.json").is_file()
     report = (out / "report.md").read_text()
     assert "### Over 2 training seeds" in report and "mean over 2 training seeds" in report
+    assert json.loads((out / "steps.json").read_text())["steps"]["importance"]["info"]  # on the original only
