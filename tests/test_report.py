@@ -128,3 +128,21 @@ def test_success_plot_takes_a_policy_that_never_succeeded(tmp_path):
     cis = [wilson_interval(0, 50), wilson_interval(50, 50), (6.9e-18, 0.07)]  # the last as an older file has it
     _bar_plot(tmp_path / "s.png", ["none", "all", "old"], [0.0, 1.0, 0.0], cis, "success")
     assert (tmp_path / "s.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_difference_carries_a_paired_bootstrap_interval(tmp_path):
+    from consensus_cli.experiments.report import bootstrap_ci
+
+    assert bootstrap_ci([[1.0] * 10]) == (1.0, 1.0)  # no spread, no width
+    lo, hi = bootstrap_ci([[1.0, 0.0] * 25])
+    assert lo < 0.5 < hi and hi - lo < 0.35 and bootstrap_ci([[1.0, 0.0] * 25]) == (lo, hi)  # seeded
+    # 30 of 50 against 20 of 50 on the same seeds: +0.20, and the interval excludes 0
+    _result(tmp_path / "results" / "a.json", {1000 + i: i < 30 for i in range(50)})
+    _result(tmp_path / "results" / "b.json", {1000 + i: i < 20 for i in range(50)})
+    e = evaluate_target(TargetSpec("a above b", "success", "a", 0.15, over="b"), tmp_path)
+    assert e["value"] == pytest.approx(0.2) and e["met"] is True
+    lo, hi = e["ci95"]
+    assert 0.0 < lo < 0.2 < hi < 0.4
+    # two training seeds with opposite results: the interval over seeds spans both
+    lo2, hi2 = bootstrap_ci([[1.0] * 20, [0.0] * 20])
+    assert lo2 == 0.0 and hi2 == 1.0

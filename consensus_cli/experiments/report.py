@@ -249,12 +249,14 @@ def _success_target(t: TargetSpec, out: Path, value: str, over: str) -> dict:
     if not over:
         v = float(rv["success_rate"])
         return {"value": v, "met": v >= t.at_least, "detail": f"success({value}) = {v:.2f} over {rv['episodes']} episodes",
-                "sources": [rel_v]}
+                "sources": [rel_v], "ci95": tuple(rv["success_ci95"]) if "success_ci95" in rv else None,
+                "outcomes": [float(x) for x in _per_seed(rv).values()]}
     rel_o, ro = _success_ref(out, over)
     if ro is None:
         return {"value": None, "met": None, "detail": f"{over} not run", "sources": [rel_v, rel_o]}
     sv, so = _per_seed(rv), _per_seed(ro)
     common = sorted(set(sv) & set(so))
+    paired = [float(sv[k]) - float(so[k]) for k in common]
     if common:  # compare on the same configurations (e.g. a 10-episode condition vs the 50-episode run)
         a, b = (sum(d[k] for k in common) / len(common) for d in (sv, so))
         n = f"the {len(common)} seeds both ran"
@@ -262,11 +264,12 @@ def _success_target(t: TargetSpec, out: Path, value: str, over: str) -> dict:
         a, b = float(rv["success_rate"]), float(ro["success_rate"])
         n = "different seeds"
     v = a - b
+    ci = {"outcomes": paired, "ci95": bootstrap_ci([paired]) if paired else None}
     detail = f"success({value}) {a:.2f} - success({over}) {b:.2f} = {v:+.2f} on {n}"
     if t.at_least <= 0 and b == 0:  # "loses at most X": a policy that never succeeds has nothing to lose
-        return {"value": v, "met": None, "untestable": True, "sources": [rel_v, rel_o],
+        return {"value": v, "met": None, "untestable": True, "sources": [rel_v, rel_o], **ci,
                 "detail": f"{detail}; {over} succeeded on none of them, so there is nothing to lose"}
-    return {"value": v, "met": v >= t.at_least - 1e-9, "detail": detail, "sources": [rel_v, rel_o]}
+    return {"value": v, "met": v >= t.at_least - 1e-9, "detail": detail, "sources": [rel_v, rel_o], **ci}
 
 
 def _replicated_target(t: TargetSpec, out: Path, recipe: Recipe) -> dict:
@@ -282,15 +285,38 @@ def _replicated_target(t: TargetSpec, out: Path, recipe: Recipe) -> dict:
         return {"value": None, "met": None, "sources": sources,
                 "detail": f"{len(done)} of {len(per)} training seeds run: " + "; ".join(e["detail"] for e in per)}
     v = sum(done) / len(done)
+    groups = [e.get("outcomes") or [] for e in per]
+    ci = {"ci95": bootstrap_ci(groups) if all(groups) else None}
     each = ", ".join(f"{x:+.2f}" if t.over else f"{x:.2f}" for x in done)
     detail = f"mean over {len(done)} training seeds ({each})"
     lost = [str(r) for r, e in enumerate(per) if e.get("untestable")]
     if lost:
-        return {"value": v, "met": None, "untestable": True, "sources": sources,
+        return {"value": v, "met": None, "untestable": True, "sources": sources, **ci,
                 "detail": f"{detail}; {t.over} succeeded on none of the shared seeds in replicate(s) {', '.join(lost)}, "
                           "so there is nothing to lose"}
     return {"value": v, "met": v >= t.at_least - 1e-9, "detail": f"{detail}; the first: {per[0]['detail']}",
-            "sources": sources}
+            "sources": sources, **ci}
+
+
+def bootstrap_ci(groups: list[list[float]], draws: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """95% percentile interval of the mean of group means, resampling groups (training seeds, when there
+    are several) and, within each, the values (per evaluation seed: a success, or a paired difference of two)
+    with replacement. Seeded, so a report is the same every time it is written."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    arrays = [np.asarray(g, dtype=float) for g in groups]
+    pick = rng.integers(0, len(arrays), size=(draws, len(arrays))) if len(arrays) > 1 else np.zeros((draws, 1), int)
+    means = np.zeros(draws)
+    for j in range(pick.shape[1]):
+        for g in range(len(arrays)):
+            rows = pick[:, j] == g
+            if rows.any():
+                a = arrays[g]
+                means[rows] += a[rng.integers(0, len(a), size=(int(rows.sum()), len(a)))].mean(axis=1)
+    means /= pick.shape[1]
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return float(lo), float(hi)
 
 
 def _subtasks(r: dict) -> str:
@@ -448,11 +474,18 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
     # the paper's claims
     if recipe.targets:
         lines += ["## Targets (the paper's claims, as measured here)", "",
+                  "Measured: the point estimate, judged against the threshold, and a 95% interval: Wilson for the "
+                  "success rate of one training; otherwise a bootstrap over the evaluation seeds (paired for a "
+                  "difference: the same seeds) and, when the recipe has replicates, over the training seeds. An "
+                  "interval that spans the threshold means these episodes cannot tell whether the claim holds.", "",
                   "| claim | measured | threshold | met | how | source |", "|---|---|---|---|---|---|"]
         for t in recipe.targets:
             e = evaluate_target(t, out, recipe)
             val = "–" if e["value"] is None else (f"{e['value']:+.2f}" if t.kind == "success" and t.over else
                                                   f"{e['value']:.1f} min" if t.kind == "wall-time" else f"{e['value']:.2f}")
+            if e.get("ci95") is not None and e["value"] is not None:
+                lo, hi = e["ci95"]
+                val += f" [{lo:+.2f}, {hi:+.2f}]" if t.over else f" [{lo:.2f}, {hi:.2f}]"
             op = ("<=" if t.kind == "wall-time" else "ratio >=" if t.kind == "importance" else "difference >=" if t.over else ">=")
             bound = f"{t.at_most:g} min" if t.kind == "wall-time" else f"{t.at_least:g}"
             met = "untestable" if e.get("untestable") else {True: "yes", False: "**no**", None: "not run"}[e["met"]]
