@@ -140,8 +140,10 @@ def _replicate_summary(recipe: Recipe, base: dict[str, dict]) -> dict:
              f"Each method trained and evaluated {n} times, with training seeds seed, seed + 1, ... (the replicas "
              f"`<name>-r1` ... of the table above) on the same demonstrations and evaluation seeds. Range: lowest "
              "and highest success over the seeds; a difference between methods smaller than the range is a "
-             "difference between trainings as much as between methods.", "",
-             "| method | success per training seed | mean | range | avg time (s), mean |", "|---|---|---|---|---|"]
+             "difference between trainings as much as between methods. 95% interval of the mean: a bootstrap "
+             "over the training seeds and the evaluation seeds.", "",
+             "| method | success per training seed | mean [95% interval] | range | avg time (s), mean |",
+             "|---|---|---|---|---|"]
     labels, means, ranges = [], [], []
     for name in recipe.originals(recipe.eval_policies()):
         runs = [base.get(x) for x in recipe.replicas(name)]
@@ -156,7 +158,8 @@ def _replicate_summary(recipe: Recipe, base: dict[str, dict]) -> dict:
         means.append(m)
         ranges.append((min(v), max(v)))
         tm = sum(r["mean_completion_time_s"] for r in done) / len(done)
-        lines.append(f"| {name} | {each} | {m:.2f} | {min(v):.2f}-{max(v):.2f} | {tm:.1f} |")
+        lo, hi = bootstrap_ci([[float(x) for x in _per_seed(r).values()] or [r["success_rate"]] for r in done])
+        lines.append(f"| {name} | {each} | {m:.2f} [{lo:.2f}, {hi:.2f}] | {min(v):.2f}-{max(v):.2f} | {tm:.1f} |")
     return {"lines": lines + [""], "labels": labels, "means": means, "ranges": ranges}
 
 
@@ -189,6 +192,7 @@ def _robust_summary(recipe: Recipe, pols: list[str], conds: list[str], rates: di
             ch = "–" if any(x is None for x in d) else f"{sum(d) / len(d):+.2f}"
             lines.append(f"| {c} | {name} | {each} | {sum(v) / len(v):.2f} | {ch} |")
     return lines
+
 
 def _per_seed(r: dict) -> dict[int, bool]:
     return {int(e["seed"]): bool(e["success"]) for e in r.get("per_episode", [])}
@@ -393,12 +397,11 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
         labels, rates, cis = summary["labels"], summary["means"], summary["ranges"]
     if labels:
         if recipe.replicates > 1:
-            _bar_plot(out / "plots" / "success.png", labels, rates, cis,
-                      f"{recipe.task}: mean success over {recipe.replicates} training seeds ({ev.episodes} episodes each)",
-                      ylabel="success rate (mean; bars: range over seeds)")
+            title = f"{recipe.task}: mean success over {recipe.replicates} training seeds ({ev.episodes} episodes each)"
+            ylabel = "success rate (mean; bars: range over seeds)"
         else:
-            _bar_plot(out / "plots" / "success.png", labels, rates, cis,
-                      f"{recipe.task}: success per method ({ev.episodes} episodes)")
+            title, ylabel = f"{recipe.task}: success per method ({ev.episodes} episodes)", "success rate (95% CI)"
+        _bar_plot(out / "plots" / "success.png", labels, rates, cis, title, ylabel)
         lines += ["![success per method](plots/success.png)", ""]
 
     # robustness
