@@ -131,7 +131,7 @@ def test_success_plot_takes_a_policy_that_never_succeeded(tmp_path):
 
 
 def test_a_difference_carries_a_paired_bootstrap_interval(tmp_path):
-    from consensus_cli.experiments.report import bootstrap_ci
+    from consensus_cli.evaluation.compare import bootstrap_ci
 
     assert bootstrap_ci([[1.0] * 10]) == (1.0, 1.0)  # no spread, no width
     lo, hi = bootstrap_ci([[1.0, 0.0] * 25])

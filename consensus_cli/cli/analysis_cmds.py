@@ -1,5 +1,5 @@
 """`importance`: perturbation importance of each modality along rollouts; `offline-eval`: action error
-against the demonstrations."""
+against the demonstrations; `compare`: rollout results over training seeds, and two methods' difference."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ def register(app: typer.Typer) -> None:
     app.command("importance", help="Perturbation importance of each modality along rollouts (CSV + plot).")(guarded(importance_cmd))
     app.command("modality-probe", help="Design check on demos: which modality predicts the next gripper command, where.")(guarded(modality_probe_cmd))
     app.command("offline-eval", help="Action error of a policy's sampled chunks against held-out demonstrations (no simulator).")(guarded(offline_eval_cmd))
+    app.command("compare", help="Success over training seeds, and the paired difference of two methods, with bootstrap intervals.")(guarded(compare_cmd))
 
 
 def importance_cmd(
@@ -113,3 +114,45 @@ def modality_probe_cmd(
         write_json_atomic(out_path, r)
         out.print(f"wrote {out_path}")
     next_step(f"consensus train-expert --data {data} --modality tactile")
+
+
+def compare_cmd(
+    files: list[str] = typer.Argument(..., help="Rollout results (`consensus rollout --out`), one per training seed: "
+                                                "A1.json A2.json ... [vs B1.json B2.json ...]."),
+    out_path: Optional[Path] = typer.Option(None, "--out", help="Write the numbers as JSON."),
+):
+    """Method A over its training seeds; with `vs`, the difference A - B paired on the evaluation seeds (the i-th
+    file of each side together, or every A file against one B file). 95% intervals: a bootstrap over the training
+    seeds and the evaluation seeds."""
+    from rich.table import Table
+
+    from consensus_cli.errors import ConsensusError
+    from consensus_cli.evaluation.compare import compare_results
+    from consensus_cli.fileio import write_json_atomic
+
+    if files.count("vs") > 1 or files[0] == "vs" or files[-1] == "vs":
+        raise ConsensusError("write the files as A1.json ... vs B1.json ...: one 'vs', with files on both sides")
+    cut = files.index("vs") if "vs" in files else len(files)
+    a, b = files[:cut], files[cut + 1:]
+    r = compare_results(a, b)
+    table = Table(title="success over training seeds (95% interval: bootstrap over training and evaluation seeds)")
+    for col in ("method", "per training seed", "mean", "95% interval"):
+        table.add_column(col, justify="left" if col == "method" else "right")
+    for side in ("a", "b"):
+        if side in r:
+            m = r[side]
+            name = m["files"][0] if len(m["files"]) == 1 else f"{m['files'][0]} (+{len(m['files']) - 1})"
+            table.add_row(f"{side.upper()}: {name}", ", ".join(f"{k}/{n}" for k, n in zip(m["successes"], m["episodes"])),
+                          f"{m['mean']:.2f}", f"[{m['ci95'][0]:.2f}, {m['ci95'][1]:.2f}]")
+    out.print(table)
+    if "difference" in r:
+        d = r["difference"]
+        lo, hi = d["ci95"]
+        out.print(f"A - B: {d['mean']:+.3f} [{lo:+.3f}, {hi:+.3f}] over {len(d['per_seed'])} pair(s) of runs "
+                  f"({', '.join(f'{x:+.2f}' for x in d['per_seed'])}) on {sum(d['shared_episodes'])} shared episodes; "
+                  f"A alone succeeded in {d['only_a']}, B alone in {d['only_b']}")
+        out.print("the interval spans 0: these runs cannot tell A from B" if lo <= 0 <= hi else
+                  f"the interval excludes 0: {'A' if lo > 0 else 'B'} is ahead on these runs")
+    if out_path is not None:
+        write_json_atomic(out_path, r)
+        out.print(f"wrote {out_path}")

@@ -12,6 +12,7 @@ import os
 import time
 from pathlib import Path
 
+from consensus_cli.evaluation.compare import bootstrap_ci
 from consensus_cli.experiments.recipe import PolicySpec, Recipe, TargetSpec, replica_name
 from consensus_cli.fileio import atomic_path, write_text_atomic
 from consensus_cli.policy.composed import SilenceGate
@@ -300,28 +301,6 @@ def _replicated_target(t: TargetSpec, out: Path, recipe: Recipe) -> dict:
                           "so there is nothing to lose"}
     return {"value": v, "met": v >= t.at_least - 1e-9, "detail": f"{detail}; the first: {per[0]['detail']}",
             "sources": sources, **ci}
-
-
-def bootstrap_ci(groups: list[list[float]], draws: int = 2000, seed: int = 0) -> tuple[float, float]:
-    """95% percentile interval of the mean of group means, resampling groups (training seeds, when there
-    are several) and, within each, the values (per evaluation seed: a success, or a paired difference of two)
-    with replacement. Seeded, so a report is the same every time it is written."""
-    import numpy as np
-
-    rng = np.random.default_rng(seed)
-    arrays = [np.asarray(g, dtype=float) for g in groups]
-    pick = rng.integers(0, len(arrays), size=(draws, len(arrays))) if len(arrays) > 1 else np.zeros((draws, 1), int)
-    means = np.zeros(draws)
-    for j in range(pick.shape[1]):
-        for g in range(len(arrays)):
-            rows = pick[:, j] == g
-            if rows.any():
-                a = arrays[g]
-                means[rows] += a[rng.integers(0, len(a), size=(int(rows.sum()), len(a)))].mean(axis=1)
-    means /= pick.shape[1]
-    lo, hi = np.percentile(means, [2.5, 97.5])
-    return float(lo), float(hi)
-
 
 def _subtasks(r: dict) -> str:
     st = r.get("subtask_rates") or {}

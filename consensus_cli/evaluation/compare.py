@@ -1,0 +1,99 @@
+"""Compare rollout results: one method's success over its training seeds, or two methods' difference,
+paired on the evaluation seeds both ran, with a bootstrap interval.
+
+A method is a list of result files (`consensus rollout --out`), one per training seed; two methods are
+paired file by file (the i-th training seed of each, or one reference file against every file of the other),
+and within a pair episode by episode on the evaluation seeds both ran. The interval resamples the training
+seeds and, within each, the evaluation seeds, so it shows how far two trainings of one method spread, which
+a Wilson interval over one training's episodes does not.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from consensus_cli.errors import ConsensusError
+
+
+def bootstrap_ci(groups: Sequence[Sequence[float]], draws: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """95% percentile interval of the mean of group means, resampling groups (training seeds, when there
+    are several) and, within each, the values (per evaluation seed: a success, or a paired difference of two)
+    with replacement. Seeded, so the same inputs give the same interval."""
+    rng = np.random.default_rng(seed)
+    arrays = [np.asarray(g, dtype=float) for g in groups]
+    if not arrays or any(a.size == 0 for a in arrays):
+        raise ValueError("bootstrap_ci needs at least one value in every group")
+    pick = rng.integers(0, len(arrays), size=(draws, len(arrays))) if len(arrays) > 1 else np.zeros((draws, 1), int)
+    means = np.zeros(draws)
+    for j in range(pick.shape[1]):
+        for g, a in enumerate(arrays):
+            rows = pick[:, j] == g
+            if rows.any():
+                means[rows] += a[rng.integers(0, a.size, size=(int(rows.sum()), a.size))].mean(axis=1)
+    lo, hi = np.percentile(means / pick.shape[1], [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def read_outcomes(path: str | os.PathLike) -> tuple[str, dict[int, bool]]:
+    """(task, {evaluation seed: success}) of a rollout result file; a clear error for anything else."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConsensusError(f"'{path}' does not exist: pass the JSON that `consensus rollout --out` wrote")
+    try:
+        doc = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError):
+        raise ConsensusError(f"'{path}' is not JSON: pass the JSON that `consensus rollout --out` wrote") from None
+    eps = doc.get("per_episode") if isinstance(doc, dict) else None
+    if not isinstance(eps, list) or not eps or not all(isinstance(e, dict) and "seed" in e and "success" in e for e in eps):
+        raise ConsensusError(f"'{path}' is not a rollout result (no per_episode list of seeds and successes): "
+                             "pass the JSON that `consensus rollout --out` wrote")
+    return str(doc.get("task", "")), {int(e["seed"]): bool(e["success"]) for e in eps}
+
+
+def _method(files: Sequence[str | os.PathLike]) -> dict:
+    runs = [read_outcomes(f) for f in files]
+    rates = [sum(o.values()) / len(o) for _, o in runs]
+    return {"files": [str(f) for f in files], "task": runs[0][0],
+            "successes": [sum(o.values()) for _, o in runs], "episodes": [len(o) for _, o in runs],
+            "mean": float(np.mean(rates)), "ci95": bootstrap_ci([[float(x) for x in o.values()] for _, o in runs]),
+            "_outcomes": [o for _, o in runs]}
+
+
+def compare_results(a: Sequence[str | os.PathLike], b: Sequence[str | os.PathLike] = ()) -> dict:
+    """Method A's success over its files (training seeds) and, given B, the paired difference A - B."""
+    if not a:
+        raise ConsensusError("give at least one rollout result file")
+    ma = _method(a)
+    res = {"a": ma}
+    if b:
+        if len(b) not in (1, len(a)):
+            raise ConsensusError(f"{len(a)} result file(s) against {len(b)}: give one per training seed on each side "
+                                 "(paired in order), or a single reference file")
+        mb = _method(b)
+        tasks = {ma["task"], mb["task"]} - {""}
+        if len(tasks) > 1:
+            raise ConsensusError(f"the results are of different tasks ({', '.join(sorted(tasks))}): compare runs of one task")
+        pairs = [(oa, mb["_outcomes"][0 if len(b) == 1 else i]) for i, oa in enumerate(ma["_outcomes"])]
+        diffs, only_a, only_b, common_n = [], 0, 0, []
+        for i, (oa, ob) in enumerate(pairs):
+            common = sorted(set(oa) & set(ob))
+            if not common:
+                raise ConsensusError(f"'{a[i]}' and '{b[0 if len(b) == 1 else i]}' share no evaluation seed: "
+                                     "roll both out with the same --seed")
+            diffs.append([float(oa[k]) - float(ob[k]) for k in common])
+            only_a += sum(oa[k] and not ob[k] for k in common)
+            only_b += sum(ob[k] and not oa[k] for k in common)
+            common_n.append(len(common))
+        res["b"] = mb
+        res["difference"] = {"mean": float(np.mean([np.mean(d) for d in diffs])), "ci95": bootstrap_ci(diffs),
+                             "per_seed": [float(np.mean(d)) for d in diffs], "shared_episodes": common_n,
+                             "only_a": only_a, "only_b": only_b}
+    for m in ("a", "b"):
+        if m in res:
+            res[m] = {k: v for k, v in res[m].items() if not k.startswith("_")}
+    return res

@@ -1,0 +1,75 @@
+"""`consensus compare`: success over training seeds and the paired difference of two methods, with
+bootstrap intervals; anything but rollout results is one clear line."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from consensus_cli.cli.app import app
+from consensus_cli.errors import ConsensusError
+from consensus_cli.evaluation.compare import bootstrap_ci, compare_results
+
+
+def _result(path: Path, successes: list[bool], seed: int = 1000, task: str = "occluded_marker") -> Path:
+    eps = [{"seed": seed + i, "success": ok, "completion_time_s": 5.0} for i, ok in enumerate(successes)]
+    path.write_text(json.dumps({"task": task, "episodes": len(eps), "success_rate": sum(successes) / len(eps),
+                                "per_episode": eps}))
+    return path
+
+
+def test_bootstrap_is_seeded_and_refuses_an_empty_group():
+    assert bootstrap_ci([[1.0, 0.0, 1.0]]) == bootstrap_ci([[1.0, 0.0, 1.0]])
+    with pytest.raises(ValueError):
+        bootstrap_ci([[1.0], []])
+
+
+def test_difference_is_paired_on_the_shared_seeds_and_per_training_seed(tmp_path):
+    a = [_result(tmp_path / "a0.json", [True] * 8 + [False] * 2), _result(tmp_path / "a1.json", [True] * 6 + [False] * 4)]
+    b = [_result(tmp_path / "b0.json", [True] * 5 + [False] * 5),
+         _result(tmp_path / "b1.json", [False] * 2 + [True] * 4, seed=1004)]  # seeds 1004..1009 only
+    r = compare_results(a, b)
+    assert r["a"]["successes"] == [8, 6] and r["a"]["mean"] == pytest.approx(0.7)
+    d = r["difference"]
+    # pair 0: 0.8 - 0.5; pair 1, on seeds 1004..1009: a1 has 2 of 6 (1004, 1005), b1 has 4 of 6
+    assert d["per_seed"] == pytest.approx([0.3, 2 / 6 - 4 / 6]) and d["shared_episodes"] == [10, 6]
+    assert d["mean"] == pytest.approx((0.3 - 1 / 3) / 2)
+    lo, hi = d["ci95"]
+    assert lo < d["mean"] < hi
+    assert d["only_a"] == 3 + 2 and d["only_b"] == 0 + 4
+    one = compare_results(a, b[:1])  # one reference against every training seed of A
+    assert one["difference"]["per_seed"] == pytest.approx([0.3, 0.1])
+
+
+@pytest.mark.parametrize("make, words", [
+    (lambda p: (p / "x.json").write_text("{"), "is not JSON"),
+    (lambda p: (p / "x.json").write_text(json.dumps({"experts": []})), "is not a rollout result"),
+    (lambda p: _result(p / "x.json", [True], task="puzzle_insertion"), "different tasks"),
+    (lambda p: _result(p / "x.json", [True], seed=5000), "share no evaluation seed"),
+])
+def test_bad_inputs_are_one_line(tmp_path, make, words):
+    make(tmp_path)
+    a = _result(tmp_path / "a.json", [True, False])
+    with pytest.raises(ConsensusError) as e:
+        compare_results([a], [tmp_path / "x.json"])
+    assert words in str(e.value)
+
+
+def test_sides_pair_one_file_per_training_seed(tmp_path):
+    a = _result(tmp_path / "a.json", [True, False])
+    with pytest.raises(ConsensusError, match="one per training seed on each side"):
+        compare_results([a, a], [a, a, a])
+
+
+def test_cli_prints_the_difference_and_writes_json(tmp_path):
+    a = _result(tmp_path / "a.json", [True] * 40 + [False] * 10)
+    b = _result(tmp_path / "b.json", [True] * 10 + [False] * 40)
+    res = CliRunner().invoke(app, ["compare", str(a), "vs", str(b), "--out", str(tmp_path / "c.json")])
+    assert res.exit_code == 0, res.output
+    assert "A - B: +0.600" in res.output and "the interval excludes 0: A is ahead" in res.output
+    assert json.loads((tmp_path / "c.json").read_text())["difference"]["mean"] == pytest.approx(0.6)
+    res = CliRunner().invoke(app, ["compare", str(a), "vs"])
+    assert res.exit_code == 2 and "one 'vs'" in res.output
