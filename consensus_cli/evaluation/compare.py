@@ -55,30 +55,31 @@ def read_outcomes(path: str | os.PathLike) -> tuple[str, dict[int, bool]]:
     return str(doc.get("task", "")), {int(e["seed"]): bool(e["success"]) for e in eps}
 
 
-def _method(files: Sequence[str | os.PathLike]) -> dict:
+def _method(files: Sequence[str | os.PathLike]) -> tuple[dict, list[dict[int, bool]]]:
+    """(a method's summary over its files, each file's outcomes by evaluation seed)."""
     runs = [read_outcomes(f) for f in files]
-    rates = [sum(o.values()) / len(o) for _, o in runs]
+    outcomes = [o for _, o in runs]
+    rates = [sum(o.values()) / len(o) for o in outcomes]
     return {"files": [str(f) for f in files], "task": runs[0][0],
-            "successes": [sum(o.values()) for _, o in runs], "episodes": [len(o) for _, o in runs],
-            "mean": float(np.mean(rates)), "ci95": bootstrap_ci([[float(x) for x in o.values()] for _, o in runs]),
-            "_outcomes": [o for _, o in runs]}
+            "successes": [sum(o.values()) for o in outcomes], "episodes": [len(o) for o in outcomes],
+            "mean": float(np.mean(rates)), "ci95": bootstrap_ci([[float(x) for x in o.values()] for o in outcomes])}, outcomes
 
 
 def compare_results(a: Sequence[str | os.PathLike], b: Sequence[str | os.PathLike] = ()) -> dict:
     """Method A's success over its files (training seeds) and, given B, the paired difference A - B."""
     if not a:
         raise ConsensusError("give at least one rollout result file")
-    ma = _method(a)
+    ma, outs_a = _method(a)
     res = {"a": ma}
     if b:
         if len(b) not in (1, len(a)):
             raise ConsensusError(f"{len(a)} result file(s) against {len(b)}: give one per training seed on each side "
                                  "(paired in order), or a single reference file")
-        mb = _method(b)
+        mb, outs_b = _method(b)
         tasks = {ma["task"], mb["task"]} - {""}
         if len(tasks) > 1:
             raise ConsensusError(f"the results are of different tasks ({', '.join(sorted(tasks))}): compare runs of one task")
-        pairs = [(oa, mb["_outcomes"][0 if len(b) == 1 else i]) for i, oa in enumerate(ma["_outcomes"])]
+        pairs = [(oa, outs_b[0 if len(b) == 1 else i]) for i, oa in enumerate(outs_a)]
         diffs, only_a, only_b, common_n = [], 0, 0, []
         for i, (oa, ob) in enumerate(pairs):
             common = sorted(set(oa) & set(ob))
@@ -93,7 +94,4 @@ def compare_results(a: Sequence[str | os.PathLike], b: Sequence[str | os.PathLik
         res["difference"] = {"mean": float(np.mean([np.mean(d) for d in diffs])), "ci95": bootstrap_ci(diffs),
                              "per_seed": [float(np.mean(d)) for d in diffs], "shared_episodes": common_n,
                              "only_a": only_a, "only_b": only_b}
-    for m in ("a", "b"):
-        if m in res:
-            res[m] = {k: v for k, v in res[m].items() if not k.startswith("_")}
     return res

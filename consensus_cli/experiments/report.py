@@ -159,7 +159,7 @@ def _replicate_summary(recipe: Recipe, base: dict[str, dict]) -> dict:
         means.append(m)
         ranges.append((min(v), max(v)))
         tm = sum(r["mean_completion_time_s"] for r in done) / len(done)
-        lo, hi = bootstrap_ci([[float(x) for x in _per_seed(r).values()] or [r["success_rate"]] for r in done])
+        lo, hi = bootstrap_ci([_outcomes(r) for r in done])
         lines.append(f"| {name} | {each} | {m:.2f} [{lo:.2f}, {hi:.2f}] | {min(v):.2f}-{max(v):.2f} | {tm:.1f} |")
     return {"lines": lines + [""], "labels": labels, "means": means, "ranges": ranges}
 
@@ -197,6 +197,11 @@ def _robust_summary(recipe: Recipe, pols: list[str], conds: list[str], rates: di
 
 def _per_seed(r: dict) -> dict[int, bool]:
     return {int(e["seed"]): bool(e["success"]) for e in r.get("per_episode", [])}
+
+
+def _outcomes(r: dict) -> list[float]:
+    """Each episode's success as 0/1 (a result without episodes: its rate, as one value), for the bootstrap."""
+    return [float(x) for x in _per_seed(r).values()] or [float(r["success_rate"])]
 
 
 def _success_ref(out: Path, ref: str) -> tuple[str, dict | None]:
@@ -255,7 +260,7 @@ def _success_target(t: TargetSpec, out: Path, value: str, over: str) -> dict:
         v = float(rv["success_rate"])
         return {"value": v, "met": v >= t.at_least, "detail": f"success({value}) = {v:.2f} over {rv['episodes']} episodes",
                 "sources": [rel_v], "ci95": tuple(rv["success_ci95"]) if "success_ci95" in rv else None,
-                "outcomes": [float(x) for x in _per_seed(rv).values()]}
+                "outcomes": _outcomes(rv)}
     rel_o, ro = _success_ref(out, over)
     if ro is None:
         return {"value": None, "met": None, "detail": f"{over} not run", "sources": [rel_v, rel_o]}
