@@ -79,13 +79,13 @@ def compare_results(a: Sequence[str | os.PathLike], b: Sequence[str | os.PathLik
         tasks = {ma["task"], mb["task"]} - {""}
         if len(tasks) > 1:
             raise ConsensusError(f"the results are of different tasks ({', '.join(sorted(tasks))}): compare runs of one task")
-        pairs = [(oa, outs_b[0 if len(b) == 1 else i]) for i, oa in enumerate(outs_a)]
+        if len(b) == 1:  # one reference file against every file of A
+            b, outs_b = list(b) * len(a), outs_b * len(a)
         diffs, only_a, only_b, common_n = [], 0, 0, []
-        for i, (oa, ob) in enumerate(pairs):
+        for fa, fb, oa, ob in zip(a, b, outs_a, outs_b):
             common = sorted(set(oa) & set(ob))
             if not common:
-                raise ConsensusError(f"'{a[i]}' and '{b[0 if len(b) == 1 else i]}' share no evaluation seed: "
-                                     "roll both out with the same --seed")
+                raise ConsensusError(f"'{fa}' and '{fb}' share no evaluation seed: roll both out with the same --seed")
             diffs.append([float(oa[k]) - float(ob[k]) for k in common])
             only_a += sum(oa[k] and not ob[k] for k in common)
             only_b += sum(ob[k] and not oa[k] for k in common)
