@@ -212,12 +212,24 @@ def test_mini_recipe_end_to_end_resumes_and_reruns_only_dependents(tmp_path, one
     # change one policy's weights: that policy's manifest, its evaluations and the report re-run
     changed = tmp_path / "mini.toml"
     changed.write_text(MINI.read_text().replace("weights = [0.5, 0.5]", "weights = [0.7, 0.3]"))
+    from consensus_cli.experiments.plan import plan_recipe
+
+    plan = {p.id: p for p in plan_recipe(load_recipe(changed), out)[0]}  # what --plan says beforehand
+    assert plan["compose:equal"].reason == "its recipe section changed"
+    assert plan["eval:equal"].reason == "an earlier step rewrites policies/equal.json"
+    planned_runs = {k for k, p in plan.items() if p.state == "run"}
     res = runner.invoke(app, ["run", str(changed), "--out", str(out)])
     assert res.exit_code == 0, res.output
     st = _statuses(out)
     ran = {k for k, s in st.items() if s == "ran"}
     dependents = {"compose:equal", "eval:equal", "robust:equal:occluded", "report"}
     assert dependents <= ran <= dependents | {"importance"}, st
+    assert planned_runs == ran, (planned_runs, ran)
+    assert {p.state for p in plan_recipe(load_recipe(changed), out)[0]} == {"up to date"}
+    (out / "results" / "rgb_only.json").unlink()
+    plan = {p.id: p for p in plan_recipe(load_recipe(changed), out)[0]}
+    assert plan["eval:rgb_only"].reason == "output results/rgb_only.json is missing"
+    assert {k for k, p in plan.items() if p.state == "run"} == {"eval:rgb_only", "report"}
     assert st["collect"] == st["train:rgb"] == st["router:learned"] == "skipped"
     m = json.loads((out / "policies" / "equal.json").read_text())
     assert m["weights"]["values"] == pytest.approx([0.7, 0.3])

@@ -23,11 +23,17 @@ def run_cmd(
     only: Optional[str] = typer.Option(None, "--only", help="Comma-separated steps or kinds to run, e.g. train:rgb,eval."),
     force: bool = typer.Option(False, "--force", help="Re-run the (selected) steps even when up to date."),
     progress: bool = typer.Option(False, "--progress", help="Show training progress bars (serial trainings only)."),
+    plan: bool = typer.Option(False, "--plan", help="Say what each step would do and why; run nothing, write nothing."),
+    estimate: bool = typer.Option(False, "--estimate",
+                                  help="With --plan (implied): time each step's work on this machine first (about a minute)."),
 ):
     from consensus_cli.experiments.pipeline import run_recipe
     from consensus_cli.experiments.recipe import load_recipe
 
     r = load_recipe(recipe)
+    if plan or estimate:
+        _print_plan(r, recipe, out_dir, parse_csv(only), force, estimate)
+        return
     t0 = time.perf_counter()
     outcomes = run_recipe(r, out_dir, only=parse_csv(only), force=force,
                           log=lambda msg: console.print(msg, highlight=False), show_progress=progress)
@@ -48,6 +54,36 @@ def run_cmd(
     out.print(f"{ran} steps ran, {skipped} skipped (up to date){adopted_note}, in {wall:.1f} s; "
               f"report: {out_dir / 'report.md'}")
     next_step(f"open {out_dir / 'report.md'}   |   consensus run {recipe} --out {out_dir} --only eval --force")
+
+
+def _print_plan(r, recipe: Path, out_dir: Path, only: list[str], force: bool, estimate: bool) -> None:
+    from rich.table import Table
+
+    from consensus_cli.experiments.plan import estimate_plan, format_seconds, plan_recipe
+
+    planned, steps = plan_recipe(r, out_dir, only=only, force=force)
+    total = None
+    if estimate:
+        total = estimate_plan(r, planned, steps, log=lambda msg: console.print(msg, highlight=False))
+    table = Table(title=f"plan of {r.name}: {out_dir}")
+    for col in ("step", "state", "why"):
+        table.add_column(col)
+    if estimate:
+        table.add_column("estimate", justify="right")
+    for ps in planned:
+        row = [ps.id, ps.state, ps.reason]
+        if estimate:
+            row.append(format_seconds(ps.seconds, ps.upper_bound))
+        table.add_row(*row)
+    out.print(table)
+    counts = {k: sum(ps.state == k for ps in planned) for k in ("run", "resume", "adopt", "up to date")}
+    line = (f"{counts['run']} steps to run, {counts['resume']} to resume, {counts['adopt']} to adopt, "
+            f"{counts['up to date']} up to date")
+    if total is not None:
+        bound = " (at most: rollouts counted to the time limit)" if any(p.upper_bound and p.seconds for p in planned) else ""
+        line += f"; estimated wall time on this machine {format_seconds(total)}{bound}"
+    out.print(line)
+    next_step(f"consensus run {recipe} --out {out_dir}" + ("" if estimate else f"   |   consensus run {recipe} --out {out_dir} --plan --estimate"))
 
 
 def bench_cmd(

@@ -394,14 +394,28 @@ class Ledger:
     def hashes(self, rels: Sequence[str]) -> dict[str, str | None]:
         return {r: self.file_hash(r) for r in rels}
 
-    def up_to_date(self, step: Step) -> bool:
+    def why_stale(self, step: Step) -> str | None:
+        """Why ``step`` must run (never ran, its recipe section or an input changed, an output is missing or
+        changed), or None when it is up to date."""
         e = self.data["steps"].get(step.id)
-        if not e or e.get("section") != section_hash(step.section):
-            return False
-        if e.get("inputs") != self.hashes(step.inputs):
-            return False
+        if not e:
+            return "never ran"
+        if e.get("section") != section_hash(step.section):
+            return "its recipe section changed"
+        inputs = self.hashes(step.inputs)
+        if e.get("inputs") != inputs:
+            changed = [r for r in step.inputs if (e.get("inputs") or {}).get(r) != inputs[r]]
+            return f"input {changed[0] if changed else 'list'} changed"
         outs = self.hashes(step.outputs)
-        return all(outs.values()) and e.get("outputs") == outs
+        missing = [r for r, h in outs.items() if h is None]
+        if missing:
+            return f"output {missing[0]} is missing"
+        if e.get("outputs") != outs:
+            return "an output changed since it ran"
+        return None
+
+    def up_to_date(self, step: Step) -> bool:
+        return self.why_stale(step) is None
 
     def run_key(self, step: Step) -> str:
         """What the step's outputs will be up to date with: its section and its inputs' hashes."""
@@ -414,9 +428,9 @@ class Ledger:
             "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"), "info": _jsonable(info or {}),
         }
 
-    def adopt(self, step: Step) -> dict | None:
-        """Record ``step`` from its worker's receipt when the receipt was left by this very step (same section
-        and inputs) and its outputs are present and unchanged since; returns the receipt, or None."""
+    def receipt_for(self, step: Step) -> dict | None:
+        """The worker's receipt of ``step`` when it was left by this very step (same section and inputs) and
+        its outputs are present and unchanged since, else None."""
         path = receipt_path(self.out, step.id)
         try:
             r = json.loads(path.read_text())
@@ -426,6 +440,13 @@ class Ledger:
             return None
         outs = self.hashes(step.outputs)
         if not all(outs.values()) or r.get("outputs") != outs:
+            return None
+        return r
+
+    def adopt(self, step: Step) -> dict | None:
+        """Record ``step`` from its worker's receipt (see receipt_for); returns the receipt, or None."""
+        r = self.receipt_for(step)
+        if r is None:
             return None
         self.record(step, float(r.get("seconds", 0.0)), r.get("info"))
         self.data["steps"][step.id]["adopted"] = True
@@ -469,17 +490,21 @@ def _selected(step: Step, only: Sequence[str]) -> bool:
     return not only or step.id in only or step.kind in only
 
 
+def check_only(steps: Sequence[Step], only: Sequence[str]) -> None:
+    known = {s.id for s in steps} | set(KIND_ORDER)
+    for o in only:
+        if o not in known:
+            raise ConsensusError(f"--only {o!r} names no step of this recipe; steps are: "
+                                 f"{', '.join(s.id for s in steps)}, report (or a kind: {', '.join(KIND_ORDER)})")
+
+
 def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = (), force: bool = False,
                log: Callable[[str], None] = print, show_progress: bool = False) -> list[StepOutcome]:
     """Run (or resume) a recipe into `out`; returns what each step did."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     steps = build_steps(recipe, show_progress=show_progress and recipe.workers == 1)
-    known = {s.id for s in steps} | set(KIND_ORDER)
-    for o in only:
-        if o not in known:
-            raise ConsensusError(f"--only {o!r} names no step of this recipe; steps are: "
-                                 f"{', '.join(s.id for s in steps)}, report (or a kind: {', '.join(KIND_ORDER)})")
+    check_only(steps, only)
     ledger = Ledger(out, recipe)
     outcomes: list[StepOutcome] = []
     t_all = time.perf_counter()

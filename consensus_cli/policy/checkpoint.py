@@ -59,6 +59,21 @@ def load_tensors(path: str | os.PathLike, kind: str, what: str = "file") -> tupl
     return tensors, meta
 
 
+def read_meta(path: str | os.PathLike, kind: str, what: str = "file") -> dict:
+    """The metadata of a file written by save_tensors, from its header alone (no tensor is read)."""
+    path = Path(path)
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            raw_meta = f.metadata() or {}
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+        raise ConsensusError(f"'{path}' is not a readable safetensors {what} ({str(e).splitlines()[0][:80]}); "
+                             "re-create it") from None
+    meta = _parse_meta(raw_meta)
+    if meta is None or meta.get("kind") != kind:
+        raise ConsensusError(f"'{path}' is not a {kind} file; pass the right file")
+    return meta
+
+
 def _parse_meta(raw_meta: dict) -> dict | None:
     if META_KEY not in raw_meta:
         return {}

@@ -1,0 +1,361 @@
+"""`consensus run --plan`: what a run would do, and with ``--estimate`` how long it would take on this
+machine, before any of it starts.
+
+The plan reads the run folder as `run` does (the ledger, the workers' receipts, the saved training states)
+and writes nothing. Each step is up to date, adopted from a receipt, resumed from a saved state, or run, with
+the reason (never ran, recipe section changed, an input changed, an output missing or changed, or an
+earlier step of this run rewrites its input).
+
+Estimates are measured here, not looked up: a few optimizer steps of every distinct training configuration
+(random weights and observations of the simulator's shapes, with the threads a worker process of the run
+gets), env steps of the task with its scripted expert, and the denoising passes of each policy's experts at
+batch 1. A training is its steps times the measured seconds per step; routers cost the forward passes of
+their frozen experts; rollouts, collection and importance are upper bounds, every episode to the time limit
+(policies that succeed end sooner: about half of it on the marker task). Trainings that run side by side
+share the memory bus, which a timing alone does not see: on the 2-core machine two trainings at once ran
+about 5% slower each than alone. Parallel stages are scheduled as the runner schedules them (workers take
+the steps in order), so the total counts each group's wall time once.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import statistics
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from consensus_cli.errors import ConsensusError
+from consensus_cli.experiments.pipeline import PARALLEL_KINDS, STAGES, Ledger, Step, build_steps, report_step
+from consensus_cli.experiments.recipe import PolicySpec, Recipe, TrainSpec
+
+
+@dataclass
+class PlannedStep:
+    id: str
+    kind: str
+    state: str  # up to date | adopt | resume | run | not selected
+    reason: str = ""
+    seconds: float | None = None  # estimated wall time of the step (None: not estimated)
+    upper_bound: bool = False  # the estimate assumes every episode runs to the time limit
+    done_steps: int = 0  # resume: optimizer steps already done
+
+
+def saved_step(state: Path, run_key: str) -> int | None:
+    """The step a training would resume from: the saved state's step when its key file shows it was left by
+    this very step (what the runner checks before resuming), else None."""
+    from consensus_cli.policy.checkpoint import TRAIN_STATE_KIND, read_meta
+
+    key_file = Path(str(state) + ".key")
+    if not (state.is_file() and key_file.is_file() and key_file.read_text() == run_key):
+        return None
+    try:
+        return int(read_meta(state, TRAIN_STATE_KIND, "training state").get("step", 0))
+    except (ConsensusError, TypeError, ValueError):
+        return None
+
+
+def _state_path(out: Path, step: Step) -> Path | None:
+    if step.kind == "train":
+        return out / "experts" / f"{step.kwargs['name']}.st.state"
+    if step.kind == "joint":
+        return out / "policies" / step.kwargs["name"] / "train.state"
+    return None
+
+
+def plan_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = (),
+                force: bool = False) -> tuple[list[PlannedStep], list[Step]]:
+    """What `consensus run` would do with each step now, and why; reads the run folder, writes nothing."""
+    from consensus_cli.experiments.pipeline import _selected, check_only
+
+    out = Path(out)
+    steps = build_steps(recipe)
+    check_only(steps, only)
+    ledger = Ledger(out, recipe)
+    rewritten: set[str] = set()  # outputs that this run writes anew
+    planned: list[PlannedStep] = []
+    for s in steps + [report_step(recipe, ledger, steps)]:
+        stale_input = next((i for i in s.inputs if i in rewritten), None)
+        why = ledger.why_stale(s)
+        if not _selected(s, only):
+            ps = PlannedStep(s.id, s.kind, "not selected")
+        elif force:
+            ps = PlannedStep(s.id, s.kind, "run", "--force")
+        elif stale_input is not None:  # its inputs change: no saved state or receipt can match them
+            ps = PlannedStep(s.id, s.kind, "run", why if why == "never ran" else f"an earlier step rewrites {stale_input}")
+        elif why is None:
+            ps = PlannedStep(s.id, s.kind, "up to date")
+        elif s.kind in PARALLEL_KINDS and ledger.receipt_for(s) is not None:
+            ps = PlannedStep(s.id, s.kind, "adopt", "a worker finished it after the runner stopped")
+        else:
+            ps = PlannedStep(s.id, s.kind, "run", why)
+            state = _state_path(out, s)
+            done = saved_step(state, ledger.run_key(s)) if state is not None else None
+            if done:
+                ps.state, ps.done_steps = "resume", done
+                ps.reason = f"{why}; continues from its saved state at step {done} of {s.kwargs['steps']}"
+        if ps.state in ("run", "resume"):
+            rewritten.update(s.outputs)
+        planned.append(ps)
+    return planned, steps
+
+
+# --- cost model ---------------------------------------------------------------------------------------
+def _sim_shapes(recipe: Recipe) -> dict[str, tuple]:
+    """{observation key: per-step shape} as the recipe's task records them."""
+    from consensus_cli.data.keys import IMAGE_SHAPE, ROBOT_STATE_DIM, ROBOT_STATE_KEY, TACTILE_SHAPE, key_kind
+    from consensus_cli.sim.cameras import CameraConfig
+
+    shapes: dict[str, tuple] = {}
+    for k in _env(recipe, recipe.collect.env).sim.observation_keys():
+        kind = key_kind(k)
+        shapes[k] = {"rgb": IMAGE_SHAPE, "tactile": TACTILE_SHAPE}.get(kind, (CameraConfig().num_points, 3))
+    shapes[ROBOT_STATE_KEY] = (ROBOT_STATE_DIM,)
+    return shapes
+
+
+def _env(recipe: Recipe, overrides: dict):
+    from consensus_cli.sim import make_env
+
+    return make_env(recipe.task, **overrides)
+
+
+@dataclass(frozen=True)
+class NetSpec:
+    """What a training step's cost depends on (not the name, seed, learning rate or step count)."""
+
+    modality: str
+    K: int
+    size: str
+    fusion: str
+    views: str
+    state_fields: tuple[str, ...]
+
+
+def net_of_train(t: TrainSpec) -> NetSpec:
+    return NetSpec(t.modality, t.K, t.size, t.fusion, t.views, tuple(t.state_fields))
+
+
+class CostModel:
+    """Measured costs on this machine, each configuration timed once (``timed_steps`` after a warm-up)."""
+
+    def __init__(self, recipe: Recipe, timed_steps: int = 2, log: Callable[[str], None] = lambda m: None):
+        self.recipe, self.timed_steps, self.log = recipe, int(timed_steps), log
+        self.shapes = _sim_shapes(recipe)
+        self._experts: dict[NetSpec, torch.nn.Module] = {}
+        self._cache: dict[tuple, float] = {}
+
+    def _expert(self, net: NetSpec):
+        from consensus_cli.diffusion import NoiseSchedule
+        from consensus_cli.policy.config import ExpertConfig
+        from consensus_cli.policy.expert import ModalityExpert
+        from consensus_cli.training.train_expert import select_obs_keys
+
+        if net not in self._experts:
+            keys = select_obs_keys(net.modality, list(self.shapes), f"the {self.recipe.task} simulator")
+            cfg = ExpertConfig.with_size(net.size, modality=net.modality, obs_keys=keys, num_subpolicies=net.K,
+                                         views=net.views, fusion=net.fusion, state_fields=net.state_fields)
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(0)
+                self._experts[net] = ModalityExpert(cfg, self.shapes, None, NoiseSchedule())
+        return self._experts[net]
+
+    def _batch(self, expert, batch_size: int) -> tuple[dict, torch.Tensor]:
+        from consensus_cli.experiments.bench import random_batch
+
+        shapes = {k: self.shapes[k] for k in expert.obs_keys}
+        b = random_batch(shapes, expert.cfg, batch_size, np.random.default_rng(0))
+        return b["obs"], b["action"]
+
+    def _timed(self, key: tuple, threads: int, fn: Callable[[], None], what: str = "") -> float:
+        if key not in self._cache:
+            if what:
+                self.log(f"timing {what} ...")
+            before = torch.get_num_threads()
+            torch.set_num_threads(max(1, threads))
+            try:
+                times = []
+                for i in range(self.timed_steps + 1):
+                    t0 = time.perf_counter()
+                    fn()
+                    if i:  # the first call warms the allocator up
+                        times.append(time.perf_counter() - t0)
+            finally:
+                torch.set_num_threads(before)
+            self._cache[key] = statistics.median(times)
+        return self._cache[key]
+
+    def train_step(self, net: NetSpec, batch_size: int, noise_draws: int, threads: int) -> float:
+        """Seconds of one optimizer step (loss, backward, clipping, AdamW) of an expert training."""
+        expert = self._expert(net)
+        obs, act = self._batch(expert, batch_size)
+        opt = torch.optim.AdamW(expert.parameters(), lr=1e-4, foreach=True)
+        gen = torch.Generator().manual_seed(0)
+
+        def step():
+            expert.train()
+            opt.zero_grad(set_to_none=True)
+            loss, _ = expert.loss(obs, act, gen, draws=noise_draws)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(expert.parameters(), 1.0)
+            opt.step()
+
+        what = (f"a training step of {net.modality} ({net.size}, K={net.K}, batch {batch_size}, {noise_draws} "
+                f"draw{'s' if noise_draws > 1 else ''}, {threads} thread{'s' if threads > 1 else ''})")
+        return self._timed(("train", net, batch_size, noise_draws, threads), threads, step, what)
+
+    def forward(self, net: NetSpec, batch_size: int, threads: int) -> float:
+        """Seconds of a no-gradient loss of a frozen expert (what a router step asks of each expert)."""
+        expert = self._expert(net)
+        obs, act = self._batch(expert, batch_size)
+        gen = torch.Generator().manual_seed(0)
+
+        def fwd():
+            expert.eval()
+            with torch.no_grad():
+                expert.loss(obs, act, gen)
+
+        return self._timed(("forward", net, batch_size, threads), threads, fwd,
+                           f"a frozen {net.modality} expert's forward pass (batch {batch_size})")
+
+    def chunk(self, nets: Sequence[NetSpec], sampler_steps: int) -> float:
+        """Seconds of one action chunk at batch 1 (one thread, as a rollout worker): every expert encodes its
+        observation once and runs its sub-policies at each denoising step."""
+        total = 0.0
+        for net in nets:
+            expert = self._expert(net)
+            obs, _ = self._batch(expert, 1)
+            a = torch.zeros(1, expert.cfg.horizon, expert.cfg.action_dim)
+            k = torch.zeros(1, dtype=torch.long)
+
+            def one(expert=expert, obs=obs, a=a, k=k):
+                expert.eval()
+                with torch.no_grad():
+                    conds = expert.conditions(expert.normalize_obs(obs))
+                    for _ in range(sampler_steps):
+                        expert.eps(a, k, conds)
+
+            total += self._timed(("chunk", net, sampler_steps), 1, one,
+                                 f"a {net.modality} expert's chunk ({sampler_steps} denoising steps)")
+        return total
+
+    def env_step(self, overrides: dict) -> tuple[float, float, int]:
+        """(seconds per env step, seconds per reset, steps to the time limit) for these env overrides."""
+        key = ("env", tuple(sorted((k, repr(v)) for k, v in overrides.items())))
+        if key not in self._cache:
+            from consensus_cli.sim.bench import benchmark_env
+
+            self.log("timing env steps ...")
+            b = benchmark_env(steps=40, task=self.recipe.task)
+            env = _env(self.recipe, overrides)
+            self._cache[key] = (b["ms_per_step"] / 1000.0, b["ms_per_reset"] / 1000.0, int(env.max_steps))
+            env.close()
+        return self._cache[key]
+
+
+def policy_nets(recipe: Recipe, p: PolicySpec) -> list[NetSpec]:
+    """The expert networks a policy runs at every denoising step."""
+    if p.kind == "expert":
+        return [net_of_train(recipe.trained(p.expert))]
+    if p.kind in ("manual", "router"):
+        return [net_of_train(recipe.trained(e)) for e in p.experts + ([p.prior] if p.prior else [])]
+    if p.init:
+        return [net_of_train(recipe.trained(e)) for e in p.init]
+    return [NetSpec(m, p.K, p.size, "none", "modality", tuple(p.state_fields)) for m in p.modalities]
+
+
+def step_seconds(cost: CostModel, recipe: Recipe, step: Step, done_steps: int, threads: int) -> tuple[float, bool]:
+    """(estimated seconds, whether it is an upper bound) of one step."""
+    kw = step.kwargs
+    if step.kind == "train":
+        t = recipe.trained(kw["name"])
+        per = cost.train_step(net_of_train(t), t.batch_size, t.noise_draws, threads)
+        return per * max(0, t.steps - done_steps), False
+    if step.kind in ("router", "joint"):
+        p = recipe.policy(kw["name"])
+        nets = policy_nets(recipe, p)
+        if step.kind == "router":
+            per = sum(cost.forward(n, p.batch_size, threads) for n in nets)
+        else:
+            per = sum(cost.train_step(n, p.batch_size, p.noise_draws, threads) for n in nets)
+        return per * max(0, p.steps - done_steps), False
+    if step.kind in ("eval", "robust"):
+        ev = recipe.evaluate
+        env_s, reset_s, max_steps = cost.env_step(kw["env"])
+        chunk_s = cost.chunk(policy_nets(recipe, recipe.policy(kw["name"])), ev.sampler_steps)
+        episode = reset_s + max_steps * env_s + math.ceil(max_steps / ev.n_action_steps) * chunk_s
+        serial = any(str(s).split(":")[0] == "reposition" for s in kw["perturbations"])
+        workers = 1 if serial else max(1, min(kw["workers"], kw["episodes"]))
+        return math.ceil(kw["episodes"] / workers) * episode, True
+    if step.kind == "collect":
+        env_s, reset_s, max_steps = cost.env_step(kw["env"])
+        tries = kw["episodes"] / 0.9  # a few scripted seeds fail and are replaced
+        return math.ceil(tries / max(1, kw["workers"])) * (reset_s + max_steps * env_s), True
+    if step.kind == "importance":
+        imp = recipe.importance
+        env_s, reset_s, max_steps = cost.env_step({})
+        if imp.max_steps:
+            max_steps = min(max_steps, imp.max_steps)
+        p = recipe.policy(imp.policy)
+        nets = policy_nets(recipe, p)
+        chunk_s = cost.chunk(nets, recipe.evaluate.sampler_steps)
+        per_step = env_s + chunk_s / recipe.evaluate.n_action_steps + (1 + len(nets) * imp.draws) * chunk_s / imp.stride
+        return imp.episodes * (reset_s + max_steps * per_step), True
+    return 0.0, False  # compose, report: seconds at most
+
+
+def _makespan(durations: Sequence[float], workers: int) -> float:
+    """Wall time of jobs taken in order by the first free of `workers` workers."""
+    free = [0.0] * max(1, workers)
+    for d in durations:
+        i = free.index(min(free))
+        free[i] += d
+    return max(free)
+
+
+def busy_note() -> str:
+    """A warning when other work holds the cores, which slows every timing down (empty when idle)."""
+    cores = os.cpu_count() or 1
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    if load < 0.5 * cores:
+        return ""
+    return (f"the machine is busy (load {load:.1f} on {cores} cores): the timings, and so the estimates, come out "
+            "slower than on an idle machine")
+
+
+def estimate_plan(recipe: Recipe, planned: list[PlannedStep], steps: list[Step], *,
+                  log: Callable[[str], None] = lambda m: None, timed_steps: int = 2) -> float:
+    """Fill in each step's estimate; returns the estimated wall time of the whole run in seconds."""
+    if note := busy_note():
+        log(f"note: {note}")
+    cost = CostModel(recipe, timed_steps=timed_steps, log=log)
+    by_id = {s.id: s for s in steps}
+    cores = os.cpu_count() or 1
+    total = 0.0
+    for stage in STAGES:
+        todo = [(ps, by_id[ps.id]) for ps in planned if ps.kind in stage and ps.state in ("run", "resume")]
+        todo.sort(key=lambda x: stage.index(x[0].kind))  # the runner's order within a stage
+        parallel = set(stage) <= set(PARALLEL_KINDS) and recipe.workers >= 2 and len(todo) >= 2
+        n = min(recipe.workers, len(todo)) if parallel else 1
+        threads = max(1, cores // n) if parallel else torch.get_num_threads()
+        for ps, s in todo:
+            ps.seconds, ps.upper_bound = step_seconds(cost, recipe, s, ps.done_steps, threads)
+        secs = [ps.seconds for ps, _ in todo]
+        total += _makespan(secs, n) if parallel else sum(secs)
+    for ps in planned:
+        if ps.kind in ("compose", "report") and ps.state == "run":
+            ps.seconds = 0.0
+    return total
+
+
+def format_seconds(s: float | None, upper_bound: bool = False) -> str:
+    if s is None:
+        return ""
+    text = f"{s:.0f} s" if s < 90 else (f"{s / 60:.1f} min" if s < 5400 else f"{s / 3600:.2f} h")
+    return ("<= " if upper_bound else "") + text
+
