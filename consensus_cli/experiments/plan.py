@@ -12,9 +12,9 @@ gets), env steps of the task with its scripted expert, and the denoising passes 
 batch 1. A training is its steps times the measured seconds per step; routers cost the forward passes of
 their frozen experts; rollouts, collection and importance are upper bounds, every episode to the time limit
 (policies that succeed end sooner: about half of it on the marker task). Trainings that run side by side
-share the memory bus, which a timing alone does not see: on the 2-core machine two trainings at once ran
-about 5% slower each than alone. Parallel stages are scheduled as the runner schedules them (workers take
-the steps in order), so the total counts each group's wall time once.
+share caches and the memory bus, which a timing of one alone does not see, and other work on the machine
+slows every timing (the estimate says so when the load is high). Parallel stages are scheduled as the runner
+schedules them (workers take the steps in order), so the total counts each group's wall time once.
 """
 
 from __future__ import annotations
