@@ -112,7 +112,10 @@ def _sim_shapes(recipe: Recipe) -> dict[str, tuple]:
     from consensus_cli.sim.cameras import CameraConfig
 
     shapes: dict[str, tuple] = {}
-    for k in _env(recipe, recipe.collect.env).sim.observation_keys():
+    env = _env(recipe, recipe.collect.env)
+    keys = env.sim.observation_keys()
+    env.close()
+    for k in keys:
         kind = key_kind(k)
         shapes[k] = {"rgb": IMAGE_SHAPE, "tactile": TACTILE_SHAPE}.get(kind, (CameraConfig().num_points, 3))
     shapes[ROBOT_STATE_KEY] = (ROBOT_STATE_DIM,)
