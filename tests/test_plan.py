@@ -60,7 +60,7 @@ def test_plan_resumes_a_training_only_from_its_own_saved_state(tmp_path):
 def test_estimate_times_each_step_and_schedules_the_stages(tmp_path):
     recipe = load_recipe(MINI)
     planned, steps = plan_recipe(recipe, tmp_path / "run")
-    total = estimate_plan(recipe, planned, steps, timed_steps=1)
+    total = estimate_plan(recipe, planned, steps, tmp_path / "run", timed_steps=1)
     by = {p.id: p for p in planned}
     for name in ("train:rgb", "train:tactile", "train:state", "router:learned", "joint:tuned"):
         assert by[name].seconds > 0 and not by[name].upper_bound, name
@@ -75,5 +75,5 @@ def test_makespan_of_workers_taking_steps_in_order():
     assert _makespan([3.0, 1.0, 1.0, 1.0], 2) == 3.0
     assert _makespan([1.0, 1.0, 1.0], 2) == 2.0
     assert _makespan([2.0, 2.0], 1) == 4.0
-    assert format_seconds(42) == "42 s" and format_seconds(600, True) == "<= 10.0 min"
+    assert format_seconds(42) == "42 s" and format_seconds(600, True) == "10.0 min (limit)"
     assert format_seconds(3 * 3600 + 1800) == "3.50 h"

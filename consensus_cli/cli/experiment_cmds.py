@@ -64,7 +64,7 @@ def _print_plan(r, recipe: Path, out_dir: Path, only: list[str], force: bool, es
     planned, steps = plan_recipe(r, out_dir, only=only, force=force)
     total = None
     if estimate:
-        total = estimate_plan(r, planned, steps, log=lambda msg: console.print(msg, highlight=False))
+        total = estimate_plan(r, planned, steps, out_dir, log=lambda msg: console.print(msg, highlight=False))
     table = Table(title=f"plan of {r.name}: {out_dir}")
     for col in ("step", "state", "why"):
         table.add_column(col)
@@ -80,7 +80,8 @@ def _print_plan(r, recipe: Path, out_dir: Path, only: list[str], force: bool, es
     line = (f"{counts['run']} steps to run, {counts['resume']} to resume, {counts['adopt']} to adopt, "
             f"{counts['up to date']} up to date")
     if total is not None:
-        bound = " (at most: rollouts counted to the time limit)" if any(p.upper_bound and p.seconds for p in planned) else ""
+        bound = (" ((limit): every episode counted to the time limit; policies that succeed end sooner)"
+                 if any(p.upper_bound and p.seconds for p in planned) else "")
         line += f"; estimated wall time on this machine {format_seconds(total)}{bound}"
     out.print(line)
     next_step(f"consensus run {recipe} --out {out_dir}" + ("" if estimate else f"   |   consensus run {recipe} --out {out_dir} --plan --estimate"))

@@ -22,6 +22,8 @@ from __future__ import annotations
 import math
 import os
 import statistics
+import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,7 +33,7 @@ import numpy as np
 import torch
 
 from consensus_cli.errors import ConsensusError
-from consensus_cli.experiments.pipeline import PARALLEL_KINDS, STAGES, Ledger, Step, build_steps, report_step
+from consensus_cli.experiments.pipeline import DATA, PARALLEL_KINDS, STAGES, Ledger, Step, build_steps, report_step
 from consensus_cli.experiments.recipe import PolicySpec, Recipe, TrainSpec
 
 
@@ -42,7 +44,7 @@ class PlannedStep:
     state: str  # up to date | adopt | resume | run | not selected
     reason: str = ""
     seconds: float | None = None  # estimated wall time of the step (None: not estimated)
-    upper_bound: bool = False  # the estimate assumes every episode runs to the time limit
+    upper_bound: bool = False  # rollouts: every episode counted to the time limit (an upper estimate)
     done_steps: int = 0  # resume: optimizer steps already done
 
 
@@ -147,11 +149,13 @@ def net_of_train(t: TrainSpec) -> NetSpec:
 class CostModel:
     """Measured costs on this machine, each configuration timed once (``timed_steps`` after a warm-up)."""
 
-    def __init__(self, recipe: Recipe, timed_steps: int = 2, log: Callable[[str], None] = lambda m: None):
-        self.recipe, self.timed_steps, self.log = recipe, int(timed_steps), log
+    def __init__(self, recipe: Recipe, timed_steps: int = 2, log: Callable[[str], None] = lambda m: None,
+                 data: Path | None = None):
+        self.recipe, self.timed_steps, self.log, self.data = recipe, int(timed_steps), log, data
         self.shapes = _sim_shapes(recipe)
         self._experts: dict[NetSpec, torch.nn.Module] = {}
-        self._cache: dict[tuple, float] = {}
+        self._cache: dict = {}
+        self._first: dict[tuple, float] = {}
 
     def _expert(self, net: NetSpec):
         from consensus_cli.diffusion import NoiseSchedule
@@ -183,15 +187,44 @@ class CostModel:
             torch.set_num_threads(max(1, threads))
             try:
                 times = []
-                for i in range(self.timed_steps + 1):
+                for _ in range(self.timed_steps + 1):
                     t0 = time.perf_counter()
                     fn()
-                    if i:  # the first call warms the allocator up
-                        times.append(time.perf_counter() - t0)
+                    times.append(time.perf_counter() - t0)
             finally:
                 torch.set_num_threads(before)
-            self._cache[key] = statistics.median(times)
+            self._cache[key] = statistics.median(times[1:])  # the first call warms the allocator up
+            self._first[key] = times[0]
         return self._cache[key]
+
+    def valid_windows(self) -> int:
+        """Validation windows of the demonstrations (a window per step of the valid split's episodes): read
+        from the data when it is there to stay, else the collection's valid share at half the time limit."""
+        if "valid_windows" not in self._cache:
+            if self.data is not None and self.data.is_file():
+                import h5py
+
+                with h5py.File(self.data, "r") as f:
+                    names = [n.decode() if isinstance(n, bytes) else str(n) for n in f["mask/valid"][()]]
+                    self._cache["valid_windows"] = int(sum(f["data"][n]["actions"].shape[0] for n in names))
+            else:
+                c = self.recipe.collect
+                self._cache["valid_windows"] = max(1, round(c.valid_fraction * c.episodes)) * self.env(c.env).max_steps // 2
+        return self._cache["valid_windows"]
+
+    def warmup(self, key: tuple) -> float:
+        """What the first call of a timed configuration costs beyond the others (paid once per run)."""
+        return max(0.0, self._first.get(key, 0.0) - self._cache.get(key, 0.0))
+
+    def startup(self) -> float:
+        """Seconds for a new worker process to start and import what a training or rollout imports."""
+        if "startup" not in self._cache:
+            self.log("timing a worker's start-up ...")
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-c", "import torch, pybullet, consensus_cli.evaluation.rollout, "
+                            "consensus_cli.training.train_expert"], check=False, capture_output=True)
+            self._cache["startup"] = time.perf_counter() - t0
+        return self._cache["startup"]
 
     def train_step(self, net: NetSpec, batch_size: int, noise_draws: int, threads: int) -> float:
         """Seconds of one optimizer step (loss, backward, clipping, AdamW) of an expert training."""
@@ -247,18 +280,31 @@ class CostModel:
                                  f"a {net.modality} expert's chunk ({sampler_steps} denoising steps)")
         return total
 
-    def env_step(self, overrides: dict) -> tuple[float, float, int]:
-        """(seconds per env step, seconds per reset, steps to the time limit) for these env overrides."""
-        key = ("env", tuple(sorted((k, repr(v)) for k, v in overrides.items())))
-        if key not in self._cache:
+    def env(self, overrides: dict) -> "EnvCost":
+        """The task's env costs with these overrides (the stepping itself is timed once, without them)."""
+        if "env_bench" not in self._cache:
             from consensus_cli.sim.bench import benchmark_env
 
             self.log("timing env steps ...")
-            b = benchmark_env(steps=40, task=self.recipe.task)
+            self._cache["env_bench"] = benchmark_env(steps=40, task=self.recipe.task)
+        key = ("env", tuple(sorted((k, repr(v)) for k, v in overrides.items())))
+        if key not in self._cache:
+            b = self._cache["env_bench"]
+            t0 = time.perf_counter()
             env = _env(self.recipe, overrides)
-            self._cache[key] = (b["ms_per_step"] / 1000.0, b["ms_per_reset"] / 1000.0, int(env.max_steps))
+            env.reset(seed=0)
+            create = time.perf_counter() - t0
+            self._cache[key] = EnvCost(b["ms_per_step"] / 1000.0, b["ms_per_reset"] / 1000.0, int(env.max_steps), create)
             env.close()
         return self._cache[key]
+
+
+@dataclass(frozen=True)
+class EnvCost:
+    step_s: float  # one control step with every sensor
+    reset_s: float  # one reset of a built env
+    max_steps: int  # control steps to the time limit
+    create_s: float  # building the env and its first reset
 
 
 def policy_nets(recipe: Recipe, p: PolicySpec) -> list[NetSpec]:
@@ -272,43 +318,68 @@ def policy_nets(recipe: Recipe, p: PolicySpec) -> list[NetSpec]:
     return [NetSpec(m, p.K, p.size, "none", "modality", tuple(p.state_fields)) for m in p.modalities]
 
 
-def step_seconds(cost: CostModel, recipe: Recipe, step: Step, done_steps: int, threads: int) -> tuple[float, bool]:
-    """(estimated seconds, whether it is an upper bound) of one step."""
+VALIDATIONS = 6  # the trainer validates before the first step and after every fifth of the run
+VALID_SAMPLES = 256  # TrainConfig.val_max_samples: windows per validation
+
+
+def _training(cost: CostModel, nets: Sequence[NetSpec], batch_size: int, noise_draws: int, steps: int,
+              threads: int, frozen: bool) -> float:
+    """A training's seconds: its first (warm-up) step, the rest at the measured rate, and its validations.
+    ``frozen``: the networks only run forward (a router over frozen experts)."""
+    per = warm = 0.0
+    for n in nets:
+        if frozen:
+            per += cost.forward(n, batch_size, threads)
+            warm += cost.warmup(("forward", n, batch_size, threads))
+        else:
+            per += cost.train_step(n, batch_size, noise_draws, threads)
+            warm += cost.warmup(("train", n, batch_size, noise_draws, threads))
+    windows = min(VALID_SAMPLES, cost.valid_windows())
+    val = VALIDATIONS * math.ceil(windows / batch_size) * sum(cost.forward(n, batch_size, threads) for n in nets)
+    return (warm if steps > 0 else 0.0) + per * steps + val
+
+
+def step_seconds(cost: CostModel, recipe: Recipe, step: Step, done_steps: int, threads: int,
+                 parallel: bool = False) -> tuple[float, bool]:
+    """(estimated seconds, whether it is an upper bound) of one step; ``parallel``: it runs in a worker
+    process of a parallel stage, which starts anew."""
     kw = step.kwargs
+    start = cost.startup() if parallel else 0.0
     if step.kind == "train":
         t = recipe.trained(kw["name"])
-        per = cost.train_step(net_of_train(t), t.batch_size, t.noise_draws, threads)
-        return per * max(0, t.steps - done_steps), False
+        return start + _training(cost, [net_of_train(t)], t.batch_size, t.noise_draws,
+                                 max(0, t.steps - done_steps), threads, frozen=False), False
     if step.kind in ("router", "joint"):
         p = recipe.policy(kw["name"])
-        nets = policy_nets(recipe, p)
-        if step.kind == "router":
-            per = sum(cost.forward(n, p.batch_size, threads) for n in nets)
-        else:
-            per = sum(cost.train_step(n, p.batch_size, p.noise_draws, threads) for n in nets)
-        return per * max(0, p.steps - done_steps), False
+        return start + _training(cost, policy_nets(recipe, p), p.batch_size, p.noise_draws,
+                                 max(0, p.steps - done_steps), threads, frozen=step.kind == "router"), False
     if step.kind in ("eval", "robust"):
         ev = recipe.evaluate
-        env_s, reset_s, max_steps = cost.env_step(kw["env"])
-        chunk_s = cost.chunk(policy_nets(recipe, recipe.policy(kw["name"])), ev.sampler_steps)
-        episode = reset_s + max_steps * env_s + math.ceil(max_steps / ev.n_action_steps) * chunk_s
+        env = cost.env(kw["env"])
+        nets = policy_nets(recipe, recipe.policy(kw["name"]))
+        chunk_s = cost.chunk(nets, ev.sampler_steps)
+        warm = sum(cost.warmup(("chunk", n, ev.sampler_steps)) for n in nets)  # each process's first chunk
+        episode = env.reset_s + env.max_steps * env.step_s + math.ceil(env.max_steps / ev.n_action_steps) * chunk_s
         serial = any(str(s).split(":")[0] == "reposition" for s in kw["perturbations"])
         workers = 1 if serial else max(1, min(kw["workers"], kw["episodes"]))
-        return math.ceil(kw["episodes"] / workers) * episode, True
+        spawn = cost.startup() if workers > 1 else 0.0
+        return spawn + warm + env.create_s + math.ceil(kw["episodes"] / workers) * episode, True
     if step.kind == "collect":
-        env_s, reset_s, max_steps = cost.env_step(kw["env"])
+        env = cost.env(kw["env"])
         tries = kw["episodes"] / 0.9  # a few scripted seeds fail and are replaced
-        return math.ceil(tries / max(1, kw["workers"])) * (reset_s + max_steps * env_s), True
+        spawn = cost.startup() if kw["workers"] > 1 else 0.0
+        episode = env.reset_s + env.max_steps * env.step_s
+        return spawn + env.create_s + math.ceil(tries / max(1, kw["workers"])) * episode, True
     if step.kind == "importance":
         imp = recipe.importance
-        env_s, reset_s, max_steps = cost.env_step({})
-        if imp.max_steps:
-            max_steps = min(max_steps, imp.max_steps)
+        env = cost.env({})
+        max_steps = min(env.max_steps, imp.max_steps) if imp.max_steps else env.max_steps
         p = recipe.policy(imp.policy)
         nets = policy_nets(recipe, p)
         chunk_s = cost.chunk(nets, recipe.evaluate.sampler_steps)
-        per_step = env_s + chunk_s / recipe.evaluate.n_action_steps + (1 + len(nets) * imp.draws) * chunk_s / imp.stride
-        return imp.episodes * (reset_s + max_steps * per_step), True
+        per_step = env.step_s + chunk_s / recipe.evaluate.n_action_steps + (1 + len(nets) * imp.draws) * chunk_s / imp.stride
+        warm = sum(cost.warmup(("chunk", n, recipe.evaluate.sampler_steps)) for n in nets)
+        return env.create_s + warm + imp.episodes * (env.reset_s + max_steps * per_step), True
     return 0.0, False  # compose, report: seconds at most
 
 
@@ -331,12 +402,14 @@ def busy_note() -> str:
             "slower than on an idle machine")
 
 
-def estimate_plan(recipe: Recipe, planned: list[PlannedStep], steps: list[Step], *,
+def estimate_plan(recipe: Recipe, planned: list[PlannedStep], steps: list[Step], out: str | os.PathLike, *,
                   log: Callable[[str], None] = lambda m: None, timed_steps: int = 2) -> float:
     """Fill in each step's estimate; returns the estimated wall time of the whole run in seconds."""
     if note := busy_note():
         log(f"note: {note}")
-    cost = CostModel(recipe, timed_steps=timed_steps, log=log)
+    collect = next(ps for ps in planned if ps.kind == "collect")
+    data = None if collect.state == "run" else Path(out) / DATA  # demonstrations that stay as they are
+    cost = CostModel(recipe, timed_steps=timed_steps, log=log, data=data)
     by_id = {s.id: s for s in steps}
     cores = os.cpu_count() or 1
     total = 0.0
@@ -347,7 +420,7 @@ def estimate_plan(recipe: Recipe, planned: list[PlannedStep], steps: list[Step],
         n = min(recipe.workers, len(todo)) if parallel else 1
         threads = max(1, cores // n) if parallel else torch.get_num_threads()
         for ps, s in todo:
-            ps.seconds, ps.upper_bound = step_seconds(cost, recipe, s, ps.done_steps, threads)
+            ps.seconds, ps.upper_bound = step_seconds(cost, recipe, s, ps.done_steps, threads, parallel)
         secs = [ps.seconds for ps, _ in todo]
         total += _makespan(secs, n) if parallel else sum(secs)
     for ps in planned:
@@ -360,5 +433,5 @@ def format_seconds(s: float | None, upper_bound: bool = False) -> str:
     if s is None:
         return ""
     text = f"{s:.0f} s" if s < 90 else (f"{s / 60:.1f} min" if s < 5400 else f"{s / 3600:.2f} h")
-    return ("<= " if upper_bound else "") + text
+    return text + (" (limit)" if upper_bound else "")
 
