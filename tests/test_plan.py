@@ -51,6 +51,8 @@ def test_plan_resumes_a_training_only_from_its_own_saved_state(tmp_path):
     assert "step 8 of 20" in planned["train:rgb"].reason
     assert planned["train:tactile"].state == "run" and planned["train:tactile"].done_steps == 0
     assert planned["collect"].state == planned["eval:equal"].state == "not selected"
+    blocked = {p.id: p for p in plan_recipe(recipe, out, only=["compose:equal"])[0]}["compose:equal"]
+    assert blocked.state == "blocked" and "experts/rgb.st" in blocked.reason  # no selected step trains it
     # collecting anew changes the data, so no saved state matches any more
     planned = {p.id: p for p in plan_recipe(recipe, out)[0]}
     assert planned["train:rgb"].state == "run"

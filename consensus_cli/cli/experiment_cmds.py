@@ -76,9 +76,11 @@ def _print_plan(r, recipe: Path, out_dir: Path, only: list[str], force: bool, es
             row.append(format_seconds(ps.seconds, ps.upper_bound))
         table.add_row(*row)
     out.print(table)
-    counts = {k: sum(ps.state == k for ps in planned) for k in ("run", "resume", "adopt", "up to date")}
+    counts = {k: sum(ps.state == k for ps in planned) for k in ("run", "resume", "adopt", "up to date", "blocked")}
     line = (f"{counts['run']} steps to run, {counts['resume']} to resume, {counts['adopt']} to adopt, "
             f"{counts['up to date']} up to date")
+    if counts["blocked"]:
+        line += f", {counts['blocked']} blocked (an input that no selected step writes: drop --only or include that step)"
     if total is not None:
         bound = (" ((limit): every episode counted to the time limit; policies that succeed end sooner)"
                  if any(p.upper_bound and p.seconds for p in planned) else "")

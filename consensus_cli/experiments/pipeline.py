@@ -491,6 +491,7 @@ def _selected(step: Step, only: Sequence[str]) -> bool:
 
 
 def check_only(steps: Sequence[Step], only: Sequence[str]) -> None:
+    """--only names steps (``train:rgb``) or kinds (``eval``) of this recipe; anything else is one clear error."""
     known = {s.id for s in steps} | set(KIND_ORDER)
     for o in only:
         if o not in known:

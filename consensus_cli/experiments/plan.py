@@ -41,7 +41,7 @@ from consensus_cli.experiments.recipe import PolicySpec, Recipe, TrainSpec
 class PlannedStep:
     id: str
     kind: str
-    state: str  # up to date | adopt | resume | run | not selected
+    state: str  # up to date | adopt | resume | run | blocked (an input no step writes) | not selected
     reason: str = ""
     seconds: float | None = None  # estimated wall time of the step (None: not estimated)
     upper_bound: bool = False  # rollouts: every episode counted to the time limit (an upper estimate)
@@ -102,6 +102,9 @@ def plan_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] =
                 ps.state, ps.done_steps = "resume", done
                 ps.reason = f"{why}; continues from its saved state at step {done} of {s.kwargs['steps']}"
         if ps.state in ("run", "resume"):
+            missing = [i for i in s.inputs if i not in rewritten and not (out / i).is_file()]
+            if missing and s.kind != "report":  # the report marks missing results as not run
+                ps.state, ps.reason = "blocked", f"needs {missing[0]}, which no selected step writes: the run stops here"
             rewritten.update(s.outputs)
         planned.append(ps)
     return planned, steps
