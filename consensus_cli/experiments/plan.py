@@ -152,7 +152,7 @@ def net_of_train(t: TrainSpec) -> NetSpec:
 class CostModel:
     """Measured costs on this machine, each configuration timed once (``timed_steps`` after a warm-up)."""
 
-    def __init__(self, recipe: Recipe, timed_steps: int = 2, log: Callable[[str], None] = lambda m: None,
+    def __init__(self, recipe: Recipe, timed_steps: int = 3, log: Callable[[str], None] = lambda m: None,
                  data: Path | None = None):
         self.recipe, self.timed_steps, self.log, self.data = recipe, int(timed_steps), log, data
         self.shapes = _sim_shapes(recipe)
@@ -406,7 +406,7 @@ def busy_note() -> str:
 
 
 def estimate_plan(recipe: Recipe, planned: list[PlannedStep], steps: list[Step], out: str | os.PathLike, *,
-                  log: Callable[[str], None] = lambda m: None, timed_steps: int = 2) -> float:
+                  log: Callable[[str], None] = lambda m: None, timed_steps: int = 3) -> float:
     """Fill in each step's estimate; returns the estimated wall time of the whole run in seconds."""
     if note := busy_note():
         log(f"note: {note}")
