@@ -101,7 +101,7 @@ def _train(out: Path, *, name: str, modality: str, steps: int, K: int, size: str
     from consensus_cli.training.train_expert import train_expert
 
     path = out / "experts" / f"{name}.st"
-    state = Path(str(path) + ".state")
+    state = training_state(out, "train", name)
     resume = _resumable(state, resume_key)
     _, res = train_expert(out / DATA, modality, path, size=size, num_subpolicies=K, views=views, fusion=fusion,
                           state_fields=state_fields, train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws),
@@ -109,6 +109,13 @@ def _train(out: Path, *, name: str, modality: str, steps: int, K: int, size: str
                           resume=resume)
     _finished(state)
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss, "resumed": resume}
+
+
+def training_state(out: Path, kind: str, name: str) -> Path:
+    """Where a training step of ``kind`` (train, joint) saves the state it resumes from."""
+    if kind == "train":
+        return out / "experts" / f"{name}.st.state"  # train_expert's own: the expert file's name + .state
+    return out / "policies" / name / "train.state"
 
 
 def _resumable(state: Path, resume_key: str) -> bool:
@@ -161,7 +168,7 @@ def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant:
     from consensus_cli.training.train_composed import train_joint
 
     d = out / "policies" / name
-    resume = _resumable(d / "train.state", resume_key)
+    resume = _resumable(training_state(out, "joint", name), resume_key)
     _, res = train_joint(out / DATA, modalities, d, router=router, variant=variant,
                          expert_loss_weight=expert_loss_weight, size=size, num_subpolicies=K,
                          train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws),
@@ -169,7 +176,7 @@ def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant:
                          init=[out / f for f in init] if init else None, state_fields=state_fields,
                          gate=SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera),
                          camera_dropout=camera_dropout, tactile_noise=tactile_noise, resume=resume)
-    _finished(d / "train.state")
+    _finished(training_state(out, "joint", name))
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss, "resumed": resume}
 
 

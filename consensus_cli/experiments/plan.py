@@ -33,7 +33,8 @@ import numpy as np
 import torch
 
 from consensus_cli.errors import ConsensusError
-from consensus_cli.experiments.pipeline import DATA, PARALLEL_KINDS, STAGES, Ledger, Step, build_steps, report_step
+from consensus_cli.experiments.pipeline import (DATA, PARALLEL_KINDS, STAGES, Ledger, Step, build_steps, report_step,
+                                                training_state)
 from consensus_cli.experiments.recipe import PolicySpec, Recipe, TrainSpec
 
 
@@ -62,14 +63,6 @@ def saved_step(state: Path, run_key: str) -> int | None:
         return None
 
 
-def _state_path(out: Path, step: Step) -> Path | None:
-    if step.kind == "train":
-        return out / "experts" / f"{step.kwargs['name']}.st.state"
-    if step.kind == "joint":
-        return out / "policies" / step.kwargs["name"] / "train.state"
-    return None
-
-
 def plan_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = (),
                 force: bool = False) -> tuple[list[PlannedStep], list[Step]]:
     """What `consensus run` would do with each step now, and why; reads the run folder, writes nothing."""
@@ -96,7 +89,7 @@ def plan_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] =
             ps = PlannedStep(s.id, s.kind, "adopt", "a worker finished it after the runner stopped")
         else:
             ps = PlannedStep(s.id, s.kind, "run", why)
-            state = _state_path(out, s)
+            state = training_state(out, s.kind, s.kwargs["name"]) if s.kind in ("train", "joint") else None
             done = saved_step(state, ledger.run_key(s)) if state is not None else None
             if done:
                 ps.state, ps.done_steps = "resume", done
