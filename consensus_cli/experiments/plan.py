@@ -151,7 +151,6 @@ class CostModel:
         self.shapes = _sim_shapes(recipe)
         self._experts: dict[NetSpec, torch.nn.Module] = {}
         self._cache: dict = {}
-        self._first: dict[tuple, float] = {}
 
     def _expert(self, net: NetSpec):
         from consensus_cli.diffusion import NoiseSchedule
@@ -175,7 +174,7 @@ class CostModel:
         b = random_batch(shapes, expert.cfg, batch_size, np.random.default_rng(0))
         return b["obs"], b["action"]
 
-    def _timed(self, key: tuple, threads: int, fn: Callable[[], None], what: str = "") -> float:
+    def _timed(self, key: tuple, threads: int, fn: Callable[[], None], what: str = "") -> "Timing":
         if key not in self._cache:
             if what:
                 self.log(f"timing {what} ...")
@@ -189,8 +188,8 @@ class CostModel:
                     times.append(time.perf_counter() - t0)
             finally:
                 torch.set_num_threads(before)
-            self._cache[key] = statistics.median(times[1:])  # the first call warms the allocator up
-            self._first[key] = times[0]
+            per = statistics.median(times[1:])  # the first call warms the allocator up
+            self._cache[key] = Timing(per, max(0.0, times[0] - per))
         return self._cache[key]
 
     def valid_windows(self) -> int:
@@ -208,10 +207,6 @@ class CostModel:
                 self._cache["valid_windows"] = max(1, round(c.valid_fraction * c.episodes)) * self.env(c.env).max_steps // 2
         return self._cache["valid_windows"]
 
-    def warmup(self, key: tuple) -> float:
-        """What the first call of a timed configuration costs beyond the others (paid once per run)."""
-        return max(0.0, self._first.get(key, 0.0) - self._cache.get(key, 0.0))
-
     def startup(self) -> float:
         """Seconds for a new worker process to start and import what a training or rollout imports."""
         if "startup" not in self._cache:
@@ -222,7 +217,7 @@ class CostModel:
             self._cache["startup"] = time.perf_counter() - t0
         return self._cache["startup"]
 
-    def train_step(self, net: NetSpec, batch_size: int, noise_draws: int, threads: int) -> float:
+    def train_step(self, net: NetSpec, batch_size: int, noise_draws: int, threads: int) -> "Timing":
         """Seconds of one optimizer step (loss, backward, clipping, AdamW) of an expert training."""
         expert = self._expert(net)
         obs, act = self._batch(expert, batch_size)
@@ -241,7 +236,7 @@ class CostModel:
                 f"draw{'s' if noise_draws > 1 else ''}, {threads} thread{'s' if threads > 1 else ''})")
         return self._timed(("train", net, batch_size, noise_draws, threads), threads, step, what)
 
-    def forward(self, net: NetSpec, batch_size: int, threads: int) -> float:
+    def forward(self, net: NetSpec, batch_size: int, threads: int) -> "Timing":
         """Seconds of a no-gradient loss of a frozen expert (what a router step asks of each expert)."""
         expert = self._expert(net)
         obs, act = self._batch(expert, batch_size)
@@ -255,10 +250,10 @@ class CostModel:
         return self._timed(("forward", net, batch_size, threads), threads, fwd,
                            f"a frozen {net.modality} expert's forward pass (batch {batch_size})")
 
-    def chunk(self, nets: Sequence[NetSpec], sampler_steps: int) -> float:
-        """Seconds of one action chunk at batch 1 (one thread, as a rollout worker): every expert encodes its
-        observation once and runs its sub-policies at each denoising step."""
-        total = 0.0
+    def chunk(self, nets: Sequence[NetSpec], sampler_steps: int) -> "Timing":
+        """One action chunk at batch 1 (one thread, as a rollout worker): every expert encodes its observation
+        once and runs its sub-policies at each denoising step."""
+        total = Timing(0.0, 0.0)
         for net in nets:
             expert = self._expert(net)
             obs, _ = self._batch(expert, 1)
@@ -296,6 +291,17 @@ class CostModel:
 
 
 @dataclass(frozen=True)
+class Timing:
+    """A timed call: seconds per call once warm, and what the first call costs beyond that (once per process)."""
+
+    per: float
+    warm: float
+
+    def __add__(self, other: "Timing") -> "Timing":
+        return Timing(self.per + other.per, self.warm + other.warm)
+
+
+@dataclass(frozen=True)
 class EnvCost:
     step_s: float  # one control step with every sensor
     reset_s: float  # one reset of a built env
@@ -315,24 +321,22 @@ def policy_nets(recipe: Recipe, p: PolicySpec) -> list[NetSpec]:
 
 
 VALIDATIONS = 6  # the trainer validates before the first step and after every fifth of the run
-VALID_SAMPLES = 256  # TrainConfig.val_max_samples: windows per validation
 
 
 def _training(cost: CostModel, nets: Sequence[NetSpec], batch_size: int, noise_draws: int, steps: int,
               threads: int, frozen: bool) -> float:
     """A training's seconds: its first (warm-up) step, the rest at the measured rate, and its validations.
     ``frozen``: the networks only run forward (a router over frozen experts)."""
-    per = warm = 0.0
+    from consensus_cli.training.trainer import TrainConfig
+
+    step = Timing(0.0, 0.0)
+    forward = Timing(0.0, 0.0)
     for n in nets:
-        if frozen:
-            per += cost.forward(n, batch_size, threads)
-            warm += cost.warmup(("forward", n, batch_size, threads))
-        else:
-            per += cost.train_step(n, batch_size, noise_draws, threads)
-            warm += cost.warmup(("train", n, batch_size, noise_draws, threads))
-    windows = min(VALID_SAMPLES, cost.valid_windows())
-    val = VALIDATIONS * math.ceil(windows / batch_size) * sum(cost.forward(n, batch_size, threads) for n in nets)
-    return (warm if steps > 0 else 0.0) + per * steps + val
+        forward += cost.forward(n, batch_size, threads)
+        step += cost.forward(n, batch_size, threads) if frozen else cost.train_step(n, batch_size, noise_draws, threads)
+    windows = min(TrainConfig().val_max_samples, cost.valid_windows())
+    val = VALIDATIONS * math.ceil(windows / batch_size) * forward.per
+    return (step.warm if steps > 0 else 0.0) + step.per * steps + val
 
 
 def step_seconds(cost: CostModel, recipe: Recipe, step: Step, done_steps: int, threads: int,
@@ -353,13 +357,12 @@ def step_seconds(cost: CostModel, recipe: Recipe, step: Step, done_steps: int, t
         ev = recipe.evaluate
         env = cost.env(kw["env"])
         nets = policy_nets(recipe, recipe.policy(kw["name"]))
-        chunk_s = cost.chunk(nets, ev.sampler_steps)
-        warm = sum(cost.warmup(("chunk", n, ev.sampler_steps)) for n in nets)  # each process's first chunk
-        episode = env.reset_s + env.max_steps * env.step_s + math.ceil(env.max_steps / ev.n_action_steps) * chunk_s
+        chunk = cost.chunk(nets, ev.sampler_steps)
+        episode = env.reset_s + env.max_steps * env.step_s + math.ceil(env.max_steps / ev.n_action_steps) * chunk.per
         serial = any(str(s).split(":")[0] == "reposition" for s in kw["perturbations"])
         workers = 1 if serial else max(1, min(kw["workers"], kw["episodes"]))
         spawn = cost.startup() if workers > 1 else 0.0
-        return spawn + warm + env.create_s + math.ceil(kw["episodes"] / workers) * episode, True
+        return spawn + chunk.warm + env.create_s + math.ceil(kw["episodes"] / workers) * episode, True
     if step.kind == "collect":
         env = cost.env(kw["env"])
         tries = kw["episodes"] / 0.9  # a few scripted seeds fail and are replaced
@@ -372,10 +375,10 @@ def step_seconds(cost: CostModel, recipe: Recipe, step: Step, done_steps: int, t
         max_steps = min(env.max_steps, imp.max_steps) if imp.max_steps else env.max_steps
         p = recipe.policy(imp.policy)
         nets = policy_nets(recipe, p)
-        chunk_s = cost.chunk(nets, recipe.evaluate.sampler_steps)
-        per_step = env.step_s + chunk_s / recipe.evaluate.n_action_steps + (1 + len(nets) * imp.draws) * chunk_s / imp.stride
-        warm = sum(cost.warmup(("chunk", n, recipe.evaluate.sampler_steps)) for n in nets)
-        return env.create_s + warm + imp.episodes * (env.reset_s + max_steps * per_step), True
+        chunk = cost.chunk(nets, recipe.evaluate.sampler_steps)
+        per_step = (env.step_s + chunk.per / recipe.evaluate.n_action_steps
+                    + (1 + len(nets) * imp.draws) * chunk.per / imp.stride)
+        return env.create_s + chunk.warm + imp.episodes * (env.reset_s + max_steps * per_step), True
     return 0.0, False  # compose, report: seconds at most
 
 
