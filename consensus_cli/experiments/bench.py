@@ -76,13 +76,14 @@ def time_chunks(policies: dict, repeats: int, seed: int = 0) -> dict[str, list[f
 
 
 def _train_shapes() -> dict[str, dict[str, tuple]]:
-    """modality -> {obs key: shape} as the simulator records them."""
-    from consensus_cli.data.keys import IMAGE_SHAPE, TACTILE_SHAPE
-    from consensus_cli.sim.cameras import CameraConfig
+    """modality -> {obs key: shape} as the simulator records them with its default settings."""
+    from consensus_cli.data.keys import key_kind
+    from consensus_cli.sim.env import SimConfig
 
-    return {"rgb": {"rgb_left": IMAGE_SHAPE, "rgb_right": IMAGE_SHAPE},
-            "tactile": {"tactile_left": TACTILE_SHAPE, "tactile_right": TACTILE_SHAPE},
-            "pointcloud": {"pointcloud": (CameraConfig().num_points, 3)}}
+    by_kind: dict[str, dict[str, tuple]] = {}
+    for k, shape in SimConfig().observation_shapes().items():
+        by_kind.setdefault(key_kind(k), {})[k] = shape
+    return {m: by_kind[m] for m in ("rgb", "tactile", "pointcloud")}
 
 
 def random_batch(shapes: dict[str, tuple], cfg, batch_size: int, rng: np.random.Generator) -> dict:

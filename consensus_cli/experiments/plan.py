@@ -106,17 +106,9 @@ def plan_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] =
 # --- cost model ---------------------------------------------------------------------------------------
 def _sim_shapes(recipe: Recipe) -> dict[str, tuple]:
     """{observation key: per-step shape} as the recipe's task records them."""
-    from consensus_cli.data.keys import IMAGE_SHAPE, ROBOT_STATE_DIM, ROBOT_STATE_KEY, TACTILE_SHAPE, key_kind
-    from consensus_cli.sim.cameras import CameraConfig
-
-    shapes: dict[str, tuple] = {}
     env = _env(recipe, recipe.collect.env)
-    keys = env.sim.observation_keys()
+    shapes = env.sim.observation_shapes()
     env.close()
-    for k in keys:
-        kind = key_kind(k)
-        shapes[k] = {"rgb": IMAGE_SHAPE, "tactile": TACTILE_SHAPE}.get(kind, (CameraConfig().num_points, 3))
-    shapes[ROBOT_STATE_KEY] = (ROBOT_STATE_DIM,)
     return shapes
 
 

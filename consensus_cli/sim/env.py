@@ -55,7 +55,16 @@ class SimConfig:
 
     def observation_keys(self) -> tuple[str, ...]:
         """The observation keys an env with these settings returns (and a collection writes)."""
-        return tuple(c.name for c in self.camera.cameras) + TACTILE_KEYS + ("pointcloud", "robot_state")
+        return tuple(self.observation_shapes())
+
+    def observation_shapes(self) -> dict[str, tuple[int, ...]]:
+        """{observation key: per-step shape} an env with these settings returns (and a collection writes)."""
+        cam, tac = self.camera, self.tactile
+        shapes: dict[str, tuple[int, ...]] = {c.name: (cam.height, cam.width, 3) for c in cam.cameras}
+        shapes.update({k: (tac.rows, tac.cols) for k in TACTILE_KEYS})
+        shapes["pointcloud"] = (cam.num_points, 3)
+        shapes["robot_state"] = (ROBOT_STATE_DIM,)
+        return shapes
 
 
 def split_overrides(task_label: str, config: Any, sim: "SimConfig | None", renderer: str | None,
@@ -131,13 +140,12 @@ class ManipulationEnv(gym.Env):
         self.max_steps = int(round(task.time_limit_s / self.sim.control_dt_s))
         cam = self.sim.camera
         self.camera_names = tuple(s.name for s in cam.cameras)
-        spaces: dict[str, gym.Space] = {
-            n: gym.spaces.Box(0, 255, (cam.height, cam.width, 3), np.uint8) for n in self.camera_names
-        }
+        shapes = self.sim.observation_shapes()
+        spaces: dict[str, gym.Space] = {n: gym.spaces.Box(0, 255, shapes[n], np.uint8) for n in self.camera_names}
         for n in TACTILE_KEYS:
-            spaces[n] = gym.spaces.Box(0.0, 1.0, (self.sim.tactile.rows, self.sim.tactile.cols), np.float32)
-        spaces["pointcloud"] = gym.spaces.Box(-5.0, 5.0, (cam.num_points, 3), np.float32)
-        spaces["robot_state"] = gym.spaces.Box(-10.0, 10.0, (ROBOT_STATE_DIM,), np.float32)
+            spaces[n] = gym.spaces.Box(0.0, 1.0, shapes[n], np.float32)
+        spaces["pointcloud"] = gym.spaces.Box(-5.0, 5.0, shapes["pointcloud"], np.float32)
+        spaces["robot_state"] = gym.spaces.Box(-10.0, 10.0, shapes["robot_state"], np.float32)
         self.observation_space = gym.spaces.Dict(spaces)
         lo = np.array(list(task.workspace_min) + [-1.0] * 6 + [0.0], dtype=np.float32)
         hi = np.array(list(task.workspace_max) + [1.0] * 6 + [1.0], dtype=np.float32)
