@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -10,7 +11,8 @@ from typer.testing import CliRunner
 
 from consensus_cli.cli.app import app
 from consensus_cli.experiments.pipeline import DATA, Ledger, build_steps
-from consensus_cli.experiments.plan import _makespan, estimate_plan, format_seconds, plan_recipe
+from consensus_cli.experiments.plan import (CostModel, _makespan, estimate_plan, format_seconds, net_of_train,
+                                            plan_recipe)
 from consensus_cli.experiments.recipe import load_recipe
 from consensus_cli.policy.checkpoint import TRAIN_STATE_KIND, save_tensors
 
@@ -59,18 +61,37 @@ def test_plan_resumes_a_training_only_from_its_own_saved_state(tmp_path):
     assert (out / "experts" / "rgb.st.state").is_file()  # the plan leaves what it found
 
 
-def test_estimate_times_each_step_and_schedules_the_stages(tmp_path):
-    recipe = load_recipe(MINI)
+@pytest.mark.parametrize("workers", [1, 2])
+def test_estimate_times_each_step_and_schedules_the_stages(tmp_path, workers):
+    recipe = dataclasses.replace(load_recipe(MINI), workers=workers)
     planned, steps = plan_recipe(recipe, tmp_path / "run")
-    total = estimate_plan(recipe, planned, steps, tmp_path / "run", timed_steps=1)
+    lines: list[str] = []
+    total = estimate_plan(recipe, planned, steps, tmp_path / "run", timed_steps=1, log=lines.append)
     by = {p.id: p for p in planned}
     for name in ("train:rgb", "train:tactile", "train:state", "router:learned", "joint:tuned"):
         assert by[name].seconds > 0 and not by[name].upper_bound, name
     for name in ("collect", "eval:equal", "robust:equal:occluded", "importance"):
         assert by[name].seconds > 0 and by[name].upper_bound, name
     assert by["compose:equal"].seconds == 0.0
-    # workers = 1: every stage runs its steps one after another
-    assert total == pytest.approx(sum(p.seconds for p in planned))
+    if workers == 1:  # every stage runs its steps one after another
+        assert total == pytest.approx(sum(p.seconds for p in planned))
+    else:  # the three trainings share two workers, timed beside a neighbour training
+        assert total < sum(p.seconds for p in planned)
+        assert any("beside 1 other training" in m for m in lines), lines
+
+
+def test_parallel_trainings_are_timed_beside_a_neighbour_that_trains_too(tmp_path):
+    recipe = dataclasses.replace(load_recipe(MINI), workers=2)
+    cost = CostModel(recipe, timed_steps=1)
+    net = net_of_train(recipe.trained("tactile"))
+    alone = cost.train_step(net, 4, 1, 1)
+    with cost.beside(1, net, 4, 1) as neighbours:
+        assert len(neighbours) == 1 and neighbours[0].poll() is None  # training while the timing runs
+        near = cost.train_step(net, 4, 1, 1)
+    assert neighbours[0].poll() is not None  # stopped on leaving
+    assert alone is not near and near.per > 0  # measured again, not the cached timing alone
+    assert cost.train_step(net, 4, 1, 1) is alone
+
 
 
 def test_makespan_of_workers_taking_steps_in_order():
