@@ -249,7 +249,8 @@ class CostModel:
         if key not in self._cache:
             if what:
                 near = self._neighbours
-                self.log(f"timing {what}{f' beside {near} other training' + ('s' if near > 1 else '') if near else ''} ...")
+                beside = f" beside {near} other training{'s' if near > 1 else ''}" if near else ""
+                self.log(f"timing {what}{beside} ...")
             before = torch.get_num_threads()
             torch.set_num_threads(max(1, threads))
             try:
