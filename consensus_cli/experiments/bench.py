@@ -5,7 +5,7 @@ about sum_i K_i forward passes where a single expert costs K_1. Both are timed i
 interleaved (so background load hits both alike), on the same observation history; the report is the
 ratio composed / single, plus the absolute medians and the process's peak RSS.
 
-Training throughput (samples/s of one optimizer step: loss, backward, AdamW) is timed per modality on
+Training throughput (samples/s of one optimizer step: loss, backward, clipping, AdamW) is timed per modality on
 random observations of the simulator's shapes, for the network size and batch the recipes use, so a
 recipe's step counts can be sized to a CPU budget before it is run.
 """
@@ -17,7 +17,9 @@ import resource
 import statistics
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -99,13 +101,60 @@ def random_batch(shapes: dict[str, tuple], cfg, batch_size: int, rng: np.random.
     return {"obs": {k: torch.from_numpy(v) for k, v in obs.items()}, "action": torch.from_numpy(act)}
 
 
-def time_training(modalities=("rgb", "tactile"), size: str = "small", batch_size: int = 32, steps: int = 3,
-                  K: int = 2, seed: int = 0) -> dict[str, dict]:
-    """Samples/s of expert training steps per modality (one warm-up step, then `steps` timed ones)."""
-    from consensus_cli.data.keys import ROBOT_STATE_DIM, ROBOT_STATE_KEY
+@dataclass(frozen=True)
+class NetSpec:
+    """What a training step's cost depends on (not the name, seed, learning rate or step count)."""
+
+    modality: str
+    K: int
+    size: str
+    fusion: str
+    views: str
+    state_fields: tuple[str, ...]
+
+
+def build_expert(net: NetSpec, shapes: dict[str, tuple], where: str, seed: int = 0) -> torch.nn.Module:
+    """A randomly initialised expert of this configuration for observations of these shapes."""
     from consensus_cli.diffusion import NoiseSchedule
     from consensus_cli.policy.config import ExpertConfig
     from consensus_cli.policy.expert import ModalityExpert
+    from consensus_cli.training.train_expert import select_obs_keys
+
+    keys = select_obs_keys(net.modality, list(shapes), where)
+    cfg = ExpertConfig.with_size(net.size, modality=net.modality, obs_keys=keys, num_subpolicies=net.K,
+                                 views=net.views, fusion=net.fusion, state_fields=net.state_fields)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return ModalityExpert(cfg, shapes, None, NoiseSchedule())
+
+
+def random_inputs(expert, shapes: dict[str, tuple], batch_size: int, seed: int = 0) -> tuple[dict, torch.Tensor]:
+    """Random observations of the keys the expert reads, and actions, as one training batch."""
+    b = random_batch({k: shapes[k] for k in expert.obs_keys}, expert.cfg, batch_size, np.random.default_rng(seed))
+    return b["obs"], b["action"]
+
+
+def training_step_fn(expert, obs: dict, act: torch.Tensor, noise_draws: int) -> Callable[[], None]:
+    """One optimizer step as the trainer takes it (loss, backward, clipping, AdamW), as a callable."""
+    opt = torch.optim.AdamW(expert.parameters(), lr=1e-4, foreach=True)
+    gen = torch.Generator().manual_seed(0)
+
+    def step():
+        expert.train()
+        opt.zero_grad(set_to_none=True)
+        loss, _ = expert.loss(obs, act, gen, draws=noise_draws)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(expert.parameters(), 1.0)
+        opt.step()
+
+    return step
+
+
+def time_training(modalities=("rgb", "tactile"), size: str = "small", batch_size: int = 32, steps: int = 3,
+                  K: int = 2, seed: int = 0) -> dict[str, dict]:
+    """Samples/s of expert training steps per modality (one warm-up step, then `steps` timed ones), each the
+    trainer's step: loss, backward, gradient clipping, AdamW."""
+    from consensus_cli.data.keys import ROBOT_STATE_DIM, ROBOT_STATE_KEY
 
     known = _train_shapes()
     unknown = [m for m in modalities if m not in known]
@@ -113,22 +162,16 @@ def time_training(modalities=("rgb", "tactile"), size: str = "small", batch_size
         raise ConsensusError(f"--train-modalities: {unknown} not benchmarked; choose from {sorted(known)}")
     if steps < 1 or batch_size < 1:
         raise ConsensusError(f"--train-steps and --train-batch-size must be >= 1, got {steps} and {batch_size}")
-    rng = np.random.default_rng(seed)
     out = {}
     for m in modalities:
         shapes = {**known[m], ROBOT_STATE_KEY: (ROBOT_STATE_DIM,)}
-        cfg = ExpertConfig.with_size(size, modality=m, obs_keys=list(known[m]), num_subpolicies=K)
-        torch.manual_seed(seed)
-        expert = ModalityExpert(cfg, shapes, None, NoiseSchedule())
-        opt = torch.optim.AdamW(expert.parameters(), lr=1e-4)
-        batch = random_batch(shapes, cfg, batch_size, rng)
+        expert = build_expert(NetSpec(m, K, size, "none", "modality", ()), shapes, "the simulator", seed=seed)
+        obs, act = random_inputs(expert, shapes, batch_size, seed=seed)
+        step = training_step_fn(expert, obs, act, noise_draws=1)
         times = []
         for i in range(steps + 1):
             t0 = time.perf_counter()
-            opt.zero_grad(set_to_none=True)
-            loss, _ = expert.loss(batch["obs"], batch["action"])
-            loss.backward()
-            opt.step()
+            step()
             if i > 0:  # the first step warms up allocators
                 times.append(time.perf_counter() - t0)
         med = statistics.median(times)

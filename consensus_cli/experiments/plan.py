@@ -33,10 +33,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
-import numpy as np
 import torch
 
 from consensus_cli.errors import ConsensusError
+from consensus_cli.experiments.bench import NetSpec, build_expert, random_inputs, training_step_fn
 from consensus_cli.experiments.pipeline import (DATA, PARALLEL_KINDS, STAGES, Ledger, Step, build_steps, report_step,
                                                 training_state)
 from consensus_cli.experiments.recipe import PolicySpec, Recipe, TrainSpec
@@ -122,58 +122,8 @@ def _env(recipe: Recipe, overrides: dict):
     return make_env(recipe.task, **overrides)
 
 
-@dataclass(frozen=True)
-class NetSpec:
-    """What a training step's cost depends on (not the name, seed, learning rate or step count)."""
-
-    modality: str
-    K: int
-    size: str
-    fusion: str
-    views: str
-    state_fields: tuple[str, ...]
-
-
 def net_of_train(t: TrainSpec) -> NetSpec:
     return NetSpec(t.modality, t.K, t.size, t.fusion, t.views, tuple(t.state_fields))
-
-
-def build_expert(net: NetSpec, shapes: dict[str, tuple], where: str) -> torch.nn.Module:
-    """A randomly initialised expert of this configuration for observations of these shapes (seed 0)."""
-    from consensus_cli.diffusion import NoiseSchedule
-    from consensus_cli.policy.config import ExpertConfig
-    from consensus_cli.policy.expert import ModalityExpert
-    from consensus_cli.training.train_expert import select_obs_keys
-
-    keys = select_obs_keys(net.modality, list(shapes), where)
-    cfg = ExpertConfig.with_size(net.size, modality=net.modality, obs_keys=keys, num_subpolicies=net.K,
-                                 views=net.views, fusion=net.fusion, state_fields=net.state_fields)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(0)
-        return ModalityExpert(cfg, shapes, None, NoiseSchedule())
-
-
-def random_inputs(expert, shapes: dict[str, tuple], batch_size: int) -> tuple[dict, torch.Tensor]:
-    from consensus_cli.experiments.bench import random_batch
-
-    b = random_batch({k: shapes[k] for k in expert.obs_keys}, expert.cfg, batch_size, np.random.default_rng(0))
-    return b["obs"], b["action"]
-
-
-def training_step_fn(expert, obs: dict, act: torch.Tensor, noise_draws: int) -> Callable[[], None]:
-    """One optimizer step as the trainer takes it (loss, backward, clipping, AdamW), as a callable."""
-    opt = torch.optim.AdamW(expert.parameters(), lr=1e-4, foreach=True)
-    gen = torch.Generator().manual_seed(0)
-
-    def step():
-        expert.train()
-        opt.zero_grad(set_to_none=True)
-        loss, _ = expert.loss(obs, act, gen, draws=noise_draws)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(expert.parameters(), 1.0)
-        opt.step()
-
-    return step
 
 
 def busy_worker(spec: str) -> None:
