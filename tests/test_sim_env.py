@@ -70,7 +70,14 @@ def test_registration_keys_and_determinism(task, gym_id, alias, bad_option, coup
     assert "sim_time_s" in info
     assert env.sim.robot.coupled_fingers == coupled
     assert (env.sim.robot.grip_force_min_n is not None) == force_grip
+    cfg, sim_cfg = sim.task_configs(alias)  # the same settings, no env built: what the planner reads
+    assert sim_cfg == env.sim and cfg == env.task.config
     env.close()
+    small = sim.make_env(label, physics_steps=12)
+    assert sim.task_configs(label, physics_steps=12)[1] == small.sim != sim_cfg
+    small.close()
+    with pytest.raises(ConsensusError, match=f"unknown {label} option"):
+        sim.task_configs(label, **{bad_option: 0.01})
 
 
 @pytest.mark.parametrize("task", ["occluded-marker", "puzzle-insertion", "spoon-reorientation"])

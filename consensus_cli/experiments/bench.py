@@ -78,14 +78,16 @@ def time_chunks(policies: dict, repeats: int, seed: int = 0) -> dict[str, list[f
 
 
 def _train_shapes() -> dict[str, dict[str, tuple]]:
-    """modality -> {obs key: shape} as the simulator records them with its default settings."""
-    from consensus_cli.data.keys import key_kind
+    """modality -> {obs key: shape} an expert of it reads (its own keys and the robot state, which joins
+    every modality), as the simulator records them with its default settings."""
+    from consensus_cli.data.keys import ROBOT_STATE_KEY, key_kind
     from consensus_cli.sim.env import SimConfig
 
     by_kind: dict[str, dict[str, tuple]] = {}
-    for k, shape in SimConfig().observation_shapes().items():
+    shapes = SimConfig().observation_shapes()
+    for k, shape in shapes.items():
         by_kind.setdefault(key_kind(k), {})[k] = shape
-    return {m: by_kind[m] for m in ("rgb", "tactile", "pointcloud")}
+    return {m: {**by_kind[m], ROBOT_STATE_KEY: shapes[ROBOT_STATE_KEY]} for m in ("rgb", "tactile", "pointcloud")}
 
 
 def random_batch(shapes: dict[str, tuple], cfg, batch_size: int, rng: np.random.Generator) -> dict:
@@ -154,8 +156,6 @@ def time_training(modalities=("rgb", "tactile"), size: str = "small", batch_size
                   K: int = 2, seed: int = 0) -> dict[str, dict]:
     """Samples/s of expert training steps per modality (one warm-up step, then `steps` timed ones), each the
     trainer's step: loss, backward, gradient clipping, AdamW."""
-    from consensus_cli.data.keys import ROBOT_STATE_DIM, ROBOT_STATE_KEY
-
     known = _train_shapes()
     unknown = [m for m in modalities if m not in known]
     if unknown:
@@ -164,7 +164,7 @@ def time_training(modalities=("rgb", "tactile"), size: str = "small", batch_size
         raise ConsensusError(f"--train-steps and --train-batch-size must be >= 1, got {steps} and {batch_size}")
     out = {}
     for m in modalities:
-        shapes = {**known[m], ROBOT_STATE_KEY: (ROBOT_STATE_DIM,)}
+        shapes = known[m]
         expert = build_expert(NetSpec(m, K, size, "none", "modality", ()), shapes, "the simulator", seed=seed)
         obs, act = random_inputs(expert, shapes, batch_size, seed=seed)
         step = training_step_fn(expert, obs, act, noise_draws=1)

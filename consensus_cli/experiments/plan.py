@@ -110,10 +110,9 @@ def plan_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] =
 # --- cost model ---------------------------------------------------------------------------------------
 def _sim_shapes(recipe: Recipe) -> dict[str, tuple]:
     """{observation key: per-step shape} as the recipe's task records them."""
-    env = _env(recipe, recipe.collect.env)
-    shapes = env.sim.observation_shapes()
-    env.close()
-    return shapes
+    from consensus_cli.sim.registry import task_configs
+
+    return task_configs(recipe.task, **recipe.collect.env)[1].observation_shapes()
 
 
 def _env(recipe: Recipe, overrides: dict):

@@ -1,11 +1,13 @@
 """Simulation: a UR5e with tactile pads and side cameras in pybullet, tasks, scripted experts.
 
-Public entry points: :func:`make_env`, :func:`canonical_task`, :func:`scripted_expert`, :func:`benchmark_env`;
+Public entry points: :func:`make_env`, :func:`canonical_task`, :func:`scripted_expert`, :func:`benchmark_env`,
+:func:`task_configs` (a task's settings without building its env);
 ``gymnasium.make("consensus/OccludedMarker-v0")`` (or ``SpoonReorientation-v0``, ``PuzzleInsertion-v0``) after
 importing this package.
 """
 
-from consensus_cli.sim.registry import ALIASES, TASKS, canonical_task, make_env, register_all, scripted_expert
+from consensus_cli.sim.registry import (ALIASES, TASKS, canonical_task, make_env, register_all, scripted_expert,
+                                       task_configs)
 
 register_all()
 
@@ -17,4 +19,5 @@ def benchmark_env(steps: int = 200, task: str = "occluded_marker", seed: int = 0
     return _bench(steps=steps, task=task, seed=seed)
 
 
-__all__ = ["ALIASES", "TASKS", "benchmark_env", "canonical_task", "make_env", "register_all", "scripted_expert"]
+__all__ = ["ALIASES", "TASKS", "benchmark_env", "canonical_task", "make_env", "register_all", "scripted_expert",
+           "task_configs"]

@@ -64,6 +64,16 @@ def make_env(task_name: str, **kwargs):
         raise ConsensusError(f"bad options for task {task_name!r}: {e}") from e
 
 
+def task_configs(task_name: str, **kwargs):
+    """(task config, SimConfig) of the env ``make_env(task_name, **kwargs)`` would build, without building it
+    (no physics client): what a planner needs to know the observation shapes."""
+    env_cls = _load(TASKS[canonical_task(task_name)][1])
+    try:
+        return env_cls.configs(**kwargs)
+    except TypeError as e:
+        raise ConsensusError(f"bad options for task {task_name!r}: {e}") from e
+
+
 def scripted_expert(task_name: str):
     """A new scripted expert for a task (any alias): ``attach_env(env)``, ``reset()``, ``act(obs)``."""
     return _load(TASKS[canonical_task(task_name)][2])()

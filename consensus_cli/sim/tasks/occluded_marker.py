@@ -269,5 +269,11 @@ class OccludedMarkerEnv(ManipulationEnv):
     def __init__(self, render_mode: str | None = "rgb_array", sim: SimConfig | None = None,
                  config: OccludedMarkerConfig | None = None, renderer: str | None = None, **overrides):
         """``renderer="egl"`` renders the cameras with the EGL plugin instead of TinyRenderer (CPU)."""
-        cfg, sim = split_overrides("occluded-marker", config or OccludedMarkerConfig(), sim, renderer, overrides)
+        cfg, sim = self.configs(sim, config, renderer, **overrides)
         super().__init__(OccludedMarkerTask(cfg), sim, render_mode)
+
+    @staticmethod
+    def configs(sim: SimConfig | None = None, config: OccludedMarkerConfig | None = None, renderer: str | None = None,
+                **overrides) -> tuple[OccludedMarkerConfig, SimConfig]:
+        """The task and simulator settings an env built with these arguments has, without building it."""
+        return split_overrides("occluded-marker", config or OccludedMarkerConfig(), sim, renderer, overrides)

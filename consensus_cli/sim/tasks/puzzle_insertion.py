@@ -292,10 +292,16 @@ class PuzzleInsertionEnv(ManipulationEnv):
     def __init__(self, render_mode: str | None = "rgb_array", sim: SimConfig | None = None,
                  config: PuzzleInsertionConfig | None = None, renderer: str | None = None, **overrides):
         """``renderer="egl"`` renders the cameras with the EGL plugin instead of TinyRenderer (CPU)."""
+        cfg, sim = self.configs(sim, config, renderer, **overrides)
+        super().__init__(PuzzleInsertionTask(cfg), sim, render_mode)
+
+    @staticmethod
+    def configs(sim: SimConfig | None = None, config: PuzzleInsertionConfig | None = None, renderer: str | None = None,
+                **overrides) -> tuple[PuzzleInsertionConfig, SimConfig]:
+        """The task and simulator settings an env built with these arguments has, without building it."""
         if sim is None:  # a coupled gripper keeps a held piece centred between the fingers
             sim = SimConfig(robot=rb.RobotConfig(coupled_fingers=True))
-        cfg, sim = split_overrides("puzzle-insertion", config or PuzzleInsertionConfig(), sim, renderer, overrides)
-        super().__init__(PuzzleInsertionTask(cfg), sim, render_mode)
+        return split_overrides("puzzle-insertion", config or PuzzleInsertionConfig(), sim, renderer, overrides)
 
 
 class PuzzleExpert(CartesianScript):

@@ -277,12 +277,17 @@ class SpoonReorientationEnv(ManipulationEnv):
     def __init__(self, render_mode: str | None = "rgb_array", sim: SimConfig | None = None,
                  config: SpoonReorientationConfig | None = None, renderer: str | None = None, **overrides):
         """``renderer="egl"`` renders the cameras with the EGL plugin instead of TinyRenderer (CPU)."""
+        cfg, sim = self.configs(sim, config, renderer, **overrides)
+        super().__init__(SpoonReorientationTask(cfg), sim, render_mode)
+
+    @staticmethod
+    def configs(sim: SimConfig | None = None, config: SpoonReorientationConfig | None = None,
+                renderer: str | None = None, **overrides) -> tuple[SpoonReorientationConfig, SimConfig]:
+        """The task and simulator settings an env built with these arguments has, without building it."""
         if sim is None:  # coupled fingers, a force-controlled grip for the pivot, pads that feel a light squeeze
             sim = SimConfig(robot=rb.RobotConfig(coupled_fingers=True, grip_force_min_n=0.15),
                             tactile=TactileConfig(full_scale_force_n=2.0))
-        cfg, sim = split_overrides("spoon-reorientation", config or SpoonReorientationConfig(), sim, renderer,
-                                   overrides)
-        super().__init__(SpoonReorientationTask(cfg), sim, render_mode)
+        return split_overrides("spoon-reorientation", config or SpoonReorientationConfig(), sim, renderer, overrides)
 
 
 class SpoonExpert(CartesianScript):
