@@ -155,6 +155,8 @@ def rollout(
         table.add_row("perturbations", ", ".join(result["perturbations"]))
     Console().print(table)
     typer.echo(f"wrote {out}" + (f" and {video}" if video else ""))
+    compare = f"consensus compare {out} vs <other rollout>.json"
+    next_step(compare if policy == "scripted" else f"consensus importance {policy} --noise-sigma 0.1   |   {compare}")
 
 
 def register(app: typer.Typer) -> None:
