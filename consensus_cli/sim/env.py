@@ -288,3 +288,28 @@ class ManipulationEnv(gym.Env):
     def env_args(self) -> dict:
         """Everything needed to rebuild this env (goes into the dataset's env_args)."""
         return {"task": self.task.name, "sim": self.sim.to_dict(), "task_config": self.task.config_dict()}
+
+
+class TaskEnv(ManipulationEnv):
+    """The env of one task. Keyword arguments override fields of the task's config or of SimConfig;
+    ``renderer="egl"`` renders the cameras with the EGL plugin instead of TinyRenderer (CPU)."""
+
+    label: str  # the task's name as users type it, for messages
+    task_cls: type
+    config_cls: type
+
+    @classmethod
+    def default_sim(cls) -> SimConfig:
+        """The simulator settings of this task when none are given."""
+        return SimConfig()
+
+    @classmethod
+    def configs(cls, sim: SimConfig | None = None, config: Any = None, renderer: str | None = None,
+                **overrides) -> tuple[Any, SimConfig]:
+        """The task and simulator settings an env built with these arguments has, without building it."""
+        return split_overrides(cls.label, config or cls.config_cls(), sim or cls.default_sim(), renderer, overrides)
+
+    def __init__(self, render_mode: str | None = "rgb_array", sim: SimConfig | None = None, config: Any = None,
+                 renderer: str | None = None, **overrides):
+        cfg, sim = self.configs(sim, config, renderer, **overrides)
+        super().__init__(self.task_cls(cfg), sim, render_mode)

@@ -32,13 +32,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pybullet as p
 
 from consensus_cli.sim import robot as rb
-from consensus_cli.sim.env import ManipulationEnv, SimConfig, body_poses, split_overrides
+from consensus_cli.sim.env import ManipulationEnv, TaskEnv, body_poses
 
 
 @dataclass(frozen=True)
@@ -263,17 +263,7 @@ class OccludedMarkerTask:
                                    "container_pose": self.container_uid})
 
 
-class OccludedMarkerEnv(ManipulationEnv):
+class OccludedMarkerEnv(TaskEnv):
     """``consensus/OccludedMarker-v0``. Keyword arguments override OccludedMarkerConfig / SimConfig fields."""
 
-    def __init__(self, render_mode: str | None = "rgb_array", sim: SimConfig | None = None,
-                 config: OccludedMarkerConfig | None = None, renderer: str | None = None, **overrides):
-        """``renderer="egl"`` renders the cameras with the EGL plugin instead of TinyRenderer (CPU)."""
-        cfg, sim = self.configs(sim, config, renderer, **overrides)
-        super().__init__(OccludedMarkerTask(cfg), sim, render_mode)
-
-    @staticmethod
-    def configs(sim: SimConfig | None = None, config: OccludedMarkerConfig | None = None, renderer: str | None = None,
-                **overrides) -> tuple[OccludedMarkerConfig, SimConfig]:
-        """The task and simulator settings an env built with these arguments has, without building it."""
-        return split_overrides("occluded-marker", config or OccludedMarkerConfig(), sim, renderer, overrides)
+    label, task_cls, config_cls = "occluded-marker", OccludedMarkerTask, OccludedMarkerConfig

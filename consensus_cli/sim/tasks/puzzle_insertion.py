@@ -39,7 +39,7 @@ import numpy as np
 import pybullet as p
 
 from consensus_cli.sim import robot as rb
-from consensus_cli.sim.env import ManipulationEnv, SimConfig, body_poses, split_overrides
+from consensus_cli.sim.env import ManipulationEnv, SimConfig, TaskEnv, body_poses
 from consensus_cli.sim.scripted import CartesianScript
 
 PIECES = ("goat", "cow")
@@ -286,22 +286,14 @@ class PuzzleInsertionTask:
                                    "cow_pose": self.piece_uids.get("cow", -1), "board_pose": self.board_uid})
 
 
-class PuzzleInsertionEnv(ManipulationEnv):
+class PuzzleInsertionEnv(TaskEnv):
     """``consensus/PuzzleInsertion-v0``. Keyword arguments override PuzzleInsertionConfig / SimConfig fields."""
 
-    def __init__(self, render_mode: str | None = "rgb_array", sim: SimConfig | None = None,
-                 config: PuzzleInsertionConfig | None = None, renderer: str | None = None, **overrides):
-        """``renderer="egl"`` renders the cameras with the EGL plugin instead of TinyRenderer (CPU)."""
-        cfg, sim = self.configs(sim, config, renderer, **overrides)
-        super().__init__(PuzzleInsertionTask(cfg), sim, render_mode)
+    label, task_cls, config_cls = "puzzle-insertion", PuzzleInsertionTask, PuzzleInsertionConfig
 
-    @staticmethod
-    def configs(sim: SimConfig | None = None, config: PuzzleInsertionConfig | None = None, renderer: str | None = None,
-                **overrides) -> tuple[PuzzleInsertionConfig, SimConfig]:
-        """The task and simulator settings an env built with these arguments has, without building it."""
-        if sim is None:  # a coupled gripper keeps a held piece centred between the fingers
-            sim = SimConfig(robot=rb.RobotConfig(coupled_fingers=True))
-        return split_overrides("puzzle-insertion", config or PuzzleInsertionConfig(), sim, renderer, overrides)
+    @classmethod
+    def default_sim(cls) -> SimConfig:
+        return SimConfig(robot=rb.RobotConfig(coupled_fingers=True))  # a held piece stays centred between the fingers
 
 
 class PuzzleExpert(CartesianScript):

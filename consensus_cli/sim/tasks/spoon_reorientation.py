@@ -44,7 +44,7 @@ import numpy as np
 import pybullet as p
 
 from consensus_cli.sim import robot as rb
-from consensus_cli.sim.env import ManipulationEnv, SimConfig, body_poses, split_overrides
+from consensus_cli.sim.env import ManipulationEnv, SimConfig, TaskEnv, body_poses
 from consensus_cli.sim.scripted import CartesianScript
 from consensus_cli.sim.tactile import TactileConfig
 
@@ -271,23 +271,16 @@ class SpoonReorientationTask:
                                    "cup_pose": self.cup_uid})
 
 
-class SpoonReorientationEnv(ManipulationEnv):
+class SpoonReorientationEnv(TaskEnv):
     """``consensus/SpoonReorientation-v0``. Keyword arguments override SpoonReorientationConfig / SimConfig fields."""
 
-    def __init__(self, render_mode: str | None = "rgb_array", sim: SimConfig | None = None,
-                 config: SpoonReorientationConfig | None = None, renderer: str | None = None, **overrides):
-        """``renderer="egl"`` renders the cameras with the EGL plugin instead of TinyRenderer (CPU)."""
-        cfg, sim = self.configs(sim, config, renderer, **overrides)
-        super().__init__(SpoonReorientationTask(cfg), sim, render_mode)
+    label, task_cls, config_cls = "spoon-reorientation", SpoonReorientationTask, SpoonReorientationConfig
 
-    @staticmethod
-    def configs(sim: SimConfig | None = None, config: SpoonReorientationConfig | None = None,
-                renderer: str | None = None, **overrides) -> tuple[SpoonReorientationConfig, SimConfig]:
-        """The task and simulator settings an env built with these arguments has, without building it."""
-        if sim is None:  # coupled fingers, a force-controlled grip for the pivot, pads that feel a light squeeze
-            sim = SimConfig(robot=rb.RobotConfig(coupled_fingers=True, grip_force_min_n=0.15),
-                            tactile=TactileConfig(full_scale_force_n=2.0))
-        return split_overrides("spoon-reorientation", config or SpoonReorientationConfig(), sim, renderer, overrides)
+    @classmethod
+    def default_sim(cls) -> SimConfig:
+        # coupled fingers, a force-controlled grip for the pivot, pads that feel a light squeeze
+        return SimConfig(robot=rb.RobotConfig(coupled_fingers=True, grip_force_min_n=0.15),
+                         tactile=TactileConfig(full_scale_force_n=2.0))
 
 
 class SpoonExpert(CartesianScript):
