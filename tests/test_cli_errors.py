@@ -6,7 +6,6 @@ from safetensors.numpy import save_file
 from typer.testing import CliRunner
 
 from consensus_cli.cli.app import app
-from consensus_cli.data.dataset import Episode, write_dataset
 from consensus_cli.data.synthetic import SyntheticConfig, write_synthetic
 
 runner = CliRunner()

@@ -1,6 +1,5 @@
 """Gymnasium API, registration and determinism of the simulated env."""
 
-import hashlib
 import subprocess
 import sys
 import textwrap

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
-
 
 def benchmark_env(steps: int = 200, task: str = "occluded_marker", seed: int = 0) -> dict:
     """Run the scripted expert for `steps` env steps (resetting as episodes end) and time it.

@@ -14,8 +14,7 @@ with the generator the caller passes, so it is fixed by the episode seed.
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pybullet as p

@@ -83,7 +83,7 @@ def parse_perturbation(text: str) -> Perturbation:
         return Perturbation(name, start_step=step)
     if name == "occlude-camera":
         if arg is None:
-            raise ConsensusError(f"perturbation 'occlude-camera' needs a camera, e.g. occlude-camera:rgb_left@20")
+            raise ConsensusError("perturbation 'occlude-camera' needs a camera, e.g. occlude-camera:rgb_left@20")
         cam = CAMERA_ALIASES.get(arg.strip())
         if cam is None:
             raise ConsensusError(f"unknown camera {arg!r} in {text!r}: use one of rgb_left, rgb_right")

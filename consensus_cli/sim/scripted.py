@@ -32,7 +32,6 @@ release also rises while it opens, so no state at the slot bottom follows a fail
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
@@ -131,7 +130,7 @@ class ScriptedExpert(CartesianScript):
         return self.env.held_by_both(self.env.task.marker_uid)
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        env, task = self.env, self.env.task
+        task = self.env.task
         width = float(obs["robot_state"][9])
         sxy = self._slot_xy(self.slot)
         if self.phase == "approach":
