@@ -58,10 +58,23 @@ def test_bad_inputs_are_one_line(tmp_path, make, words):
     assert words in str(e.value)
 
 
-def test_sides_pair_one_file_per_training_seed(tmp_path):
-    a = _result(tmp_path / "a.json", [True, False])
-    with pytest.raises(ConsensusError, match="one per training seed on each side"):
-        compare_results([a, a], [a, a, a])
+def test_sides_of_different_sizes_compare_every_pair_on_the_seeds_all_ran(tmp_path):
+    a = [_result(tmp_path / "a0.json", [True] * 8 + [False] * 2),
+         _result(tmp_path / "a1.json", [True] * 4 + [False] * 6)]
+    b = [_result(tmp_path / "b0.json", [True] * 5 + [False] * 5), _result(tmp_path / "b1.json", [False] * 10),
+         _result(tmp_path / "b2.json", [True] * 3 + [False] * 9, seed=998)]  # 998..1009: 1000 is its third
+    d = compare_results(a, b)["difference"]
+    assert d["design"] == "every pair" and d["shared_episodes"] == [10] * 6
+    # on 1000..1009: A means 0.6; B 0.5, 0.0 and 0.1 (b2 succeeds on 1000 only)
+    assert d["mean"] == pytest.approx(0.6 - 0.2)
+    assert d["per_seed"] == pytest.approx([0.3, 0.8, 0.7, -0.1, 0.4, 0.3])
+    lo, hi = d["ci95"]
+    assert lo < d["mean"] < hi and d["ci95"] == compare_results(a, b)["difference"]["ci95"]  # seeded
+    assert compare_results(a, b[:2])["difference"]["design"] == "in order"
+    assert compare_results(a, b[:1])["difference"]["design"] == "one reference"
+    far = _result(tmp_path / "far.json", [True] * 3, seed=5000)
+    with pytest.raises(ConsensusError, match="share no evaluation seed"):
+        compare_results(a, [*b, far])
 
 
 def test_cli_prints_the_difference_and_writes_json(tmp_path):
@@ -69,7 +82,7 @@ def test_cli_prints_the_difference_and_writes_json(tmp_path):
     b = _result(tmp_path / "b.json", [True] * 10 + [False] * 40)
     res = CliRunner().invoke(app, ["compare", str(a), "vs", str(b), "--out", str(tmp_path / "c.json")])
     assert res.exit_code == 0, res.output
-    assert "A - B: +0.600" in res.output and "the interval excludes 0: A is ahead" in res.output
+    assert "A - B: +0.600" in res.output and "in order" in " ".join(res.output.split()) and "the interval excludes 0: A is ahead" in res.output
     assert json.loads((tmp_path / "c.json").read_text())["difference"]["mean"] == pytest.approx(0.6)
     res = CliRunner().invoke(app, ["compare", str(a), "vs"])
     assert res.exit_code == 2 and "one 'vs'" in res.output

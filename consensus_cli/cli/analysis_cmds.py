@@ -122,8 +122,8 @@ def compare_cmd(
     out_path: Optional[Path] = typer.Option(None, "--out", help="Write the numbers as JSON."),
 ):
     """Method A over its training seeds; with `vs`, the difference A - B paired on the evaluation seeds (the i-th
-    file of each side together, or every A file against one B file). 95% intervals: a bootstrap over the training
-    seeds and the evaluation seeds."""
+    file of each side together, every A file against one B file, or, for sides of other sizes, every A file
+    against every B file). 95% intervals: a bootstrap over the training seeds and the evaluation seeds."""
     from rich.table import Table
 
     from consensus_cli.errors import ConsensusError
@@ -148,7 +148,7 @@ def compare_cmd(
     if "difference" in r:
         d = r["difference"]
         lo, hi = d["ci95"]
-        out.print(f"A - B: {d['mean']:+.3f} [{lo:+.3f}, {hi:+.3f}] over {len(d['per_seed'])} pair(s) of runs "
+        out.print(f"A - B: {d['mean']:+.3f} [{lo:+.3f}, {hi:+.3f}] over {len(d['per_seed'])} pair(s) of runs, {d['design']} "
                   f"({', '.join(f'{x:+.2f}' for x in d['per_seed'])}) on {sum(d['shared_episodes'])} shared episodes; "
                   f"A alone succeeded in {d['only_a']}, B alone in {d['only_b']}")
         out.print("the interval spans 0: these runs cannot tell A from B" if lo <= 0 <= hi else

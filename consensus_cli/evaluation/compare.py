@@ -5,7 +5,10 @@ A method is a list of result files (`consensus rollout --out`), one per training
 paired file by file (the i-th training seed of each, or one reference file against every file of the other),
 and within a pair episode by episode on the evaluation seeds both ran. The interval resamples the training
 seeds and, within each, the evaluation seeds, so it shows how far two trainings of one method spread, which
-a Wilson interval over one training's episodes does not.
+a Wilson interval over one training's episodes does not. Sides of different sizes (three trainings of one
+method, two of the other) are compared every file against every file on the evaluation seeds all of them ran:
+the difference of the two methods' means, its interval resampling each side's trainings on its own and the
+evaluation seeds once for both, so the episodes stay paired.
 """
 
 from __future__ import annotations
@@ -36,6 +39,23 @@ def bootstrap_ci(groups: Sequence[Sequence[float]], draws: int = 2000, seed: int
             if rows.any():
                 means[rows] += a[rng.integers(0, a.size, size=(int(rows.sum()), a.size))].mean(axis=1)
     lo, hi = np.percentile(means / pick.shape[1], [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def bootstrap_diff_ci(a: np.ndarray, b: np.ndarray, draws: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """95% percentile interval of mean(A) - mean(B) for success matrices (training seeds x shared evaluation
+    seeds): each draw resamples A's rows and B's rows on their own and the evaluation seeds (columns) once for
+    both, so every draw compares the two methods on the same configurations. Seeded."""
+    rng = np.random.default_rng(seed)
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1] or 0 in a.shape + b.shape:
+        raise ValueError("bootstrap_diff_ci needs two non-empty matrices over the same evaluation seeds")
+    diffs = np.empty(draws)
+    for d in range(draws):
+        cols = rng.integers(0, a.shape[1], a.shape[1])
+        diffs[d] = (a[rng.integers(0, len(a), len(a))][:, cols].mean()
+                    - b[rng.integers(0, len(b), len(b))][:, cols].mean())
+    lo, hi = np.percentile(diffs, [2.5, 97.5])
     return float(lo), float(hi)
 
 
@@ -72,26 +92,45 @@ def compare_results(a: Sequence[str | os.PathLike], b: Sequence[str | os.PathLik
     ma, outs_a = _method(a)
     res = {"a": ma}
     if b:
-        if len(b) not in (1, len(a)):
-            raise ConsensusError(f"{len(a)} result file(s) against {len(b)}: give one per training seed on each side "
-                                 "(paired in order), or a single reference file")
         mb, outs_b = _method(b)
         tasks = {ma["task"], mb["task"]} - {""}
         if len(tasks) > 1:
             raise ConsensusError(f"the results are of different tasks ({', '.join(sorted(tasks))}): compare runs of one task")
-        if len(b) == 1:  # one reference file against every file of A
-            b, outs_b = list(b) * len(a), outs_b * len(a)
-        diffs, only_a, only_b, common_n = [], 0, 0, []
-        for fa, fb, oa, ob in zip(a, b, outs_a, outs_b):
-            common = sorted(set(oa) & set(ob))
-            if not common:
-                raise ConsensusError(f"'{fa}' and '{fb}' share no evaluation seed: roll both out with the same --seed")
-            diffs.append([float(oa[k]) - float(ob[k]) for k in common])
-            only_a += sum(oa[k] and not ob[k] for k in common)
-            only_b += sum(ob[k] and not oa[k] for k in common)
-            common_n.append(len(common))
         res["b"] = mb
-        res["difference"] = {"mean": float(np.mean([np.mean(d) for d in diffs])), "ci95": bootstrap_ci(diffs),
-                             "per_seed": [float(np.mean(d)) for d in diffs], "shared_episodes": common_n,
-                             "only_a": only_a, "only_b": only_b}
+        res["difference"] = (_paired(a, b, outs_a, outs_b) if len(b) in (1, len(a))
+                             else _every_pair(a, b, outs_a, outs_b))
     return res
+
+
+def _paired(a, b, outs_a, outs_b) -> dict:
+    """A - B file by file: the i-th of each side, or every A file against a single B file."""
+    design = "in order" if len(b) == len(a) else "one reference"
+    if len(b) == 1:  # one reference file against every file of A
+        b, outs_b = list(b) * len(a), outs_b * len(a)
+    diffs, only_a, only_b, common_n = [], 0, 0, []
+    for fa, fb, oa, ob in zip(a, b, outs_a, outs_b):
+        common = sorted(set(oa) & set(ob))
+        if not common:
+            raise ConsensusError(f"'{fa}' and '{fb}' share no evaluation seed: roll both out with the same --seed")
+        diffs.append([float(oa[k]) - float(ob[k]) for k in common])
+        only_a += sum(oa[k] and not ob[k] for k in common)
+        only_b += sum(ob[k] and not oa[k] for k in common)
+        common_n.append(len(common))
+    return {"design": design, "mean": float(np.mean([np.mean(d) for d in diffs])), "ci95": bootstrap_ci(diffs),
+            "per_seed": [float(np.mean(d)) for d in diffs], "shared_episodes": common_n,
+            "only_a": only_a, "only_b": only_b}
+
+
+def _every_pair(a, b, outs_a, outs_b) -> dict:
+    """A - B for sides of different sizes: every A file against every B file, on the seeds all of them ran."""
+    common = sorted(set.intersection(*(set(o) for o in list(outs_a) + list(outs_b))))
+    if not common:
+        raise ConsensusError(f"the {len(a)} + {len(b)} result files share no evaluation seed: roll every one out "
+                             "with the same --seed")
+    ma = np.array([[float(o[k]) for k in common] for o in outs_a])
+    mb = np.array([[float(o[k]) for k in common] for o in outs_b])
+    pairs = [float((x - y).mean()) for x in ma for y in mb]
+    return {"design": "every pair", "mean": float(ma.mean() - mb.mean()), "ci95": bootstrap_diff_ci(ma, mb),
+            "per_seed": pairs, "shared_episodes": [len(common)] * len(pairs),
+            "only_a": int(sum(((x > y).sum()) for x in ma for y in mb)),
+            "only_b": int(sum(((y > x).sum()) for x in ma for y in mb))}
