@@ -138,6 +138,9 @@ def random_inputs(expert, shapes: dict[str, tuple], batch_size: int, seed: int =
 
 def training_step_fn(expert, obs: dict, act: torch.Tensor, noise_draws: int) -> Callable[[], None]:
     """One optimizer step as the trainer takes it (loss, backward, clipping, AdamW), as a callable."""
+    from consensus_cli.training.trainer import TrainConfig
+
+    clip = TrainConfig().grad_clip  # the trainer's clipping, not a copy of its number
     opt = torch.optim.AdamW(expert.parameters(), lr=1e-4, foreach=True)
     gen = torch.Generator().manual_seed(0)
 
@@ -146,7 +149,8 @@ def training_step_fn(expert, obs: dict, act: torch.Tensor, noise_draws: int) -> 
         opt.zero_grad(set_to_none=True)
         loss, _ = expert.loss(obs, act, gen, draws=noise_draws)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(expert.parameters(), 1.0)
+        if clip:
+            torch.nn.utils.clip_grad_norm_(expert.parameters(), clip)
         opt.step()
 
     return step
