@@ -2,14 +2,23 @@
 
 All normalisation layers are GroupNorm / LayerNorm, never BatchNorm (batch statistics and an EMA of the
 weights do not mix). The only randomness is the training-time random crop of ImageEncoder (torch's RNG).
+
+Fast path (the default ``forward``): the image stem runs channels-last (mkldnn's faster layout for a 3-channel
+conv and its max-pool on CPU), every ReLU is in place, and the stem applies its ReLU after the max-pool (max and
+ReLU commute, so values and gradients are the same, on a map four times smaller). The random crop copies each
+sample's window into one buffer in the stem's layout and maps it to [-1, 1] in place. ``reference_forward`` keeps
+the plain path the fast one was measured against (NCHW, the stem's ReLU before the pool, crops stacked); tests
+compare the two, and ``plain_path(module)`` switches a whole expert to it.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from contextlib import contextmanager
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = [
@@ -20,7 +29,11 @@ __all__ = [
     "TactileEncoder",
     "PointSetEncoder",
     "MLPEncoder",
+    "reference_forward",
+    "plain_path",
 ]
+
+CHANNELS_LAST = torch.channels_last
 
 
 def _gn(n_groups: int, channels: int) -> nn.GroupNorm:
@@ -46,6 +59,12 @@ class ResidualBlock2d(nn.Module):
             self.shortcut = nn.Identity()
 
     def forward(self, x: Tensor) -> Tensor:
+        # in-place ReLUs: GroupNorm's backward reads its input, not its output, and the sum is a fresh tensor
+        h = F.relu(self.norm1(self.conv1(x)), inplace=True)
+        h = self.norm2(self.conv2(h))
+        return F.relu(h + self.shortcut(x), inplace=True)
+
+    def reference_forward(self, x: Tensor) -> Tensor:
         h = self.act(self.norm1(self.conv1(x)))
         h = self.norm2(self.conv2(h))
         return self.act(h + self.shortcut(x))
@@ -74,8 +93,28 @@ class ConvTrunk(nn.Module):
         self.blocks = nn.Sequential(*blocks)
         self.out_channels: int = widths[-1]
 
+    # The layouts the fast path runs its stem and its blocks in (an encoder sets its own; the class defaults let
+    # a benchmark compare). Measured in the RGB expert's training step (batch 32, 1 thread): a channels-last stem
+    # (3 input channels, the largest map) +9% samples/s; channels-last blocks +-0 (rgb) and -20% (tactile).
+    stem_memory_format: torch.memory_format = torch.contiguous_format
+    memory_format: torch.memory_format = torch.contiguous_format
+
     def forward(self, x: Tensor) -> Tensor:
-        return self.blocks(self.stem(x))
+        """The stem's ReLU after its max-pool: relu(maxpool(h)) == maxpool(relu(h)), gradients too (a pooling
+        window's maximum is the one its ReLU passes; where all are <= 0 the ReLU passes no gradient)."""
+        conv, norm, _, pool = self.stem
+        h = norm(conv(x.contiguous(memory_format=self.stem_memory_format)))
+        if not isinstance(pool, nn.Identity):
+            h = pool(h)
+        h = F.relu(h, inplace=True).contiguous(memory_format=self.memory_format)
+        return self.blocks(h)
+
+    def reference_forward(self, x: Tensor) -> Tensor:
+        """The plain path: the stem as its Sequential, NCHW."""
+        h = self.stem(x.contiguous())
+        for block in self.blocks:
+            h = block.reference_forward(h)
+        return h
 
 
 class SpatialSoftmax(nn.Module):
@@ -122,6 +161,8 @@ class ImageEncoder(nn.Module):
     crop in eval. Pixels in [0, 1] (uint8 is divided by 255) are mapped to [-1, 1] before the trunk.
     """
 
+    reference = False  # forward takes the plain path (plain_path() sets it per instance)
+
     def __init__(self, in_channels: int = 3, out_dim: int = 64, crop_shape: tuple[int, int] | None = None,
                  widths: Sequence[int] = (32, 64, 128), num_keypoints: int = 32, stem_stride: int = 2,
                  stem_pool: int = 2):
@@ -129,33 +170,71 @@ class ImageEncoder(nn.Module):
         self.in_channels = int(in_channels)
         self.crop_shape = None if crop_shape is None else (int(crop_shape[0]), int(crop_shape[1]))
         self.trunk = ConvTrunk(in_channels, widths, stem_stride=stem_stride, stem_pool=stem_pool)  # ResNet stem: /4
+        self.trunk.stem_memory_format = CHANNELS_LAST  # the faster layout for a 3-channel stem (see ConvTrunk)
         self.keypoints = SpatialSoftmax(self.trunk.out_channels, num_keypoints)
         self.head = nn.Linear(2 * num_keypoints, out_dim)
         self.out_dim = int(out_dim)
 
-    def crop(self, img: Tensor) -> Tensor:
-        """Random (train) or centre (eval) crop to crop_shape; identity when crop_shape is None."""
+    def _offsets(self, img: Tensor) -> tuple[list[int], list[int]] | None:
+        """Per-sample (top, left) of the crop: drawn from torch's RNG in training (top for every sample, then
+        left), the centre in eval; None when there is no crop."""
         if self.crop_shape is None:
-            return img
+            return None
         ch, cw = self.crop_shape
         B, _, H, W = img.shape
         if ch > H or cw > W:
             raise ValueError(f"crop_shape {self.crop_shape} is larger than the image ({H}, {W})")
         if not self.training:
-            top, left = (H - ch) // 2, (W - cw) // 2
-            return img[:, :, top:top + ch, left:left + cw]
+            return [(H - ch) // 2] * B, [(W - cw) // 2] * B
         top = torch.randint(0, H - ch + 1, (B,), device=img.device)
         left = torch.randint(0, W - cw + 1, (B,), device=img.device)
-        # one slice per sample, stacked: contiguous, and on CPU 5x faster than a gather by index tensors
-        return torch.stack([img[i, :, t:t + ch, l:l + cw] for i, (t, l) in enumerate(zip(top.tolist(), left.tolist()))])
+        return top.tolist(), left.tolist()
 
-    def forward(self, img: Tensor) -> Tensor:
+    def crop(self, img: Tensor) -> Tensor:
+        """Random (train) or centre (eval) crop to crop_shape; identity when crop_shape is None."""
+        offsets = self._offsets(img)
+        if offsets is None:
+            return img
+        ch, cw = self.crop_shape
+        if not self.training:
+            top, left = offsets[0][0], offsets[1][0]
+            return img[:, :, top:top + ch, left:left + cw]
+        # one slice per sample, stacked: contiguous, and on CPU 5x faster than a gather by index tensors
+        return torch.stack([img[i, :, t:t + ch, l:l + cw] for i, (t, l) in enumerate(zip(*offsets))])
+
+    def _crop_to_unit(self, img: Tensor) -> Tensor:
+        """crop(img) * 2 - 1 in the stem's layout: each sample's window copied into one buffer (a gather by index
+        tensors measured 3x slower on CPU, the stacked slices of crop() as fast), then mapped to [-1, 1] in place.
+        Same draws as crop(), so the fast and the plain path see the same pixels."""
+        offsets = self._offsets(img)
+        fmt = self.trunk.stem_memory_format
+        if offsets is None:
+            return img.contiguous(memory_format=fmt) * 2.0 - 1.0
+        ch, cw = self.crop_shape
+        if not self.training:
+            top, left = offsets[0][0], offsets[1][0]
+            return img[:, :, top:top + ch, left:left + cw].contiguous(memory_format=fmt) * 2.0 - 1.0
+        B, C = img.shape[:2]
+        out = torch.empty((B, C, ch, cw), dtype=img.dtype, device=img.device, memory_format=fmt)
+        for i, (t, l) in enumerate(zip(*offsets)):
+            out[i].copy_(img[i, :, t:t + ch, l:l + cw])
+        return out.mul_(2.0).sub_(1.0)
+
+    def _check(self, img: Tensor) -> Tensor:
         if img.dim() != 4 or img.shape[1] != self.in_channels:
             raise ValueError(f"ImageEncoder expects (B, {self.in_channels}, H, W), got {tuple(img.shape)}")
-        if img.dtype == torch.uint8:
-            img = img.float() / 255.0
-        x = self.crop(img) * 2.0 - 1.0
+        return img.float() / 255.0 if img.dtype == torch.uint8 else img
+
+    def forward(self, img: Tensor) -> Tensor:
+        if self.reference:
+            return self.reference_forward(img)
+        x = self._crop_to_unit(self._check(img))
         return self.head(self.keypoints(self.trunk(x)))
+
+    def reference_forward(self, img: Tensor) -> Tensor:
+        """The plain path (see the module's docstring): same crops for the same RNG state, same values."""
+        x = self.crop(self._check(img)) * 2.0 - 1.0
+        return self.head(self.keypoints(self.trunk.reference_forward(x)))
 
 
 class TactileEncoder(nn.Module):
@@ -165,6 +244,8 @@ class TactileEncoder(nn.Module):
     pressure is appended to the keypoints: where (keypoints) and how much (mean) both reach the output.
     """
 
+    reference = False  # forward takes the plain path (plain_path() sets it per instance)
+
     def __init__(self, out_dim: int = 64, widths: Sequence[int] = (16, 32, 64), num_keypoints: int = 16):
         super().__init__()
         self.trunk = ConvTrunk(1, widths, stem_stride=1)
@@ -173,10 +254,17 @@ class TactileEncoder(nn.Module):
         self.out_dim = int(out_dim)
 
     def forward(self, pad: Tensor) -> Tensor:
+        return self._forward(pad, self.trunk.reference_forward if self.reference else self.trunk)
+
+    def reference_forward(self, pad: Tensor) -> Tensor:
+        """The plain path (see the module's docstring)."""
+        return self._forward(pad, self.trunk.reference_forward)
+
+    def _forward(self, pad: Tensor, trunk) -> Tensor:
         if pad.dim() != 4 or pad.shape[1] != 1:
             raise ValueError(f"TactileEncoder expects (B, 1, H, W), got {tuple(pad.shape)}")
         pad = pad.float()
-        kp = self.keypoints(self.trunk(pad))
+        kp = self.keypoints(trunk(pad))
         mean_p = pad.mean(dim=(1, 2, 3))[:, None]
         return self.head(torch.cat([kp, mean_p], dim=-1))
 
@@ -234,3 +322,24 @@ class MLPEncoder(nn.Module):
         if x.shape[-1] != self.in_dim:
             raise ValueError(f"MLPEncoder expects (..., {self.in_dim}), got {tuple(x.shape)}")
         return self.net(x)
+
+
+def reference_forward(encoder: nn.Module, x: Tensor) -> Tensor:
+    """An ImageEncoder's or TactileEncoder's plain path (any other encoder's forward): the reference the fast
+    default path is tested against."""
+    ref = getattr(encoder, "reference_forward", None)
+    return ref(x) if ref is not None and isinstance(encoder, (ImageEncoder, TactileEncoder)) else encoder(x)
+
+
+@contextmanager
+def plain_path(module: nn.Module):
+    """Within the block, every ImageEncoder / TactileEncoder inside ``module`` runs its plain reference path."""
+    encs = [m for m in module.modules() if isinstance(m, (ImageEncoder, TactileEncoder))]
+    was = [e.reference for e in encs]
+    for e in encs:
+        e.reference = True
+    try:
+        yield module
+    finally:
+        for e, w in zip(encs, was):
+            e.reference = w

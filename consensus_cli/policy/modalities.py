@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -99,7 +100,9 @@ class RGB(Modality):
     views = ("context", "local")
 
     def normalize(self, x, norm):
-        return x.float().div(255.0).movedim(-1, -3)  # (B, n, H, W, C) uint8 -> (B, n, C, H, W) in [0, 1]
+        # (B, n, H, W, C) uint8 -> (B, n, C, H, W) in [0, 1]; divided in place when float() made a fresh copy
+        x = x.float().div_(255.0) if x.dtype == torch.uint8 else x.float().div(255.0)
+        return x.movedim(-1, -3)
 
     def unnormalize(self, x, norm):
         return x.movedim(-3, -1).mul(255.0)

@@ -11,6 +11,7 @@ import copy
 import math
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -190,45 +191,61 @@ class Trainer:
         with Progress(*cols, console=self.console, disable=not self.show_progress, transient=False) as prog:
             task = prog.add_task(self.label, total=total, completed=start, loss="-", val="-", sps="-")
             end = total if cfg.stop_after is None else min(total, start + cfg.stop_after)
-            for step in range(start, end):
-                t0 = time.perf_counter()
-                idx = rng.choice(len(self.train), size=min(cfg.batch_size, len(self.train)), replace=False)
-                b = self._batch(self.train.batch(idx))
-                loss, logs = self.loss_fn(self.model, b, gen)
-                if not torch.isfinite(loss):
-                    raise ConsensusError(f"training diverged at step {step} (loss {float(loss)}); lower --lr or check the data")
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if cfg.grad_clip:
-                    nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
-                opt.step()
-                sched.step()
-                ema.update(self.model)
-                seen += len(idx)
-                train_time += time.perf_counter() - t0
-                lv = float(loss.detach())
-                loss_ema = lv if loss_ema is None else 0.95 * loss_ema + 0.05 * lv
-                if (step + 1) % val_every == 0 or step + 1 in (total, end):
-                    val = self.validate(ema.model)
-                    history.append({"step": step + 1, "train_loss": loss_ema, "val_loss": val, **logs})
-                    if state_path is not None:
-                        self._save(state_path, step + 1, opt, sched, ema, rng, gen, history)
-                sps = seen / max(train_time, 1e-9)
-                prog.update(task, advance=1, loss=f"{loss_ema:.4f}", val="-" if val is None else f"{val:.4f}",
-                            sps=f"{sps:.0f}")
+            # The next batch is gathered on a helper thread while this step runs (numpy's gather and the tensor
+            # copy release the GIL). Its indices are still drawn here, in step order, so the batches are those of
+            # a serial loop; the state saved for --resume is the generator's as it stood after this step's draw.
+            prefetch = ThreadPoolExecutor(1, thread_name_prefix="batch")
+            draw = lambda: rng.choice(len(self.train), size=min(cfg.batch_size, len(self.train)), replace=False)
+            gather = lambda ix: self._batch(self.train.batch(ix))
+            upcoming = None
+            if start < end:
+                nxt = draw()
+                upcoming = (nxt, copy.deepcopy(rng.bit_generator.state), prefetch.submit(gather, nxt))
+            try:
+                for step in range(start, end):
+                    t0 = time.perf_counter()
+                    idx, rng_state, pending = upcoming
+                    b = pending.result()
+                    if step + 1 < end:
+                        nxt = draw()
+                        upcoming = (nxt, copy.deepcopy(rng.bit_generator.state), prefetch.submit(gather, nxt))
+                    loss, logs = self.loss_fn(self.model, b, gen)
+                    if not torch.isfinite(loss):
+                        raise ConsensusError(f"training diverged at step {step} (loss {float(loss)}); lower --lr or check the data")
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    if cfg.grad_clip:
+                        nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
+                    opt.step()
+                    sched.step()
+                    ema.update(self.model)
+                    seen += len(idx)
+                    train_time += time.perf_counter() - t0
+                    lv = float(loss.detach())
+                    loss_ema = lv if loss_ema is None else 0.95 * loss_ema + 0.05 * lv
+                    if (step + 1) % val_every == 0 or step + 1 in (total, end):
+                        val = self.validate(ema.model)
+                        history.append({"step": step + 1, "train_loss": loss_ema, "val_loss": val, **logs})
+                        if state_path is not None:
+                            self._save(state_path, step + 1, opt, sched, ema, rng_state, gen, history)
+                    sps = seen / max(train_time, 1e-9)
+                    prog.update(task, advance=1, loss=f"{loss_ema:.4f}", val="-" if val is None else f"{val:.4f}",
+                                sps=f"{sps:.0f}")
+            finally:
+                prefetch.shutdown(wait=True, cancel_futures=True)
         elapsed = max(train_time, 1e-9)  # optimisation only, validation excluded
         result = TrainResult(steps=end, train_loss=float(loss_ema), val_loss=val, history=history,
                              samples_per_s=seen / elapsed)
         return ema.model, result
 
     # --- resumable state ----------------------------------------------------------------------------
-    def _save(self, path, step, opt, sched, ema, rng, gen, history) -> None:
+    def _save(self, path, step, opt, sched, ema, rng_state, gen, history) -> None:
         tensors = {f"model.{k}": v for k, v in self.model.state_dict().items()}
         tensors.update({f"ema.{k}": v for k, v in ema.model.state_dict().items()})
         tensors.update(_flat_optimizer_state(opt, self.params))
         tensors["rng.torch_global"] = torch.get_rng_state()
         tensors["rng.noise"] = gen.get_state()
-        meta = {"step": step, "ema_step": ema.step, "sched": sched.state_dict(), "numpy_rng": rng.bit_generator.state,
+        meta = {"step": step, "ema_step": ema.step, "sched": sched.state_dict(), "numpy_rng": rng_state,
                 "history": history, "config": asdict(self.cfg)}
         save_tensors(path, tensors, TRAIN_STATE_KIND, meta)
 
