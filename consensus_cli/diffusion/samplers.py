@@ -19,7 +19,7 @@ the executed actions 2.2 cm with eta = 1 against 3.1 cm with eta = 0 and 2.4 cm 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Callable
+from typing import Callable, Sequence, Union
 
 import torch
 
@@ -27,6 +27,9 @@ from consensus_cli.diffusion.schedule import NoiseSchedule
 
 SAMPLERS = ("ddpm", "ddim")
 NoisePredictor = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+# one generator for the whole batch, or one per sample (sample b then draws exactly what a batch of one would
+# draw from its own generator: lockstep evaluation of E episodes reproduces E one-at-a-time episodes)
+Generators = Union[torch.Generator, Sequence[torch.Generator], None]
 
 
 @dataclass(frozen=True)
@@ -47,10 +50,26 @@ class SamplerConfig:
         return asdict(self)
 
 
+def randn(shape: tuple[int, ...], generator: Generators, device: str | torch.device = "cpu") -> torch.Tensor:
+    """N(0, I) of ``shape``; with a list of generators, row b is drawn from generator b alone."""
+    if generator is None or isinstance(generator, torch.Generator):
+        return torch.randn(shape, generator=generator, device=device)
+    if len(generator) != shape[0]:
+        raise ValueError(f"{len(generator)} generators for a batch of {shape[0]}: give one per sample")
+    return torch.stack([torch.randn(shape[1:], generator=g, device=device) for g in generator])
+
+
 def ddim_timesteps(num_train_steps: int, steps: int) -> list[int]:
     steps = min(steps, num_train_steps)
     ratio = num_train_steps // steps
     return [s * ratio for s in range(steps)][::-1]
+
+
+def timesteps(schedule: NoiseSchedule, sampler: SamplerConfig) -> list[int]:
+    """The diffusion steps k at which `sample` calls the noise predictor, in the order it calls them."""
+    if sampler.kind == "ddpm":
+        return list(range(schedule.num_train_steps - 1, -1, -1))
+    return ddim_timesteps(schedule.num_train_steps, sampler.steps)
 
 
 def _a0_hat(sched: NoiseSchedule, a_k, eps, abar_k):
@@ -62,15 +81,15 @@ def _a0_hat(sched: NoiseSchedule, a_k, eps, abar_k):
 
 @torch.no_grad()
 def sample(eps_fn: NoisePredictor, shape: tuple[int, ...], schedule: NoiseSchedule, sampler: SamplerConfig,
-           generator: torch.Generator | None = None, device: str | torch.device = "cpu",
+           generator: Generators = None, device: str | torch.device = "cpu",
            noise: torch.Tensor | None = None) -> torch.Tensor:
     """Draw a^0 by running the reverse process from a^K ~ N(0, I) (or the given `noise`)."""
-    a = torch.randn(shape, generator=generator, device=device) if noise is None else noise.to(device).clone()
+    a = randn(shape, generator, device) if noise is None else noise.to(device).clone()
     abar = schedule.alphas_cumprod.to(device, torch.float32)
     betas = schedule.betas.to(device, torch.float32)
     B = shape[0]
     if sampler.kind == "ddpm":
-        for k in range(schedule.num_train_steps - 1, -1, -1):
+        for k in timesteps(schedule, sampler):
             eps = eps_fn(a, torch.full((B,), k, device=device, dtype=torch.long))
             ab_k = abar[k]
             ab_prev = abar[k - 1] if k > 0 else torch.ones((), device=device)
@@ -78,12 +97,12 @@ def sample(eps_fn: NoisePredictor, shape: tuple[int, ...], schedule: NoiseSchedu
             mean = (ab_prev.sqrt() * betas[k] / (1 - ab_k)) * a0 + ((1 - betas[k]).sqrt() * (1 - ab_prev) / (1 - ab_k)) * a
             if k > 0:
                 var = (betas[k] * (1 - ab_prev) / (1 - ab_k)).clamp_min(1e-20)
-                z = torch.randn(shape, generator=generator, device=device)
+                z = randn(shape, generator, device)
                 a = mean + var.sqrt() * z
             else:
                 a = mean
         return a
-    ts = ddim_timesteps(schedule.num_train_steps, sampler.steps)
+    ts = timesteps(schedule, sampler)
     ratio = schedule.num_train_steps // len(ts)
     for k in ts:
         eps = eps_fn(a, torch.full((B,), k, device=device, dtype=torch.long))
@@ -94,7 +113,7 @@ def sample(eps_fn: NoisePredictor, shape: tuple[int, ...], schedule: NoiseSchedu
         eps_hat = (a - ab_k.sqrt() * a0) / (1 - ab_k).sqrt()  # consistent with the clipped a0_hat
         if sampler.eta > 0 and prev >= 0:
             sigma = sampler.eta * ((1 - ab_prev) / (1 - ab_k)).sqrt() * (1 - ab_k / ab_prev).sqrt()
-            z = torch.randn(shape, generator=generator, device=device)
+            z = randn(shape, generator, device)
             a = ab_prev.sqrt() * a0 + (1 - ab_prev - sigma ** 2).clamp_min(0).sqrt() * eps_hat + sigma * z
         else:
             a = ab_prev.sqrt() * a0 + (1 - ab_prev).sqrt() * eps_hat
