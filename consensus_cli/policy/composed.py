@@ -53,7 +53,10 @@ import torch
 from torch import Tensor
 
 from consensus_cli.data.keys import ROBOT_STATE_KEY, ROBOT_STATE_LAYOUT, is_image_key
-from consensus_cli.diffusion import SamplerConfig, sample
+from consensus_cli.diffusion import SamplerConfig, sample, timesteps
+from consensus_cli.diffusion.samplers import Generators
+from consensus_cli.networks.stacked import StackedUnet1D, architecture
+from consensus_cli.networks.unet import ConditionalUnet1D
 from consensus_cli.errors import ConsensusError
 from consensus_cli.policy.expert import ModalityExpert, to_tensors
 from consensus_cli.policy.expert_file import ExpertFile, load_expert
@@ -69,7 +72,26 @@ class ChunkResult:
     weights: np.ndarray  # (B, N) consensus weight per expert (summed over sub-policies), first step
     subpolicy_weights: list[np.ndarray]  # per expert (B, K_i)
     dropped: list[str] = field(default_factory=list)
-    info: dict = field(default_factory=dict)
+    modalities: list[str] = field(default_factory=list)
+    prior_coefficients: np.ndarray | None = None  # (B,) c of the prior correction, with a prior
+    gated: np.ndarray | None = None  # (B, N) experts the silence gate left out, with the gate
+
+    def info_of(self, b: int) -> dict:
+        """What a robot loop records about sample b's chunk: weights, prior coefficient, gated, dropped."""
+        info: dict = {"weights": dict(zip(self.modalities, self.weights[b].round(4).tolist()))}
+        if self.prior_coefficients is not None and float(self.prior_coefficients[b]) > 0:
+            info["prior_coefficient"] = round(float(self.prior_coefficients[b]), 4)
+        if self.gated is not None:
+            info["gated"] = [m for m, g in zip(self.modalities, self.gated[b].tolist()) if g]
+        if self.dropped:
+            info["dropped"] = list(self.dropped)
+            info["note"] = f"dropped {', '.join(self.dropped)} (missing or failed); remaining weights renormalized"
+        return info
+
+    @property
+    def info(self) -> dict:
+        """info_of(0): the first (or only) sample's."""
+        return self.info_of(0)
 
 
 def manual_subpolicy_weights(w: Sequence[float], experts: Sequence[ModalityExpert]) -> list[Tensor]:
@@ -242,7 +264,8 @@ class ComposedPolicy:
         self.task = prov.get("task")
         self.train_seeds = sorted({s for ef in experts for s in ef.provenance.get("collection_seeds", [])})
         self.failed: set[str] = set()
-        self.last_info: dict = {}
+        self.reference = False  # True: sample with the plain per-sub-policy loop (the stacked path's reference)
+        self._stacks: dict[tuple, list] = {}  # stacked U-Nets per set of members in use (weights snapshotted)
         self.reset()
 
     # --- construction -------------------------------------------------------------------------------
@@ -288,9 +311,29 @@ class ComposedPolicy:
 
     # --- sampling -----------------------------------------------------------------------------------
     @torch.no_grad()
-    def predict_chunk(self, obs_history: dict[str, np.ndarray], generator: torch.Generator | None = None,
-                      noise: Tensor | None = None, transform: InputTransform | None = None) -> ChunkResult:
-        """Sample one action chunk from {key: (n_obs, ...)} or batched {key: (B, n_obs, ...)} history."""
+    def predict_chunk(self, obs_history: dict[str, np.ndarray], generator: Generators = None,
+                      noise: Tensor | None = None, transform: InputTransform | None = None,
+                      reference: bool | None = None) -> ChunkResult:
+        """Sample one action chunk from {key: (n_obs, ...)} or batched {key: (B, n_obs, ...)} history.
+
+        ``generator``: one for the batch, or one per sample (then sample b draws what a batch of one with
+        generator b draws). ``reference`` (default: the policy's ``reference`` attribute, False) runs the
+        plain per-sub-policy loop instead of the stacked U-Nets; both give the same prediction up to float
+        rounding."""
+        chunk = self.composition(obs_history, transform, reference)
+        a0 = sample(chunk.eps, (chunk.batch, self.horizon, self.action_dim), self.schedule, self.sampler,
+                    generator=generator, device=self.device, noise=noise)
+        actions = self.action_normalizer.unnormalize(a0).cpu().numpy()
+        sub = [wi.cpu().numpy() for wi in chunk.first_weights[0]]
+        per_expert = np.stack([s.sum(-1) for s in sub], -1)
+        return ChunkResult(actions=actions, weights=per_expert, subpolicy_weights=sub, dropped=chunk.dropped,
+                           modalities=list(self.modalities), prior_coefficients=chunk.prior_coefficients,
+                           gated=chunk.gated)
+
+    @torch.no_grad()
+    def composition(self, obs_history: dict[str, np.ndarray], transform: InputTransform | None = None,
+                    reference: bool | None = None) -> "Composition":
+        """Encode the history once and return the composed noise predictor eps(a^k, k) of this chunk."""
         batched = self._is_batched(obs_history)
         obs = {k: (v if batched else v[None]) for k, v in obs_history.items()}
         keep = self.available(set(obs))
@@ -331,8 +374,27 @@ class ComposedPolicy:
         c_prior = self.prior_strength * (in_use - 1) if self.prior is not None else torch.zeros(B, device=self.device)
         prior_cond = self.prior.conditions(self.prior.normalize_obs(tens)) if bool(torch.any(c_prior > 0)) else None
 
+        w_of = (lambda k: fixed) if fixed is not None else (
+            lambda k: self._subpolicy_weights(embeddings, keep, k, B, silent))
+        members = [(("expert", i, j), sp, c[j]) for i, (e, c) in enumerate(zip(self.experts, conds)) if c is not None
+                   for j, sp in enumerate(e.subpolicies)]
+        if prior_cond is not None:
+            members += [(("prior", 0, j), sp, prior_cond[j]) for j, sp in enumerate(self.prior.subpolicies)]
+        use_reference = self.reference if reference is None else reference
+        if use_reference or not all(isinstance(getattr(sp, "noise_pred", None), ConditionalUnet1D) for _, sp, _ in members):
+            eps_fn = self._reference_eps(conds, w_of, first, prior_cond, c_prior)
+        else:
+            eps_fn = self._stacked_eps(members, w_of, first, prior_cond is not None, c_prior)
+
+        return Composition(eps_fn, B, dropped, first,
+                           c_prior.cpu().numpy() if self.prior is not None else None,
+                           None if silent is None else silent.cpu().numpy())
+
+    def _reference_eps(self, conds, w_of, first: list, prior_cond, c_prior: Tensor) -> Callable[[Tensor, Tensor], Tensor]:
+        """The plain loop, expert by expert and sub-policy by sub-policy: what the stacked path must equal."""
+
         def eps_fn(a_k: Tensor, k: Tensor) -> Tensor:
-            w = fixed if fixed is not None else self._subpolicy_weights(embeddings, keep, k, B, silent)
+            w = w_of(k)
             if not first:
                 first.append(w)
             out = torch.zeros_like(a_k)
@@ -342,25 +404,43 @@ class ComposedPolicy:
                 eps_ij = e.eps_subpolicies(a_k, k, c)  # (K, B, T, A)
                 out = out + torch.einsum("bk,kbta->bta", wi, eps_ij)  # sum_ij w_ij eps_ij
             if prior_cond is not None:  # (1 + c) sum_ij w_ij eps_ij - c eps_0, c per sample
-                out = prior_corrected(out, self.prior.eps(a_k, k, prior_cond), c_prior.view(B, 1, 1))
+                out = prior_corrected(out, self.prior.eps(a_k, k, prior_cond), c_prior.view(-1, 1, 1))
             return out
 
-        a0 = sample(eps_fn, (B, self.horizon, self.action_dim), self.schedule, self.sampler,
-                    generator=generator, device=self.device, noise=noise)
-        actions = self.action_normalizer.unnormalize(a0).cpu().numpy()
-        w0 = first[0]
-        sub = [wi.cpu().numpy() for wi in w0]
-        per_expert = np.stack([s.sum(-1) for s in sub], -1)
-        info = {"weights": dict(zip(self.modalities, per_expert[0].round(4).tolist()))}
-        if self.prior is not None and float(c_prior[0]) > 0:
-            info["prior_coefficient"] = round(float(c_prior[0]), 4)
-        if silent is not None:
-            info["gated"] = [m for m, g in zip(self.modalities, silent[0].tolist()) if g]
-        if dropped:
-            info["dropped"] = dropped
-            info["note"] = f"dropped {', '.join(dropped)} (missing or failed); remaining weights renormalized"
-        return ChunkResult(actions=actions, weights=per_expert, subpolicy_weights=sub,
-                           dropped=dropped, info=info)
+        return eps_fn
+
+    def _stacked_eps(self, members: list, w_of, first: list, with_prior: bool,
+                     c_prior: Tensor) -> Callable[[Tensor, Tensor], Tensor]:
+        """All sub-policies of all experts (and the prior's) in one stacked U-Net per architecture, with every
+        step's FiLM computed up front: eps = sum_m coef_m eps_m, where coef_ij = (1 + c) w_ij for the experts'
+        sub-policies and coef_0j = -c / K_0 for the prior's (c = 0 without a prior: the paper's sum)."""
+        key = tuple(m[0] for m in members)
+        stacks = self._stacks.get(key)
+        if stacks is None:
+            by_arch: dict[tuple, list[int]] = {}
+            for idx, (_, sp, _) in enumerate(members):
+                by_arch.setdefault(architecture(sp.noise_pred), []).append(idx)
+            stacks = [(StackedUnet1D([members[i][1].noise_pred for i in idx]), idx) for idx in by_arch.values()]
+            self._stacks[key] = stacks
+        steps = timesteps(self.schedule, self.sampler)
+        tables = [st.film_tables(steps, [members[i][2] for i in idx]) for st, idx in stacks]
+        order = torch.tensor([i for _, idx in stacks for i in idx], device=self.device)
+        n_prior = len(self.prior.subpolicies) if with_prior else 0
+        scale = (1.0 + c_prior) if with_prior else None
+        expert_rows = [(i, j) for (kind, i, j), _, _ in members if kind == "expert"]
+
+        def eps_fn(a_k: Tensor, k: Tensor) -> Tensor:
+            w = w_of(k)
+            if not first:
+                first.append(w)
+            coef = torch.stack([w[i][:, j] for i, j in expert_rows])  # (M_experts, B)
+            if with_prior:
+                coef = torch.cat([coef * scale, (-c_prior / n_prior).expand(n_prior, -1)])
+            step = int(k[0])
+            eps_m = torch.cat([st(a_k, tab[step]) for (st, _), tab in zip(stacks, tables)])  # (M, B, T, A)
+            return torch.einsum("mb,mbta->bta", coef.index_select(0, order), eps_m)  # sum_m coef_m eps_m
+
+        return eps_fn
 
     def _is_batched(self, obs: dict[str, np.ndarray]) -> bool:
         for e in self.experts:
@@ -372,10 +452,20 @@ class ComposedPolicy:
     # --- the robot loop -----------------------------------------------------------------------------
     def reset(self, seed: int = 0) -> None:
         """Clear the queues and reseed the sampler noise: the same seed gives the same rollout."""
-        self._obs: deque = deque(maxlen=self.n_obs_steps)
-        self._actions: deque = deque()
-        self.generator = torch.Generator(device=self.device).manual_seed(int(seed))
-        self.last_info = {}
+        self.state = self.new_episode(seed)
+
+    @property
+    def last_info(self) -> dict:
+        return self.state.last_info
+
+    @last_info.setter
+    def last_info(self, value: dict) -> None:
+        self.state.last_info = value
+
+    def new_episode(self, seed: int = 0) -> "EpisodeState":
+        """A fresh robot-loop state (history, action queue, noise generator seeded with ``seed``)."""
+        return EpisodeState(deque(maxlen=self.n_obs_steps), deque(),
+                            torch.Generator(device=self.device).manual_seed(int(seed)))
 
     def set_failed(self, modalities: Sequence[str]) -> None:
         """Flag modalities as failed sensors: their experts are dropped from the next chunk on."""
@@ -383,21 +473,61 @@ class ComposedPolicy:
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """One action; a new chunk is sampled when the action queue is empty."""
-        obs = {k: np.asarray(v) for k, v in obs.items()}
-        if not self._obs:
-            for _ in range(self.n_obs_steps - 1):
-                self._obs.append(obs)  # pad the history by repeating the first frame
-        self._obs.append(obs)
-        if not self._actions:
-            keys = set.intersection(*(set(o) for o in self._obs))
-            history = {k: np.stack([o[k] for o in self._obs]) for k in keys if k in self.obs_keys}
-            res = self.predict_chunk(history, generator=self.generator)
-            start = self.n_obs_steps - 1
-            self._actions.extend(res.actions[0, start:start + self.n_action_steps])
-            self.last_info = {**res.info, "new_chunk": True}
-        else:
-            self.last_info = {**self.last_info, "new_chunk": False}
-        return self._actions.popleft().astype(np.float32)
+        return self.act_many([self.state], [obs])[0]
+
+    def act_many(self, states: Sequence["EpisodeState"], observations: Sequence[dict]) -> list[np.ndarray]:
+        """One action for each of several robot loops stepped together (lockstep evaluation).
+
+        Every loop whose action queue is empty gets its chunk from one batched ``predict_chunk`` (one per
+        set of observation keys), each sample with its own generator: loop e draws exactly what it would
+        draw alone, so E loops stepped together reproduce E loops run one after another."""
+        if len(states) != len(observations):
+            raise ConsensusError(f"{len(states)} episode states for {len(observations)} observations")
+        need: dict[tuple, list[int]] = {}
+        for n, (st, obs) in enumerate(zip(states, observations)):
+            obs = {k: np.asarray(v) for k, v in obs.items()}
+            if not st.obs:
+                for _ in range(self.n_obs_steps - 1):
+                    st.obs.append(obs)  # pad the history by repeating the first frame
+            st.obs.append(obs)
+            if st.actions:
+                st.last_info = {**st.last_info, "new_chunk": False}
+            else:
+                keys = set.intersection(*(set(o) for o in st.obs)) & set(self.obs_keys)
+                need.setdefault(tuple(sorted(keys)), []).append(n)
+        start = self.n_obs_steps - 1
+        for keys, idx in need.items():
+            history = {k: np.stack([np.stack([o[k] for o in states[n].obs]) for n in idx]) for k in keys}
+            res = self.predict_chunk(history, generator=[states[n].generator for n in idx])
+            for b, n in enumerate(idx):
+                states[n].actions.extend(res.actions[b, start:start + self.n_action_steps])
+                states[n].last_info = {**res.info_of(b), "new_chunk": True}
+        return [st.actions.popleft().astype(np.float32) for st in states]
+
+
+@dataclass
+class Composition:
+    """One chunk's composed noise predictor: ``eps(a_k, k)`` = sum_ij w_ij eps_ij (gated, prior-corrected), the
+    batch size, the experts dropped, the weights of its first call (filled when called), the prior's c per
+    sample and the gated experts per sample."""
+
+    eps: Callable[[Tensor, Tensor], Tensor]
+    batch: int
+    dropped: list[str]
+    first_weights: list
+    prior_coefficients: np.ndarray | None
+    gated: np.ndarray | None
+
+
+@dataclass
+class EpisodeState:
+    """One robot loop's memory: the last n_obs_steps observations, the queued actions of the current chunk,
+    the sampler's noise generator and the last chunk's info."""
+
+    obs: deque
+    actions: deque
+    generator: torch.Generator
+    last_info: dict = field(default_factory=dict)
 
 
 def load_policy(path: str | os.PathLike, device: str = "cpu") -> ComposedPolicy:
