@@ -45,3 +45,19 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+def read_json(path: str | os.PathLike, what: str = "JSON file") -> dict:
+    """A JSON object from ``path``, or a ConsensusError naming the file and what is wrong with it."""
+    from consensus_cli.errors import ConsensusError
+
+    path = Path(path)
+    try:
+        obj = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConsensusError(f"{what} '{path}' does not exist") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ConsensusError(f"{what} '{path}' cannot be read as JSON ({e}); give the file that was written for it") from None
+    if not isinstance(obj, dict):
+        raise ConsensusError(f"{what} '{path}' holds a JSON {type(obj).__name__}, not an object")
+    return obj

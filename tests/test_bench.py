@@ -17,3 +17,26 @@ def test_training_throughput_times_a_real_step():
 def test_training_throughput_rejects_bad_options(kw, word):
     with pytest.raises(ConsensusError, match=word):
         time_training(**{"modalities": ("tactile",), "size": "tiny", "batch_size": 2, "steps": 1, **kw})
+
+
+def test_bench_reports_every_ratio_in_one_run(tmp_path):
+    """One bench run times the single expert, the composed policy on both paths and DDPM against DDIM, on tiny
+    randomly initialised experts, and compares against a baseline file; no timing is asserted, only the report."""
+    import json
+
+    from consensus_cli.experiments.bench import run_bench
+
+    res = run_bench(env_steps=3, repeats=1, train_steps=0, size="tiny", threads=1, ddpm_repeats=1)
+    assert set(res["chunks"]) == {"single", "composed", "composed_reference", "composed_ddpm"}
+    assert res["chunks"]["composed_reference"]["path"] == "reference" and res["chunks"]["composed"]["path"] == "stacked"
+    assert res["chunks"]["composed_ddpm"]["sampler"] == "ddpm 100"
+    assert res["ratios"]["subpolicies_composed_vs_single"] == 2.0
+    assert res["realtime"]["robot_s_per_chunk"] == 0.8 and res["realtime"]["factor"] > 0
+    base = tmp_path / "old.json"
+    base.write_text(json.dumps({"chunks": {"composed": {"median_s_per_chunk": 1.0}}, "env": {"steps_per_s": 10.0}}))
+    again = run_bench(env_steps=3, repeats=1, train_steps=0, size="tiny", threads=1, ddpm_repeats=0,
+                      baseline=json.loads(base.read_text()))
+    assert set(again["vs_baseline"]) == {"composed_speedup", "env_steps_per_s_ratio"}
+    with pytest.raises(ConsensusError, match="--baseline"):
+        run_bench(env_steps=3, repeats=1, train_steps=0, size="tiny", threads=1, ddpm_repeats=0,
+                  baseline={"chunks": {"composed": {"median_s_per_chunk": "fast"}}})

@@ -92,38 +92,59 @@ def bench_cmd(
     task: str = typer.Option("occluded-marker", "--task"),
     policy: Optional[Path] = typer.Option(None, "--policy", help="Composed policy manifest (.json)."),
     single: Optional[Path] = typer.Option(None, "--single", help="Single expert file (.st) to compare against."),
+    size: str = typer.Option("small", "--size", help="Network size of the experts built without --policy/--single."),
     env_steps: int = typer.Option(200, "--env-steps", help="Env steps to time."),
-    repeats: int = typer.Option(5, "--repeats", help="Timed chunks per policy (median reported)."),
+    repeats: int = typer.Option(5, "--repeats", help="Timed chunks per variant (median reported)."),
+    ddpm_repeats: int = typer.Option(1, "--ddpm-repeats", help="Timed DDPM-100 chunks of the composed policy (0: skip)."),
+    threads: Optional[int] = typer.Option(None, "--threads", help="Torch threads for the real-time factor (default: one per core)."),
+    rollout_episodes: int = typer.Option(0, "--rollout-episodes",
+                                         help="Episodes to time serial against lockstep rollouts of the composed policy (0: skip)."),
+    rollout_workers: int = typer.Option(2, "--rollout-workers", help="Env workers of the lockstep rollouts."),
     train_modalities: str = typer.Option("rgb,tactile", "--train-modalities",
                                          help="Modalities whose training step to time (comma-separated)."),
     train_size: str = typer.Option("small", "--train-size", help="Network size for the training timing."),
     train_batch_size: int = typer.Option(32, "--train-batch-size"),
     train_steps: int = typer.Option(3, "--train-steps", help="Timed training steps per modality (0: skip)."),
+    baseline: Optional[Path] = typer.Option(None, "--baseline", help="An earlier `bench --out` JSON to compare against."),
     out_path: Optional[Path] = typer.Option(None, "--out", help="Write the numbers as JSON."),
 ):
     from rich.table import Table
 
     from consensus_cli.experiments.bench import run_bench
-    from consensus_cli.fileio import write_json_atomic
+    from consensus_cli.fileio import read_json, write_json_atomic
 
     mods = tuple(m.strip() for m in train_modalities.split(",") if m.strip())
+    base = read_json(baseline, "bench result") if baseline is not None else None
     res = run_bench(task, policy=policy, single=single, env_steps=env_steps, repeats=repeats, train_modalities=mods,
-                    train_size=train_size, train_batch_size=train_batch_size, train_steps=train_steps)
-    t = Table(title=f"bench on {res['task']} ({res['cpu_count']} cores, {res['torch_threads']} torch threads)")
+                    train_size=train_size, train_batch_size=train_batch_size, train_steps=train_steps, size=size,
+                    threads=threads, ddpm_repeats=ddpm_repeats, rollout_episodes=rollout_episodes,
+                    rollout_workers=rollout_workers, baseline=base)
+    t = Table(title=f"bench on {res['task']} ({res['cpu_count']} cores, torch {res['torch_version']})")
     t.add_column("metric")
     t.add_column("value", justify="right")
     env = res["env"]
-    t.add_row("env steps/s (all sensors)", f"{env['steps_per_s']:.1f}  ({env['ms_per_step']:.1f} ms/step)")
+    t.add_row("env steps/s (both cameras, both pads)", f"{env['steps_per_s']:.1f}  ({env['ms_per_step']:.1f} ms/step)")
     t.add_row("env reset", f"{env['ms_per_reset']:.0f} ms")
-    for n in ("composed", "single"):
-        p = res["policies"][n]
-        t.add_row(f"{n}: {'+'.join(p['experts'])} ({p['subpolicies']} sub-policies, {p['sampler']})",
-                  f"{p['median_s_per_chunk'] * 1000:.1f} ms/chunk (median of {res['repeats']})")
-    t.add_row("ratio composed / single (time per chunk)", f"{res['ratio_composed_vs_single']:.2f}x")
-    t.add_row("ratio of sub-policy forward passes", f"{res['subpolicy_ratio']:.2f}x")
+    for n, c in res["chunks"].items():
+        t.add_row(f"chunk, {n}: {'+'.join(c['experts'])} ({c['subpolicies']} sub-policies, {c['sampler']}, "
+                  f"{c['path']}, 1 thread)", f"{c['median_s_per_chunk'] * 1000:.1f} ms (median of {len(c['s_per_chunk'])})")
+    r = res["ratios"]
+    t.add_row("composed / single expert (stacked)", f"{r['composed_vs_single']:.2f}x")
+    t.add_row("reference loop / stacked (composed)", f"{r['reference_vs_stacked']:.2f}x")
+    if "ddpm_vs_ddim" in r:
+        t.add_row("DDPM-100 / DDIM-16 (composed)", f"{r['ddpm_vs_ddim']:.2f}x")
+    rt = res["realtime"]
+    t.add_row(f"real-time factor, composed ({rt['threads']} threads; chunk / {rt['robot_s_per_chunk']:.1f} s of robot time)",
+              f"{rt['factor']:.3f}  ({rt['median_s_per_chunk'] * 1000:.1f} ms/chunk)")
+    if "rollout" in res:
+        ro = res["rollout"]
+        t.add_row(f"rollouts, serial ({ro.get('episodes')} episodes)", f"{ro['serial_episodes_per_s']:.3f} episodes/s")
+        t.add_row(f"rollouts, lockstep ({ro.get('workers')} env workers)", f"{ro['lockstep_episodes_per_s']:.3f} episodes/s")
     for m, tr in res.get("training", {}).items():
         t.add_row(f"training {m} ({tr['size']}, K={tr['K']}, batch {tr['batch_size']})",
                   f"{tr['samples_per_s']:.0f} samples/s  ({tr['median_s_per_step'] * 1000:.0f} ms/step)")
+    for n, v in res.get("vs_baseline", {}).items():
+        t.add_row(f"vs baseline: {n}", f"{v:.2f}x")
     t.add_row("peak RSS", f"{res['peak_rss_mb']:.0f} MB")
     out.print(t)
     out.print(f"policies: {res['policies_source']}")

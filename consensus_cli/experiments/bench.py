@@ -1,13 +1,17 @@
-"""`consensus bench`: env throughput with all sensors, and the cost of composition.
+"""`consensus bench`: what every experiment waits on, measured in one run.
 
-The composed policy samples with N experts x K sub-policies per denoising step, so one chunk costs
-about sum_i K_i forward passes where a single expert costs K_1. Both are timed in the same process,
-interleaved (so background load hits both alike), on the same observation history; the report is the
-ratio composed / single, plus the absolute medians and the process's peak RSS.
+- Chunk latency (one action chunk, batch 1, one torch thread) of a single expert and of the composed policy,
+  both on the stacked path, and of the composed policy on the reference path (the plain per-sub-policy loop,
+  which is how every chunk was computed before the stacked path); DDIM-16 against DDPM-100. The variants are
+  timed interleaved on the same observation history, so background load hits all of them alike, and the
+  report gives ratios measured in this run.
+- Real-time factor: the composed chunk's latency with every core's torch threads, over the robot time the
+  chunk covers (n_action_steps control steps, 0.8 s at 8 x 10 Hz); below 1 the policy keeps up with the robot.
+- Env steps/s with both cameras and both pads; rollout episodes/s serial against lockstep (when asked);
+  training samples/s per modality (one optimizer step: loss, backward, clipping, AdamW); peak RSS.
 
-Training throughput (samples/s of one optimizer step: loss, backward, clipping, AdamW) is timed per modality on
-random observations of the simulator's shapes, for the network size and batch the recipes use, so a
-recipe's step counts can be sized to a CPU budget before it is run.
+Without --policy / --single the bench builds randomly initialised experts of the default size for the
+simulator's observation shapes (their speed does not depend on their training).
 """
 
 from __future__ import annotations
@@ -40,40 +44,54 @@ def zero_history(policy) -> dict[str, np.ndarray]:
     return hist
 
 
-def build_random_policies(workdir: Path) -> tuple[Path, Path]:
-    """Tiny rgb and tactile experts (one training step on synthetic data) composed 0.5/0.5, and the rgb one alone."""
-    from consensus_cli.data.synthetic import SyntheticConfig, write_synthetic
-    from consensus_cli.policy.expert_file import load_expert
+def build_default_policies(workdir: Path, size: str = "small", seed: int = 0) -> tuple[Path, Path]:
+    """Randomly initialised rgb and tactile experts (K = 2) of ``size`` for the simulator's shapes, composed
+    0.5/0.5 (policy.json), and the rgb expert alone (rgb.st)."""
+    from consensus_cli.policy.expert_file import load_expert, save_expert
     from consensus_cli.policy.manifest import write_manifest
-    from consensus_cli.training.train_expert import train_expert
-    from consensus_cli.training.trainer import TrainConfig
 
-    data = workdir / "synthetic.h5"
-    write_synthetic(data, SyntheticConfig(sources={"rgb_left": "a", "rgb_right": "a", "tactile_left": "b",
-                                                   "tactile_right": "b"}, n_demos=4, length=20), seed=0)
+    shapes = _train_shapes()
     files = []
-    for m in ("rgb", "tactile"):
-        p = workdir / f"{m}.st"
-        train_expert(data, m, p, size="tiny", train_cfg=TrainConfig(steps=1, batch_size=4, seed=0), show_progress=False)
-        Path(str(p) + ".state").unlink(missing_ok=True)
-        files.append(load_expert(p))
+    for i, m in enumerate(("rgb", "tactile")):
+        path = workdir / f"{m}.st"
+        save_expert(path, build_expert(NetSpec(m, 2, size, "none", "modality", ()), shapes[m], "the simulator",
+                                       seed=seed + i), {"task": "occluded_marker", "note": "bench: random init"})
+        files.append(load_expert(path))
     manifest = workdir / "policy.json"
     write_manifest(manifest, files, weights=[0.5, 0.5])
     return manifest, workdir / "rgb.st"
 
 
-def time_chunks(policies: dict, repeats: int, seed: int = 0) -> dict[str, list[float]]:
-    """Seconds per predict_chunk for each policy, interleaved, after one warm-up call each."""
-    hists = {n: zero_history(p) for n, p in policies.items()}
-    times: dict[str, list[float]] = {n: [] for n in policies}
-    for n, p in policies.items():
-        p.predict_chunk(hists[n], generator=torch.Generator().manual_seed(seed))
-    for r in range(repeats):
-        for n, p in policies.items():
-            g = torch.Generator().manual_seed(seed + r)
+@dataclass(frozen=True)
+class ChunkVariant:
+    """One way of sampling a chunk: a policy, on the stacked or the reference path, with a sampler."""
+
+    policy: object
+    reference: bool = False
+    sampler: object = None  # None: the policy's own
+
+
+def time_chunks(variants: dict[str, ChunkVariant], repeats: int, seed: int = 0) -> dict[str, list[float]]:
+    """Seconds per predict_chunk for each variant, interleaved, after one warm-up call each."""
+    hists = {n: zero_history(v.policy) for n, v in variants.items()}
+
+    def once(n: str, g: torch.Generator) -> float:
+        v = variants[n]
+        kept = v.policy.sampler
+        v.policy.sampler = v.sampler or kept
+        try:
             t0 = time.perf_counter()
-            p.predict_chunk(hists[n], generator=g)
-            times[n].append(time.perf_counter() - t0)
+            v.policy.predict_chunk(hists[n], generator=g, reference=v.reference)
+            return time.perf_counter() - t0
+        finally:
+            v.policy.sampler = kept
+
+    for n in variants:
+        once(n, torch.Generator().manual_seed(seed))
+    times: dict[str, list[float]] = {n: [] for n in variants}
+    for r in range(repeats):
+        for n in variants:
+            times[n].append(once(n, torch.Generator().manual_seed(seed + r)))
     return times
 
 
@@ -191,50 +209,101 @@ def peak_rss_mb() -> float:
 def run_bench(task: str = "occluded_marker", policy: str | os.PathLike | None = None,
               single: str | os.PathLike | None = None, env_steps: int = 200, repeats: int = 5,
               seed: int = 0, train_modalities=("rgb", "tactile"), train_size: str = "small",
-              train_batch_size: int = 32, train_steps: int = 3) -> dict:
-    """Env steps/s, time per chunk of `policy` (manifest) vs `single` (expert file), their ratio, training
-    samples/s per modality (``train_steps = 0`` skips it), peak RSS."""
+              train_batch_size: int = 32, train_steps: int = 3, size: str = "small", threads: int | None = None,
+              ddpm_repeats: int = 1, rollout_episodes: int = 0, rollout_workers: int = 2,
+              baseline: dict | None = None) -> dict:
+    """Everything in the module docstring, as one dict. ``threads``: torch threads for the real-time factor
+    (default: one per core); ``train_steps = 0`` / ``rollout_episodes = 0`` / ``ddpm_repeats = 0`` skip those
+    parts; ``baseline``: an earlier run's result, whose chunk latencies this run's are divided by."""
+    from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.networks import count_parameters
     from consensus_cli.policy.composed import load_policy
-    from consensus_cli.sim import benchmark_env, canonical_task
+    from consensus_cli.sim import benchmark_env, canonical_task, task_configs
 
     if (policy is None) != (single is None):
-        raise ConsensusError("give both --policy (a manifest) and --single (an expert file), or neither to bench tiny random ones")
-    if repeats < 1:
-        raise ConsensusError(f"--repeats must be >= 1, got {repeats}")
-    if env_steps < 1:
-        raise ConsensusError(f"--env-steps must be >= 1, got {env_steps}")
+        raise ConsensusError("give both --policy (a manifest) and --single (an expert file), or neither to bench "
+                             "randomly initialised default experts")
+    for name, v, lo in (("--repeats", repeats, 1), ("--env-steps", env_steps, 1), ("--ddpm-repeats", ddpm_repeats, 0),
+                        ("--rollout-episodes", rollout_episodes, 0), ("--rollout-workers", rollout_workers, 1)):
+        if v < lo:
+            raise ConsensusError(f"{name} must be >= {lo}, got {v}")
+    threads = threads or os.cpu_count() or 1
+    if threads < 1:
+        raise ConsensusError(f"--threads must be >= 1, got {threads}")
     task = canonical_task(task)
-    result: dict = {"task": task, "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count()}
+    kept_threads = torch.get_num_threads()
+    result: dict = {"task": task, "cpu_count": os.cpu_count(), "torch_version": torch.__version__}
     env = benchmark_env(steps=env_steps, task=task, seed=seed)
     result["env"] = {k: round(v, 4) if isinstance(v, float) else v for k, v in env.items()}
     with tempfile.TemporaryDirectory(prefix="consensus-bench-") as tmp:
         source = "given"
         if policy is None:
-            policy, single = build_random_policies(Path(tmp))
-            source = "tiny random experts on synthetic data (1 training step)"
+            policy, single = build_default_policies(Path(tmp), size, seed)
+            source = f"randomly initialised {size} rgb and tactile experts (K = 2) for the simulator's shapes"
         composed, alone = load_policy(policy), load_policy(single)
         if alone.sampler != composed.sampler:  # compare composition, not sampler settings
             result["note"] = (f"single expert sampled with the composed policy's sampler ({composed.sampler.kind} "
                               f"{composed.sampler.steps}) instead of its default ({alone.sampler.kind} {alone.sampler.steps})")
             alone.sampler = composed.sampler
-        times = time_chunks({"composed": composed, "single": alone}, repeats, seed)
+        ddpm = SamplerConfig("ddpm", composed.schedule.num_train_steps)
+        torch.set_num_threads(1)
+        try:
+            times = time_chunks({"single": ChunkVariant(alone), "composed": ChunkVariant(composed),
+                                 "composed_reference": ChunkVariant(composed, reference=True)}, repeats, seed)
+            if ddpm_repeats:
+                times.update(time_chunks({"composed_ddpm": ChunkVariant(composed, sampler=ddpm)}, ddpm_repeats, seed))
+            torch.set_num_threads(threads)
+            rt = time_chunks({"composed": ChunkVariant(composed)}, repeats, seed)["composed"]
+        finally:
+            torch.set_num_threads(kept_threads)
+        if rollout_episodes:
+            from consensus_cli.evaluation.lockstep import time_rollouts
+
+            result["rollout"] = time_rollouts(policy, task, rollout_episodes, rollout_workers)
     if train_steps > 0 and train_modalities:
         result["training"] = time_training(train_modalities, train_size, train_batch_size, train_steps, seed=seed)
     med = {n: statistics.median(v) for n, v in times.items()}
-    info = {}
-    for n, p in (("composed", composed), ("single", alone)):
-        info[n] = {"path": str(policy if n == "composed" else single), "experts": list(p.modalities),
-                   "subpolicies": sum(len(e.subpolicies) for e in p.experts),
-                   "parameters": int(sum(count_parameters(e) for e in p.experts)
-                                     + (count_parameters(p.router) if p.router is not None else 0)),
-                   "sampler": f"{p.sampler.kind} {p.sampler.steps}",
-                   "median_s_per_chunk": round(med[n], 5), "min_s_per_chunk": round(min(times[n]), 5),
-                   "s_per_chunk": [round(t, 5) for t in times[n]]}
+    sampler_of = {"composed_ddpm": ddpm}
+    chunks = {}
+    for n, t in times.items():
+        p = alone if n == "single" else composed
+        smp = sampler_of.get(n, p.sampler)
+        chunks[n] = {"experts": list(p.modalities), "subpolicies": sum(len(e.subpolicies) for e in p.experts),
+                     "parameters": int(sum(count_parameters(e) for e in p.experts)
+                                       + (count_parameters(p.router) if p.router is not None else 0)),
+                     "path": "reference" if n.endswith("_reference") else "stacked",
+                     "sampler": f"{smp.kind} {smp.steps if smp.kind == 'ddim' else composed.schedule.num_train_steps}",
+                     "median_s_per_chunk": round(med[n], 5), "min_s_per_chunk": round(min(t), 5),
+                     "s_per_chunk": [round(x, 5) for x in t]}
+    _, sim_cfg = task_configs(task)
+    robot_s = composed.n_action_steps * sim_cfg.control_dt_s
+    rt_med = statistics.median(rt)
     result.update({
-        "policies_source": source, "repeats": repeats, "policies": info,
-        "ratio_composed_vs_single": round(med["composed"] / med["single"], 3),
-        "subpolicy_ratio": round(info["composed"]["subpolicies"] / info["single"]["subpolicies"], 3),
+        "policies_source": source, "policies": {"composed": str(policy), "single": str(single)},
+        "repeats": repeats, "chunks": chunks,
+        "ratios": {
+            "composed_vs_single": round(med["composed"] / med["single"], 3),
+            "reference_vs_stacked": round(med["composed_reference"] / med["composed"], 3),
+            **({"ddpm_vs_ddim": round(med["composed_ddpm"] / med["composed"], 3)} if "composed_ddpm" in med else {}),
+            "subpolicies_composed_vs_single": round(chunks["composed"]["subpolicies"] / chunks["single"]["subpolicies"], 3),
+        },
+        "realtime": {"threads": threads, "median_s_per_chunk": round(rt_med, 5), "robot_s_per_chunk": robot_s,
+                     "factor": round(rt_med / robot_s, 4)},
         "peak_rss_mb": round(peak_rss_mb(), 1),
     })
+    if baseline is not None:
+        result["vs_baseline"] = compare_to_baseline(result, baseline)
     return result
+
+
+def compare_to_baseline(result: dict, baseline: dict) -> dict:
+    """Baseline chunk latency / this run's, per variant both have (above 1: faster now), and the env speed-up."""
+    try:
+        old = {n: float(c["median_s_per_chunk"]) for n, c in baseline.get("chunks", {}).items()}
+        out = {f"{n}_speedup": round(old[n] / c["median_s_per_chunk"], 3) for n, c in result["chunks"].items() if n in old}
+        if "env" in baseline:
+            out["env_steps_per_s_ratio"] = round(result["env"]["steps_per_s"] / float(baseline["env"]["steps_per_s"]), 3)
+    except (TypeError, ValueError, KeyError, AttributeError, ZeroDivisionError) as e:
+        raise ConsensusError(f"the --baseline file is not a `consensus bench --out` result ({e!r}); "
+                             "give a file that an earlier bench run wrote") from None
+    return out
