@@ -12,12 +12,20 @@ from consensus_cli.sim.registry import (ALIASES, TASKS, canonical_task, make_env
 register_all()
 
 
-def benchmark_env(steps: int = 200, task: str = "occluded_marker", seed: int = 0) -> dict:
-    """Env steps per second with all sensors on (this process, one core); see bench.py."""
+def benchmark_env(steps: int = 200, task: str = "occluded_marker", seed: int = 0, reference: bool = False) -> dict:
+    """Env steps per second with all sensors on (this process, one core), with ms per phase; see bench.py.
+    ``reference=True`` times the simulator with its speed-ups off."""
     from consensus_cli.sim.bench import benchmark_env as _bench
 
-    return _bench(steps=steps, task=task, seed=seed)
+    return _bench(steps=steps, task=task, seed=seed, reference=reference)
 
 
-__all__ = ["ALIASES", "TASKS", "benchmark_env", "canonical_task", "make_env", "register_all", "scripted_expert",
+def compare_env_speed(steps: int = 200, task: str = "occluded_marker", seed: int = 0, rounds: int = 3) -> dict:
+    """Reference and current simulator timed interleaved in this process; see bench.py."""
+    from consensus_cli.sim.bench import compare_env_speed as _compare
+
+    return _compare(steps=steps, task=task, seed=seed, rounds=rounds)
+
+
+__all__ = ["ALIASES", "TASKS", "benchmark_env", "compare_env_speed", "canonical_task", "make_env", "register_all", "scripted_expert",
            "task_configs"]

@@ -10,6 +10,18 @@ The point cloud merges both depth images, unprojected through the inverse of (pr
 into the world frame, which is the robot base frame (the robot stands at the origin). It is cropped
 to the workspace box (which leaves out the table top) and sub-sampled to a fixed number of points
 with the generator the caller passes, so it is fixed by the episode seed.
+
+Static-scene cache (``SimConfig.cache_static_render``, on by default, TinyRenderer only): TinyRenderer
+draws every visual into one z-buffer with per-pixel shading that depends on nothing but the fragment
+(no shadows, no blending), so a frame is the per-pixel nearest of any split of the scene. The rig
+renders the static bodies (base mass 0, no joints: the table, the container, ...) once per camera and
+then, each step, only the moving ones (static visuals made transparent, which TinyRenderer skips),
+keeping the nearer of the two depths per pixel, the static side on ties as in the full render where
+static bodies are drawn first. The frame is bit for bit the full render (tests/test_sim_fast.py
+compares them along scripted episodes); the table fills most of the view, so this halves the
+cost. The static image is rendered again whenever a static body has moved (the spoon task's snatch
+moves its stand) or a body was added. Cameras whose image is not needed (blacked out) are not
+rendered at all.
 """
 
 from __future__ import annotations
@@ -61,12 +73,38 @@ def _matrices(spec: CameraSpec, width: int, height: int) -> tuple[list[float], l
     return view, proj
 
 
-class CameraRig:
-    """Renders the configured cameras of one pybullet client."""
+def _visuals(client: int, body: int) -> list[tuple[int, int, int, tuple]]:
+    """(body, link, shape index within the link, rgba) of every visual shape of `body`. Read these before
+    any changeVisualShape: after one, getVisualShapeData reports the last colour set on a link for all of
+    the link's shapes (the finger and its pad would both read orange)."""
+    out, count = [], {}
+    for v in p.getVisualShapeData(body, physicsClientId=client):
+        k = count.get((body, v[1]), 0)
+        count[(body, v[1])] = k + 1
+        out.append((body, v[1], k, tuple(v[7])))
+    return out
 
-    def __init__(self, client: int, config: CameraConfig = CameraConfig()):
+
+def _set_alpha(client: int, visuals, visible: bool) -> None:
+    for b, link, k, rgba in visuals:
+        color = list(rgba) if visible else [rgba[0], rgba[1], rgba[2], 0.0]
+        p.changeVisualShape(b, link, shapeIndex=k, rgbaColor=color, physicsClientId=client)
+
+
+class CameraRig:
+    """Renders the configured cameras of one pybullet client.
+
+    ``cache_static``: render the static bodies once and composite the moving ones over them (see the
+    module docstring); it applies to the TinyRenderer only."""
+
+    def __init__(self, client: int, config: CameraConfig = CameraConfig(), cache_static: bool = False):
         self.client = client
         self.config = config
+        self.cache_static = bool(cache_static) and config.renderer == "tiny"
+        self._static_key = None  # (bodies, static poses) the cached static frames were rendered at
+        self._static_frames: dict[str, Frame] = {}
+        self._static_vis: list = []
+        self._colors: dict[int, list] = {}  # body -> its visuals as built (see _visuals)
         if config.renderer not in ("tiny", "egl"):
             from consensus_cli.errors import ConsensusError
 
@@ -106,9 +144,62 @@ class CameraRig:
         segm = np.asarray(seg, dtype=np.int32).reshape(height, width) if segmentation else None
         return Frame(rgb, depth, segm)
 
-    def capture(self, segmentation: bool = False) -> dict[str, Frame]:
+    def capture(self, segmentation: bool = False, skip: tuple[str, ...] | set[str] = ()) -> dict[str, Frame]:
+        """One frame per camera. Cameras named in `skip` are not rendered: black image, background depth."""
         c = self.config
-        return {s.name: self.render(s, c.width, c.height, segmentation) for s in c.cameras}
+        specs = [s for s in c.cameras if s.name not in skip]
+        if self.cache_static and not segmentation and specs:
+            frames = self._capture_cached(specs)
+        else:
+            frames = {s.name: self.render(s, c.width, c.height, segmentation) for s in specs}
+        out = {}
+        for s in c.cameras:  # in the configured order
+            if s.name in frames:
+                out[s.name] = frames[s.name]
+            else:
+                out[s.name] = Frame(np.zeros((c.height, c.width, 3), np.uint8), np.ones((c.height, c.width), np.float32),
+                                    np.full((c.height, c.width), -1, np.int32) if segmentation else None)
+        return out
+
+    # --- static-scene cache -----------------------------------------------------------------------
+    def _scene(self) -> tuple[list[int], list[int]]:
+        """(static bodies, moving bodies) of the client now."""
+        c = self.client
+        static, moving = [], []
+        for i in range(p.getNumBodies(physicsClientId=c)):
+            b = p.getBodyUniqueId(i, physicsClientId=c)
+            fixed = p.getNumJoints(b, physicsClientId=c) == 0 and p.getDynamicsInfo(b, -1, physicsClientId=c)[0] == 0.0
+            (static if fixed else moving).append(b)
+        return static, moving
+
+    def _capture_cached(self, specs) -> dict[str, Frame]:
+        c, cfg = self.client, self.config
+        static, moving = self._scene()
+        key = (tuple(static), tuple(moving),
+               tuple(p.getBasePositionAndOrientation(b, physicsClientId=c) for b in static))
+        if key != self._static_key or any(s.name not in self._static_frames for s in specs):
+            for b in static + moving:
+                if b not in self._colors:
+                    self._colors[b] = _visuals(c, b)
+            self._static_vis = [v for b in static for v in self._colors[b]]
+            moving_vis = [v for b in moving for v in self._colors[b]]
+            _set_alpha(c, moving_vis, False)
+            try:
+                self._static_frames = {s.name: self.render(s, cfg.width, cfg.height) for s in cfg.cameras}
+            finally:
+                _set_alpha(c, moving_vis, True)
+            self._static_key = key
+        _set_alpha(c, self._static_vis, False)
+        try:
+            dyn = {s.name: self.render(s, cfg.width, cfg.height) for s in specs}
+        finally:
+            _set_alpha(c, self._static_vis, True)
+        out = {}
+        for name, d in dyn.items():
+            st = self._static_frames[name]
+            nearer = d.depth < st.depth  # ties go to the static body, drawn first in the full render
+            out[name] = Frame(np.where(nearer[..., None], d.rgb, st.rgb), np.where(nearer, d.depth, st.depth))
+        return out
 
     def points(self, name: str, depth: np.ndarray) -> np.ndarray:
         """World-frame points (N, 3) of one depth image, before cropping; background pixels dropped."""

@@ -12,11 +12,19 @@ used; every random draw comes from generators derived from the episode seed:
 Control runs at 10 Hz: each ``step`` takes an absolute TCP pose (position + 6-D rotation, the first
 two columns of the rotation matrix) and a gripper command in [0, 1] (0 = open, 1 = closed), then
 runs 24 physics steps at 240 Hz while the controller interpolates the pose (robot.py).
+
+Speed: the robot's base and shoulder no longer touch the table (``SimConfig.robot_table_contact``, a
+permanent contact that cost a third of the physics), and the sensors skip work whose result is known
+exactly (``cache_static_render``, ``skip_unloaded_pads``; blacked-out cameras are not rendered).
+``SimConfig.reference()`` turns all of that off again: the simulator as it was before, which
+tests/test_sim_fast.py compares against.
+``env.phase_s`` (None, or a dict the caller sets) accumulates seconds per phase of ``step``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -45,6 +53,17 @@ class SimConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     tactile: TactileConfig = field(default_factory=TactileConfig)
     render_size: tuple[int, int] = (240, 320)  # (H, W) of render()
+    # The UR5e's base and shoulder-pan link stand on the table top (their cylinders start at z = 0), which
+    # gave a permanent, penetrating contact that every solver iteration carried through the whole arm (a
+    # third of the step's time). A bolted base does not rub the table: off, those two links ignore the table.
+    robot_table_contact: bool = False
+    # Work skipped because its result is known exactly (bit-for-bit the same observations either way):
+    cache_static_render: bool = True  # cameras: static bodies rendered once, moving ones composited (cameras.py)
+    skip_unloaded_pads: bool = True  # tactile: no rays for a pad that carries no contact force (tactile.py)
+
+    def reference(self) -> "SimConfig":
+        """These settings with every speed-up off: the simulator as it was before them."""
+        return dataclasses.replace(self, **REFERENCE_SPEED_SETTINGS)
 
     @property
     def control_dt_s(self) -> float:
@@ -65,6 +84,10 @@ class SimConfig:
         shapes["pointcloud"] = (cam.num_points, 3)
         shapes["robot_state"] = (ROBOT_STATE_DIM,)
         return shapes
+
+
+# The SimConfig values of the simulator before the speed-ups (SimConfig.reference() applies them).
+REFERENCE_SPEED_SETTINGS = {"robot_table_contact": True, "cache_static_render": False, "skip_unloaded_pads": False}
 
 
 def split_overrides(task_label: str, config: Any, sim: "SimConfig | None", renderer: str | None,
@@ -160,6 +183,7 @@ class ManipulationEnv(gym.Env):
         self.episode_seed: int | None = None
         self.flags: dict[str, bool] = {}
         self._last_frames = None
+        self.phase_s: dict[str, float] | None = None  # set to {} to time step()'s phases (bench.py)
 
     # --- world ----------------------------------------------------------------------------------
     def _build_world(self, layout: Any, start_tcp: tuple | None) -> None:
@@ -177,6 +201,9 @@ class ManipulationEnv(gym.Env):
         p.changeDynamics(self.table_uid, -1, lateralFriction=0.8, physicsClientId=c)
         self.task.build(c, layout)
         self.robot = rb.Robot(c, s.robot)
+        if not s.robot_table_contact:
+            for link in (-1, self.robot.arm_joints[0]):  # the base and the shoulder-pan link
+                p.setCollisionFilterPair(self.robot.uid, self.table_uid, link, -1, 0, physicsClientId=c)
         pos, R = self.task.home_pose(layout)
         seed_q = np.array(rb.HOME_SEED_JOINTS)
         if start_tcp is not None:  # (pos, rot6d[, seed joints]): start where a previous execution ended
@@ -187,8 +214,8 @@ class ManipulationEnv(gym.Env):
                 seed_q = np.asarray(start_tcp[2], dtype=np.float64)
         q = self.robot.reset_to_pose(pos, R, seed_q)
         self.robot._drive_arm(q)
-        self.tactile = TactileSensor(self.robot, s.tactile)
-        self.cameras = CameraRig(c, s.camera)
+        self.tactile = TactileSensor(self.robot, s.tactile, skip_unloaded=s.skip_unloaded_pads)
+        self.cameras = CameraRig(c, s.camera, cache_static=s.cache_static_render)
         for _ in range(s.settle_steps):
             p.stepSimulation(physicsClientId=c)
 
@@ -225,10 +252,13 @@ class ManipulationEnv(gym.Env):
         lo, hi = self.action_space.low.astype(np.float64), self.action_space.high.astype(np.float64)
         pos = np.clip(a[:3], lo[:3], hi[:3])
         R = rb.matrix_from_rot6d(a[3:9])  # None (keep orientation) when degenerate
-        self.robot.control_step(pos, R, float(np.clip(a[9], 0.0, 1.0)), self.sim.physics_steps)
+        self.robot.control_step(pos, R, float(np.clip(a[9], 0.0, 1.0)), self.sim.physics_steps, self.phase_s)
         self.steps += 1
         obs = self._observe()
+        t0 = time.perf_counter() if self.phase_s is not None else 0.0
         info = self._info()
+        if self.phase_s is not None:
+            self._add_phase("evaluate", t0)
         reward = 1.0 if info["success"] else 0.0
         terminated = bool(info["success"])
         truncated = bool(self.steps >= self.max_steps and not terminated)
@@ -246,15 +276,27 @@ class ManipulationEnv(gym.Env):
         self.client = None
 
     # --- observations ---------------------------------------------------------------------------
+    def _add_phase(self, name: str, t0: float) -> float:
+        t = time.perf_counter()
+        self.phase_s[name] = self.phase_s.get(name, 0.0) + (t - t0)
+        return t
+
     def _observe(self) -> dict[str, np.ndarray]:
-        frames = self.cameras.capture()
+        timed = self.phase_s is not None
+        t = time.perf_counter() if timed else 0.0
+        frames = self.cameras.capture(skip=self.blacked_out)  # a blacked-out camera is black: not rendered
         self._last_frames = frames
+        t = self._add_phase("cameras", t) if timed else t
         obs: dict[str, np.ndarray] = {}
         for name, f in frames.items():
             obs[name] = np.zeros_like(f.rgb) if name in self.blacked_out else f.rgb
         obs.update(self.tactile.read())
+        t = self._add_phase("tactile", t) if timed else t
         obs["pointcloud"] = self.cameras.pointcloud(frames, self.sensor_rng, exclude=tuple(self.blacked_out))
+        t = self._add_phase("pointcloud", t) if timed else t
         obs["robot_state"] = self.robot.state_vector()
+        if timed:
+            self._add_phase("state", t)
         return obs
 
     def finger_contacts(self) -> list[set[int]]:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import os
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -451,8 +452,12 @@ class Robot:
         n = max(1, int(math.ceil(max(dist / c.ik_waypoint_m, angle / 0.05))))
         return [(p0 + delta * (k / n), slerp_matrix(R0, R1, k / n)) for k in range(1, n + 1)]
 
-    def control_step(self, pos: np.ndarray, R: np.ndarray | None, gripper_cmd: float, physics_steps: int) -> None:
-        """One control period: interpolate to the commanded pose, IK at each waypoint, step physics."""
+    def control_step(self, pos: np.ndarray, R: np.ndarray | None, gripper_cmd: float, physics_steps: int,
+                     phase_s: dict | None = None) -> None:
+        """One control period: interpolate to the commanded pose, IK at each waypoint, step physics.
+        With `phase_s` (a dict) it adds the seconds spent in physics and in IK to its "physics" and "ik"."""
+        clock = time.perf_counter if phase_s is not None else None
+        t_ik = t_phys = 0.0
         waypoints = self.plan_waypoints(pos, R)
         waypoints = waypoints[: physics_steps]
         self.gripper_cmd = float(np.clip(gripper_cmd, 0.0, 1.0))
@@ -461,8 +466,17 @@ class Robot:
         n = len(waypoints)
         base, extra = divmod(physics_steps, n)
         for k, (wp, wR) in enumerate(waypoints):
+            t0 = clock() if clock else 0.0
             q = self.solve_ik(wp, wR, q)
             self._drive_arm(q)
+            t1 = clock() if clock else 0.0
             for _ in range(base + (1 if k < extra else 0)):
                 p.stepSimulation(physicsClientId=self.client)
+            if clock:
+                t2 = clock()
+                t_ik += t1 - t0
+                t_phys += t2 - t1
         self.target_pos, self.target_rot = waypoints[-1]
+        if phase_s is not None:
+            phase_s["ik"] = phase_s.get("ik", 0.0) + t_ik
+            phase_s["physics"] = phase_s.get("physics", 0.0) + t_phys

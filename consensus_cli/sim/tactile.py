@@ -7,7 +7,10 @@ in their own collision group, which the rays mask out, so a ray only sees object
 proximity is ``1 - d / ray_length_m`` (d = distance of the hit from the face), i.e. 1 for surface
 flush with the pad and 0 beyond the ray; multiplying by the pad's measured normal force
 (``min(F / full_scale_force_n, 1)``) turns proximity into pressure. Without contact force the pad
-reads exactly zero, so an open gripper in free space reads all zeros.
+reads exactly zero, so an open gripper in free space reads all zeros. The force is therefore read
+first and only the pads that carry some cast their rays (``skip_unloaded``, on by default): an
+unloaded pad's zeros are exact either way, and most control steps touch nothing. The rays of the
+loaded pads go in one ``rayTestBatch``; each ray's result does not depend on the others in the batch.
 
 The pad shape: 12 rows along the finger (row 0 nearest the palm, row 11 nearest the fingertip) by
 32 columns across the finger (along the tool y axis), 2 mm pitch, i.e. 24 x 64 mm. A 16 mm cylinder
@@ -36,9 +39,10 @@ class TactileConfig:
 class TactileSensor:
     """Both pads of one robot. :meth:`read` returns ``{"tactile_left": (12,32), "tactile_right": ...}``."""
 
-    def __init__(self, robot: "rb.Robot", config: TactileConfig = TactileConfig()):
+    def __init__(self, robot: "rb.Robot", config: TactileConfig = TactileConfig(), skip_unloaded: bool = False):
         self.robot = robot
         self.config = config
+        self.skip_unloaded = bool(skip_unloaded)
         c = config
         rows = (np.arange(c.rows) - (c.rows - 1) / 2) * c.pitch_m
         cols = (np.arange(c.cols) - (c.cols - 1) / 2) * c.pitch_m
@@ -60,9 +64,16 @@ class TactileSensor:
 
     def read(self) -> dict[str, np.ndarray]:
         c = self.config
+        forces = self.pad_forces()
+        names = ("tactile_left", "tactile_right")
+        pads = [k for k in range(2) if forces[k] != 0.0 or not self.skip_unloaded]
+        out = {name: np.zeros((c.rows, c.cols), np.float32) for name in names}
+        if not pads:
+            return out
         froms, tos = [], []
-        for link, (start, end) in zip(self.robot.finger_links, self._local):
-            pos, R = self.robot.link_pose(link)
+        for k in pads:
+            start, end = self._local[k]
+            pos, R = self.robot.link_pose(self.robot.finger_links[k])
             froms.append(start @ R.T + pos)
             tos.append(end @ R.T + pos)
         hits = p.rayTestBatch(
@@ -72,10 +83,8 @@ class TactileSensor:
         frac = np.array([h[2] if h[0] >= 0 and h[0] != self.robot.uid else 1.0 for h in hits], dtype=np.float64)
         total = self._inside + c.ray_length_m
         dist = frac * total - self._inside  # from the pad face, negative = inside the finger
-        prox = np.clip(1.0 - dist / c.ray_length_m, 0.0, 1.0).reshape(2, c.rows, c.cols)
-        forces = self.pad_forces()
-        out = {}
-        for k, name in enumerate(("tactile_left", "tactile_right")):
+        prox = np.clip(1.0 - dist / c.ray_length_m, 0.0, 1.0).reshape(len(pads), c.rows, c.cols)
+        for i, k in enumerate(pads):
             scale = min(forces[k] / c.full_scale_force_n, 1.0)
-            out[name] = (prox[k] * scale).astype(np.float32)
+            out[names[k]] = (prox[i] * scale).astype(np.float32)
         return out

@@ -278,9 +278,11 @@ class SpoonReorientationEnv(TaskEnv):
 
     @classmethod
     def default_sim(cls) -> SimConfig:
-        # coupled fingers, a force-controlled grip for the pivot, pads that feel a light squeeze
+        # coupled fingers, a force-controlled grip for the pivot, pads that feel a light squeeze. The pivot
+        # keeps the arm's old table contact: without it the arm tracks ~2 mm differently and the scripted
+        # expert's success on seeds 1000-1099 fell from 100/100 to 93/100 (sim/bench.py's module docstring).
         return SimConfig(robot=rb.RobotConfig(coupled_fingers=True, grip_force_min_n=0.15),
-                         tactile=TactileConfig(full_scale_force_n=2.0))
+                         tactile=TactileConfig(full_scale_force_n=2.0), robot_table_contact=True)
 
 
 class SpoonExpert(CartesianScript):
