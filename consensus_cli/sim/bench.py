@@ -3,15 +3,17 @@
 What made the simulator faster (measured on the shared 2-core machine, reference and current timed
 interleaved in one process by :func:`compare_env_speed`; the reference is ``SimConfig.reference()``):
 
-- physics (24 steps at 240 Hz x 150 solver iterations, ~10 ms of a ~22 ms step): the UR5e's base and
-  shoulder stood on the table in a permanent contact that every solver iteration carried through the
-  arm; without it (``robot_table_contact=False``) the step is ~1.3x faster. The arm then tracks up to
-  ~2 mm differently. Scripted success on seeds 1000-1099: marker 100/100, puzzle 100/100, but spoon
-  93/100 (100/100 with the contact), so the spoon task keeps it. Not taken: fewer solver iterations
-  while the hand is 2 cm from everything (the hand is that close most of the time: ~1.0x), 160 Hz or
-  120 Hz physics (1.5-1.8x, but 120 Hz lost a marker episode and both change the spoon's pivot).
-- cameras (~7.5 ms -> ~3.5 ms): static bodies rendered once, moving ones composited; exact.
-- tactile (~3 ms -> ~1.5 ms on the marker task): no rays for a pad without contact force; exact.
+- physics (24 steps at 240 Hz x 150 solver iterations, ~10 ms of the step, unchanged in kind): the UR5e's
+  base and shoulder stood on the table in a permanent contact that every solver iteration carried
+  through the arm; without it (``robot_table_contact=False``) physics took 9.2 instead of 10.2 ms per
+  step (502 marker steps, interleaved; single runs vary by +-20% on this machine). The arm then tracks
+  up to ~2 mm differently. Scripted success on seeds 1000-1099: marker 100/100, puzzle 100/100, but
+  spoon 93/100 (100/100 with the contact), so the spoon task keeps it. Not taken: fewer solver
+  iterations while the hand is 2 cm from everything (it is that close most of the time: no gain),
+  160 Hz or 120 Hz physics (1.5-1.8x, but 120 Hz lost a marker episode and both change the spoon's
+  pivot in an open-loop replay).
+- cameras (8.0 ms -> 3.3 ms): static bodies rendered once, moving ones composited; exact.
+- tactile (3.8 ms -> 1.7 ms on the marker task): no rays for a pad without contact force; exact.
 """
 
 from __future__ import annotations
