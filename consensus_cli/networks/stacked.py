@@ -122,12 +122,6 @@ class _ResBlock:
             [b.residual_conv for b in blocks])
         self.channels = blocks[0].out_channels
 
-    def film(self, g: list[Tensor]) -> tuple[Tensor, Tensor]:
-        """(1 + scale, bias), each (G, rows, 1, C), from every member's conditioning rows g[m] (rows, gdim)."""
-        sb = torch.stack([b.cond_encoder(gm) for b, gm in zip(self.members, g)])  # (G, rows, 2C)
-        scale, bias = sb.unsqueeze(2).chunk(2, dim=-1)
-        return 1 + scale, bias
-
     def __call__(self, x: Tensor, film: tuple[Tensor, Tensor]) -> Tensor:
         h = torch.addcmul(film[1], self.block1(x), film[0])  # h = (1 + scale) * h + bias
         h = self.block2(h)
@@ -160,6 +154,14 @@ class StackedUnet1D:
                    for lvl in zipped("up_modules")]
         self.final_block = _Block([u.final_conv[0] for u in unets])
         self.final_conv = _Conv([u.final_conv[1] for u in unets])
+        # per member: every residual block's FiLM Linear, output rows side by side (block order of _res_blocks)
+        self.film_weights = []
+        for m in range(self.size):
+            layers = [blk.members[m].cond_encoder for blk in self._res_blocks()]
+            if not all(isinstance(enc[0], nn.Mish) and isinstance(enc[1], nn.Linear) for enc in layers):
+                raise ValueError("StackedUnet1D expects FiLM encoders Mish -> Linear, as ConditionalUnet1D builds them")
+            self.film_weights.append((torch.cat([enc[1].weight.detach() for enc in layers]),
+                                      torch.cat([enc[1].bias.detach() for enc in layers])))
 
     def _res_blocks(self) -> list[_ResBlock]:
         return [b for lvl in self.down for b in lvl[:2]] + self.mid + [b for lvl in self.up for b in lvl[:2]]
@@ -168,21 +170,25 @@ class StackedUnet1D:
     def film_tables(self, steps: Sequence[int], conds: Sequence[Tensor]) -> dict[int, list[tuple[Tensor, Tensor]]]:
         """{k: [(1 + scale, bias) per residual block, each (G, B, 1, C)]} for every step k of ``steps``.
 
-        g = [step_embedding(k), e_m] as in ConditionalUnet1D.forward, for all S steps and B samples in one
-        batch per block and member: the FiLM work of a whole chunk in a handful of matmuls."""
+        g = [step_embedding(k), e_m] as in ConditionalUnet1D.forward, for all S steps and B samples at once.
+        Every block's FiLM is Linear(Mish(g)) of the same g, so a member's blocks share one Mish and one
+        matmul with their Linear weights side by side: the FiLM work of a whole chunk in 2 G calls."""
         if len(conds) != self.size:
             raise ValueError(f"{len(conds)} conditionings for {self.size} stacked U-Nets")
         steps = [int(k) for k in steps]
         S, B = len(steps), conds[0].shape[0]
         ks = torch.tensor(steps, device=conds[0].device)
-        g = []
-        for u, c in zip(self.unets, conds):
+        sb = []
+        for u, c, (w, b) in zip(self.unets, conds, self.film_weights):
             step = u.step_encoder(ks).to(c.dtype)  # (S, step_dim)
-            g.append(torch.cat([step[:, None].expand(S, B, -1), c[None].expand(S, B, -1)], -1).reshape(S * B, -1))
-        per_block = []
+            g = torch.cat([step[:, None].expand(S, B, -1), c[None].expand(S, B, -1)], -1).reshape(S * B, -1)
+            sb.append(F.linear(F.mish(g), w, b))  # (S*B, sum of 2 C over blocks)
+        sb = torch.stack(sb).view(self.size, S, B, 1, -1)
+        per_block, at = [], 0
         for blk in self._res_blocks():
-            scale, bias = blk.film(g)  # (G, S*B, 1, C)
-            per_block.append((scale.view(self.size, S, B, 1, -1), bias.view(self.size, S, B, 1, -1)))
+            C = blk.channels
+            per_block.append((1 + sb[..., at:at + C], sb[..., at + C:at + 2 * C]))
+            at += 2 * C
         return {k: [(sc[:, s], bi[:, s]) for sc, bi in per_block] for s, k in enumerate(steps)}
 
     @torch.no_grad()
