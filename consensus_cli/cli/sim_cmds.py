@@ -89,7 +89,11 @@ def rollout(
                                            "reposition, tactile-noise:0.1, camera-noise:0.05"),
     video: Optional[Path] = typer.Option(None, "--video", help="write an mp4 of the first --video-episodes episodes"),
     video_episodes: int = typer.Option(1, "--video-episodes"),
-    workers: int = typer.Option(1, "--workers", "-j"),
+    workers: int = typer.Option(1, "--workers", "-j",
+                                help="envs stepped in lockstep, each in its own process, with the policy's chunks "
+                                     "batched across them (same per-seed results as 1, the serial reference); "
+                                     "the scripted expert runs whole episodes in that many processes; "
+                                     "-p reposition always runs serially"),
     out: Path = typer.Option(Path("results.json"), "--out", "-o", help="results JSON (summary and per episode)"),
 ) -> None:
     """Evaluate a policy in simulation: success rate (95% Wilson CI), completion time, sub-task rates."""

@@ -6,9 +6,17 @@
   numeric entries, e.g. consensus weights, are recorded per step in the episode result).
 - Seeds: episode i runs seed ``seed + i``. Evaluation seeds must not overlap the seeds the training
   data came from: :func:`check_seed_overlap` refuses when they are known.
-- Parallel: ``workers > 1`` runs episodes in spawned processes (each builds its own env and its own
-  copy of the policy, from ``policy_factory`` when given); results are ordered by seed and equal to
-  a serial run. ``reposition`` couples consecutive episodes, so it always runs serially.
+- Serial (``workers=1``, the reference): :func:`run_episode`, one episode after another.
+- Lockstep (``workers > 1``, policies with ``act_many`` / ``new_episode`` such as the composed policy):
+  ``workers`` env processes step their simulators together while this process holds the one policy and
+  samples the chunks of all of them in batched calls (:mod:`consensus_cli.evaluation.lockstep`).
+  Per-seed results are bitwise equal to the serial run's: every chunk, serial or lockstep, is sampled
+  in a batch of exactly ``lockstep.POLICY_BATCH`` rows (padded) with ``lockstep.POLICY_THREADS``
+  torch threads, so its arithmetic does not depend on which episodes share the call.
+- Pool (``workers > 1``, other policies, e.g. the scripted expert that needs the env itself): episodes
+  in spawned processes, each with its own env and its own copy of the policy (from ``policy_factory``
+  when given); results are ordered by seed and equal to a serial run.
+- ``reposition`` couples consecutive episodes, so it always runs serially.
 - Metrics: success rate with a 95% Wilson interval, mean completion time with failures counted as
   the time limit, and sub-task rates.
 """
@@ -147,32 +155,66 @@ def _numeric(v) -> Any:
     return None
 
 
-def run_episode(env, policy, seed: int, *, record_frames: bool = False, options: dict | None = None):
-    """One episode; returns (EpisodeResult, frames or None)."""
+def record_policy_info(policy_info: dict[str, list], last_info) -> None:
+    """Append the numeric entries of a policy's ``last_info`` to the per-step record."""
+    if isinstance(last_info, dict):
+        for k, v in last_info.items():
+            nv = _numeric(v)
+            if nv is not None:
+                policy_info.setdefault(k, []).append(nv)
+
+
+def check_policy_keys(keys, obs_keys) -> None:
+    """Refuse an env that lacks observation keys the policy reads."""
+    missing = [k for k in (keys or ()) if k not in obs_keys]
+    if missing:
+        raise ConsensusError(
+            f"the policy needs observation keys {missing} that this env does not provide (it has {sorted(obs_keys)}): "
+            "evaluate it on the task it was trained on"
+        )
+
+
+def episode_result(env, seed: int, steps: int, info: dict, error: str | None,
+                   policy_info: dict[str, list] | None = None) -> EpisodeResult:
+    """The EpisodeResult of an episode that ended after `steps` steps with `info` (its last step's)."""
+    base = env.unwrapped
+    success = bool(info.get("success", False)) and error is None
+    limit = base.max_steps * base.sim.control_dt_s
+    return EpisodeResult(
+        seed=int(seed), success=success,
+        completion_time_s=float(info["sim_time_s"]) if success else float(limit), steps=steps,
+        subtasks={k: bool(info.get(k, False)) for k in getattr(base.task, "subtask_keys", SUBTASK_KEYS)},
+        events=list(info.get("perturbation_events", [])), policy_info=dict(policy_info or {}), error=error,
+    )
+
+
+def run_episode(env, policy, seed: int, *, record_frames: bool = False, options: dict | None = None,
+                batch: int | None = None):
+    """One episode; returns (EpisodeResult, frames or None).
+
+    A policy with ``act_many`` (the composed policy) samples its chunks in a batch of ``batch`` rows
+    (default ``lockstep.POLICY_BATCH``; the other rows are throwaway copies), as lockstep runs do, so
+    the two give bitwise equal episodes; ``batch=1`` is the plain ``policy.act``."""
+    from consensus_cli.evaluation.lockstep import POLICY_BATCH, act_padded, supports_lockstep
+
     if hasattr(policy, "attach_env"):
         policy.attach_env(env)
     obs, info = env.reset(seed=seed, options=options)
     policy.reset()
     keys = getattr(policy, "obs_keys", None)
-    missing = [k for k in (keys or ()) if k not in obs]
-    if missing:
-        raise ConsensusError(
-            f"the policy needs observation keys {missing} that this env does not provide (it has {sorted(obs)}): "
-            "evaluate it on the task it was trained on"
-        )
+    check_policy_keys(keys, obs)
+    batch = POLICY_BATCH if batch is None else int(batch)
+    padded = batch > 1 and supports_lockstep(policy)
     frames = [compose_video_frame(env, obs)] if record_frames else None
     policy_info: dict[str, list] = {}
-    base = env.unwrapped
     steps, error = 0, None
     while True:
         pobs = {k: obs[k] for k in keys if k in obs} if keys else obs
-        action = np.asarray(policy.act(pobs), dtype=np.float32).reshape(-1)
-        li = getattr(policy, "last_info", None)
-        if isinstance(li, dict):
-            for k, v in li.items():
-                nv = _numeric(v)
-                if nv is not None:
-                    policy_info.setdefault(k, []).append(nv)
+        if padded:
+            action = act_padded(policy, [policy.state], [pobs], batch)[0]
+        else:
+            action = np.asarray(policy.act(pobs), dtype=np.float32).reshape(-1)
+        record_policy_info(policy_info, getattr(policy, "last_info", None))
         try:
             obs, _, term, trunc, info = env.step(action)
         except ConsensusError as e:  # a bad action ends the episode as a failure
@@ -182,15 +224,7 @@ def run_episode(env, policy, seed: int, *, record_frames: bool = False, options:
             frames.append(compose_video_frame(env, obs))
         if term or trunc:
             break
-    success = bool(info.get("success", False)) and error is None
-    limit = base.max_steps * base.sim.control_dt_s
-    result = EpisodeResult(
-        seed=int(seed), success=success,
-        completion_time_s=float(info["sim_time_s"]) if success else float(limit), steps=steps,
-        subtasks={k: bool(info.get(k, False)) for k in getattr(base.task, "subtask_keys", SUBTASK_KEYS)},
-        events=list(info.get("perturbation_events", [])), policy_info=policy_info, error=error,
-    )
-    return result, frames
+    return episode_result(env, seed, steps, info, error, policy_info), frames
 
 
 def compose_video_frame(env, obs: dict) -> np.ndarray:
@@ -206,26 +240,47 @@ def compose_video_frame(env, obs: dict) -> np.ndarray:
     return np.concatenate([third, col], axis=1)
 
 
-# --- worker processes ---------------------------------------------------------------------------
+# --- pool worker processes (policies without act_many; the pre-lockstep path) --------------------------
 _W: dict = {}
 
 
-def _worker_init(task: str, env_kwargs: dict, perturbations: list[str], policy, policy_factory) -> None:
+def _worker_init(task: str, env_kwargs: dict, perturbations: list[str], policy, policy_factory, batch: int) -> None:
     import torch
 
     from consensus_cli.sim import make_env
 
-    torch.set_num_threads(1)  # one episode per process at batch 1: threads would only oversubscribe the cores
+    torch.set_num_threads(1)  # one episode per process: threads would only oversubscribe the cores
     from consensus_cli.sim.perturbations import apply_perturbations
 
     _W["env"] = apply_perturbations(make_env(task, **env_kwargs), perturbations)
     _W["policy"] = policy_factory() if policy_factory is not None else policy
+    _W["batch"] = batch
 
 
 def _worker_run(args) -> tuple[dict, list | None]:
     seed, record = args
-    res, frames = run_episode(_W["env"], _W["policy"], seed, record_frames=record)
+    res, frames = run_episode(_W["env"], _W["policy"], seed, record_frames=record, batch=_W["batch"])
     return res, frames
+
+
+def pool_rollouts(policy, policy_factory, *, task: str, jobs: list[tuple[int, bool]], perturbations: list[str],
+                  workers: int, env_kwargs: dict, progress=None, batch: int | None = None):
+    """Episodes in `workers` spawned processes, each running whole episodes with its own env and policy copy
+    (``batch=1``: chunks at batch 1, as before lockstep evaluation). Returns (results in job order, frames)."""
+    from consensus_cli.evaluation.lockstep import POLICY_BATCH
+
+    results, videos = [], []
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(min(workers, len(jobs)), initializer=_worker_init,
+                  initargs=(task, env_kwargs, perturbations, policy if policy_factory is None else None, policy_factory,
+                            POLICY_BATCH if batch is None else batch)) as pool:
+        for res, frames in pool.imap(_worker_run, jobs, chunksize=1):
+            results.append(res)
+            if frames:
+                videos.append(frames)
+            if progress:
+                progress(res)
+    return results, videos
 
 
 def run_rollouts(
@@ -241,12 +296,17 @@ def run_rollouts(
     train_seeds=None,
     video_episodes: int = 0,
     progress: Callable[[EpisodeResult], None] | None = None,
+    engine: str = "auto",
 ) -> tuple[RolloutSummary, list[list[np.ndarray]]]:
     """Run `episodes` episodes on seeds seed..seed+episodes-1; returns (summary, video frames per episode).
 
+    ``workers=1`` runs them one after another (the reference); ``workers > 1`` runs `workers` envs in
+    lockstep with batched policy calls when the policy has ``act_many`` (same per-seed results as
+    serial), else whole episodes in a pool of processes (``engine="pool"`` forces the pool).
     `video_episodes` first episodes keep their frames. `train_seeds` (range / list / (start, stop))
     are refused as evaluation seeds.
     """
+    from consensus_cli.evaluation.lockstep import lockstep_rollouts, policy_threads, supports_lockstep
     from consensus_cli.sim import canonical_task, make_env
     from consensus_cli.sim.perturbations import apply_perturbations, parse_perturbations
 
@@ -256,6 +316,8 @@ def run_rollouts(
         raise ConsensusError(f"--episodes must be >= 1, got {episodes}")
     if workers < 1:
         raise ConsensusError(f"--workers must be >= 1, got {workers}")
+    if engine not in ("auto", "pool"):
+        raise ConsensusError(f"engine must be 'auto' or 'pool', got {engine!r}")
     task = canonical_task(task)
     perts = parse_perturbations(list(perturbations))
     spec_strs = [str(pz) for pz in perts]
@@ -269,28 +331,32 @@ def run_rollouts(
     videos: list[list[np.ndarray]] = []
     probe = make_env(task, **env_kwargs)
     time_limit = probe.max_steps * probe.sim.control_dt_s
+    pol = None
+    if workers == 1 or engine == "auto":
+        pol = policy_factory() if policy_factory is not None else policy
     if workers == 1:
         env = apply_perturbations(probe, spec_strs)
-        pol = policy_factory() if policy_factory is not None else policy
-        for s, rec in jobs:
-            res, frames = run_episode(env, pol, s, record_frames=rec)
-            results.append(res)
-            if frames:
-                videos.append(frames)
-            if progress:
-                progress(res)
-        env.close()
+        try:
+            with policy_threads(pol):
+                for s, rec in jobs:
+                    res, frames = run_episode(env, pol, s, record_frames=rec)
+                    results.append(res)
+                    if frames:
+                        videos.append(frames)
+                    if progress:
+                        progress(res)
+        finally:
+            env.close()
+    elif engine == "auto" and supports_lockstep(pol):
+        probe.close()
+        results, by_seed = lockstep_rollouts(pol, task=task, seeds=seeds, perturbations=spec_strs, workers=workers,
+                                             env_kwargs=env_kwargs, record={s for s, rec in jobs if rec},
+                                             progress=progress)
+        videos = [by_seed[s] for s, rec in jobs if rec and by_seed.get(s)]
     else:
         probe.close()
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(min(workers, len(jobs)), initializer=_worker_init,
-                      initargs=(task, env_kwargs, spec_strs, policy if policy_factory is None else None, policy_factory)) as pool:
-            for res, frames in pool.imap(_worker_run, jobs, chunksize=1):
-                results.append(res)
-                if frames:
-                    videos.append(frames)
-                if progress:
-                    progress(res)
+        results, videos = pool_rollouts(policy, policy_factory, task=task, jobs=jobs, perturbations=spec_strs,
+                                        workers=workers, env_kwargs=env_kwargs, progress=progress)
     results.sort(key=lambda r: r.seed)
     return RolloutSummary(task, results, time_limit, spec_strs, seeds), videos
 
