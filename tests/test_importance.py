@@ -44,3 +44,19 @@ def test_importance_is_zero_for_a_modality_the_policy_gives_no_weight(marker_exp
     means = {m: np.nanmean([v for v in (swapped["pre_contact"][m], swapped["post_contact"][m]) if v is not None])
              for m in ("rgb", "tactile")}
     assert means["tactile"] > 0 and means["rgb"] == 0.0
+
+
+def test_importance_lockstep_rows_equal_serial(marker_experts):
+    """workers=2: two envs in worker processes, chunks batched; every episode's rows are the same bits."""
+    from consensus_cli.policy.composed import SilenceGate
+
+    d, paths = marker_experts
+    experts = [load_expert(paths["rgb"]), load_expert(paths["tactile"])]
+    cfg = ImportanceConfig(noise_sigma=0.1, episodes=3, seed=5100, draws=2, stride=3, max_steps=7)
+    for name, gate in (("plain", None), ("gated", SilenceGate())):  # with the gate: one call per modality
+        write_manifest(d / f"{name}.json", experts, weights=[0.5, 0.5], gate=gate)
+        one = run_importance(d / f"{name}.json", cfg=cfg, out_dir=d / f"{name}1", workers=1)
+        two = run_importance(d / f"{name}.json", cfg=cfg, out_dir=d / f"{name}2", workers=2)
+        csv1 = (d / f"{name}1" / "importance.csv").read_text()
+        assert csv1 == (d / f"{name}2" / "importance.csv").read_text() and one == two
+        assert len(csv1.splitlines()) == 1 + 3 * 3 and len({r.split(",")[0] for r in csv1.splitlines()[1:]}) == 3

@@ -29,6 +29,8 @@ def importance_cmd(
     stride: int = typer.Option(1, help="Evaluate every N control steps."),
     max_steps: int = typer.Option(0, "--max-steps", help="Stop each episode after N control steps (0: whole episodes)."),
     out_dir: Path = typer.Option(Path("imp"), "--out", help="Folder for importance.csv, .png and .json."),
+    workers: int = typer.Option(1, "--workers", "-j", help="Envs stepped in lockstep in worker processes, chunks "
+                                                           "batched across them (same rows as 1)."),
 ):
     from rich.progress import Progress
 
@@ -39,7 +41,7 @@ def importance_cmd(
                            stride=stride, max_steps=max_steps)
     with Progress(console=console, transient=True) as prog:
         bar = prog.add_task("importance", total=episodes)
-        summary = run_importance(policy, task=task, cfg=cfg, out_dir=out_dir,
+        summary = run_importance(policy, task=task, cfg=cfg, out_dir=out_dir, workers=workers,
                                  progress=lambda ep, ok: prog.update(bar, advance=1))
     fmt = lambda d: ", ".join(f"{k} {v:.4f}" if v is not None else f"{k} -" for k, v in d.items())
     out.print(f"wrote {out_dir}/importance.csv, importance.png, importance.json")

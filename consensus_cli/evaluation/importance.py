@@ -7,6 +7,17 @@ same sampler noise, and measure the normalized L2 distance to the unperturbed ch
 
 smoothed over time with an EMA:  S_m(t) = alpha I_m(t) + (1 - alpha) S_m(t - 1),  alpha = 0.1.
 The router's consensus weights at each step are recorded beside it, and the first fingertip contact marked.
+
+One step's chunks go in one batched ``predict_chunk`` call: the unperturbed chunk and every (modality, draw)
+perturbation as rows of one batch, each row with its own generator seeded alike (the same sampler noise).
+With the silence gate, which reads the perturbed inputs back, the unperturbed chunk and each modality's
+draws get calls of their own, so no row's gate sees another row's round trip through the normalizer.
+The perturbation noise of an episode comes from its own generator (seeded with the episode's seed), so
+an episode's rows do not depend on the episodes run before it or beside it.
+
+``workers > 1`` runs that many envs in lockstep (:mod:`consensus_cli.evaluation.lockstep`): the workers
+step the simulators in parallel, the actions' chunks are sampled in batched calls, and every episode's rows
+equal those of ``workers=1`` bit for bit.
 """
 
 from __future__ import annotations
@@ -14,11 +25,13 @@ from __future__ import annotations
 import csv
 import io
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.errors import ConsensusError
@@ -53,73 +66,146 @@ def perturbed_modalities(policy: ComposedPolicy) -> list[str]:
     return sorted({modality_of_key(k) for k in policy.obs_keys if k != ROBOT_STATE_KEY and modality_of_key(k)})
 
 
-def chunk_importance(policy: ComposedPolicy, history: dict[str, np.ndarray], modality: str, sigma: float,
-                     draws: int, noise_seed: int, pert_gen: torch.Generator, base=None) -> tuple[float, object]:
-    """I_m for one observation history; returns (importance, the unperturbed ChunkResult)."""
-    gen = lambda: torch.Generator().manual_seed(noise_seed)  # the same sampler noise for every chunk
-    base = base or policy.predict_chunk(history, generator=gen())
-    a = policy.action_normalizer.normalize(torch.from_numpy(base.actions))
-    dists = []
-    for _ in range(draws):
-        def transform(key, x):
-            if modality_of_key(key) != modality:
+def chunk_importance(policy: ComposedPolicy, history: dict[str, np.ndarray], modalities: Sequence[str], sigma: float,
+                     draws: int, noise_seed: int, pert_gen: torch.Generator) -> tuple[dict[str, float], np.ndarray]:
+    """I_m for one observation history {key: (n_obs, ...)}, every modality in `modalities`; returns
+    ({modality: importance}, the unperturbed chunk's consensus weights per expert)."""
+    owners: list[str | None] = [None] + [m for m in modalities for _ in range(draws)]  # row r perturbs owners[r]
+    if policy.gate is None:
+        calls = [list(range(len(owners)))]
+    else:
+        calls = [[0]] + [[r for r, o in enumerate(owners) if o == m] for m in modalities]
+    actions: dict[int, Tensor] = {}
+    weights = None
+    for rows in calls:
+        mine = [owners[r] for r in rows]
+
+        def transform(key: str, x: Tensor, mine=mine) -> Tensor:
+            hit = [b for b, m in enumerate(mine) if m is not None and m == modality_of_key(key)]
+            if not hit:
                 return x
-            return x + sigma * torch.randn(x.shape, generator=pert_gen, dtype=x.dtype)
-        pert = policy.predict_chunk(history, generator=gen(), transform=transform)
-        ap = policy.action_normalizer.normalize(torch.from_numpy(pert.actions))
-        dists.append(float((ap - a).norm() / np.sqrt(a.numel())))
-    return float(np.mean(dists)), base
+            x = x.clone()
+            for b in hit:  # row by row from the episode's generator: the same draws in any batch
+                x[b] = x[b] + sigma * torch.randn(x.shape[1:], generator=pert_gen, dtype=x.dtype)
+            return x
+
+        batch = {k: np.repeat(v[None], len(rows), axis=0) for k, v in history.items()}
+        res = policy.predict_chunk(batch, generator=[torch.Generator().manual_seed(noise_seed) for _ in rows],
+                                   transform=transform)
+        a = policy.action_normalizer.normalize(torch.from_numpy(res.actions))
+        for b, r in enumerate(rows):
+            actions[r] = a[b]
+        if rows[0] == 0:
+            weights = res.weights[0]
+    base = actions[0]
+    imp = {}
+    for m in modalities:
+        d = [float((actions[r] - base).norm() / np.sqrt(base.numel())) for r, o in enumerate(owners) if o == m]
+        imp[m] = float(np.mean(d))
+    return imp, weights
+
+
+@dataclass
+class _Episode:
+    index: int
+    seed: int
+    state: object
+    pert_gen: torch.Generator
+    obs: dict
+    info: dict
+    hist: list = field(default_factory=list)
+    ema: dict = field(default_factory=dict)
+    t: int = 0
 
 
 def run_importance(policy_path: str | os.PathLike, *, task: str | None = None, cfg: ImportanceConfig | None = None,
-                   out_dir: str | os.PathLike = "imp", progress=None) -> dict:
-    """Roll the policy out and record per-step, per-modality importance; writes CSV, PNG and JSON."""
-    from consensus_cli.evaluation.rollout import check_seed_overlap
-    from consensus_cli.sim import canonical_task, make_env
+                   out_dir: str | os.PathLike = "imp", progress=None, workers: int = 1) -> dict:
+    """Roll the policy out and record per-step, per-modality importance; writes CSV, PNG and JSON.
+
+    ``workers > 1``: that many envs in lockstep worker processes (the same rows as ``workers=1``)."""
+    from consensus_cli.evaluation.lockstep import EnvWorkers, LocalEnvs, act_padded, policy_threads
+    from consensus_cli.evaluation.rollout import check_policy_keys, check_seed_overlap
+    from consensus_cli.sim import canonical_task
 
     cfg = cfg or ImportanceConfig()
     cfg.check()
+    if workers < 1:
+        raise ConsensusError(f"--workers must be >= 1, got {workers}")
     policy = load_policy(policy_path)
     task = canonical_task(task or policy.task or "")
     check_seed_overlap(range(cfg.seed, cfg.seed + cfg.episodes), policy.train_seeds)
     mods = perturbed_modalities(policy)
     if not mods:
         raise ConsensusError(f"policy '{policy_path}' reads no modality besides robot state: nothing to perturb")
-    env = make_env(task)
-    pert_gen = torch.Generator().manual_seed(cfg.seed)
+    n = min(workers, cfg.episodes)
+    pending = list(range(cfg.episodes))
     rows: list[dict] = []
     n_obs = policy.n_obs_steps
-    for ep in range(cfg.episodes):
-        seed = cfg.seed + ep
-        obs, info = env.reset(seed=seed)
-        policy.reset(seed=seed)
-        hist: list[dict] = []
-        ema = {m: None for m in mods}
-        t, done = 0, False
-        while not done and (cfg.max_steps == 0 or t < cfg.max_steps):
-            o = {k: obs[k] for k in policy.obs_keys if k in obs}
-            hist = (hist or [o] * (n_obs - 1))[-(n_obs - 1):] + [o] if n_obs > 1 else [o]
-            if t % cfg.stride == 0:
-                history = {k: np.stack([h[k] for h in hist]) for k in o}
-                base = None
-                row = {"episode": ep, "seed": seed, "step": t, "sim_time_s": float(info.get("sim_time_s", 0.0)),
-                       "in_contact": bool(info.get("in_contact", False))}
-                for m in mods:
-                    imp, base = chunk_importance(policy, history, m, cfg.noise_sigma, cfg.draws, seed * 1000 + t,
-                                                 pert_gen, base)
-                    ema[m] = imp if ema[m] is None else cfg.ema_alpha * imp + (1 - cfg.ema_alpha) * ema[m]
-                    row[f"importance_{m}"] = imp
-                    row[f"ema_{m}"] = ema[m]
-                for name, w in zip(policy.modalities, base.weights[0]):
-                    row[f"weight_{name}"] = float(w)
-                rows.append(row)
-            action = policy.act(o)
-            obs, _, term, trunc, info = env.step(action)
-            done = term or trunc
-            t += 1
-        if progress:
-            progress(ep, bool(info.get("success", False)))
-    env.close()
+    Envs = LocalEnvs if n == 1 else EnvWorkers
+    with policy_threads(policy), Envs(n, task, {}, (), policy.obs_keys) as envs:
+        slots: list[_Episode | None] = [None] * n
+
+        def start(i: int) -> None:
+            if not pending:
+                slots[i] = None
+                return
+            ep = pending.pop(0)
+            seed = cfg.seed + ep
+            envs.send(i, "reset", seed)
+            slots[i] = _Episode(ep, seed, policy.new_episode(seed), torch.Generator().manual_seed(seed), {}, {},
+                                ema={m: None for m in mods})
+
+        def started(i: int) -> None:
+            if slots[i] is not None:
+                r = envs.recv(i)
+                check_policy_keys(policy.obs_keys, r["obs_keys"])
+                slots[i].obs, slots[i].info = r["obs"], r["info"]
+
+        for i in range(n):
+            start(i)
+        for i in range(n):
+            started(i)
+        while any(s is not None for s in slots):
+            live = [i for i, s in enumerate(slots) if s is not None]
+            for i in live:
+                e = slots[i]
+                o = e.obs
+                e.hist = (e.hist or [o] * (n_obs - 1))[-(n_obs - 1):] + [o] if n_obs > 1 else [o]
+                if e.t % cfg.stride == 0:
+                    history = {k: np.stack([h[k] for h in e.hist]) for k in o}
+                    row = {"episode": e.index, "seed": e.seed, "step": e.t,
+                           "sim_time_s": float(e.info.get("sim_time_s", 0.0)),
+                           "in_contact": bool(e.info.get("in_contact", False))}
+                    imps, weights = chunk_importance(policy, history, mods, cfg.noise_sigma, cfg.draws,
+                                                     e.seed * 1000 + e.t, e.pert_gen)
+                    for m in mods:
+                        imp = imps[m]
+                        e.ema[m] = imp if e.ema[m] is None else cfg.ema_alpha * imp + (1 - cfg.ema_alpha) * e.ema[m]
+                        row[f"importance_{m}"] = imp
+                        row[f"ema_{m}"] = e.ema[m]
+                    for name, w in zip(policy.modalities, weights):
+                        row[f"weight_{name}"] = float(w)
+                    rows.append(row)
+            actions = act_padded(policy, [slots[i].state for i in live], [slots[i].obs for i in live])
+            for i, a in zip(live, actions):
+                envs.send(i, "step", a)
+            ended = []
+            for i in live:
+                r = envs.recv(i)
+                e = slots[i]
+                e.t += 1
+                e.info = r["info"]
+                if r["done"] or (cfg.max_steps and e.t >= cfg.max_steps):
+                    if progress:
+                        progress(e.index, bool(e.info.get("success", False)))
+                    ended.append(i)
+                else:
+                    e.obs = r["obs"]
+            for i in ended:
+                start(i)
+            for i in ended:
+                started(i)
+    rows.sort(key=lambda r: (r["episode"], r["step"]))
     summary = summarize(rows, mods, policy.modalities)
     summary.update({"policy": str(policy_path), "task": task, "config": cfg.__dict__, "modalities": mods})
     out_dir = Path(out_dir)
