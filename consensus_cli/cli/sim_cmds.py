@@ -91,7 +91,8 @@ def rollout(
     video_episodes: int = typer.Option(1, "--video-episodes"),
     workers: int = typer.Option(1, "--workers", "-j",
                                 help="envs stepped in lockstep, each in its own process, with the policy's chunks "
-                                     "batched across them (same per-seed results as 1, the serial reference); "
+                                     "batched across them (same per-seed results as 1, the serial reference; more envs than "
+                                     "cores, e.g. 4 on 2, keep the cores busy while chunks are sampled); "
                                      "the scripted expert runs whole episodes in that many processes; "
                                      "-p reposition always runs serially"),
     out: Path = typer.Option(Path("results.json"), "--out", "-o", help="results JSON (summary and per episode)"),
