@@ -8,13 +8,16 @@ from typing import List, Optional
 import typer
 
 from consensus_cli.cli.common import DEFAULT_DATA, console, guarded, next_step, out, parse_csv
+from consensus_cli.cli.train_cmds import TORCHRUN_HELP
+from consensus_cli.devices import DEVICE_HELP, PRECISION_HELP
 from consensus_cli.errors import ConsensusError
 from consensus_cli.training.trainer import TrainConfig
 
 
 def register(app: typer.Typer) -> None:
     app.command("compose", help="Bind expert files into a manifest with manual weights or a (learned) router.")(guarded(compose_cmd))
-    app.command("train", help="Train several modality experts and their router jointly on the composed loss.")(guarded(train_cmd))
+    app.command("train", help="Train several modality experts and their router jointly on the composed loss. "
+                + TORCHRUN_HELP)(guarded(train_cmd))
 
 
 def _sampler(sampler: str, steps: int, eta: float):
@@ -61,7 +64,8 @@ def compose_cmd(
     batch_size: int = typer.Option(32, "--batch-size"),
     lr: float = typer.Option(1e-3, help="Router learning rate."),
     seed: int = typer.Option(0),
-    device: str = typer.Option("cpu"),
+    device: str = typer.Option("auto", "--device", help="--router learned: where the router trains: " + DEVICE_HELP),
+    precision: str = typer.Option("fp32", "--precision", help="--router learned: " + PRECISION_HELP),
     quiet: bool = typer.Option(False, "--quiet"),
 ):
     from consensus_cli.policy.composed import SilenceGate, check_prior
@@ -71,6 +75,9 @@ def compose_cmd(
 
     if (weights is None) == (router is None):
         raise ConsensusError("give exactly one of --weights (e.g. 0.5,0.5 or equal) and --router (learned or a file)")
+    if router == "learned":  # the device first: a missing GPU is one line before any file is read
+        tcfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, precision=precision)
+        tcfg.check()
     for flag, value in (("--camera-dropout", camera_dropout), ("--tactile-noise", tactile_noise)):
         if value and router != "learned":
             raise ConsensusError(f"{flag} is a router-training option: use it with --router learned")
@@ -101,7 +108,6 @@ def compose_cmd(
         from consensus_cli.training.train_composed import train_router
 
         router_path = out_path.with_suffix(".router.st")
-        tcfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device)
         files, r, result = train_router(experts, data, router_path, variant=variant, train_cfg=tcfg,
                                         console=console, show_progress=not quiet, camera_dropout=camera_dropout,
                                         tactile_noise=tactile_noise,
@@ -149,7 +155,10 @@ def train_cmd(
     lr: float = typer.Option(3e-4),
     seed: int = typer.Option(0),
     noise_draws: int = typer.Option(1, "--noise-draws", help="(noise, step) draws per window, each observation encoded once."),
-    device: str = typer.Option("cpu"),
+    device: str = typer.Option("auto", "--device", help=DEVICE_HELP + " Under torchrun each process takes its own GPU."),
+    precision: str = typer.Option("fp32", "--precision", help=PRECISION_HELP),
+    resume: bool = typer.Option(False, "--resume", help="Continue from <out-dir>/train.state (saved during "
+                                "training) with more --steps, also under torchrun."),
     sampler: str = typer.Option("ddim"),
     sampler_steps: int = typer.Option(16, "--sampler-steps"),
     eta: float = typer.Option(0.0, "--eta", help="ddim stochasticity: 0 deterministic, 1 ancestral."),
@@ -173,20 +182,25 @@ def train_cmd(
     quiet: bool = typer.Option(False, "--quiet"),
 ):
     from consensus_cli.policy.composed import SilenceGate
+    from consensus_cli.training import distributed
     from consensus_cli.training.train_composed import train_joint
 
     gate = SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera)
     if steps is None and epochs is None:
         steps = 600
     tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
-                       noise_draws=noise_draws)
-    manifest, result = train_joint(data, parse_csv(modalities), out_dir, router=router, variant=variant,
-                                   expert_loss_weight=expert_loss_weight, size=size, num_subpolicies=subpolicies,
-                                   views=views, train_cfg=tcfg, sampler=_sampler(sampler, sampler_steps, eta),
-                                   console=console, show_progress=not quiet,
-                                   init=parse_csv(init) if init is not None else None,
-                                   state_fields=parse_csv(state_fields) or None, gate=gate,
-                                   camera_dropout=camera_dropout, tactile_noise=tactile_noise)
+                       precision=precision, noise_draws=noise_draws)
+    with distributed.session():
+        manifest, result = train_joint(data, parse_csv(modalities), out_dir, router=router, variant=variant,
+                                       expert_loss_weight=expert_loss_weight, size=size, num_subpolicies=subpolicies,
+                                       views=views, train_cfg=tcfg, sampler=_sampler(sampler, sampler_steps, eta),
+                                       console=console, show_progress=not quiet,
+                                       init=parse_csv(init) if init is not None else None,
+                                       state_fields=parse_csv(state_fields) or None, gate=gate,
+                                       camera_dropout=camera_dropout, tactile_noise=tactile_noise, resume=resume)
+        world = distributed.current_world()
+    if not world.is_main:
+        return  # rank 0 wrote the files and reports them
     out.print(f"wrote {out_dir}/: one .st per expert, {'policy.router.st, ' if router == 'learned' else ''}{manifest.name} "
               f"({result.steps} steps, val loss {result.val_loss:.4f})")
     next_step(f"consensus rollout {manifest}")

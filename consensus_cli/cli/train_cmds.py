@@ -8,11 +8,17 @@ from typing import Optional
 import typer
 
 from consensus_cli.cli.common import DEFAULT_DATA, console, guarded, next_step, out, parse_csv
+from consensus_cli.devices import DEVICE_HELP, PRECISION_HELP
 from consensus_cli.training.trainer import TrainConfig
+
+TORCHRUN_HELP = ("Several GPUs or machines: run it under torchrun (data parallel, --batch-size is the global batch), "
+                 "e.g. torchrun --nproc-per-node 4 -m consensus_cli train-expert ...; several machines: add torchrun's "
+                 "--nnodes N --node-rank I --rdzv-endpoint HOST:PORT on each (docs/gpu-and-clusters.md).")
 
 
 def register(app: typer.Typer) -> None:
-    app.command("train-expert", help="Train one modality expert (K diffusion sub-policies) into a .st file.")(guarded(train_expert_cmd))
+    app.command("train-expert", help="Train one modality expert (K diffusion sub-policies) into a .st file. "
+                + TORCHRUN_HELP)(guarded(train_expert_cmd))
     app.command("inspect", help="Show an expert file, router file, manifest or dataset as a table.")(guarded(inspect_cmd))
 
 
@@ -39,27 +45,35 @@ def train_expert_cmd(
                                         "training window, its level drawn from U(0, SIGMA): a sensor's noise floor, so "
                                         "noise is not read as touch; 0: off. Extension."),
     seed: int = typer.Option(0),
-    device: str = typer.Option("cpu", help="cpu or cuda."),
-    resume: bool = typer.Option(False, "--resume", help="Continue from <out>.state (saved during training)."),
+    device: str = typer.Option("auto", "--device", help=DEVICE_HELP + " Under torchrun each process takes its own GPU."),
+    precision: str = typer.Option("fp32", "--precision", help=PRECISION_HELP),
+    resume: bool = typer.Option(False, "--resume", help="Continue from <out>.state (saved during training), also under torchrun."),
     action_stats: Optional[Path] = typer.Option(None, "--action-stats", help="Dataset or expert whose action normalization to use (to compose experts trained on different data)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ):
+    from consensus_cli.training import distributed
     from consensus_cli.training.train_expert import train_expert
 
     out_path = out_path or Path(f"{modality.replace('+', '_')}.st")
     if steps is None and epochs is None:
         steps = 600
     tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
-                       noise_draws=noise_draws)
-    expert, result = train_expert(data, modality, out_path, size=size, num_subpolicies=subpolicies, views=views,
-                                  fusion=fusion, obs_keys=parse_csv(obs_keys) or None,
-                                  state_fields=parse_csv(state_fields) or None, train_cfg=tcfg,
-                                  camera_dropout=camera_dropout, tactile_noise=tactile_noise,
-                                  action_stats=action_stats, resume=resume, console=console, show_progress=not quiet)
+                       precision=precision, noise_draws=noise_draws)
+    with distributed.session():
+        expert, result = train_expert(data, modality, out_path, size=size, num_subpolicies=subpolicies, views=views,
+                                      fusion=fusion, obs_keys=parse_csv(obs_keys) or None,
+                                      state_fields=parse_csv(state_fields) or None, train_cfg=tcfg,
+                                      camera_dropout=camera_dropout, tactile_noise=tactile_noise,
+                                      action_stats=action_stats, resume=resume, console=console, show_progress=not quiet)
+        world = distributed.current_world()
+    if not world.is_main:
+        return  # rank 0 wrote the file and reports it
     from consensus_cli.networks import count_parameters
     val = "-" if result.val_loss is None else f"{result.val_loss:.4f}"
     out.print(f"wrote {out_path}: {modality} expert, K={len(expert.subpolicies)}, {count_parameters(expert):,} parameters, "
-              f"{result.steps} steps, train loss {result.train_loss:.4f}, val loss {val}, {result.samples_per_s:.0f} samples/s")
+              f"{result.steps} steps, train loss {result.train_loss:.4f}, val loss {val}, {result.samples_per_s:.0f} samples/s"
+              f" on {tcfg.device}" + (f" x {world.size} processes" if world.distributed else "")
+              + ("" if tcfg.precision == "fp32" else f" ({tcfg.precision})"))
     state = Path(str(out_path) + ".state")
     if state.is_file():
         out.print(f"kept {state} ({state.stat().st_size / 2**20:.0f} MiB): the optimizer state, to train on with "

@@ -35,7 +35,8 @@ from consensus_cli.policy.manifest import check_compatible, write_manifest
 from consensus_cli.policy.router import Router, save_router
 from consensus_cli.training.train_expert import (load_splits, options_set, select_obs_keys, split_modality_spec,
                                                  training_provenance)
-from consensus_cli.training.trainer import TrainConfig, Trainer, TrainResult, seeded_init
+from consensus_cli.training.distributed import is_main_process
+from consensus_cli.training.trainer import Shard, TrainConfig, Trainer, TrainResult, seeded_init, training_draws
 
 
 class Consensus(nn.Module):
@@ -53,12 +54,14 @@ class Consensus(nn.Module):
         if gate is not None:
             gate.check_experts(experts)
 
-    def losses(self, obs: dict, actions: torch.Tensor, gen: torch.Generator, draws: int = 1):
+    def losses(self, obs: dict, actions: torch.Tensor, gen: torch.Generator, draws: int = 1, shard: Shard | None = None):
         """(L_composed, [sum_j L_ij per expert], mean consensus weight per expert).
 
         draws > 1: every window noised `draws` times, its observation encoded once (as `ModalityExpert.loss`).
+        shard: under data parallelism, this rank's rows of the global batch (the noise is the global batch's).
         """
-        noise, k, a_k = self.experts[0].schedule.training_draws(self.experts[0].normalize_actions(actions), gen, draws)
+        noise, k, a_k = training_draws(self.experts[0].schedule, self.experts[0].normalize_actions(actions), gen, draws,
+                                       shard)
         eps_ij, embeddings = [], []
         for e in self.experts:
             conds = [c.repeat(draws, 1) for c in e.conditions(e.normalize_obs(obs))]
@@ -98,6 +101,7 @@ def train_router(expert_paths: Sequence[str | os.PathLike], data: str | os.PathL
     sees what one blacked-out camera does to the experts; with ``tactile_noise``: the pads of training windows
     get noise up to that level, as train-expert's, so the router sees what a noise floor does to them)."""
     tcfg = train_cfg or TrainConfig(steps=300)
+    tcfg.check()  # resolves the device the experts load onto
     experts = [load_expert(p, tcfg.device) for p in expert_paths]
     router, result = fit_router(experts, data, router_out, variant=variant, train_cfg=tcfg, console=console,
                                 show_progress=show_progress, hidden=hidden, prior=prior, prior_strength=prior_strength,
@@ -112,6 +116,7 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
                camera_dropout: float = 0.0, tactile_noise: float = 0.0) -> tuple[Router, TrainResult]:
     """`train_router` on experts already loaded."""
     tcfg = train_cfg or TrainConfig(steps=300)
+    tcfg.check()
     check_prior(prior, prior_strength)
     check_compatible(list(experts) + ([prior] if prior is not None else []))
     keys = sorted({k for ef in experts for k in ef.expert.obs_keys if k != ROBOT_STATE_KEY})
@@ -141,7 +146,7 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
         for e in model.experts:
             e.eval()  # frozen experts: centre crops, no dropout of any kind
         obs = augment_training(batch["obs"], cameras, camera_dropout, pads, tactile_noise) if m.training else batch["obs"]
-        composed, _, w = model.losses(obs, batch["action"], gen, draws=tcfg.noise_draws)
+        composed, _, w = model.losses(obs, batch["action"], gen, draws=tcfg.noise_draws, shard=batch.get("shard"))
         return composed, {"weights": [round(float(x), 4) for x in w]}
 
     trainer = Trainer(holder, loss_fn, splits.train, splits.valid, tcfg, label=f"router ({variant})",
@@ -152,7 +157,8 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
     result.extra["weight_spread"] = spread
     extra = {} if prior is None else {"prior": prior.path.name, "prior_sha256": prior.sha256, "prior_strength": prior_strength}
     extra.update(options_set(**gate_options(gate), camera_dropout=camera_dropout, tactile_noise=tactile_noise))
-    save_router(router_out, ema_holder.router, experts, training_provenance(splits, tcfg, result, weight_spread=spread, **extra))
+    if is_main_process():
+        save_router(router_out, ema_holder.router, experts, training_provenance(splits, tcfg, result, weight_spread=spread, **extra))
     return ema_holder.router, result
 
 
@@ -197,6 +203,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     data/augment.py). ``resume``: continue from the state
     saved in ``out_dir/train.state`` by an interrupted run of the same training."""
     tcfg = train_cfg or TrainConfig()
+    tcfg.check()  # the device first: a missing GPU is one line before any data is read
     if router not in ("learned", "equal"):
         raise ConsensusError(f"--router must be 'learned' or 'equal' for joint training, got '{router}'")
     if expert_loss_weight < 0:
@@ -241,13 +248,16 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
 
     def loss_fn(m, batch, gen):
         obs = augment_training(batch["obs"], cameras, camera_dropout, pads, tactile_noise) if m.training else batch["obs"]
-        composed, own, w = m.losses(obs, batch["action"], gen, draws=tcfg.noise_draws)
+        composed, own, w = m.losses(obs, batch["action"], gen, draws=tcfg.noise_draws, shard=batch.get("shard"))
         total = composed + expert_loss_weight * sum(own)
         return total, {"composed": round(float(composed.detach()), 5), "weights": [round(float(x), 4) for x in w]}
 
     trainer = Trainer(model, loss_fn, splits.train, splits.valid, tcfg, label=f"joint {'+'.join(names)}",
                       console=console, show_progress=show_progress)
     ema_model, result = trainer.fit(state_path=out_dir / "train.state", resume=resume)
+    manifest = out_dir / "policy.json"
+    if not is_main_process():  # under torchrun, rank 0 alone writes
+        return manifest, result
     out_dir.mkdir(parents=True, exist_ok=True)
     extra = {"init": [{"path": ef.path.name, "sha256": ef.sha256} for ef in starts]} if starts else {}
     extra.update(options_set(noise_draws=tcfg.noise_draws, **gate_options(gate),
@@ -259,7 +269,6 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
         p = out_dir / f"{m}.st"
         save_expert(p, e, prov)
         files.append(ExpertFile(expert=e, path=p, sha256=sha256_file(p), provenance=prov))
-    manifest = out_dir / "policy.json"
     if r is not None:
         rp = out_dir / "policy.router.st"
         save_router(rp, ema_model.router, files, prov)

@@ -9,6 +9,8 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+import torch
+import torch.nn.functional as F
 from rich.console import Console
 
 from consensus_cli.data.augment import augment_training, augmented_keys
@@ -22,7 +24,8 @@ from consensus_cli.policy.config import ExpertConfig
 from consensus_cli.policy.expert import ModalityExpert
 from consensus_cli.policy.expert_file import save_expert
 from consensus_cli.policy.modalities import get_modality
-from consensus_cli.training.trainer import TrainConfig, Trainer, TrainResult, seeded_init
+from consensus_cli.training.distributed import is_main_process
+from consensus_cli.training.trainer import TrainConfig, Trainer, TrainResult, seeded_init, training_draws
 
 
 def split_modality_spec(spec: str) -> tuple[str, list[str] | None]:
@@ -114,8 +117,21 @@ def expert_loss(model: ModalityExpert, batch: dict, gen, draws: int = 1, camera_
     obs = batch["obs"]
     if model.training:
         obs = augment_training(obs, cameras, camera_dropout, pads, tactile_noise)
-    total, per = model.loss(obs, batch["action"], gen, draws=draws)
+    shard = batch.get("shard")
+    if shard is None:
+        total, per = model.loss(obs, batch["action"], gen, draws=draws)
+    else:
+        total, per = sharded_expert_loss(model, obs, batch["action"], gen, draws, shard)
     return total, {"subpolicy_losses": [round(float(x), 5) for x in per]}
+
+
+def sharded_expert_loss(model: ModalityExpert, obs: dict, actions: torch.Tensor, gen, draws: int, shard):
+    """ModalityExpert.loss on this rank's rows of a global batch: the noise and steps are those one process
+    draws for the whole batch (trainer.training_draws), so that the ranks together train as one process."""
+    noise, k, a_k = training_draws(model.schedule, model.normalize_actions(actions), gen, draws, shard)
+    conds = model.conditions(model.normalize_obs(obs))
+    per = torch.stack([F.mse_loss(sp(a_k, k, c.repeat(draws, 1)), noise) for sp, c in zip(model.subpolicies, conds)])
+    return per.sum(), per.detach()
 
 
 def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike, *, cfg: ExpertConfig | None = None,
@@ -131,6 +147,7 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
     highest level of the Gaussian noise added to the tactile pads of a training window (both data/augment.py).
     """
     train_cfg = train_cfg or TrainConfig()
+    train_cfg.check()  # the device first: a missing GPU is one line before any data is read
     if fusion == "none" and "+" in modality:
         raise ConsensusError(f"modality '{modality}' joins several modalities: pass --fusion concat or --fusion moe")
     if fusion != "none" and len(modality.split("+")) < 2:
@@ -159,5 +176,6 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
     extra = options_set(noise_draws=train_cfg.noise_draws, camera_dropout=camera_dropout, tactile_noise=tactile_noise)
     provenance = training_provenance(splits, train_cfg, result, **extra,
                                      epochs=round(result.steps * train_cfg.batch_size / max(1, len(splits.train)), 2))
-    save_expert(out, ema_expert, provenance)
+    if is_main_process():  # under torchrun, rank 0 alone writes
+        save_expert(out, ema_expert, provenance)
     return ema_expert, result

@@ -2,6 +2,15 @@
 with linear warm-up, an EMA of the weights, validation on mask/valid, a rich progress bar, and
 resumable state saved as safetensors (never pickled).
 
+Devices: `device` is resolved by consensus_cli/devices.py (auto, cpu, cuda[:N], mps); `precision` bf16 / fp16 runs
+the forward pass under torch.autocast on a GPU (fp16 with a torch.amp.GradScaler). On the CPU batches are
+gathered on a helper thread, as always (a CPU run is byte-identical to one before devices existed); on a GPU a
+torch.utils.data.DataLoader gathers them in worker processes into pinned memory (`loader_workers`).
+
+Data parallel: under torchrun with WORLD_SIZE > 1 (training/distributed.py) every rank draws the same global
+batch and trains on its rows of it, inside DistributedDataParallel; the loss is weighted so that the averaged
+gradient is the one-process gradient; rank 0 alone writes the resumable state.
+
 EMA decay (Diffusion Policy's schedule): decay_t = min(1 - (1 + t)^(-power), max_decay).
 """
 
@@ -23,9 +32,11 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from torch import Tensor, nn
 
 from consensus_cli.data.sampler import WindowSampler
+from consensus_cli.devices import resolve_precision
 from consensus_cli.errors import ConsensusError
 from consensus_cli.policy.checkpoint import TRAIN_STATE_KIND, load_tensors, save_tensors
 from consensus_cli.policy.expert import to_tensors
+from consensus_cli.training import distributed as ddp
 
 LossFn = Callable[[nn.Module, dict, torch.Generator], tuple[Tensor, dict]]
 
@@ -42,7 +53,9 @@ class TrainConfig:
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
     seed: int = 0
-    device: str = "cpu"
+    device: str = "cpu"  # auto, cpu, cuda, cuda:N, mps (resolved by check())
+    precision: str = "fp32"  # fp32, or on a GPU bf16 / fp16 autocast
+    loader_workers: int | None = None  # DataLoader worker processes; None: on a GPU a few, on the CPU none (thread)
     val_every: int = 0  # steps between validations (0: five times per run)
     val_max_samples: int = 256
     grad_clip: float = 1.0
@@ -64,10 +77,10 @@ class TrainConfig:
             raise ConsensusError(f"--batch-size must be >= 1, got {self.batch_size}")
         if self.noise_draws < 1:
             raise ConsensusError(f"--noise-draws must be >= 1, got {self.noise_draws}")
-        if self.device.startswith("cuda") and not torch.cuda.is_available():
-            raise ConsensusError("--device cuda was asked for but no CUDA device is available; use --device cpu")
-        if self.device not in ("cpu",) and not self.device.startswith("cuda"):
-            raise ConsensusError(f"unknown --device '{self.device}': use cpu or cuda")
+        if self.loader_workers is not None and self.loader_workers < 0:
+            raise ConsensusError(f"loader_workers must be >= 0, got {self.loader_workers}")
+        self.device = ddp.rank_device(self.device)  # 'auto' -> 'cpu' or 'cuda:0' (under torchrun: cuda:LOCAL_RANK)
+        resolve_precision(self.precision, self.device)
 
 
 @dataclass
@@ -125,11 +138,70 @@ def _flat_optimizer_state(opt: torch.optim.Optimizer, params: list[Tensor]) -> d
     return out
 
 
+def _to_param(p: Tensor, name: str, v: Tensor) -> Tensor:
+    """A saved optimizer tensor as torch's Optimizer.load_state_dict places it: the moments on the parameter's
+    device and dtype; AdamW's `step` stays a CPU float (what the non-capturable foreach path expects)."""
+    if name == "step":
+        return v.to(torch.float32)
+    return v.to(device=p.device, dtype=p.dtype) if v.is_floating_point() else v.to(p.device)
+
+
 def _load_optimizer_state(opt: torch.optim.Optimizer, params: list[Tensor], tensors: dict[str, Tensor]) -> None:
     for i, p in enumerate(params):
         st = {name.split(".", 2)[2]: v for name, v in tensors.items() if name.startswith(f"opt.{i}.")}
         if st:
-            opt.state[p] = st
+            opt.state[p] = {name: _to_param(p, name, v) for name, v in st.items()}
+
+
+@dataclass(frozen=True)
+class Shard:
+    """Under data parallelism: this rank's rows [start, stop) of a global batch of `size` windows."""
+    start: int
+    stop: int
+    size: int
+
+    def rows(self, draws: int, device) -> Tensor:
+        """Indices of this rank's rows among the draws * size rows of draws stacked draw after draw."""
+        return torch.cat([torch.arange(d * self.size + self.start, d * self.size + self.stop, device=device)
+                          for d in range(draws)])
+
+
+def training_draws(schedule, a0: Tensor, gen: torch.Generator, draws: int = 1, shard: Shard | None = None):
+    """(noise, k, a^k) as schedule.training_draws; with a shard, the draws of the whole global batch are made
+    (same generator, same order as one process) and this rank keeps its rows of them."""
+    if shard is None:
+        return schedule.training_draws(a0, gen, draws)
+    noise, k, _ = schedule.training_draws(a0.new_zeros((shard.size, *a0.shape[1:])), gen, draws)
+    rows = shard.rows(draws, noise.device)
+    noise, k = noise[rows], k[rows]
+    return noise, k, schedule.add_noise(a0.repeat(draws, *([1] * (a0.dim() - 1))), noise, k)
+
+
+class _LossModule(nn.Module):
+    """The model and its loss as one module, so that DistributedDataParallel's forward sees the loss computed."""
+
+    def __init__(self, model: nn.Module, loss_fn: LossFn):
+        super().__init__()
+        self.model, self.loss_fn = model, loss_fn
+
+    def forward(self, batch: dict, gen: torch.Generator):
+        return self.loss_fn(self.model, batch, gen)
+
+
+RANK_SEED_STRIDE = 1_000_003  # rank r > 0 seeds torch's global RNG (crops, augmentation) with seed + r * this
+
+
+class _Batches(torch.utils.data.Dataset):
+    """DataLoader items: (step, rows) -> (step, batch as CPU tensors), gathered in a worker process."""
+
+    def __init__(self, sampler: WindowSampler):
+        self.sampler = sampler
+
+    def __getitem__(self, item):
+        step, rows = item
+        b = self.sampler.batch(rows)
+        return step, {"obs": {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in b["obs"].items()},
+                      "action": torch.from_numpy(np.ascontiguousarray(b["action"]))}
 
 
 class Trainer:
@@ -137,6 +209,8 @@ class Trainer:
                  cfg: TrainConfig, label: str = "train", console: Console | None = None, show_progress: bool = True):
         cfg.check()
         self.model, self.loss_fn, self.train, self.valid, self.cfg = model, loss_fn, train, valid, cfg
+        self.device = torch.device(cfg.device)
+        self.precision = resolve_precision(cfg.precision, self.device)
         self.label, self.console, self.show_progress = label, console or Console(stderr=True), show_progress
         self.params = [p for p in model.parameters() if p.requires_grad]
         if not self.params:
@@ -144,6 +218,14 @@ class Trainer:
 
     def _batch(self, b: dict) -> dict:
         return {"obs": to_tensors(b["obs"], self.cfg.device), "action": torch.from_numpy(b["action"]).to(self.cfg.device)}
+
+    def _loader_workers(self, world: ddp.World) -> int:
+        if self.cfg.loader_workers is not None:
+            return self.cfg.loader_workers
+        if self.device.type == "cpu":
+            return 0  # the helper thread: CPU runs keep their batches and their bytes
+        local = int(os.environ.get("LOCAL_WORLD_SIZE", world.size if world.distributed else 1))
+        return max(1, min(4, (os.cpu_count() or 2) // max(1, local) - 1))
 
     @torch.no_grad()
     def validate(self, model: nn.Module) -> float | None:
@@ -157,7 +239,8 @@ class Trainer:
         total, count = 0.0, 0
         for i in range(0, n, self.cfg.batch_size):
             b = self._batch(self.valid.batch(idx[i:i + self.cfg.batch_size]))
-            loss, _ = self.loss_fn(model, b, gen)
+            with self.precision.autocast():
+                loss, _ = self.loss_fn(model, b, gen)
             total += float(loss) * len(idx[i:i + self.cfg.batch_size])
             count += len(idx[i:i + self.cfg.batch_size])
         model.train(was)
@@ -166,20 +249,33 @@ class Trainer:
     def fit(self, state_path: str | os.PathLike | None = None, resume: bool = False) -> tuple[nn.Module, TrainResult]:
         """Train; returns (EMA model, result). With resume, continue from state_path's saved state."""
         cfg = self.cfg
+        world = ddp.init_from_env(cfg.device)
         total = cfg.total_steps(len(self.train))
         warmup = max(1, min(cfg.warmup_steps, total // 10))
-        torch.manual_seed(cfg.seed)  # the image encoders' random crops draw from torch's RNG
-        rng = np.random.default_rng(cfg.seed)
-        gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed + 1)
+        # the image encoders' random crops draw from torch's RNG: rank 0 draws as one process would, other ranks
+        # from their own streams (their rows are other windows)
+        torch.manual_seed(cfg.seed + RANK_SEED_STRIDE * world.rank)
+        rng = np.random.default_rng(cfg.seed)  # the same on every rank: every rank draws the same global batch
+        gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed + 1)  # noise draws, made for the global batch
         self.model.to(cfg.device).train()
         opt = torch.optim.AdamW(self.params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay, foreach=True)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(warmup, total))
         ema = EMA(self.model, cfg.ema_power, cfg.ema_max_decay)
+        scaler = self.precision.grad_scaler()
         start, history = 0, []
         if resume:
-            start, history = self._restore(state_path, opt, sched, ema, rng, gen)
+            start, history = self._restore(state_path, opt, sched, ema, rng, gen, scaler, world)
             if start >= total:
                 raise ConsensusError(f"the saved run already did {start} steps (>= {total}); ask for more --steps to resume")
+        if world.distributed and min(cfg.batch_size, len(self.train)) < world.size:
+            raise ConsensusError(f"--batch-size {cfg.batch_size} is the global batch, split over {world.size} processes: "
+                                 f"give at least one window per process")
+        net = None
+        if world.distributed:
+            from torch.nn.parallel import DistributedDataParallel
+
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            net = DistributedDataParallel(_LossModule(self.model, self.loss_fn), device_ids=ids)
         val_every = cfg.val_every or max(1, total // 5)
         loss_ema, train_time, seen = None, 0.0, 0
         cols = [TextColumn(f"[bold]{self.label}"), BarColumn(), MofNCompleteColumn(),
@@ -188,68 +284,161 @@ class Trainer:
         val = None
         if not resume:
             history.append({"step": 0, "train_loss": None, "val_loss": self.validate(ema.model)})
-        with Progress(*cols, console=self.console, disable=not self.show_progress, transient=False) as prog:
+        show = self.show_progress and world.is_main
+        with Progress(*cols, console=self.console, disable=not show, transient=False) as prog:
             task = prog.add_task(self.label, total=total, completed=start, loss="-", val="-", sps="-")
             end = total if cfg.stop_after is None else min(total, start + cfg.stop_after)
-            # The next batch is gathered on a helper thread while this step runs (numpy's gather and the tensor
-            # copy release the GIL). Its indices are still drawn here, in step order, so the batches are those of
-            # a serial loop; the state saved for --resume is the generator's as it stood after this step's draw.
-            prefetch = ThreadPoolExecutor(1, thread_name_prefix="batch")
             draw = lambda: rng.choice(len(self.train), size=min(cfg.batch_size, len(self.train)), replace=False)
-            gather = lambda ix: self._batch(self.train.batch(ix))
-            upcoming = None
-            if start < end:
-                nxt = draw()
-                upcoming = (nxt, copy.deepcopy(rng.bit_generator.state), prefetch.submit(gather, nxt))
+            batches = self._batches(start, end, draw, rng, world)
             try:
                 for step in range(start, end):
                     t0 = time.perf_counter()
-                    idx, rng_state, pending = upcoming
-                    b = pending.result()
-                    if step + 1 < end:
-                        nxt = draw()
-                        upcoming = (nxt, copy.deepcopy(rng.bit_generator.state), prefetch.submit(gather, nxt))
-                    loss, logs = self.loss_fn(self.model, b, gen)
-                    if not torch.isfinite(loss):
-                        raise ConsensusError(f"training diverged at step {step} (loss {float(loss)}); lower --lr or check the data")
+                    idx, rng_state, b = next(batches)
+                    if net is None:
+                        with self.precision.autocast():
+                            loss, logs = self.loss_fn(self.model, b, gen)
+                        if not torch.isfinite(loss):
+                            raise ConsensusError(f"training diverged at step {step} (loss {float(loss)}); lower --lr or check the data")
+                    else:
+                        with self.precision.autocast():
+                            loss, logs = net(b, gen)
+                        shard = b["shard"]
+                        # each rank's loss is a mean over its rows; weighted by its share, DDP's average of the
+                        # gradients is the gradient of the mean over the global batch
+                        loss = loss * ((shard.stop - shard.start) * world.size / shard.size)
+                        mean = loss.detach().float().clone()
+                        torch.distributed.all_reduce(mean)
+                        mean /= world.size
+                        if not torch.isfinite(mean):  # every rank sees the same value, so all stop together
+                            raise ConsensusError(f"training diverged at step {step} (loss {float(mean)}); lower --lr or check the data")
                     opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    if cfg.grad_clip:
-                        nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
-                    opt.step()
+                    if scaler is None:
+                        loss.backward()
+                        if cfg.grad_clip:
+                            nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
+                        opt.step()
+                    else:
+                        scaler.scale(loss).backward()
+                        scaler.unscale_(opt)
+                        if cfg.grad_clip:
+                            nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
+                        scaler.step(opt)  # skipped where fp16 gradients overflowed
+                        scaler.update()
                     sched.step()
                     ema.update(self.model)
                     seen += len(idx)
                     train_time += time.perf_counter() - t0
-                    lv = float(loss.detach())
+                    lv = float(loss.detach()) if net is None else float(mean)
                     loss_ema = lv if loss_ema is None else 0.95 * loss_ema + 0.05 * lv
                     if (step + 1) % val_every == 0 or step + 1 in (total, end):
                         val = self.validate(ema.model)
                         history.append({"step": step + 1, "train_loss": loss_ema, "val_loss": val, **logs})
                         if state_path is not None:
-                            self._save(state_path, step + 1, opt, sched, ema, rng_state, gen, history)
+                            self._save(state_path, step + 1, opt, sched, ema, rng_state, gen, history, scaler, world)
                     sps = seen / max(train_time, 1e-9)
                     prog.update(task, advance=1, loss=f"{loss_ema:.4f}", val="-" if val is None else f"{val:.4f}",
                                 sps=f"{sps:.0f}")
             finally:
-                prefetch.shutdown(wait=True, cancel_futures=True)
+                batches.close()
         elapsed = max(train_time, 1e-9)  # optimisation only, validation excluded
         result = TrainResult(steps=end, train_loss=float(loss_ema), val_loss=val, history=history,
                              samples_per_s=seen / elapsed)
         return ema.model, result
 
+    def _batches(self, start: int, end: int, draw: Callable[[], np.ndarray], rng: np.random.Generator, world: ddp.World):
+        """(global indices, sampler state after their draw, this rank's batch on the device) for each step.
+
+        The indices are drawn here, in step order, so the batches are those of a serial loop; the state saved
+        for --resume is the generator's as it stood after that step's draw. Under data parallelism the batch
+        holds this rank's rows of the global batch and their Shard."""
+        if start >= end:
+            return
+        shard_of = lambda ix: None if not world.distributed else Shard(*world.rows(len(ix)), len(ix))
+        mine = lambda ix, sh: ix if sh is None else ix[sh.start:sh.stop]
+        workers = self._loader_workers(world)
+        if workers == 0:
+            # The next batch is gathered on a helper thread while this step runs (numpy's gather and the tensor
+            # copy release the GIL).
+            prefetch = ThreadPoolExecutor(1, thread_name_prefix="batch")
+            gather = lambda ix, sh: self._batch(self.train.batch(mine(ix, sh)))
+            try:
+                nxt = draw()
+                sh = shard_of(nxt)
+                upcoming = (nxt, copy.deepcopy(rng.bit_generator.state), sh, prefetch.submit(gather, nxt, sh))
+                for step in range(start, end):
+                    idx, rng_state, sh, pending = upcoming
+                    b = pending.result()
+                    if step + 1 < end:
+                        nxt = draw()
+                        shn = shard_of(nxt)
+                        upcoming = (nxt, copy.deepcopy(rng.bit_generator.state), shn, prefetch.submit(gather, nxt, shn))
+                    if sh is not None:
+                        b["shard"] = sh
+                    yield idx, rng_state, b
+            finally:
+                prefetch.shutdown(wait=True, cancel_futures=True)
+            return
+        # GPU: worker processes gather the batches into pinned memory, a few steps ahead; the indices are still
+        # drawn here (the DataLoader iterates its sampler in this process), in step order.
+        drawn: dict[int, tuple] = {}
+
+        def plan():
+            for step in range(start, end):
+                ix = draw()
+                sh = shard_of(ix)
+                drawn[step] = (ix, copy.deepcopy(rng.bit_generator.state), sh)
+                yield step, mine(ix, sh)
+
+        pin = self.device.type == "cuda"
+        loader = torch.utils.data.DataLoader(_Batches(self.train), sampler=plan(), batch_size=None, num_workers=workers,
+                                             pin_memory=pin, prefetch_factor=2,
+                                             generator=torch.Generator().manual_seed(self.cfg.seed))  # not torch's global RNG
+        it = iter(loader)
+        try:
+            for _ in range(start, end):
+                step, cpu = next(it)
+                idx, rng_state, sh = drawn.pop(step)
+                b = {"obs": {k: v.to(self.device, non_blocking=pin) for k, v in cpu["obs"].items()},
+                     "action": cpu["action"].to(self.device, non_blocking=pin)}
+                if sh is not None:
+                    b["shard"] = sh
+                yield idx, rng_state, b
+        finally:
+            del it
+
     # --- resumable state ----------------------------------------------------------------------------
-    def _save(self, path, step, opt, sched, ema, rng_state, gen, history) -> None:
+    def _rng_states(self) -> dict[str, Tensor]:
+        out = {"torch_global": torch.get_rng_state()}
+        if self.device.type == "cuda":
+            out["cuda"] = torch.cuda.get_rng_state(self.device)
+        return out
+
+    def _save(self, path, step, opt, sched, ema, rng_state, gen, history, scaler=None, world=None) -> None:
+        world = world or ddp.World()
+        per_rank = ddp.all_gather_states(self._rng_states()) if world.distributed else [self._rng_states()]
+        if not world.is_main:
+            return  # rank 0 alone writes; the others only gave it their RNG states
         tensors = {f"model.{k}": v for k, v in self.model.state_dict().items()}
         tensors.update({f"ema.{k}": v for k, v in ema.model.state_dict().items()})
         tensors.update(_flat_optimizer_state(opt, self.params))
-        tensors["rng.torch_global"] = torch.get_rng_state()
+        tensors["rng.torch_global"] = per_rank[0]["torch_global"]
         tensors["rng.noise"] = gen.get_state()
+        if "cuda" in per_rank[0]:
+            tensors["rng.cuda"] = per_rank[0]["cuda"]
+        for r, st in enumerate(per_rank[1:], start=1):
+            tensors.update({f"rng.rank{r}.{name}": v for name, v in st.items()})
         meta = {"step": step, "ema_step": ema.step, "sched": sched.state_dict(), "numpy_rng": rng_state,
                 "history": history, "config": asdict(self.cfg)}
+        if world.distributed:
+            meta["world_size"] = world.size
+        if self.device.type != "cpu":
+            meta["noise_device"] = self.device.type  # absent: a CPU generator's state
+        if scaler is not None:
+            meta["grad_scaler"] = scaler.state_dict()
         save_tensors(path, tensors, TRAIN_STATE_KIND, meta)
 
-    def _restore(self, path, opt, sched, ema, rng, gen):
+    def _restore(self, path, opt, sched, ema, rng, gen, scaler=None, world=None):
+        world = world or ddp.World()
         if path is None or not Path(path).exists():
             raise ConsensusError(f"--resume: no saved training state at '{path}'; train without --resume first")
         tensors, meta = load_tensors(path, TRAIN_STATE_KIND, "training state")
@@ -266,6 +455,21 @@ class Trainer:
             group["lr"] = lr  # the optimizer resumes at the scheduled rate, not the initial one
         ema.step = int(meta["ema_step"])
         rng.bit_generator.state = meta["numpy_rng"]
-        torch.set_rng_state(tensors["rng.torch_global"])
-        gen.set_state(tensors["rng.noise"])
-        return int(meta["step"]), list(meta["history"])
+        step = int(meta["step"])
+        prefix = "rng." if world.rank == 0 else f"rng.rank{world.rank}."
+        if f"{prefix}torch_global" in tensors:
+            torch.set_rng_state(tensors[f"{prefix}torch_global"])
+            if self.device.type == "cuda" and f"{prefix}cuda" in tensors:
+                torch.cuda.set_rng_state(tensors[f"{prefix}cuda"], self.device)
+        else:  # a rank the saved run did not have: a stream of its own
+            torch.manual_seed(self.cfg.seed + RANK_SEED_STRIDE * world.rank + step)
+        if meta.get("noise_device", "cpu") == self.device.type:
+            gen.set_state(tensors["rng.noise"])
+        else:  # a generator's state is for its device type: the noise draws go on from a seed of their own
+            gen.manual_seed(self.cfg.seed + 1 + step)
+            if world.is_main:
+                self.console.print(f"[yellow]note:[/yellow] resuming a {meta.get('noise_device', 'cpu')} run on "
+                                   f"{self.device.type}: the noise draws continue from a fresh seed")
+        if scaler is not None and "grad_scaler" in meta:
+            scaler.load_state_dict(meta["grad_scaler"])
+        return step, list(meta["history"])
