@@ -9,39 +9,15 @@ values or a learned router, computed once per chunk from the observation history
 Experts whose modality is missing at run time (key absent, or flagged failed) are dropped and the
 remaining weights renormalized.
 
-Silence gate (an extension, off unless a manifest sets "gate_silent"). An expert whose own inputs (all
-its keys but the robot state) are exactly zero over the whole observation window, as a tactile pad is
-before contact, is left out of that chunk's composition, per sample, and the remaining weights
-renormalize, just as for a missing sensor. With a threshold tau ("gate_threshold", raw units: tactile
-pads read [0, 1], images 0..255), silent means no input's magnitude exceeds tau: a sensor with a noise
-floor stays gated until a real contact (which drives pads to 1) opens it. With a closed width w
-("gate_closed_width", metres), a tactile expert is never gated while the gripper is closed below w:
-silence in a closed grip is evidence (the grasp is empty), not a blind sensor. With "gate_dead_camera", an
-expert that reads images also sits out while any one of its cameras is silent (black: covered or dead), not
-only when all are: a two-camera expert with one camera black is out of its training distribution, so an
-expert of the other camera alone (a backup with a small weight) can take over. A silent modality carries no
-evidence, but its expert still predicts a (state-only) action, and in the product that prediction pulls
-on the others. The gate reads what the experts read, in raw units: noise added to a normalized input (the
-importance analysis) is mapped back and can open it, as noise on the sensor itself does. When every expert
-of a sample is silent, none is gated.
-
-Prior correction (an extension, off unless a manifest names a prior expert). Every modality expert
-also reads the robot state, so the product prod_i p_i(a | m_i, s) counts the state evidence p(a | s)
-once per expert. If the modalities are conditionally independent given (a, s), Bayes' rule gives
-p(a | m_1..m_N, s) proportional to prod_i p(a | m_i, s) / p(a | s)^(N-1). With a state-only expert eps_0
-as the prior and strength lambda in [0, 1] (c = lambda (N - 1), N the experts in use):
-
-    eps = (1 + c) sum_i w_i eps_i - c eps_0
-
-which is Bayes' rule for equal weights and lambda = 1, and the paper's composition for lambda = 0. The
-coefficients sum to one, so the prediction keeps the scale of a noise estimate. Where a modality
-adds nothing to the state (tactile before contact) its expert cancels against the prior instead of
-pulling the product towards the state-only average.
+The consensus weights, the gate's renormalization, the prior correction and the weighted sum live in
+policy/composition.py (shared with the composed training loss); the silence gate in policy/gate.py.
+This module holds the policy a robot loop runs: observation queues, encoders once per chunk, and the
+sampler driving the composed noise predictor, on the stacked path (every sub-policy of every expert as
+one network per architecture, networks/stacked.py) or the reference path (the plain loop).
 """
 
 from __future__ import annotations
 
-import math
 import os
 from collections import deque
 from dataclasses import dataclass, field
@@ -52,7 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from consensus_cli.data.keys import ROBOT_STATE_KEY, ROBOT_STATE_LAYOUT, is_image_key
+from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.diffusion import SamplerConfig, sample, timesteps
 from consensus_cli.diffusion.samplers import Generators
 from consensus_cli.networks.stacked import StackedUnet1D, architecture
@@ -60,7 +36,14 @@ from consensus_cli.networks.unet import ConditionalUnet1D
 from consensus_cli.errors import ConsensusError
 from consensus_cli.policy.expert import ModalityExpert, to_tensors
 from consensus_cli.policy.expert_file import ExpertFile, load_expert
-from consensus_cli.policy.modalities import MODALITIES
+from consensus_cli.policy.composition import (check_prior, composed_noise, manual_subpolicy_weights,  # noqa: F401
+                                              member_coefficients, prior_coefficient, prior_corrected, renormalize)
+from consensus_cli.policy.gate import SilenceGate, gate_options, gate_weights, silent_experts
+
+__all__ = ["ComposedPolicy", "ChunkResult", "Composition", "EpisodeState", "load_policy",
+           # re-exported from their homes (policy/composition.py, policy/gate.py) for existing imports
+           "SilenceGate", "check_prior", "gate_options", "gate_weights", "manual_subpolicy_weights",
+           "prior_corrected", "silent_experts"]
 
 # perturbation hook used by the importance analysis: (obs key, normalized input) -> perturbed input
 InputTransform = Callable[[str, Tensor], Tensor]
@@ -92,136 +75,6 @@ class ChunkResult:
     def info(self) -> dict:
         """info_of(0): the first (or only) sample's."""
         return self.info_of(0)
-
-
-def manual_subpolicy_weights(w: Sequence[float], experts: Sequence[ModalityExpert]) -> list[Tensor]:
-    """Manual w_i spread evenly over the expert's sub-policies: w_ij = w_i / K_i."""
-    return [torch.full((len(e.subpolicies),), float(wi) / len(e.subpolicies)) for wi, e in zip(w, experts)]
-
-
-def check_prior(prior: ExpertFile | None, strength: float) -> None:
-    """Refuse a prior that is not a state expert, or a strength outside [0, 1]."""
-    if not 0.0 <= float(strength) <= 1.0:
-        raise ConsensusError(f"prior strength must be in [0, 1], got {strength}")
-    if prior is not None and prior.expert.cfg.obs_keys:
-        raise ConsensusError(f"the prior '{prior.path}' is a {prior.modality} expert reading {prior.expert.cfg.obs_keys}: "
-                             "a prior must be a state expert (`consensus train-expert --modality state`)")
-
-
-def prior_corrected(eps: Tensor, eps_prior: Tensor, c: float | Tensor) -> Tensor:
-    """(1 + c) sum_i w_i eps_i - c eps_0, with c = strength x (N - 1): see the module docstring."""
-    return (1.0 + c) * eps - c * eps_prior
-
-
-def gate_weights(weights: list[Tensor], silent: Tensor) -> tuple[list[Tensor], Tensor]:
-    """Zero the weights of silent experts, per sample, and renormalize; samples whose remaining weight
-    would be zero keep their weights. ``silent`` is (B, N) bool; returns the weights and the (B, N) gate."""
-    mass = torch.stack([wi.sum(-1) for wi in weights], -1)  # (B, N)
-    gate = silent & ((mass * (~silent)).sum(-1, keepdim=True) > 0)
-    w = [wi * (~gate[:, i:i + 1]).to(wi.dtype) for i, wi in enumerate(weights)]
-    total = sum(wi.sum(-1) for wi in w)
-    return [wi / total.unsqueeze(-1) for wi in w], gate
-
-
-def _check_gate_option(value: float, gate_silent: bool, flag: str, what: str, units: str) -> float:
-    v = float(value)
-    if not math.isfinite(v) or v < 0:
-        raise ConsensusError(f"{flag} must be a finite number >= 0 ({units}), got {value}")
-    if v > 0 and not gate_silent:
-        raise ConsensusError(f"{flag} sets {what}: add --gate-silent, or drop it")
-    return v
-
-
-@dataclass(frozen=True)
-class SilenceGate:
-    """The silence gate's settings (an extension, see the module docstring): ``threshold`` in raw input units
-    (0: exactly zero), ``closed_width`` in metres of gripper opening (0: off). A policy or a training run
-    without the gate holds None; build one from the command-line options with :meth:`from_options`."""
-
-    threshold: float = 0.0
-    closed_width: float = 0.0
-    dead_camera: bool = False
-
-    @classmethod
-    def from_options(cls, gate_silent: bool, gate_threshold: float = 0.0, gate_closed_width: float = 0.0,
-                     gate_dead_camera: bool = False) -> "SilenceGate | None":
-        """The gate asked for, validated; None without ``gate_silent`` (then its options must stay unset)."""
-        t = _check_gate_option(gate_threshold, gate_silent, "--gate-threshold", "the silence gate's threshold",
-                               "raw input units; tactile pads read [0, 1]")
-        w = _check_gate_option(gate_closed_width, gate_silent, "--gate-closed-width", "when the gate keeps touch in",
-                               "metres of gripper opening; 0: off")
-        if not isinstance(gate_dead_camera, bool):
-            raise ConsensusError(f"--gate-dead-camera is true or false, got {gate_dead_camera!r}")
-        if gate_dead_camera and not gate_silent:
-            raise ConsensusError("--gate-dead-camera sets when the gate drops a camera expert: add --gate-silent, or drop it")
-        return cls(t, w, gate_dead_camera) if gate_silent else None
-
-    def options(self) -> dict:
-        """What manifests and provenance record: the gate, and each setting only when set."""
-        out: dict = {"gate_silent": True}
-        if self.threshold > 0:
-            out["gate_threshold"] = self.threshold
-        if self.closed_width > 0:
-            out["gate_closed_width"] = self.closed_width
-        if self.dead_camera:
-            out["gate_dead_camera"] = True
-        return out
-
-    def check_experts(self, experts: Sequence[ModalityExpert]) -> None:
-        """The dead-camera rule needs an expert that reads a camera; anything else is refused, not ignored."""
-        if self.dead_camera and not any(is_image_key(k) for e in experts for k in e.obs_keys):
-            raise ConsensusError("--gate-dead-camera leaves out camera experts, but none of the experts reads a "
-                                 "camera: drop it")
-
-    def silent(self, experts: Sequence[ModalityExpert], obs: dict, keep: Sequence[bool] | None = None) -> Tensor:
-        return silent_experts(experts, obs, keep, self.threshold, self.closed_width, self.dead_camera)
-
-    def describe(self) -> str:
-        out = "silent experts gated out" + (f" (threshold {self.threshold:g})" if self.threshold else "")
-        out += f", touch kept in below {self.closed_width:g} m of opening" if self.closed_width else ""
-        return out + (", a camera expert out while any of its cameras is black" if self.dead_camera else "")
-
-
-def gate_options(gate: SilenceGate | None) -> dict:
-    """``gate.options()``, or nothing without a gate."""
-    return gate.options() if gate is not None else {}
-
-
-def silent_experts(experts: Sequence[ModalityExpert], obs: dict, keep: Sequence[bool] | None = None,
-                   threshold: float = 0.0, closed_width: float = 0.0, dead_camera: bool = False) -> Tensor:
-    """(B, N) bool: expert i reads only exact zeros (with ``threshold``: magnitudes <= threshold) in its own
-    inputs (robot state aside) over sample b's observation window. ``obs`` holds raw observations (arrays or
-    tensors); experts not kept are never silent. With ``closed_width``, an expert of a modality that senses
-    the grasp (``Modality.senses_grasp``: tactile) is never silent while the gripper's width in the window's
-    last robot state is below it: pads that read nothing in a closed grip say the grasp is empty. With
-    ``dead_camera``, one silent image key (a black camera) is enough to make an expert silent."""
-    B = len(next(iter(obs.values())))
-    out = torch.zeros(B, len(experts), dtype=torch.bool)
-    closed = None
-    if closed_width > 0 and ROBOT_STATE_KEY in obs:
-        lo = ROBOT_STATE_LAYOUT["gripper_width"][0]
-        closed = torch.as_tensor(obs[ROBOT_STATE_KEY])[:, -1, lo].float().lt(closed_width).cpu()
-    for i, e in enumerate(experts):
-        own = [k for k in e.obs_keys if k != ROBOT_STATE_KEY]
-        if own and (keep is None or keep[i]):
-            raw = [torch.as_tensor(obs[k]).reshape(B, -1) for k in own]  # any dtype (uint8 images)
-            quiet = torch.stack([x.eq(0).all(1) if threshold <= 0 else x.float().abs().le(threshold).all(1) for x in raw])
-            out[:, i] = quiet.all(0).cpu()
-            cams = [j for j, k in enumerate(own) if is_image_key(k)]
-            if dead_camera and cams:
-                out[:, i] |= quiet[cams].any(0).cpu()
-            if closed is not None and getattr(MODALITIES.get(e.cfg.modality), "senses_grasp", False):
-                out[:, i] &= ~closed
-    return out
-
-
-def renormalize(weights: list[Tensor], keep: Sequence[bool]) -> list[Tensor]:
-    """Zero the dropped experts' weights and rescale the rest to sum to one (over experts and sub-policies)."""
-    w = [wi * float(k) for wi, k in zip(weights, keep)]
-    total = sum(wi.sum(-1) for wi in w)
-    if torch.any(total <= 0):
-        raise ConsensusError("every expert with non-zero weight is missing its modality: nothing left to compose")
-    return [wi / total.unsqueeze(-1) for wi in w]
 
 
 class ComposedPolicy:
@@ -371,7 +224,7 @@ class ComposedPolicy:
         in_use = torch.full((B,), float(sum(keep)), device=self.device)
         if silent is not None:
             in_use = in_use - silent.sum(-1)
-        c_prior = self.prior_strength * (in_use - 1) if self.prior is not None else torch.zeros(B, device=self.device)
+        c_prior = prior_coefficient(self.prior_strength, in_use) if self.prior is not None else torch.zeros(B, device=self.device)
         prior_cond = self.prior.conditions(self.prior.normalize_obs(tens)) if bool(torch.any(c_prior > 0)) else None
 
         w_of = (lambda k: fixed) if fixed is not None else (
@@ -392,20 +245,18 @@ class ComposedPolicy:
 
     def _reference_eps(self, conds, w_of, first: list, prior_cond, c_prior: Tensor) -> Callable[[Tensor, Tensor], Tensor]:
         """The plain loop, expert by expert and sub-policy by sub-policy: what the stacked path must equal."""
+        n_prior = len(self.prior.subpolicies) if prior_cond is not None else 0
 
         def eps_fn(a_k: Tensor, k: Tensor) -> Tensor:
             w = w_of(k)
             if not first:
                 first.append(w)
-            out = torch.zeros_like(a_k)
-            for e, c, wi in zip(self.experts, conds, w):
-                if c is None:
-                    continue
-                eps_ij = e.eps_subpolicies(a_k, k, c)  # (K, B, T, A)
-                out = out + torch.einsum("bk,kbta->bta", wi, eps_ij)  # sum_ij w_ij eps_ij
-            if prior_cond is not None:  # (1 + c) sum_ij w_ij eps_ij - c eps_0, c per sample
-                out = prior_corrected(out, self.prior.eps(a_k, k, prior_cond), c_prior.view(-1, 1, 1))
-            return out
+            used = [(e, c, wi) for e, c, wi in zip(self.experts, conds, w) if c is not None]
+            eps_m = [e.eps_subpolicies(a_k, k, c) for e, c, _ in used]  # (K_i, B, T, A) each
+            if n_prior:
+                eps_m.append(self.prior.eps_subpolicies(a_k, k, prior_cond))
+            coef = member_coefficients([wi for _, _, wi in used], c_prior if n_prior else None, n_prior)
+            return composed_noise(torch.cat(eps_m), coef)
 
         return eps_fn
 
@@ -426,19 +277,16 @@ class ComposedPolicy:
         tables = [st.film_tables(steps, [members[i][2] for i in idx]) for st, idx in stacks]
         order = torch.tensor([i for _, idx in stacks for i in idx], device=self.device)
         n_prior = len(self.prior.subpolicies) if with_prior else 0
-        scale = (1.0 + c_prior) if with_prior else None
-        expert_rows = [(i, j) for (kind, i, j), _, _ in members if kind == "expert"]
+        used = sorted({i for (kind, i, _), _, _ in members if kind == "expert"})
 
         def eps_fn(a_k: Tensor, k: Tensor) -> Tensor:
             w = w_of(k)
             if not first:
                 first.append(w)
-            coef = torch.stack([w[i][:, j] for i, j in expert_rows])  # (M_experts, B)
-            if with_prior:
-                coef = torch.cat([coef * scale, (-c_prior / n_prior).expand(n_prior, -1)])
+            coef = member_coefficients([w[i] for i in used], c_prior if with_prior else None, n_prior)
             step = int(k[0])
-            eps_m = torch.cat([st(a_k, tab[step]) for (st, _), tab in zip(stacks, tables)])  # (M, B, T, A)
-            return torch.einsum("mb,mbta->bta", coef.index_select(0, order), eps_m)  # sum_m coef_m eps_m
+            eps_m = torch.cat([st(a_k, tab[step]) for (st, _), tab in zip(stacks, tables)])  # (M, B, T, A), stack order
+            return composed_noise(eps_m, coef.index_select(0, order))  # sum_m coef_m eps_m
 
         return eps_fn
 
