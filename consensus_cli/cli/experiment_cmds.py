@@ -124,6 +124,9 @@ def bench_cmd(
     t.add_column("value", justify="right")
     env = res["env"]
     t.add_row("env steps/s (both cameras, both pads)", f"{env['steps_per_s']:.1f}  ({env['ms_per_step']:.1f} ms/step)")
+    phases = [(k[3:], v) for k, v in env.items() if k.startswith("ms_") and k not in ("ms_per_step", "ms_per_reset")]
+    if phases:
+        t.add_row("env step by phase (ms)", ", ".join(f"{k} {v:.1f}" for k, v in phases))
     t.add_row("env reset", f"{env['ms_per_reset']:.0f} ms")
     for n, c in res["chunks"].items():
         t.add_row(f"chunk, {n}: {'+'.join(c['experts'])} ({c['subpolicies']} sub-policies, {c['sampler']}, "
@@ -138,8 +141,10 @@ def bench_cmd(
               f"{rt['factor']:.3f}  ({rt['median_s_per_chunk'] * 1000:.1f} ms/chunk)")
     if "rollout" in res:
         ro = res["rollout"]
-        t.add_row(f"rollouts, serial ({ro.get('episodes')} episodes)", f"{ro['serial_episodes_per_s']:.3f} episodes/s")
-        t.add_row(f"rollouts, lockstep ({ro.get('workers')} env workers)", f"{ro['lockstep_episodes_per_s']:.3f} episodes/s")
+        for mode, what in (("serial", "one process"), ("pool", f"{ro['workers']} processes, chunks at batch 1"),
+                           ("lockstep", f"{ro['workers']} env workers, batched chunks")):
+            t.add_row(f"rollouts, {mode} ({what}; {ro['episodes']} episodes)", f"{ro[mode]['episodes_per_s']:.3f} episodes/s")
+        t.add_row("rollouts, lockstep / serial", f"{ro['ratios']['lockstep/serial']:.2f}x")
     for m, tr in res.get("training", {}).items():
         t.add_row(f"training {m} ({tr['size']}, K={tr['K']}, batch {tr['batch_size']})",
                   f"{tr['samples_per_s']:.0f} samples/s  ({tr['median_s_per_step'] * 1000:.0f} ms/step)")

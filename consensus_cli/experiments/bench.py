@@ -259,7 +259,10 @@ def run_bench(task: str = "occluded_marker", policy: str | os.PathLike | None = 
         if rollout_episodes:
             from consensus_cli.evaluation.lockstep import time_rollouts
 
-            result["rollout"] = time_rollouts(policy, task, rollout_episodes, rollout_workers)
+            ro = time_rollouts(policy, task, rollout_episodes, rollout_workers, modes=("serial", "pool", "lockstep"),
+                               seed=seed + 100_000)
+            ro.pop("per_seed", None)
+            result["rollout"] = ro
     if train_steps > 0 and train_modalities:
         result["training"] = time_training(train_modalities, train_size, train_batch_size, train_steps, seed=seed)
     med = {n: statistics.median(v) for n, v in times.items()}
