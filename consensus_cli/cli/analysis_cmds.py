@@ -9,6 +9,7 @@ from typing import Optional
 import typer
 
 from consensus_cli.cli.common import DEFAULT_DATA, guarded, next_step, out
+from consensus_cli.devices import DEVICE_HELP
 
 
 def register(app: typer.Typer) -> None:
@@ -31,22 +32,37 @@ def importance_cmd(
     out_dir: Path = typer.Option(Path("imp"), "--out", help="Folder for importance.csv, .png and .json."),
     workers: int = typer.Option(1, "--workers", "-j", help="Envs stepped in lockstep in worker processes, chunks "
                                                            "batched across them (same rows as 1)."),
+    device: str = typer.Option("auto", "--device", help="Where the policy runs (the envs stay on the CPU): " + DEVICE_HELP
+                               + " Under torchrun each process takes its own GPU."),
+    shard: Optional[str] = typer.Option(None, "--shard", help="I/N: shard I (0-based) of N, a contiguous block of the "
+                                                              "episodes; auto: from RANK/WORLD_SIZE or the SLURM array; "
+                                                              "{shard} in --out becomes IofN; join with `consensus merge`."),
 ):
     from rich.progress import Progress
 
     from consensus_cli.cli.common import console
     from consensus_cli.evaluation.importance import ImportanceConfig, run_importance
+    from consensus_cli.evaluation.shards import eval_device, parse_shard, shard_out
 
+    device = str(eval_device(device))  # a missing GPU is one line before any file is read
     cfg = ImportanceConfig(noise_sigma=noise_sigma, episodes=episodes, seed=seed, draws=draws, ema_alpha=ema_alpha,
                            stride=stride, max_steps=max_steps)
+    cfg.check()
+    the_shard = parse_shard(shard)
+    out_dir = shard_out(out_dir, the_shard, auto=str(shard).strip().lower() == "auto")
+    lo, hi = (0, episodes) if the_shard is None else the_shard.block(episodes)
     with Progress(console=console, transient=True) as prog:
-        bar = prog.add_task("importance", total=episodes)
-        summary = run_importance(policy, task=task, cfg=cfg, out_dir=out_dir, workers=workers,
-                                 progress=lambda ep, ok: prog.update(bar, advance=1))
+        bar = prog.add_task("importance", total=max(0, hi - lo))
+        summary = run_importance(policy, task=task, cfg=cfg, out_dir=out_dir, workers=workers, device=device,
+                                 shard=the_shard, progress=lambda ep, ok: prog.update(bar, advance=1))
     fmt = lambda d: ", ".join(f"{k} {v:.4f}" if v is not None else f"{k} -" for k, v in d.items())
-    out.print(f"wrote {out_dir}/importance.csv, importance.png, importance.json")
+    out.print(f"wrote {out_dir}/importance.csv, importance.png, importance.json"
+              + ("" if the_shard is None else f" (shard {the_shard}: episodes {lo}..{hi - 1} of {episodes})"))
     out.print(f"mean importance before first contact: {fmt(summary['pre_contact'])}")
     out.print(f"mean importance after first contact:  {fmt(summary['post_contact'])}")
+    if the_shard is not None:
+        next_step(f"consensus merge <the {the_shard.count} shards' folders> --out <merged folder>")
+        return
     next_step(f"open {out_dir}/importance.png")
 
 
@@ -60,13 +76,16 @@ def offline_eval_cmd(
     sampler_steps: int = typer.Option(8, "--sampler-steps", help="With --sampler ddim."),
     eta: float = typer.Option(0.0, "--eta", help="With --sampler ddim: 0 deterministic, 1 ancestral."),
     out_path: Optional[Path] = typer.Option(None, "--out", help="Write the numbers as JSON."),
+    device: str = typer.Option("auto", "--device", help="Where the policy samples its chunks: " + DEVICE_HELP),
 ):
     from consensus_cli.cli.compose_cmds import _sampler
     from consensus_cli.evaluation.offline import offline_action_error
+    from consensus_cli.evaluation.shards import eval_device
     from consensus_cli.fileio import write_json_atomic
 
+    dev = eval_device(device)  # a missing GPU is one line before any file is read
     smp = _sampler(sampler, sampler_steps, eta) if sampler is not None else None
-    r = offline_action_error(policy, data, split=split, windows=windows, seed=seed, sampler=smp)
+    r = offline_action_error(policy, data, split=split, windows=windows, seed=seed, sampler=smp, device=dev)
     pe = r["position_error_m"]
     s = r["sampler"]
     out.print(f"{policy} on {r['windows']} {split} windows of {data} ({s['kind']} {s['steps']}"

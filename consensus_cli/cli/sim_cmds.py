@@ -9,6 +9,7 @@ from typing import List, Optional
 import typer
 
 from consensus_cli.cli.common import DEFAULT_DATA, guarded, next_step
+from consensus_cli.devices import DEVICE_HELP
 from consensus_cli.errors import ConsensusError
 from consensus_cli.sim.registry import TASKS
 
@@ -95,7 +96,16 @@ def rollout(
                                      "cores, e.g. 4 on 2, keep the cores busy while chunks are sampled); "
                                      "the scripted expert runs whole episodes in that many processes; "
                                      "-p reposition always runs serially"),
-    out: Path = typer.Option(Path("results.json"), "--out", "-o", help="results JSON (summary and per episode)"),
+    out: Path = typer.Option(Path("results.json"), "--out", "-o",
+                             help="results JSON (summary and per episode); with --shard, {shard} in it becomes IofN"),
+    device: str = typer.Option("auto", "--device", help="where the policy runs (the envs stay on the CPU): " + DEVICE_HELP
+                               + " Under torchrun each process takes its own GPU."),
+    shard: Optional[str] = typer.Option(None, "--shard",
+                                        help="I/N: run shard I (0-based) of N, a contiguous block of the seeds; "
+                                             "auto: I/N from RANK/WORLD_SIZE (torchrun) or the SLURM array; "
+                                             "join the shards with `consensus merge`"),
+    time_limit: Optional[float] = typer.Option(None, "--time-limit",
+                                               help="episode time limit in simulated seconds \\[default: the task's]"),
 ) -> None:
     """Evaluate a policy in simulation: success rate (95% Wilson CI), completion time, sub-task rates."""
     from rich.console import Console
@@ -107,27 +117,44 @@ def rollout(
     from consensus_cli.evaluation.rollout import run_rollouts, write_video
     from consensus_cli.sim.perturbations import parse_perturbations
 
-    parse_perturbations(perturb)  # fail fast on a bad spec, before loading anything
+    from consensus_cli.evaluation.rollout import check_seed_overlap
+    from consensus_cli.evaluation.shards import eval_device, parse_shard, rollout_result, shard_out, shard_record, shard_seeds
+
+    perts = parse_perturbations(perturb)  # fail fast on a bad spec, before loading anything
+    the_shard = parse_shard(shard)
+    out = shard_out(out, the_shard, auto=str(shard).strip().lower() == "auto")
+    if episodes < 1:
+        raise ConsensusError(f"--episodes must be >= 1, got {episodes}")
+    if time_limit is not None and not time_limit > 0:
+        raise ConsensusError(f"--time-limit must be > 0 simulated seconds, got {time_limit}")
+    if the_shard is not None and any(pz.kind == "reposition" for pz in perts):
+        raise ConsensusError("-p reposition couples consecutive episodes, so a shard cannot reproduce its part of "
+                             "the unsharded run: run it without --shard")
+    run_seed, run_episodes = (seed, episodes) if the_shard is None else shard_seeds(seed, episodes, the_shard)
+    dev = eval_device(device)  # a missing GPU is one line before any file is read
     if policy == "scripted":
         from consensus_cli.sim import canonical_task, scripted_expert
 
         pol_task, train_seeds = canonical_task(task or "occluded-marker"), None
         factory = functools.partial(scripted_expert, pol_task)
+        dev_used = "cpu"  # no network
     else:
         if not Path(policy).exists():
             raise ConsensusError(f"policy file {policy} not found: pass a manifest (.json) or expert file (.st)")
         from consensus_cli.policy.loading import load_policy
 
-        loaded = load_policy(policy, device="cpu")
+        loaded = load_policy(policy, device=dev)  # in this process; lockstep env workers stay on the CPU
         pol_task, train_seeds = getattr(loaded, "task", None), getattr(loaded, "train_seeds", None)
-        factory = functools.partial(load_policy, policy, device="cpu")
+        factory, dev_used = None, str(dev)
     use_task = task or pol_task
     if not use_task:
         raise ConsensusError(f"the policy does not say which task it was trained on: pass --task (one of {TASK_NAMES})")
+    check_seed_overlap(range(seed, seed + episodes), train_seeds)  # the whole run's seeds: every shard refuses alike
+    env_kwargs = {} if time_limit is None else {"time_limit_s": float(time_limit)}
     console = Console(stderr=True)
     with Progress(TextColumn("rollout"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[note]}"),
                   TimeElapsedColumn(), console=console, transient=True) as prog:
-        bar = prog.add_task("rollout", total=episodes, note="")
+        bar = prog.add_task("rollout", total=run_episodes, note="")
         done = {"n": 0, "ok": 0}
 
         def tick(r) -> None:
@@ -135,20 +162,25 @@ def rollout(
             done["ok"] += int(r.success)
             prog.update(bar, completed=done["n"], note=f"{done['ok']}/{done['n']} succeeded")
 
-        if policy != "scripted" and workers == 1:
-            summary, frames = run_rollouts(loaded, task=use_task, episodes=episodes, seed=seed, perturbations=perturb,
-                                           workers=1, train_seeds=train_seeds,
-                                           video_episodes=video_episodes if video else 0, progress=tick)
-        else:
-            summary, frames = run_rollouts(policy_factory=factory, task=use_task, episodes=episodes, seed=seed,
+        if policy != "scripted":  # workers > 1: lockstep, the one policy in this process (on --device)
+            summary, frames = run_rollouts(loaded, task=use_task, episodes=run_episodes, seed=run_seed,
                                            perturbations=perturb, workers=workers, train_seeds=train_seeds,
-                                           video_episodes=video_episodes if video else 0, progress=tick)
-    result = summary.to_dict()
-    result["policy"] = str(policy)
+                                           env_kwargs=env_kwargs, video_episodes=video_episodes if video else 0,
+                                           progress=tick)
+        else:
+            summary, frames = run_rollouts(policy_factory=factory, task=use_task, episodes=run_episodes, seed=run_seed,
+                                           perturbations=perturb, workers=workers, train_seeds=train_seeds,
+                                           env_kwargs=env_kwargs, video_episodes=video_episodes if video else 0,
+                                           progress=tick)
+    result = rollout_result(summary, policy)
+    if the_shard is not None:
+        result["shard"] = shard_record(the_shard, seed, episodes, policy, dev_used)
     write_json_atomic(out, result)
     if video:
         write_video(video, frames)
-    table = Table(title=f"{policy} on {result['task']} ({result['episodes']} episodes, seeds {seed}..{seed + episodes - 1})")
+    part = "" if the_shard is None else f", shard {the_shard} of seeds {seed}..{seed + episodes - 1}"
+    table = Table(title=f"{policy} on {result['task']} ({result['episodes']} episodes, seeds {run_seed}.."
+                        f"{run_seed + run_episodes - 1}{part})")
     table.add_column("metric")
     table.add_column("value", justify="right")
     lo, hi = result["success_ci95"]
@@ -161,7 +193,34 @@ def rollout(
     Console().print(table)
     typer.echo(f"wrote {out}" + (f" and {video}" if video else ""))
     compare = f"consensus compare {out} vs <other rollout>.json"
+    if the_shard is not None:
+        next_step(f"consensus merge <the {the_shard.count} shards' files> --out <merged>.json")
+        return
     next_step(compare if policy == "scripted" else f"consensus importance {policy} --noise-sigma 0.1   |   {compare}")
+
+
+def merge(
+    shards: List[Path] = typer.Argument(..., help="the shards: rollout result files (`rollout --shard I/N --out ...`) "
+                                                  "or importance folders (`importance --shard I/N --out ...`)"),
+    out: Path = typer.Option(..., "--out", "-o", help="the merged rollout JSON, or the merged importance folder"),
+) -> None:
+    """Join the shards of one sharded rollout (or importance) run into exactly the file(s) one unsharded run writes."""
+    from consensus_cli.evaluation.shards import merge_importance, merge_kind, merge_rollouts
+    from consensus_cli.fileio import write_json_atomic
+
+    kind = merge_kind(shards)
+    if kind == "importance":
+        summary = merge_importance(shards, out)
+        typer.echo(f"wrote {out}/importance.csv, importance.png, importance.json: {len(shards)} shards, "
+                   f"{summary['n_rows']} rows")
+        next_step(f"open {out}/importance.png")
+        return
+    result = merge_rollouts(shards)
+    write_json_atomic(out, result)
+    lo, hi = result["success_ci95"]
+    typer.echo(f"wrote {out}: {len(shards)} shards, {result['episodes']} episodes (seeds {result['seeds'][0]}.."
+               f"{result['seeds'][1] - 1}), success rate {result['success_rate']:.2f} [{lo:.2f}, {hi:.2f}]")
+    next_step(f"consensus compare {out} vs <other rollout>.json")
 
 
 def register(app: typer.Typer) -> None:
@@ -169,3 +228,4 @@ def register(app: typer.Typer) -> None:
     app.command("collect")(guarded(collect))
     app.command("render")(guarded(render))
     app.command("rollout")(guarded(rollout))
+    app.command("merge")(guarded(merge))

@@ -85,14 +85,14 @@ def chunk_importance(policy: ComposedPolicy, history: dict[str, np.ndarray], mod
             if not hit:
                 return x
             x = x.clone()
-            for b in hit:  # row by row from the episode's generator: the same draws in any batch
-                x[b] = x[b] + sigma * torch.randn(x.shape[1:], generator=pert_gen, dtype=x.dtype)
+            for b in hit:  # row by row from the episode's (CPU) generator: the same draws in any batch, on any device
+                x[b] = x[b] + sigma * torch.randn(x.shape[1:], generator=pert_gen, dtype=x.dtype).to(x.device)
             return x
 
         batch = {k: np.repeat(v[None], len(rows), axis=0) for k, v in history.items()}
-        res = policy.predict_chunk(batch, generator=[torch.Generator().manual_seed(noise_seed) for _ in rows],
-                                   transform=transform)
-        a = policy.action_normalizer.normalize(torch.from_numpy(res.actions))
+        gens = [torch.Generator(device=policy.device).manual_seed(noise_seed) for _ in rows]  # the sampler's, on its device
+        res = policy.predict_chunk(batch, generator=gens, transform=transform)
+        a = policy.action_normalizer.normalize(torch.from_numpy(res.actions).to(policy.device)).cpu()
         for b, r in enumerate(rows):
             actions[r] = a[b]
         if rows[0] == 0:
@@ -119,10 +119,14 @@ class _Episode:
 
 
 def run_importance(policy_path: str | os.PathLike, *, task: str | None = None, cfg: ImportanceConfig | None = None,
-                   out_dir: str | os.PathLike = "imp", progress=None, workers: int = 1) -> dict:
+                   out_dir: str | os.PathLike = "imp", progress=None, workers: int = 1, device="cpu",
+                   shard=None) -> dict:
     """Roll the policy out and record per-step, per-modality importance; writes CSV, PNG and JSON.
 
-    ``workers > 1``: that many envs in lockstep worker processes (the same rows as ``workers=1``)."""
+    ``workers > 1``: that many envs in lockstep worker processes (the same rows as ``workers=1``); the envs
+    stay on the CPU, the policy runs on ``device`` (auto, cpu, cuda[:N], mps) in this process. ``shard``
+    (:class:`~consensus_cli.evaluation.shards.Shard`): only that block of the episodes, the summary carrying
+    a ``shard`` record; ``consensus merge`` joins the shards' folders into the unsharded one."""
     from consensus_cli.evaluation.lockstep import EnvWorkers, LocalEnvs, act_padded, policy_threads
     from consensus_cli.evaluation.rollout import check_policy_keys, check_seed_overlap
     from consensus_cli.sim import canonical_task
@@ -131,14 +135,21 @@ def run_importance(policy_path: str | os.PathLike, *, task: str | None = None, c
     cfg.check()
     if workers < 1:
         raise ConsensusError(f"--workers must be >= 1, got {workers}")
-    policy = load_policy(policy_path)
+    from consensus_cli.evaluation.shards import eval_device
+
+    dev = eval_device(device)
+    lo, hi = (0, cfg.episodes) if shard is None else shard.block(cfg.episodes)
+    if hi <= lo:
+        raise ConsensusError(f"--shard {shard}: {cfg.episodes} episodes leave shard {shard.index} none; "
+                             f"use at most {cfg.episodes} shards")
+    policy = load_policy(policy_path, device=dev)
     task = canonical_task(task or policy.task or "")
     check_seed_overlap(range(cfg.seed, cfg.seed + cfg.episodes), policy.train_seeds)
     mods = perturbed_modalities(policy)
     if not mods:
         raise ConsensusError(f"policy '{policy_path}' reads no modality besides robot state: nothing to perturb")
-    n = min(workers, cfg.episodes)
-    pending = list(range(cfg.episodes))
+    n = min(workers, hi - lo)
+    pending = list(range(lo, hi))
     rows: list[dict] = []
     n_obs = policy.n_obs_steps
     Envs = LocalEnvs if n == 1 else EnvWorkers
@@ -205,13 +216,27 @@ def run_importance(policy_path: str | os.PathLike, *, task: str | None = None, c
                 start(i)
             for i in ended:
                 started(i)
-    rows.sort(key=lambda r: (r["episode"], r["step"]))
-    summary = summarize(rows, mods, policy.modalities)
-    summary.update({"policy": str(policy_path), "task": task, "config": cfg.__dict__, "modalities": mods})
+    record = None
+    if shard is not None:
+        from consensus_cli.evaluation.shards import shard_record
+
+        record = shard_record(shard, cfg.seed, cfg.episodes, policy_path, dev)
+    return write_importance(out_dir, rows, mods, list(policy.modalities), policy=str(policy_path), task=task,
+                            cfg=cfg, shard=record)
+
+
+def write_importance(out_dir: str | os.PathLike, rows: list[dict], mods: list[str], weight_names: list[str], *,
+                     policy: str, task: str, cfg: ImportanceConfig, shard: dict | None = None) -> dict:
+    """importance.csv, .json and .png of these rows into `out_dir` (a run's and `merge`'s writer); the summary."""
+    rows = sorted(rows, key=lambda r: (r["episode"], r["step"]))
+    summary = summarize(rows, mods, weight_names)
+    summary.update({"policy": str(policy), "task": task, "config": dict(cfg.__dict__), "modalities": list(mods)})
+    if shard is not None:
+        summary["shard"] = shard
     out_dir = Path(out_dir)
     write_csv(out_dir / "importance.csv", rows)
     write_json_atomic(out_dir / "importance.json", summary)
-    plot_importance(out_dir / "importance.png", rows, mods, policy.modalities, cfg)
+    plot_importance(out_dir / "importance.png", rows, mods, weight_names, cfg)
     return summary
 
 

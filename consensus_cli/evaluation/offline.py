@@ -46,10 +46,13 @@ from consensus_cli.sim.robot import matrices_from_rot6d
 
 def offline_action_error(policy_path: str | os.PathLike, data: str | os.PathLike, *, split: str = "valid",
                          windows: int = 64, seed: int = 0, sampler: SamplerConfig | None = None,
-                         batch_size: int = 64, decisions: bool = True) -> dict:
+                         batch_size: int = 64, decisions: bool = True, device="cpu") -> dict:
+    """``device``: where the policy samples (auto, cpu, cuda[:N], mps); its sampler noise is drawn there."""
+    from consensus_cli.devices import resolve_device
+
     if windows < 1 or batch_size < 1:
         raise ConsensusError(f"--windows and --batch-size must be >= 1, got {windows} and {batch_size}")
-    policy = load_policy(policy_path)
+    policy = load_policy(policy_path, device=resolve_device(device))
     if sampler is not None:
         policy.sampler = sampler
     with DemoDataset(data) as ds:
@@ -64,7 +67,7 @@ def offline_action_error(policy_path: str | os.PathLike, data: str | os.PathLike
     ws = WindowSampler(eps, policy.obs_keys, policy.horizon, n_obs, n_act)
     rng = np.random.default_rng(seed)
     idx = np.sort(rng.choice(len(ws), size=min(windows, len(ws)), replace=False))
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch.Generator(device=policy.device).manual_seed(seed)  # the sampler draws on the policy's device
     pos_err, grip_err, hold_err, rot_err = [], [], [], []
     p0, p1 = ACTION_LAYOUT["ee_pos"]
     g0, g1 = ACTION_LAYOUT["gripper"]
