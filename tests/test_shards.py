@@ -203,3 +203,25 @@ def test_cuda_chunks_equal_cpu_within_tolerance_and_rollouts_run(tiny, one_threa
     gpu_rows = (d / "imp_cuda" / "importance.csv").read_text().splitlines()
     assert len(gpu_rows) == 1 + 2 * 3 and (cpu_rows is None or gpu_rows[0] == cpu_rows)
 
+
+def test_recipe_device_key_reaches_every_network_step_and_not_the_keys():
+    import tomllib
+    from pathlib import Path
+
+    from consensus_cli.experiments.pipeline import build_steps
+    from consensus_cli.experiments.recipe import parse_recipe
+    from consensus_cli.experiments.recipe import section_hash
+
+    doc = tomllib.loads((Path(__file__).parents[1] / "recipes" / "mini.toml").read_text())
+    plain = build_steps(parse_recipe(doc, "mini.toml"))
+    on_gpu = build_steps(parse_recipe({**doc, "device": "CUDA:1"}, "mini.toml"))  # parsed anywhere; resolved when run
+    net_kinds = {"train", "router", "joint", "eval", "robust", "importance"}
+    assert {s.kind for s in plain} & net_kinds
+    for a, b in zip(plain, on_gpu):
+        assert section_hash(a.section) == section_hash(b.section), a.id  # not part of a step's key
+        if a.kind in net_kinds:
+            assert a.kwargs["device"] == "auto" and b.kwargs["device"] == "cuda:1", a.id
+        else:
+            assert "device" not in a.kwargs
+    with pytest.raises(ConsensusError, match="device must be auto, cpu, cuda, cuda:N or mps"):
+        parse_recipe({**doc, "device": "gpu"}, "mini.toml")

@@ -88,23 +88,23 @@ def _collect(out: Path, *, task: str, episodes: int, seed: int, workers: int, en
     return info
 
 
-def _train_cfg(steps: int, batch_size: int, lr: float, seed: int, noise_draws: int = 1):
+def _train_cfg(steps: int, batch_size: int, lr: float, seed: int, noise_draws: int = 1, device: str = "auto"):
     from consensus_cli.training.trainer import TrainConfig
 
-    return TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device="cpu", noise_draws=noise_draws)
+    return TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, noise_draws=noise_draws)
 
 
 def _train(out: Path, *, name: str, modality: str, steps: int, K: int, size: str, batch_size: int, lr: float,
            fusion: str, views: str, seed: int, state_fields: list[str] | None = None, noise_draws: int = 1,
            camera_dropout: float = 0.0, tactile_noise: float = 0.0, show_progress: bool = False,
-           resume_key: str = "") -> dict:
+           resume_key: str = "", device: str = "auto") -> dict:
     from consensus_cli.training.train_expert import train_expert
 
     path = out / "experts" / f"{name}.st"
     state = training_state(out, "train", name)
     resume = _resumable(state, resume_key)
     _, res = train_expert(out / DATA, modality, path, size=size, num_subpolicies=K, views=views, fusion=fusion,
-                          state_fields=state_fields, train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws),
+                          state_fields=state_fields, train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws, device),
                           camera_dropout=camera_dropout, tactile_noise=tactile_noise, show_progress=show_progress,
                           resume=resume)
     _finished(state)
@@ -140,7 +140,8 @@ def _finished(state: Path) -> None:
 def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: int, batch_size: int, lr: float,
             seed: int, prior: str = "", prior_strength: float = 1.0, gate_silent: bool = False,
             gate_threshold: float = 0.0, gate_closed_width: float = 0.0, gate_dead_camera: bool = False,
-            camera_dropout: float = 0.0, tactile_noise: float = 0.0, show_progress: bool = False) -> dict:
+            camera_dropout: float = 0.0, tactile_noise: float = 0.0, show_progress: bool = False,
+            device: str = "auto") -> dict:
     from consensus_cli.policy.composed import SilenceGate
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.training.train_composed import train_router
@@ -148,7 +149,7 @@ def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: in
     paths = [out / "experts" / f"{e}.st" for e in experts]
     pf = load_expert(out / "experts" / f"{prior}.st") if prior else None
     _, _, res = train_router(paths, out / DATA, out / "policies" / f"{name}.router.st", variant=variant,
-                             train_cfg=_train_cfg(steps, batch_size, lr, seed), show_progress=show_progress,
+                             train_cfg=_train_cfg(steps, batch_size, lr, seed, device=device), show_progress=show_progress,
                              prior=pf, prior_strength=prior_strength,
                              gate=SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera),
                              camera_dropout=camera_dropout, tactile_noise=tactile_noise)
@@ -162,7 +163,8 @@ def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant:
            eta: float = 0.0, init: list[str] | None = None, noise_draws: int = 1,
            state_fields: list[str] | None = None, gate_silent: bool = False, gate_threshold: float = 0.0,
            gate_closed_width: float = 0.0, gate_dead_camera: bool = False, camera_dropout: float = 0.0,
-           tactile_noise: float = 0.0, show_progress: bool = False, resume_key: str = "") -> dict:
+           tactile_noise: float = 0.0, show_progress: bool = False, resume_key: str = "",
+           device: str = "auto") -> dict:
     from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.policy.composed import SilenceGate
     from consensus_cli.training.train_composed import train_joint
@@ -171,7 +173,7 @@ def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant:
     resume = _resumable(training_state(out, "joint", name), resume_key)
     _, res = train_joint(out / DATA, modalities, d, router=router, variant=variant,
                          expert_loss_weight=expert_loss_weight, size=size, num_subpolicies=K,
-                         train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws),
+                         train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws, device),
                          sampler=SamplerConfig(sampler, sampler_steps, eta), show_progress=show_progress,
                          init=[out / f for f in init] if init else None, state_fields=state_fields,
                          gate=SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera),
@@ -216,15 +218,17 @@ def policy_parameters(policy) -> int:
 
 
 def _rollouts(out: Path, *, name: str, result: str, task: str, episodes: int, seed: int, workers: int, env: dict,
-              perturbations: list[str], condition: str | None = None) -> dict:
+              perturbations: list[str], condition: str | None = None, device: str = "auto") -> dict:
     from consensus_cli.evaluation.rollout import run_rollouts
+    from consensus_cli.evaluation.shards import eval_device
     from consensus_cli.policy.composed import load_policy
 
     manifest = out / "policies" / f"{name}.json"
-    policy = load_policy(manifest)
+    dev = eval_device(device)  # the policy on the recipe's device; lockstep env workers stay on the CPU
+    policy = load_policy(manifest, device=dev)
     t0 = time.perf_counter()
     if workers > 1:
-        summary, _ = run_rollouts(policy_factory=functools.partial(load_policy, str(manifest)), task=task,
+        summary, _ = run_rollouts(policy_factory=functools.partial(load_policy, str(manifest), device=dev), task=task,
                                   episodes=episodes, seed=seed, perturbations=perturbations, workers=workers,
                                   env_kwargs=env, train_seeds=policy.train_seeds)
     else:
@@ -239,11 +243,12 @@ def _rollouts(out: Path, *, name: str, result: str, task: str, episodes: int, se
     return {"success_rate": d["success_rate"]}
 
 
-def _importance(out: Path, *, policy: str, task: str, **fields) -> dict:
+def _importance(out: Path, *, policy: str, task: str, device: str = "auto", **fields) -> dict:
     from consensus_cli.evaluation.importance import ImportanceConfig, run_importance
 
     cfg = ImportanceConfig(**fields)
-    summary = run_importance(out / "policies" / f"{policy}.json", task=task, cfg=cfg, out_dir=out / "importance")
+    summary = run_importance(out / "policies" / f"{policy}.json", task=task, cfg=cfg, out_dir=out / "importance",
+                             device=device)
     if not (out / "importance" / "importance.json").is_file():  # keep the summary the report reads
         write_json_atomic(out / "importance" / "importance.json", summary)
     return {"pre_contact": summary.get("pre_contact"), "post_contact": summary.get("post_contact")}
@@ -297,7 +302,7 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
     for t in recipe.train:
         sec = _unless_default(dataclasses.asdict(t))
         steps.append(Step(f"train:{t.name}", "train", sec, [DATA], [f"experts/{t.name}.st"], _train,
-                          dict(**dataclasses.asdict(t), show_progress=show_progress)))
+                          dict(**dataclasses.asdict(t), show_progress=show_progress, device=recipe.device)))
     ev = recipe.evaluate
     sampler = dict(sampler=ev.sampler, sampler_steps=ev.sampler_steps)
     if ev.sampler == "ddim" and ev.eta > 0:  # only when set, so run folders from before eta existed stay up to date
@@ -314,7 +319,7 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
             if init:  # only when set, so older runs stay up to date
                 sec["init"] = init
             steps.append(Step(f"joint:{p.name}", "joint", {**sec, **sampler}, [DATA] + init, outs, _joint,
-                              dict(name=p.name, **sec, **sampler, show_progress=show_progress)))
+                              dict(name=p.name, **sec, **sampler, show_progress=show_progress, device=recipe.device)))
         prior = {"prior": p.prior, "prior_strength": p.prior_strength} if p.prior else {}  # only when set, so
         prior_file = [f"experts/{p.prior}.st"] if p.prior else []                       # older runs stay up to date
         if p.kind == "router":
@@ -323,7 +328,7 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
                                                               "gate_dead_camera", "camera_dropout", "tactile_noise")})  # gated: trained under the gate
             sec.update(prior)
             steps.append(Step(f"router:{p.name}", "router", sec, [DATA] + files + prior_file, [router], _router,
-                              dict(name=p.name, **sec, show_progress=show_progress)))
+                              dict(name=p.name, **sec, show_progress=show_progress, device=recipe.device)))
         weights = [1.0] if p.kind == "expert" else (list(p.weights) if p.kind == "manual" else None)
         if p.kind == "joint" and router is None:
             weights = [1.0 / len(files)] * len(files)
@@ -343,7 +348,7 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
         steps.append(Step(f"eval:{name}", "eval", ev_sec, [f"policies/{name}.json"], [f"results/{name}.json"],
                           _rollouts, dict(name=name, result=f"results/{name}.json", task=recipe.task,
                                           episodes=ev.episodes, seed=ev.seed, workers=ev.workers, env=ev.env,
-                                          perturbations=[])))
+                                          perturbations=[], device=recipe.device)))
     rob = recipe.robustness
     for name in recipe.robust_policies():
         for cond, specs in rob.conditions.items():
@@ -351,12 +356,13 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
             sec = {"task": recipe.task, "episodes": rob.episodes, "seed": rob.seed, "env": ev.env, "perturb": specs}
             steps.append(Step(f"robust:{name}:{cond}", "robust", sec, [f"policies/{name}.json"], [res], _rollouts,
                               dict(name=name, result=res, task=recipe.task, episodes=rob.episodes, seed=rob.seed,
-                                   workers=ev.workers, env=ev.env, perturbations=specs, condition=cond)))
+                                   workers=ev.workers, env=ev.env, perturbations=specs, condition=cond,
+                                   device=recipe.device)))
     if recipe.importance is not None:
         imp = recipe.importance
         steps.append(Step("importance", "importance", {"task": recipe.task, **dataclasses.asdict(imp)},
                           [f"policies/{imp.policy}.json"], ["importance/importance.json"], _importance,
-                          dict(task=recipe.task, **dataclasses.asdict(imp))))
+                          dict(task=recipe.task, **dataclasses.asdict(imp), device=recipe.device)))
     return steps
 
 

@@ -5,6 +5,7 @@ train, how to compose them into named policies, and how to evaluate them.
     task = "occluded-marker"
     workers = 2                       # parallel processes for independent trainings
     replicates = 3                    # optional: every training and evaluation repeated with 3 training seeds
+    device = "auto"                   # optional: where networks train and evaluate (auto, cpu, cuda, cuda:N, mps)
 
     [collect]       episodes, seed, workers, valid_fraction, env = {...},
                     perturb = ["snatch"], perturb_fraction (recovery demonstrations, an extension)
@@ -31,6 +32,11 @@ seeds: every [[train]] entry and every [[policy]] gets N - 1 replicas named ``<n
 seed + 1, ...; a replica policy binds the replica experts), each evaluated and run under the robustness
 conditions like the original; the importance analysis stays on the original policy. The report gives
 each method's success per training seed and its mean, and success targets compare the means.
+
+``device`` (default "auto": a GPU where there is one, else the CPU) is where every training, rollout and the
+importance analysis run their networks; the envs stay on the CPU. It says where steps run, not what they
+compute, so it is no part of a step's key: changing it leaves up-to-date steps up to date (``--force`` reruns).
+A device this machine lacks is one line when a step that needs it starts.
 
 Every key is checked: an unknown key, a missing section or an impossible value raises a
 ConsensusError that names the field (e.g. ``train[1].steps``).
@@ -176,6 +182,7 @@ class Recipe:
     description: str = ""
     workers: int = 1  # parallel processes for independent trainings
     replicates: int = 1  # training seeds: entries named <name>-r1 ... repeat each training and evaluation
+    device: str = "auto"  # where networks train and evaluate: auto, cpu, cuda, cuda:N, mps
     path: str = ""
     raw: dict = field(default_factory=dict, repr=False)
 
@@ -337,7 +344,7 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     from consensus_cli.sim.perturbations import parse_perturbations
     from consensus_cli.training.train_expert import split_modality_spec
 
-    top_allowed = {"name", "task", "description", "workers", "replicates", "collect", "train", "policy", "evaluate",
+    top_allowed = {"name", "task", "description", "workers", "replicates", "device", "collect", "train", "policy", "evaluate",
                    "robustness", "importance", "target"}
     unknown = sorted(set(doc) - top_allowed)
     if unknown:
@@ -355,6 +362,9 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     _check(workers >= 1, "workers", f"must be >= 1, got {workers}")
     replicates = _coerce(doc.get("replicates", 1), int, "replicates")
     _check(replicates >= 1, "replicates", f"must be >= 1 (the number of training seeds), got {replicates}")
+    device = _coerce(doc.get("device", "auto"), str, "device").strip().lower()
+    _check(device in ("auto", "cpu", "cuda", "mps") or (device.startswith("cuda:") and device[5:].isdigit()), "device",
+           f"must be auto, cpu, cuda, cuda:N or mps, got {doc.get('device')!r}")
 
     collect = _build(CollectSpec, doc["collect"], "collect")
     _check(collect.episodes >= 1, "collect.episodes", f"must be >= 1, got {collect.episodes}")
@@ -543,7 +553,7 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
 
     recipe = Recipe(name=name, task=task, collect=collect, train=train, policies=policies, evaluate=ev,
                     robustness=rob, importance=imp, description=_coerce(doc.get("description", ""), str, "description"),
-                    workers=workers, replicates=replicates, path=source, raw=doc)
+                    workers=workers, replicates=replicates, device=device, path=source, raw=doc)
     recipe.targets = _parse_targets(doc.get("target", []), recipe)
     _replicate(recipe)
     return recipe
