@@ -9,6 +9,7 @@ from typing import Optional
 import typer
 
 from consensus_cli.cli.common import console, guarded, next_step, out, parse_csv
+from consensus_cli.devices import DEVICE_HELP
 
 
 def register(app: typer.Typer) -> None:
@@ -107,19 +108,24 @@ def bench_cmd(
     train_steps: int = typer.Option(3, "--train-steps", help="Timed training steps per modality (0: skip)."),
     baseline: Optional[Path] = typer.Option(None, "--baseline", help="An earlier `bench --out` JSON to compare against."),
     out_path: Optional[Path] = typer.Option(None, "--out", help="Write the numbers as JSON."),
+    device: str = typer.Option("auto", "--device", help="Where chunks, the rollouts' policy and training steps run "
+                                                        "(the env stays on the CPU): " + DEVICE_HELP),
 ):
     from rich.table import Table
 
+    from consensus_cli.devices import resolve_device
     from consensus_cli.experiments.bench import run_bench
     from consensus_cli.fileio import read_json, write_json_atomic
 
+    dev = resolve_device(device)  # a missing GPU is one line before anything is timed
     mods = tuple(m.strip() for m in train_modalities.split(",") if m.strip())
     base = read_json(baseline, "bench result") if baseline is not None else None
     res = run_bench(task, policy=policy, single=single, env_steps=env_steps, repeats=repeats, train_modalities=mods,
                     train_size=train_size, train_batch_size=train_batch_size, train_steps=train_steps, size=size,
                     threads=threads, ddpm_repeats=ddpm_repeats, rollout_episodes=rollout_episodes,
-                    rollout_workers=rollout_workers, baseline=base)
-    t = Table(title=f"bench on {res['task']} ({res['cpu_count']} cores, torch {res['torch_version']})")
+                    rollout_workers=rollout_workers, baseline=base, device=dev)
+    on = f", {res['device']}" if "device" in res else ""
+    t = Table(title=f"bench on {res['task']} ({res['cpu_count']} cores{on}, torch {res['torch_version']})")
     t.add_column("metric")
     t.add_column("value", justify="right")
     env = res["env"]

@@ -381,14 +381,15 @@ def lockstep_rollouts(policy, *, task: str, seeds: Sequence[int], perturbations:
 # --- throughput ---------------------------------------------------------------------------------------
 def time_rollouts(policy_path, task: str | None = None, episodes: int = 4, workers: int = 2, *, seed: int = 100_000,
                   env_kwargs: dict | None = None, modes: Sequence[str] = ("pool", "lockstep"),
-                  rounds: int = 1) -> dict:
+                  rounds: int = 1, device="cpu") -> dict:
     """Rollout throughput of a policy file in episodes/s, the modes timed back to back in this process.
 
     Modes: ``serial`` (one episode after another, the reference), ``pool`` (`workers` processes each
     running whole episodes with chunks at batch 1: evaluation as it was before lockstep, i.e.
     ``consensus rollout --workers 2`` before), ``lockstep`` (`workers` envs in lockstep, batched chunks);
     ``lockstep:N`` / ``pool:N`` use N processes instead of `workers`. With ``rounds > 1`` the modes are interleaved and each
-    mode's best round is kept. Returns {mode: {"episodes_per_s", "wall_s"}, "ratios": {...}, ...}."""
+    mode's best round is kept. ``device``: where the policy runs (each pool process loads its own copy there).
+    Returns {mode: {"episodes_per_s", "wall_s"}, "ratios": {...}, ...}."""
     from consensus_cli.evaluation.rollout import pool_rollouts, run_rollouts
     from consensus_cli.policy.composed import load_policy
 
@@ -399,7 +400,7 @@ def time_rollouts(policy_path, task: str | None = None, episodes: int = 4, worke
            or (":" in m and not m.split(":")[1].isdigit())]
     if bad:
         raise ConsensusError(f"unknown rollout mode(s) {bad}: use serial, pool, lockstep or lockstep:N (N envs)")
-    policy = load_policy(policy_path)
+    policy = load_policy(policy_path, device=device)
     task = task or policy.task
     if not task:
         raise ConsensusError(f"policy '{policy_path}' does not say its task: pass task")
@@ -414,7 +415,7 @@ def time_rollouts(policy_path, task: str | None = None, episodes: int = 4, worke
 
                 from consensus_cli.policy.composed import load_policy as lp
 
-                res, _ = pool_rollouts(None, functools.partial(lp, str(policy_path)), task=task,
+                res, _ = pool_rollouts(None, functools.partial(lp, str(policy_path), device=str(device)), task=task,
                                        jobs=[(seed + i, False) for i in range(episodes)], perturbations=[],
                                        workers=width(mode), env_kwargs=env_kwargs, batch=1)
             else:

@@ -86,12 +86,13 @@ def time_chunks(variants: dict[str, ChunkVariant], repeats: int, seed: int = 0) 
         finally:
             v.policy.sampler = kept
 
+    gen = lambda n, s: torch.Generator(device=variants[n].policy.device).manual_seed(s)  # noqa: E731  (the sampler's device)
     for n in variants:
-        once(n, torch.Generator().manual_seed(seed))
+        once(n, gen(n, seed))
     times: dict[str, list[float]] = {n: [] for n in variants}
     for r in range(repeats):
         for n in variants:
-            times[n].append(once(n, torch.Generator().manual_seed(seed + r)))
+            times[n].append(once(n, gen(n, seed + r)))  # predict_chunk returns numpy: the GPU has finished
     return times
 
 
@@ -155,12 +156,13 @@ def random_inputs(expert, shapes: dict[str, tuple], batch_size: int, seed: int =
 
 
 def training_step_fn(expert, obs: dict, act: torch.Tensor, noise_draws: int) -> Callable[[], None]:
-    """One optimizer step as the trainer takes it (loss, backward, clipping, AdamW), as a callable."""
+    """One optimizer step as the trainer takes it (loss, backward, clipping, AdamW), as a callable, on the
+    device of `act` (the expert and `obs` are there too)."""
     from consensus_cli.training.trainer import TrainConfig
 
     clip = TrainConfig().grad_clip  # the trainer's clipping, not a copy of its number
     opt = torch.optim.AdamW(expert.parameters(), lr=1e-4, foreach=True)
-    gen = torch.Generator().manual_seed(0)
+    gen = torch.Generator(device=act.device).manual_seed(0)
 
     def step():
         expert.train()
@@ -170,12 +172,14 @@ def training_step_fn(expert, obs: dict, act: torch.Tensor, noise_draws: int) -> 
         if clip:
             torch.nn.utils.clip_grad_norm_(expert.parameters(), clip)
         opt.step()
+        if act.device.type == "cuda":
+            torch.cuda.synchronize(act.device)  # the step's time, not its launch
 
     return step
 
 
 def time_training(modalities=("rgb", "tactile"), size: str = "small", batch_size: int = 32, steps: int = 3,
-                  K: int = 2, seed: int = 0) -> dict[str, dict]:
+                  K: int = 2, seed: int = 0, device="cpu") -> dict[str, dict]:
     """Samples/s of expert training steps per modality (one warm-up step, then `steps` timed ones), each the
     trainer's step: loss, backward, gradient clipping, AdamW."""
     known = _train_shapes()
@@ -189,6 +193,8 @@ def time_training(modalities=("rgb", "tactile"), size: str = "small", batch_size
         shapes = known[m]
         expert = build_expert(NetSpec(m, K, size, "none", "modality", ()), shapes, "the simulator", seed=seed)
         obs, act = random_inputs(expert, shapes, batch_size, seed=seed)
+        expert, act = expert.to(device), act.to(device)
+        obs = {k: v.to(device) for k, v in obs.items()}
         step = training_step_fn(expert, obs, act, noise_draws=1)
         times = []
         for i in range(steps + 1):
@@ -211,10 +217,11 @@ def run_bench(task: str = "occluded_marker", policy: str | os.PathLike | None = 
               seed: int = 0, train_modalities=("rgb", "tactile"), train_size: str = "small",
               train_batch_size: int = 32, train_steps: int = 3, size: str = "small", threads: int | None = None,
               ddpm_repeats: int = 1, rollout_episodes: int = 0, rollout_workers: int = 2,
-              baseline: dict | None = None) -> dict:
+              baseline: dict | None = None, device="cpu") -> dict:
     """Everything in the module docstring, as one dict. ``threads``: torch threads for the real-time factor
     (default: one per core); ``train_steps = 0`` / ``rollout_episodes = 0`` / ``ddpm_repeats = 0`` skip those
-    parts; ``baseline``: an earlier run's result, whose chunk latencies this run's are divided by."""
+    parts; ``baseline``: an earlier run's result, whose chunk latencies this run's are divided by; ``device``:
+    where the chunks, the rollouts' policy and the training steps run (auto, cpu, cuda[:N], mps; envs on the CPU)."""
     from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.networks import count_parameters
     from consensus_cli.policy.composed import load_policy
@@ -230,9 +237,14 @@ def run_bench(task: str = "occluded_marker", policy: str | os.PathLike | None = 
     threads = threads or os.cpu_count() or 1
     if threads < 1:
         raise ConsensusError(f"--threads must be >= 1, got {threads}")
+    from consensus_cli.devices import resolve_device
+
+    dev = resolve_device(device)
     task = canonical_task(task)
     kept_threads = torch.get_num_threads()
     result: dict = {"task": task, "cpu_count": os.cpu_count(), "torch_version": torch.__version__}
+    if dev.type != "cpu":  # only then, so CPU results keep their keys
+        result["device"] = str(dev) + (f" ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else "")
     env = benchmark_env(steps=env_steps, task=task, seed=seed)
     result["env"] = {k: round(v, 4) if isinstance(v, float) else v for k, v in env.items()}
     with tempfile.TemporaryDirectory(prefix="consensus-bench-") as tmp:
@@ -240,7 +252,7 @@ def run_bench(task: str = "occluded_marker", policy: str | os.PathLike | None = 
         if policy is None:
             policy, single = build_default_policies(Path(tmp), size, seed)
             source = f"randomly initialised {size} rgb and tactile experts (K = 2) for the simulator's shapes"
-        composed, alone = load_policy(policy), load_policy(single)
+        composed, alone = load_policy(policy, device=dev), load_policy(single, device=dev)
         if alone.sampler != composed.sampler:  # compare composition, not sampler settings
             result["note"] = (f"single expert sampled with the composed policy's sampler ({composed.sampler.kind} "
                               f"{composed.sampler.steps}) instead of its default ({alone.sampler.kind} {alone.sampler.steps})")
@@ -260,11 +272,12 @@ def run_bench(task: str = "occluded_marker", policy: str | os.PathLike | None = 
             from consensus_cli.evaluation.lockstep import time_rollouts
 
             ro = time_rollouts(policy, task, rollout_episodes, rollout_workers, modes=("serial", "pool", "lockstep"),
-                               seed=seed + 100_000)
+                               seed=seed + 100_000, device=dev)
             ro.pop("per_seed", None)
             result["rollout"] = ro
     if train_steps > 0 and train_modalities:
-        result["training"] = time_training(train_modalities, train_size, train_batch_size, train_steps, seed=seed)
+        result["training"] = time_training(train_modalities, train_size, train_batch_size, train_steps, seed=seed,
+                                           device=dev)
     med = {n: statistics.median(v) for n, v in times.items()}
     sampler_of = {"composed_ddpm": ddpm}
     chunks = {}
