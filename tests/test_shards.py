@@ -89,6 +89,13 @@ def test_shard_auto_reads_the_launcher(monkeypatch, tmp_path):
     assert shard_out(tmp_path / "ro_{shard}.json", Shard(2, 4), auto=True) == tmp_path / "ro_2of4.json"
     with pytest.raises(ConsensusError, match="put {shard} in it"):
         shard_out(tmp_path / "ro.json", Shard(2, 4), auto=True)
+    from consensus_cli.evaluation.shards import eval_device
+
+    monkeypatch.setenv("LOCAL_RANK", "2")
+    if not torch.cuda.is_available():
+        assert str(eval_device("auto")) == "cpu"  # under torchrun on CPUs: every rank on the CPU
+    with pytest.raises(ConsensusError, match="every process takes its own GPU"):
+        eval_device("cuda:1")
 
 
 def _rollout(policy, out, *extra):
@@ -170,6 +177,8 @@ def test_device_cuda_without_cuda_is_one_line(tiny):
         for dev in ("cuda", "cuda:1"):
             one_line_error(run(*cmd, "--device", dev), f"--device {dev}: no CUDA device is visible")
     one_line_error(run("rollout", tiny / "policy.json", "--device", "tpu"), "unknown --device 'tpu'")
+    one_line_error(run("bench", "--device", "cuda"), "--device cuda: no CUDA device is visible")
+    one_line_error(run("merge", tiny / "policy.json", "--out", tiny / "x.json"), "not a rollout result")
 
 
 @needs_cuda
