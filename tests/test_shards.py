@@ -162,7 +162,7 @@ def test_sharded_importance_merged_is_the_unsharded_folder(tiny, one_thread):
         assert (d / "imp_merged" / f).read_bytes() == (d / "imp_full" / f).read_bytes(), f
     one_line_error(run("merge", d / "imp_0of2", "--out", d / "imp_x"), "shard 1/2 missing")
     one_line_error(run("merge", d / "imp_0of2", d / "imp_0of2", "--out", d / "imp_x"), "given twice")
-    one_line_error(run("merge", d / "imp_full", d / "imp_1of2", "--out", d / "imp_x"), "not a importance shard")
+    one_line_error(run("merge", d / "imp_full", d / "imp_1of2", "--out", d / "imp_x"), "not an importance shard")
     ok("importance", d / "policy.json", "--episodes", 3, "--seed", 5200, "--stride", 2, "--max-steps", 7,
        "--device", "cpu", "--shard", "0/2", "--out", d / "imp_stride2")
     one_line_error(run("merge", d / "imp_stride2", d / "imp_1of2", "--out", d / "imp_x"),
