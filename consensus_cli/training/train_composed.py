@@ -26,8 +26,9 @@ from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.diffusion import NoiseSchedule, SamplerConfig
 from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import sha256_file
-from consensus_cli.policy.composed import (SilenceGate, check_prior, gate_options, gate_weights,
-                                          manual_subpolicy_weights, prior_corrected)
+from consensus_cli.policy.composition import (check_prior, composed_noise, manual_subpolicy_weights,
+                                              member_coefficients, prior_coefficient)
+from consensus_cli.policy.gate import SilenceGate, gate_options, gate_weights
 from consensus_cli.policy.config import ExpertConfig
 from consensus_cli.policy.expert import ModalityExpert, to_tensors
 from consensus_cli.policy.expert_file import ExpertFile, load_expert, save_expert
@@ -49,7 +50,8 @@ class Consensus(nn.Module):
         self.router = router
         self.fixed = None if fixed_weights is None else manual_subpolicy_weights(fixed_weights, experts)
         self.prior = prior  # frozen state expert divided out of the product (see policy/composed.py)
-        self.prior_c = 0.0 if prior is None else float(prior_strength) * (len(experts) - 1)
+        self.prior_strength = float(prior_strength)
+        self.prior_c = 0.0 if prior is None else self.prior_strength * (len(experts) - 1)
         self.gate = gate  # train under the silence gate the policy will sample with
         if gate is not None:
             gate.check_experts(experts)
@@ -71,18 +73,17 @@ class Consensus(nn.Module):
             w = self.router(embeddings, k=k)
         else:
             w = [wi.to(a_k.device).expand(a_k.shape[0], -1) for wi in self.fixed]
-        c: float | torch.Tensor = self.prior_c
-        if self.gate is not None:
-            silent = self.gate.silent(self.experts, obs).to(a_k.device)
-            w, gated = gate_weights(w, silent.repeat(draws, 1))
-            if self.prior_c > 0:  # as the policy samples: c = strength x (experts left - 1), per window
-                c = self.prior_c * (1.0 - gated.sum(-1).view(-1, 1, 1).float() / (len(self.experts) - 1))
-        eps = sum(torch.einsum("bk,kbta->bta", wi, ei) for wi, ei in zip(w, eps_ij))  # sum_ij w_ij eps_ij
+        in_use = torch.full((a_k.shape[0],), float(len(self.experts)), device=a_k.device)
+        if self.gate is not None:  # as the policy samples: silent experts out, the rest renormalized, per window
+            w, gated = gate_weights(w, self.gate.silent(self.experts, obs).to(a_k.device).repeat(draws, 1))
+            in_use = in_use - gated.sum(-1)
+        eps_m, c, n_prior = torch.cat(eps_ij), None, 0
         if self.prior is not None and self.prior_c > 0:
             with torch.no_grad():
                 conds0 = [c0.repeat(draws, 1) for c0 in self.prior.conditions(self.prior.normalize_obs(obs))]
-                eps0 = self.prior.eps(a_k, k, conds0)
-            eps = prior_corrected(eps, eps0, c)
+                eps_m = torch.cat([eps_m, self.prior.eps_subpolicies(a_k, k, conds0)])
+            c, n_prior = prior_coefficient(self.prior_strength, in_use), len(self.prior.subpolicies)
+        eps = composed_noise(eps_m, member_coefficients(w, c, n_prior))  # the policy's composition, policy/composition.py
         composed = F.mse_loss(eps, noise)
         own = [sum(F.mse_loss(ei[j], noise) for j in range(ei.shape[0])) for ei in eps_ij]
         mean_w = torch.stack([wi.sum(-1).mean() for wi in w]).detach()
