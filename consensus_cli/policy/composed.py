@@ -39,6 +39,9 @@ from consensus_cli.policy.expert_file import ExpertFile, load_expert
 from consensus_cli.policy.composition import (check_prior, composed_noise, manual_subpolicy_weights,  # noqa: F401
                                               member_coefficients, prior_coefficient, prior_corrected, renormalize)
 from consensus_cli.policy.gate import SilenceGate, gate_options, gate_weights, silent_experts
+from consensus_cli.policy.manifest import (apply_action_stats, check_compatible, load_manifest_experts,
+                                           load_manifest_prior, load_manifest_router, normalize_weights,
+                                           read_gate, read_manifest, read_sampler)
 
 __all__ = ["ComposedPolicy", "ChunkResult", "Composition", "EpisodeState", "load_policy",
            # re-exported from their homes (policy/composition.py, policy/gate.py) for existing imports
@@ -128,8 +131,23 @@ class ComposedPolicy:
 
     @classmethod
     def from_manifest(cls, path: str | os.PathLike, device: str = "cpu") -> "ComposedPolicy":
-        from consensus_cli.policy.manifest import load_manifest_policy
-        return load_manifest_policy(path, device)
+        """The policy a manifest describes: its experts and prior (hashes checked), shared action stats,
+        manual weights or router, sampler, gate."""
+        m = read_manifest(path)
+        experts = load_manifest_experts(path, m, device)
+        prior, strength = load_manifest_prior(path, m, device)
+        stats = m.get("action_stats")
+        check_compatible(experts + ([prior] if prior else []), stats)
+        if stats is not None:
+            apply_action_stats(experts + ([prior] if prior else []), stats)
+        kw = dict(sampler=read_sampler(path, m), n_action_steps=m.get("n_action_steps"), device=device,
+                  manifest_path=Path(path), prior=prior, prior_strength=strength if prior is not None else 1.0,
+                  gate=read_gate(path, m))
+        router = load_manifest_router(path, m, experts, device)
+        if router is not None:
+            return cls(experts, router=router, **kw)
+        values, _ = normalize_weights(m["weights"]["values"], len(experts))
+        return cls(experts, weights=values, **kw)
 
     # --- consensus weights --------------------------------------------------------------------------
     @property

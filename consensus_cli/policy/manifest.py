@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -31,10 +31,8 @@ import torch
 from consensus_cli.diffusion import SamplerConfig
 from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import sha256_file, write_json_atomic
-
-if TYPE_CHECKING:
-    from consensus_cli.policy.composed import SilenceGate
 from consensus_cli.policy.expert_file import ExpertFile, load_expert
+from consensus_cli.policy.gate import SilenceGate, gate_options
 
 MANIFEST_KIND = "consensus-manifest"
 FORMAT_VERSION = 1
@@ -113,8 +111,6 @@ def write_manifest(path: str | os.PathLike, experts: Sequence[ExpertFile], *, we
                    sampler: SamplerConfig = SamplerConfig("ddim", 16), n_action_steps: int = 8,
                    action_stats: dict | None = None, prior: ExpertFile | None = None,
                    prior_strength: float = 1.0, gate: SilenceGate | None = None) -> dict:
-    from consensus_cli.policy.composed import gate_options
-
     if gate is not None:
         gate.check_experts([ef.expert for ef in experts])
     path = Path(path)
@@ -193,22 +189,8 @@ def apply_action_stats(experts: Sequence[ExpertFile], stats: dict) -> None:
         n.max.copy_(torch.as_tensor(stats["max"], dtype=torch.float32))
 
 
-def load_manifest_policy(path: str | os.PathLike, device: str = "cpu"):
-    from consensus_cli.policy.composed import ComposedPolicy, SilenceGate
-    from consensus_cli.policy.router import load_router
-
-    m = read_manifest(path)
-    experts = load_manifest_experts(path, m, device)
-    prior, strength = load_manifest_prior(path, m, device)
-    stats = m.get("action_stats")
-    check_compatible(experts + ([prior] if prior else []), stats)
-    if stats is not None:
-        apply_action_stats(experts + ([prior] if prior else []), stats)
-    try:
-        sampler = SamplerConfig(**m["sampler"])
-    except (TypeError, ValueError) as e:
-        raise ConsensusError(f"manifest '{path}': bad sampler {m['sampler']} ({e})") from None
-    w = m["weights"]
+def read_gate(path: str | os.PathLike, m: dict) -> "SilenceGate | None":
+    """The manifest's silence gate (None without "gate_silent"), its fields checked."""
     gate = m.get("gate_silent", False)
     if not isinstance(gate, bool):
         raise ConsensusError(f"manifest '{path}': 'gate_silent' must be true or false, got {gate!r}")
@@ -220,20 +202,31 @@ def load_manifest_policy(path: str | os.PathLike, device: str = "cpu"):
     if not isinstance(dead, bool):
         raise ConsensusError(f"manifest '{path}': 'gate_dead_camera' must be true or false, got {dead!r}")
     try:
-        gate = SilenceGate.from_options(gate, settings["gate_threshold"], settings["gate_closed_width"], dead)
+        return SilenceGate.from_options(gate, settings["gate_threshold"], settings["gate_closed_width"], dead)
     except ConsensusError as e:
         raise ConsensusError(f"manifest '{path}': {e}") from None
-    kw = dict(sampler=sampler, n_action_steps=m.get("n_action_steps"), device=device, manifest_path=Path(path),
-              prior=prior, prior_strength=strength if prior is not None else 1.0, gate=gate)
+
+
+def read_sampler(path: str | os.PathLike, m: dict) -> SamplerConfig:
+    try:
+        return SamplerConfig(**m["sampler"])
+    except (TypeError, ValueError) as e:
+        raise ConsensusError(f"manifest '{path}': bad sampler {m['sampler']} ({e})") from None
+
+
+def load_manifest_router(path: str | os.PathLike, m: dict, experts: Sequence[ExpertFile], device: str = "cpu"):
+    """The router file a manifest names (checked against its hash and its experts), or None for manual weights."""
+    from consensus_cli.policy.router import load_router
+
+    w = m["weights"]
     if w.get("mode") == "manual":
-        values, _ = normalize_weights(w["values"], len(experts))
-        return ComposedPolicy(experts, weights=values, **kw)
-    if w.get("mode") == "router":
-        rp = Path(path).parent / w["path"]
-        if not rp.is_file():
-            raise ConsensusError(f"manifest '{path}': router file '{w['path']}' not found")
-        if sha256_file(rp) != w["sha256"]:
-            raise ConsensusError(f"manifest '{path}': router '{w['path']}' changed since composing; recompose")
-        router, _ = load_router(rp, experts, device)
-        return ComposedPolicy(experts, router=router, **kw)
-    raise ConsensusError(f"manifest '{path}': unknown weights mode '{w.get('mode')}' (manual or router)")
+        return None
+    if w.get("mode") != "router":
+        raise ConsensusError(f"manifest '{path}': unknown weights mode '{w.get('mode')}' (manual or router)")
+    rp = Path(path).parent / w["path"]
+    if not rp.is_file():
+        raise ConsensusError(f"manifest '{path}': router file '{w['path']}' not found")
+    if sha256_file(rp) != w["sha256"]:
+        raise ConsensusError(f"manifest '{path}': router '{w['path']}' changed since composing; recompose")
+    router, _ = load_router(rp, experts, device)
+    return router
