@@ -11,4 +11,16 @@ __version__ = "0.1.0"
 
 from consensus_cli.errors import ConsensusError  # noqa: E402
 
-__all__ = ["ConsensusError", "__version__"]
+# The library's front door, imported on first use so that `import consensus_cli` (and the CLI's --help)
+# stays light: name -> module that defines it.
+_API = {"load_policy": "consensus_cli.policy.composed", "ComposedPolicy": "consensus_cli.policy.composed"}
+
+__all__ = ["ConsensusError", "__version__", *_API]
+
+
+def __getattr__(name: str):
+    if name in _API:
+        import importlib
+
+        return getattr(importlib.import_module(_API[name]), name)
+    raise AttributeError(f"module 'consensus_cli' has no attribute {name!r}")
