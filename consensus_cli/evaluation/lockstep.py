@@ -41,6 +41,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from consensus_cli.errors import ConsensusError
+from consensus_cli.evaluation.episode import check_policy_keys, compose_video_frame, episode_result, record_policy_info
 
 POLICY_BATCH = 2  # samples per chunk call, serial and lockstep (padded): the same shapes, the same bits
 POLICY_THREADS = 1  # torch threads of the process that holds the policy during rollouts
@@ -108,7 +109,6 @@ class _Server:
         return {k: obs[k] for k in self.keys if k in obs} if self.keys else obs
 
     def _frame(self, obs: dict):
-        from consensus_cli.evaluation.rollout import compose_video_frame
 
         return compose_video_frame(self.env, obs) if self.record else None
 
@@ -118,7 +118,6 @@ class _Server:
         return {"obs": self._obs(obs), "obs_keys": sorted(obs), "info": info, "frame": self._frame(obs)}
 
     def step(self, action) -> dict:
-        from consensus_cli.evaluation.rollout import episode_result
 
         error, frame = None, None
         try:
@@ -300,7 +299,6 @@ def lockstep_rollouts(policy, *, task: str, seeds: Sequence[int], perturbations:
     from one call. With more envs than cores (e.g. 4 on 2) the cores stay busy while the policy samples."""
     from multiprocessing.connection import wait as wait_any
 
-    from consensus_cli.evaluation.rollout import check_policy_keys, record_policy_info
 
     if not supports_lockstep(policy):
         raise ConsensusError(f"{type(policy).__name__} has no act_many: lockstep rollouts need a composed policy")
@@ -379,56 +377,3 @@ def lockstep_rollouts(policy, *, task: str, seeds: Sequence[int], perturbations:
 
 
 # --- throughput ---------------------------------------------------------------------------------------
-def time_rollouts(policy_path, task: str | None = None, episodes: int = 4, workers: int = 2, *, seed: int = 100_000,
-                  env_kwargs: dict | None = None, modes: Sequence[str] = ("pool", "lockstep"),
-                  rounds: int = 1, device="cpu") -> dict:
-    """Rollout throughput of a policy file in episodes/s, the modes timed back to back in this process.
-
-    Modes: ``serial`` (one episode after another, the reference), ``pool`` (`workers` processes each
-    running whole episodes with chunks at batch 1: evaluation as it was before lockstep, i.e.
-    ``consensus rollout --workers 2`` before), ``lockstep`` (`workers` envs in lockstep, batched chunks);
-    ``lockstep:N`` / ``pool:N`` use N processes instead of `workers`. With ``rounds > 1`` the modes are interleaved and each
-    mode's best round is kept. ``device``: where the policy runs (each pool process loads its own copy there).
-    Returns {mode: {"episodes_per_s", "wall_s"}, "ratios": {...}, ...}."""
-    from consensus_cli.evaluation.rollout import pool_rollouts, run_rollouts
-    from consensus_cli.policy.composed import load_policy
-
-    def width(mode: str) -> int:  # "lockstep:4": 4 envs; plain modes: `workers`
-        return int(mode.split(":")[1]) if ":" in mode else workers
-
-    bad = [m for m in modes if m.split(":")[0] not in ("serial", "pool", "lockstep")
-           or (":" in m and not m.split(":")[1].isdigit())]
-    if bad:
-        raise ConsensusError(f"unknown rollout mode(s) {bad}: use serial, pool, lockstep or lockstep:N (N envs)")
-    policy = load_policy(policy_path, device=device)
-    task = task or policy.task
-    if not task:
-        raise ConsensusError(f"policy '{policy_path}' does not say its task: pass task")
-    env_kwargs = dict(env_kwargs or {})
-    best: dict[str, float] = {}
-    per_seed: dict[str, list] = {}
-    for _ in range(max(1, int(rounds))):
-        for mode in modes:
-            t0 = time.perf_counter()
-            if mode.startswith("pool"):
-                import functools
-
-                from consensus_cli.policy.composed import load_policy as lp
-
-                res, _ = pool_rollouts(None, functools.partial(lp, str(policy_path), device=str(device)), task=task,
-                                       jobs=[(seed + i, False) for i in range(episodes)], perturbations=[],
-                                       workers=width(mode), env_kwargs=env_kwargs, batch=1)
-            else:
-                summary, _ = run_rollouts(policy, task=task, episodes=episodes, seed=seed, env_kwargs=env_kwargs,
-                                          workers=1 if mode == "serial" else width(mode))
-                res = summary.episodes
-            wall = time.perf_counter() - t0
-            best[mode] = min(wall, best.get(mode, float("inf")))
-            per_seed[mode] = [(r.seed, r.success, r.steps) for r in res]
-    out: dict = {m: {"episodes_per_s": episodes / best[m], "wall_s": round(best[m], 2)} for m in modes}
-    out["ratios"] = {f"{a}/{b}": out[a]["episodes_per_s"] / out[b]["episodes_per_s"]
-                     for a in modes for b in modes if a != b and b.split(":")[0] in ("serial", "pool")}
-    out.update({"episodes": episodes, "workers": workers, "task": task, "env_kwargs": env_kwargs,
-                "policy_batch": POLICY_BATCH, "policy_threads": POLICY_THREADS, "cpus": os.cpu_count(),
-                "per_seed": per_seed})
-    return out

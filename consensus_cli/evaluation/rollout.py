@@ -25,14 +25,17 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
-from dataclasses import dataclass, field
+import os
+import time
+from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
 from consensus_cli.errors import ConsensusError
+from consensus_cli.evaluation.episode import (EpisodeResult, check_policy_keys,  # noqa: F401 (re-exported)
+                                              compose_video_frame, episode_result, record_policy_info)
 
-SUBTASK_KEYS = ("reached", "touched", "grasped", "lifted")  # the occluded marker's; tasks name their own
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -78,25 +81,6 @@ def check_seed_overlap(eval_seeds: Iterable[int], train_seeds) -> None:
 
 
 @dataclass
-class EpisodeResult:
-    seed: int
-    success: bool
-    completion_time_s: float  # time of success; the time limit for failures
-    steps: int
-    subtasks: dict[str, bool]
-    events: list[dict] = field(default_factory=list)
-    policy_info: dict[str, list] = field(default_factory=dict)  # per-step numeric last_info entries
-    error: str | None = None
-
-    def to_dict(self) -> dict:
-        return {
-            "seed": self.seed, "success": self.success, "completion_time_s": self.completion_time_s,
-            "steps": self.steps, "subtasks": self.subtasks, "events": self.events,
-            "policy_info": self.policy_info, **({"error": self.error} if self.error else {}),
-        }
-
-
-@dataclass
 class RolloutSummary:
     task: str
     episodes: list[EpisodeResult]
@@ -138,56 +122,6 @@ class RolloutSummary:
         }
 
 
-def _numeric(v) -> Any:
-    if isinstance(v, (bool, np.bool_)):
-        return bool(v)
-    if isinstance(v, (int, float, np.integer, np.floating)):
-        return float(v)
-    if isinstance(v, np.ndarray) and v.dtype.kind in "fiub":
-        return v.astype(float).tolist()
-    if hasattr(v, "detach"):  # torch tensor
-        return v.detach().cpu().numpy().astype(float).tolist()
-    if isinstance(v, (list, tuple)) and all(isinstance(x, (int, float, np.integer, np.floating)) for x in v):
-        return [float(x) for x in v]
-    if isinstance(v, dict):
-        out = {k: _numeric(x) for k, x in v.items()}
-        return {k: x for k, x in out.items() if x is not None} or None
-    return None
-
-
-def record_policy_info(policy_info: dict[str, list], last_info) -> None:
-    """Append the numeric entries of a policy's ``last_info`` to the per-step record."""
-    if isinstance(last_info, dict):
-        for k, v in last_info.items():
-            nv = _numeric(v)
-            if nv is not None:
-                policy_info.setdefault(k, []).append(nv)
-
-
-def check_policy_keys(keys, obs_keys) -> None:
-    """Refuse an env that lacks observation keys the policy reads."""
-    missing = [k for k in (keys or ()) if k not in obs_keys]
-    if missing:
-        raise ConsensusError(
-            f"the policy needs observation keys {missing} that this env does not provide (it has {sorted(obs_keys)}): "
-            "evaluate it on the task it was trained on"
-        )
-
-
-def episode_result(env, seed: int, steps: int, info: dict, error: str | None,
-                   policy_info: dict[str, list] | None = None) -> EpisodeResult:
-    """The EpisodeResult of an episode that ended after `steps` steps with `info` (its last step's)."""
-    base = env.unwrapped
-    success = bool(info.get("success", False)) and error is None
-    limit = base.max_steps * base.sim.control_dt_s
-    return EpisodeResult(
-        seed=int(seed), success=success,
-        completion_time_s=float(info["sim_time_s"]) if success else float(limit), steps=steps,
-        subtasks={k: bool(info.get(k, False)) for k in getattr(base.task, "subtask_keys", SUBTASK_KEYS)},
-        events=list(info.get("perturbation_events", [])), policy_info=dict(policy_info or {}), error=error,
-    )
-
-
 def run_episode(env, policy, seed: int, *, record_frames: bool = False, options: dict | None = None,
                 batch: int | None = None):
     """One episode; returns (EpisodeResult, frames or None).
@@ -225,19 +159,6 @@ def run_episode(env, policy, seed: int, *, record_frames: bool = False, options:
         if term or trunc:
             break
     return episode_result(env, seed, steps, info, error, policy_info), frames
-
-
-def compose_video_frame(env, obs: dict) -> np.ndarray:
-    """Third-person view with both side cameras (as the policy sees them) stacked on the right."""
-    import cv2
-
-    third = env.unwrapped.render()
-    h = third.shape[0]
-    cams = [obs[k] for k in env.unwrapped.camera_names if k in obs]
-    side = [cv2.resize(c, (h * c.shape[1] // c.shape[0] // 2, h // 2), interpolation=cv2.INTER_NEAREST) for c in cams]
-    col = np.concatenate(side, axis=0) if side else np.zeros((h, 1, 3), np.uint8)
-    col = col[:h] if col.shape[0] >= h else np.pad(col, ((0, h - col.shape[0]), (0, 0), (0, 0)))
-    return np.concatenate([third, col], axis=1)
 
 
 # --- pool worker processes (policies without act_many; the pre-lockstep path) --------------------------
@@ -380,3 +301,56 @@ def write_video(path, episodes_frames: list[list[np.ndarray]], fps: int = 10) ->
             writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
         writer.release()
         tmp_mp4.replace(tmp)
+
+
+def time_rollouts(policy_path, task: str | None = None, episodes: int = 4, workers: int = 2, *, seed: int = 100_000,
+                  env_kwargs: dict | None = None, modes: Sequence[str] = ("pool", "lockstep"),
+                  rounds: int = 1, device="cpu") -> dict:
+    """Rollout throughput of a policy file in episodes/s, the modes timed back to back in this process.
+
+    Modes: ``serial`` (one episode after another, the reference), ``pool`` (`workers` processes each
+    running whole episodes with chunks at batch 1: evaluation as it was before lockstep, i.e.
+    ``consensus rollout --workers 2`` before), ``lockstep`` (`workers` envs in lockstep, batched chunks);
+    ``lockstep:N`` / ``pool:N`` use N processes instead of `workers`. With ``rounds > 1`` the modes are interleaved and each
+    mode's best round is kept. ``device``: where the policy runs (each pool process loads its own copy there).
+    Returns {mode: {"episodes_per_s", "wall_s"}, "ratios": {...}, ...}."""
+    from consensus_cli.evaluation.lockstep import POLICY_BATCH, POLICY_THREADS
+    from consensus_cli.policy.composed import load_policy
+
+    def width(mode: str) -> int:  # "lockstep:4": 4 envs; plain modes: `workers`
+        return int(mode.split(":")[1]) if ":" in mode else workers
+
+    bad = [m for m in modes if m.split(":")[0] not in ("serial", "pool", "lockstep")
+           or (":" in m and not m.split(":")[1].isdigit())]
+    if bad:
+        raise ConsensusError(f"unknown rollout mode(s) {bad}: use serial, pool, lockstep or lockstep:N (N envs)")
+    policy = load_policy(policy_path, device=device)
+    task = task or policy.task
+    if not task:
+        raise ConsensusError(f"policy '{policy_path}' does not say its task: pass task")
+    env_kwargs = dict(env_kwargs or {})
+    best: dict[str, float] = {}
+    per_seed: dict[str, list] = {}
+    for _ in range(max(1, int(rounds))):
+        for mode in modes:
+            t0 = time.perf_counter()
+            if mode.startswith("pool"):
+                import functools
+
+                res, _ = pool_rollouts(None, functools.partial(load_policy, str(policy_path), device=str(device)), task=task,
+                                       jobs=[(seed + i, False) for i in range(episodes)], perturbations=[],
+                                       workers=width(mode), env_kwargs=env_kwargs, batch=1)
+            else:
+                summary, _ = run_rollouts(policy, task=task, episodes=episodes, seed=seed, env_kwargs=env_kwargs,
+                                          workers=1 if mode == "serial" else width(mode))
+                res = summary.episodes
+            wall = time.perf_counter() - t0
+            best[mode] = min(wall, best.get(mode, float("inf")))
+            per_seed[mode] = [(r.seed, r.success, r.steps) for r in res]
+    out: dict = {m: {"episodes_per_s": episodes / best[m], "wall_s": round(best[m], 2)} for m in modes}
+    out["ratios"] = {f"{a}/{b}": out[a]["episodes_per_s"] / out[b]["episodes_per_s"]
+                     for a in modes for b in modes if a != b and b.split(":")[0] in ("serial", "pool")}
+    out.update({"episodes": episodes, "workers": workers, "task": task, "env_kwargs": env_kwargs,
+                "policy_batch": POLICY_BATCH, "policy_threads": POLICY_THREADS, "cpus": os.cpu_count(),
+                "per_seed": per_seed})
+    return out

@@ -269,7 +269,7 @@ def run_bench(task: str = "occluded_marker", policy: str | os.PathLike | None = 
         finally:
             torch.set_num_threads(kept_threads)
         if rollout_episodes:
-            from consensus_cli.evaluation.lockstep import time_rollouts
+            from consensus_cli.evaluation.rollout import time_rollouts
 
             ro = time_rollouts(policy, task, rollout_episodes, rollout_workers, modes=("serial", "pool", "lockstep"),
                                seed=seed + 100_000, device=dev)
