@@ -141,7 +141,7 @@ def rollout(
     else:
         if not Path(policy).exists():
             raise ConsensusError(f"policy file {policy} not found: pass a manifest (.json) or expert file (.st)")
-        from consensus_cli.policy.loading import load_policy
+        from consensus_cli.policy.composed import load_policy
 
         loaded = load_policy(policy, device=dev)  # in this process; lockstep env workers stay on the CPU
         pol_task, train_seeds = getattr(loaded, "task", None), getattr(loaded, "train_seeds", None)
@@ -205,7 +205,8 @@ def merge(
     out: Path = typer.Option(..., "--out", "-o", help="the merged rollout JSON, or the merged importance folder"),
 ) -> None:
     """Join the shards of one sharded rollout (or importance) run into exactly the file(s) one unsharded run writes."""
-    from consensus_cli.evaluation.shards import merge_importance, merge_kind, merge_rollouts
+    from consensus_cli.evaluation.importance import merge_importance
+    from consensus_cli.evaluation.shards import merge_kind, merge_rollouts
     from consensus_cli.fileio import write_json_atomic
 
     kind = merge_kind(shards)

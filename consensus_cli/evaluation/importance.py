@@ -307,3 +307,62 @@ def plot_importance(path: Path, rows: list[dict], mods: list[str], weight_names:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=90)
     plt.close(fig)
+
+
+# --- merging shards (`consensus merge` of importance folders) -------------------------------------
+_INT_COLUMNS = ("episode", "seed", "step")
+_BOOL_COLUMNS = ("in_contact",)
+
+
+def read_importance_rows(path: Path) -> tuple[list[str], list[dict]]:
+    """(columns, rows) of an importance.csv with the types the run wrote (ints, bools, floats)."""
+    try:
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            cols = list(reader.fieldnames or [])
+            rows = []
+            for r in reader:
+                rows.append({k: (int(v) if k in _INT_COLUMNS else (v == "True") if k in _BOOL_COLUMNS else float(v))
+                             for k, v in r.items()})
+    except FileNotFoundError:
+        raise ConsensusError(f"merge: {path} does not exist: an importance shard is the --out folder with "
+                             "importance.csv and importance.json") from None
+    except (ValueError, TypeError, OSError) as e:
+        raise ConsensusError(f"merge: {path} cannot be read as importance rows ({e})") from None
+    return cols, rows
+
+
+def merge_importance(dirs: Sequence[str | os.PathLike], out_dir: str | os.PathLike) -> dict:
+    """Write the unsharded importance folder (csv, json, png) from its shards' folders; returns the summary."""
+    from consensus_cli.evaluation.shards import block_of, check_shards, device_type, shard_of
+    from consensus_cli.fileio import read_json
+
+    records = []
+    for d in dirs:
+        d = Path(d)
+        summary = read_json(d / "importance.json", "importance shard summary")
+        s = shard_of(summary, str(d), "importance")
+        cols, rows = read_importance_rows(d / "importance.csv")
+        summary["_key"] = {"count": s["count"], "seed list": s["all_seeds"], "policy": s.get("policy_sha256"),
+                           "task": summary.get("task"), "config": summary.get("config"),
+                           "modalities": summary.get("modalities"), "columns": cols,
+                           "device type": device_type(s.get("device", "cpu"))}
+        summary["_rows"] = rows
+        records.append((str(d), summary))
+    fields = ("policy", "task", "config", "modalities", "columns", "seed list", "count", "device type")
+    ordered = check_shards(records, fields, "importance")
+    rows: list[dict] = []
+    for name, summary in ordered:
+        s = summary["shard"]
+        lo, hi = block_of(s)
+        got = sorted({r["episode"] for r in summary["_rows"]})
+        if got != list(range(lo, hi)):
+            raise ConsensusError(f"merge: {name} holds episodes {got}, not its block {lo}..{hi - 1} of shard "
+                                 f"{s['index']}/{s['count']}: the folder was edited or cut")
+        rows += summary["_rows"]
+    first = ordered[0][1]
+    cols = first["_key"]["columns"]
+    weight_names = [c[len("weight_"):] for c in cols if c.startswith("weight_")]
+    cfg = ImportanceConfig(**first["config"])
+    return write_importance(out_dir, rows, list(first["modalities"]), weight_names, policy=first["policy"],
+                            task=first["task"], cfg=cfg)

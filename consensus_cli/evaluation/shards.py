@@ -27,7 +27,6 @@ SLURM_ARRAY_TASK_COUNT (minus SLURM_ARRAY_TASK_MIN), else SLURM_PROCID / SLURM_N
 
 from __future__ import annotations
 
-import csv
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -155,11 +154,11 @@ def rollout_result(summary, policy: str) -> dict:
 
 
 # --- merging --------------------------------------------------------------------------------------
-def _device_type(d: str) -> str:
+def device_type(d: str) -> str:
     return str(d).split(":")[0]
 
 
-def _check_shards(records: list[tuple[str, dict]], fields: Sequence[str], kind: str) -> list[tuple[str, dict]]:
+def check_shards(records: list[tuple[str, dict]], fields: Sequence[str], kind: str) -> list[tuple[str, dict]]:
     """Agreeing shards 0..N-1, each once, in index order; else one line naming the files."""
     if not records:
         raise ConsensusError(f"merge: no {kind} shards given")
@@ -185,7 +184,7 @@ def _check_shards(records: list[tuple[str, dict]], fields: Sequence[str], kind: 
     return sorted(records, key=lambda nr: nr[1]["shard"]["index"])
 
 
-def _shard_of(obj: dict, name: str, kind: str) -> dict:
+def shard_of(obj: dict, name: str, kind: str) -> dict:
     s = obj.get("shard")
     need = ("index", "count", "scheme", "all_seeds", "episodes", "seeds")
     if not isinstance(s, dict) or any(k not in s for k in need):
@@ -207,19 +206,19 @@ def merge_rollouts(paths: Sequence[str | os.PathLike]) -> dict:
         obj = read_json(p, "rollout shard")
         if "per_episode" not in obj:
             raise ConsensusError(f"merge: {p} is not a rollout result (no per_episode)")
-        s = _shard_of(obj, str(p), "rollout")
+        s = shard_of(obj, str(p), "rollout")
         obj["_key"] = {"count": s["count"], "seed list": s["all_seeds"], "policy": s.get("policy_sha256"),
                        "task": obj.get("task"), "perturbations": obj.get("perturbations"),
-                       "time_limit_s": obj.get("time_limit_s"), "device type": _device_type(s.get("device", "cpu"))}
+                       "time_limit_s": obj.get("time_limit_s"), "device type": device_type(s.get("device", "cpu"))}
         records.append((str(p), obj))
     fields = ("policy", "task", "perturbations", "time_limit_s", "seed list", "count", "device type")
-    ordered = _check_shards(records, fields, "rollout")
+    ordered = check_shards(records, fields, "rollout")
     episodes: list = []
     for name, obj in ordered:
         s = obj["shard"]
         want = list(range(*s["seeds"]))
         got = [int(e["seed"]) for e in obj["per_episode"]]
-        lo, hi = (s["all_seeds"][0] + b for b in _block_of(s))
+        lo, hi = (s["all_seeds"][0] + b for b in block_of(s))
         if want != list(range(lo, hi)) or got != want:
             raise ConsensusError(f"merge: {name} holds seeds {got[:1]}..{got[-1:]} ({len(got)}), not its block "
                                  f"{lo}..{hi - 1} of shard {s['index']}/{s['count']}: the file was edited or cut")
@@ -231,66 +230,8 @@ def merge_rollouts(paths: Sequence[str | os.PathLike]) -> dict:
     return rollout_result(summary, first["policy"])
 
 
-def _block_of(s: dict) -> tuple[int, int]:
+def block_of(s: dict) -> tuple[int, int]:
     return Shard(int(s["index"]), int(s["count"])).block(int(s["episodes"]))
-
-
-_INT_COLUMNS = ("episode", "seed", "step")
-_BOOL_COLUMNS = ("in_contact",)
-
-
-def read_importance_rows(path: Path) -> tuple[list[str], list[dict]]:
-    """(columns, rows) of an importance.csv with the types the run wrote (ints, bools, floats)."""
-    try:
-        with open(path, newline="") as f:
-            reader = csv.DictReader(f)
-            cols = list(reader.fieldnames or [])
-            rows = []
-            for r in reader:
-                rows.append({k: (int(v) if k in _INT_COLUMNS else (v == "True") if k in _BOOL_COLUMNS else float(v))
-                             for k, v in r.items()})
-    except FileNotFoundError:
-        raise ConsensusError(f"merge: {path} does not exist: an importance shard is the --out folder with "
-                             "importance.csv and importance.json") from None
-    except (ValueError, TypeError, OSError) as e:
-        raise ConsensusError(f"merge: {path} cannot be read as importance rows ({e})") from None
-    return cols, rows
-
-
-def merge_importance(dirs: Sequence[str | os.PathLike], out_dir: str | os.PathLike) -> dict:
-    """Write the unsharded importance folder (csv, json, png) from its shards' folders; returns the summary."""
-    from consensus_cli.evaluation.importance import ImportanceConfig, write_importance
-    from consensus_cli.fileio import read_json
-
-    records = []
-    for d in dirs:
-        d = Path(d)
-        summary = read_json(d / "importance.json", "importance shard summary")
-        s = _shard_of(summary, str(d), "importance")
-        cols, rows = read_importance_rows(d / "importance.csv")
-        summary["_key"] = {"count": s["count"], "seed list": s["all_seeds"], "policy": s.get("policy_sha256"),
-                           "task": summary.get("task"), "config": summary.get("config"),
-                           "modalities": summary.get("modalities"), "columns": cols,
-                           "device type": _device_type(s.get("device", "cpu"))}
-        summary["_rows"] = rows
-        records.append((str(d), summary))
-    fields = ("policy", "task", "config", "modalities", "columns", "seed list", "count", "device type")
-    ordered = _check_shards(records, fields, "importance")
-    rows: list[dict] = []
-    for name, summary in ordered:
-        s = summary["shard"]
-        lo, hi = _block_of(s)
-        got = sorted({r["episode"] for r in summary["_rows"]})
-        if got != list(range(lo, hi)):
-            raise ConsensusError(f"merge: {name} holds episodes {got}, not its block {lo}..{hi - 1} of shard "
-                                 f"{s['index']}/{s['count']}: the folder was edited or cut")
-        rows += summary["_rows"]
-    first = ordered[0][1]
-    cols = first["_key"]["columns"]
-    weight_names = [c[len("weight_"):] for c in cols if c.startswith("weight_")]
-    cfg = ImportanceConfig(**first["config"])
-    return write_importance(out_dir, rows, list(first["modalities"]), weight_names, policy=first["policy"],
-                            task=first["task"], cfg=cfg)
 
 
 def merge_kind(paths: Sequence[str | os.PathLike]) -> str:
