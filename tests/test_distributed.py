@@ -102,6 +102,32 @@ def test_two_processes_train_as_one_and_resume_as_one(ddp_data, tmp_path):
     assert_same_training(tmp_path / "one.st", tmp_path / "two.st")
 
 
+@pytest.fixture(scope="module")
+def ddp_camera_data(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ddpcam") / "cams.h5"
+    write_synthetic(path, SyntheticConfig(sources={"rgb_left": "a", "rgb_right": "b", "tactile_left": "b"},
+                                          n_demos=6, length=12, image_shape=(24, 32, 3)), seed=0)
+    return path
+
+
+@pytest.mark.parametrize("modality, augment", [("rgb", ("--camera-dropout", 0.5)), ("tactile", ("--tactile-noise", 0.3))])
+def test_random_crops_and_augmentation_train_under_torchrun_as_one_process(ddp_camera_data, tmp_path, modality, augment):
+    """Every rank draws the crops, the dropped cameras and the pad noise for the whole global batch from the same
+    stream and keeps its rows: two processes train an image (or noisy tactile) expert as one does."""
+    from consensus_cli.training.train_expert import train_expert
+    from consensus_cli.training.trainer import TrainConfig
+
+    torch.set_num_threads(1)
+    try:
+        train_expert(ddp_camera_data, modality, tmp_path / "one.st", size="tiny", show_progress=False,
+                     train_cfg=TrainConfig(steps=4, batch_size=BATCH, lr=LR, seed=0), **{augment[0][2:].replace("-", "_"): augment[1]})
+    finally:
+        torch.set_num_threads(2)
+    torchrun("train-expert", "--modality", modality, "--data", ddp_camera_data, "--out", tmp_path / "two.st",
+             "--size", "tiny", "--steps", 4, "--batch-size", BATCH, "--lr", LR, "--device", "cpu", "--quiet", *augment)
+    assert_same_training(tmp_path / "one.st", tmp_path / "two.st")
+
+
 def test_joint_training_under_torchrun_matches_one_process(ddp_data, tmp_path):
     from consensus_cli.training.train_composed import train_joint
     from consensus_cli.training.trainer import TrainConfig

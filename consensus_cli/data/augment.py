@@ -52,19 +52,33 @@ def check_camera_dropout(p: float, cameras: Sequence[str], what: str = "--camera
                              f"({', '.join(cameras) or 'none'}); leave it at 0 or train on a modality with two cameras")
 
 
-def drop_cameras(obs: dict[str, Tensor], cameras: Sequence[str], p: float) -> tuple[dict[str, Tensor], Tensor]:
+def _drawn(draw, B: int, rows: tuple[int, int, int] | None) -> Tensor:
+    """draw(n) for this batch's B windows; with ``rows`` = (start, stop, total) (this process's rows of a global
+    batch, under data parallelism) the draw is made for all ``total`` windows and rows [start, stop) are kept,
+    so that every process consumes torch's RNG as one process training on the global batch does."""
+    if rows is None:
+        return draw(B)
+    start, stop, total = rows
+    if stop - start != B:
+        raise ValueError(f"rows {start}..{stop} of {total} do not match a batch of {B}")
+    return draw(total)[start:stop]
+
+
+def drop_cameras(obs: dict[str, Tensor], cameras: Sequence[str], p: float,
+                 rows: tuple[int, int, int] | None = None) -> tuple[dict[str, Tensor], Tensor]:
     """Black out one camera in a fraction p of the windows of a batch.
 
     ``obs`` maps keys to (B, n_obs, ...) tensors; the camera keys are replaced by copies (the batch the
     caller holds is not written to). Returns the new observation dict and the (B,) index of the camera
     each window lost, -1 where it kept both. Callers apply it to training batches only, never to validation.
+    ``rows``: see _drawn.
     """
     if p <= 0:  # off: no draws either, so torch's RNG stream is that of a run without the option
         return obs, torch.full((len(next(iter(obs.values()))),), -1, dtype=torch.long)
     cameras = list(cameras)
     B = obs[cameras[0]].shape[0]
-    hit = torch.rand(B) < p
-    which = torch.randint(len(cameras), (B,))
+    hit = _drawn(torch.rand, B, rows) < p
+    which = _drawn(lambda n: torch.randint(len(cameras), (n,)), B, rows)
     lost = torch.where(hit, which, torch.full_like(which, -1))
     if not bool(hit.any()):
         return obs, lost
@@ -87,22 +101,24 @@ def check_tactile_noise(sigma: float, pads: Sequence[str], what: str = "--tactil
                              f"or train a tactile modality")
 
 
-def add_tactile_noise(obs: dict[str, Tensor], pads: Sequence[str], sigma: float) -> dict[str, Tensor]:
+def add_tactile_noise(obs: dict[str, Tensor], pads: Sequence[str], sigma: float,
+                      rows: tuple[int, int, int] | None = None) -> dict[str, Tensor]:
     """Gaussian noise on every tactile pad of a batch, its level drawn per window from U(0, sigma), clipped
     to the pads' range [0, 1].
 
     ``obs`` maps keys to (B, n_obs, H, W) tensors; the pad keys are replaced by noisy copies (the caller's
-    batch is not written to). Training batches only, never validation.
+    batch is not written to). Training batches only, never validation. ``rows``: see _drawn.
     """
     if sigma <= 0 or not pads:  # off: no draws, so torch's RNG stream is that of a run without the option
         return obs
     B = obs[pads[0]].shape[0]
-    level = torch.rand(B) * sigma
+    level = _drawn(torch.rand, B, rows) * sigma
     out = dict(obs)
     for key in pads:
         x = obs[key].float()
         scale = level.to(x.device).reshape(B, *([1] * (x.dim() - 1)))
-        out[key] = (x + scale * torch.randn(x.shape).to(x.device)).clamp_(0.0, 1.0)
+        noise = _drawn(lambda n: torch.randn((n, *x.shape[1:])), B, rows)
+        out[key] = (x + scale * noise.to(x.device)).clamp_(0.0, 1.0)
     return out
 
 
@@ -117,8 +133,9 @@ def augmented_keys(keys: Sequence[str], camera_dropout: float = 0.0,
 
 
 def augment_training(obs: dict[str, Tensor], cameras: Sequence[str] = (), camera_dropout: float = 0.0,
-                     pads: Sequence[str] = (), tactile_noise: float = 0.0) -> dict[str, Tensor]:
+                     pads: Sequence[str] = (), tactile_noise: float = 0.0,
+                     rows: tuple[int, int, int] | None = None) -> dict[str, Tensor]:
     """A training batch's observations with both augmentations applied: camera dropout, then tactile noise.
     Every trainer (experts, routers, joint policies) augments through this one function, so the draws, and
-    their order in torch's RNG stream, are the same whichever trains."""
-    return add_tactile_noise(drop_cameras(obs, cameras, camera_dropout)[0], pads, tactile_noise)
+    their order in torch's RNG stream, are the same whichever trains. ``rows``: see _drawn."""
+    return add_tactile_noise(drop_cameras(obs, cameras, camera_dropout, rows)[0], pads, tactile_noise, rows)

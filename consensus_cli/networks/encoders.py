@@ -13,6 +13,7 @@ compare the two, and ``plain_path(module)`` switches a whole expert to it.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Sequence
 from contextlib import contextmanager
@@ -162,6 +163,7 @@ class ImageEncoder(nn.Module):
     """
 
     reference = False  # forward takes the plain path (plain_path() sets it per instance)
+    draw_rows: tuple[int, int, int] | None = None  # under data parallelism: see drawing_rows
 
     def __init__(self, in_channels: int = 3, out_dim: int = 64, crop_shape: tuple[int, int] | None = None,
                  widths: Sequence[int] = (32, 64, 128), num_keypoints: int = 32, stem_stride: int = 2,
@@ -186,8 +188,13 @@ class ImageEncoder(nn.Module):
             raise ValueError(f"crop_shape {self.crop_shape} is larger than the image ({H}, {W})")
         if not self.training:
             return [(H - ch) // 2] * B, [(W - cw) // 2] * B
-        top = torch.randint(0, H - ch + 1, (B,), device=img.device)
-        left = torch.randint(0, W - cw + 1, (B,), device=img.device)
+        n, keep = B, slice(None)
+        if self.draw_rows is not None:  # draw for the global batch, as one process does, and keep this rank's rows
+            start, stop, total = self.draw_rows
+            per = B // (stop - start)  # images per window (the observation steps)
+            n, keep = total * per, slice(start * per, stop * per)
+        top = torch.randint(0, H - ch + 1, (n,), device=img.device)[keep]
+        left = torch.randint(0, W - cw + 1, (n,), device=img.device)[keep]
         return top.tolist(), left.tolist()
 
     def crop(self, img: Tensor) -> Tensor:
@@ -343,3 +350,19 @@ def plain_path(module: nn.Module):
     finally:
         for e, w in zip(encs, was):
             e.reference = w
+
+
+@contextlib.contextmanager
+def drawing_rows(module: nn.Module, rows: tuple[int, int, int] | None):
+    """Within the block, every ImageEncoder in ``module`` draws its training crops for a global batch of
+    ``rows`` = (start, stop, total) windows and keeps rows [start, stop): under data parallelism each
+    process then consumes torch's RNG, and crops its windows, exactly as one process training on the global
+    batch does. ``rows`` None: no change."""
+    encoders = [m for m in module.modules() if isinstance(m, ImageEncoder)] if rows is not None else []
+    for m in encoders:
+        m.draw_rows = tuple(rows)
+    try:
+        yield
+    finally:
+        for m in encoders:
+            m.draw_rows = None

@@ -25,6 +25,7 @@ from consensus_cli.data.dataset import DemoDataset
 from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.diffusion import NoiseSchedule, SamplerConfig
 from consensus_cli.errors import ConsensusError
+from consensus_cli.networks.encoders import drawing_rows
 from consensus_cli.fileio import sha256_file
 from consensus_cli.policy.composition import (check_prior, composed_noise, manual_subpolicy_weights,
                                               member_coefficients, prior_coefficient)
@@ -38,6 +39,12 @@ from consensus_cli.training.train_expert import (load_splits, options_set, selec
                                                  training_provenance)
 from consensus_cli.training.distributed import is_main_process
 from consensus_cli.training.trainer import Shard, TrainConfig, Trainer, TrainResult, seeded_init, training_draws
+
+
+def window_rows(batch: dict) -> tuple[int, int, int] | None:
+    """This rank's (start, stop, size) of the global batch under data parallelism, else None."""
+    shard = batch.get("shard")
+    return None if shard is None else shard.window_rows
 
 
 class Consensus(nn.Module):
@@ -66,7 +73,8 @@ class Consensus(nn.Module):
                                        shard)
         eps_ij, embeddings = [], []
         for e in self.experts:
-            conds = [c.repeat(draws, 1) for c in e.conditions(e.normalize_obs(obs))]
+            with drawing_rows(e, None if shard is None else shard.window_rows):  # crops as one process draws them
+                conds = [c.repeat(draws, 1) for c in e.conditions(e.normalize_obs(obs))]
             embeddings.append(ModalityExpert.embedding(conds))
             eps_ij.append(e.eps_subpolicies(a_k, k, conds))  # (K, B * draws, T, A)
         if self.router is not None:
@@ -146,7 +154,8 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
         model.router = m.router
         for e in model.experts:
             e.eval()  # frozen experts: centre crops, no dropout of any kind
-        obs = augment_training(batch["obs"], cameras, camera_dropout, pads, tactile_noise) if m.training else batch["obs"]
+        obs = augment_training(batch["obs"], cameras, camera_dropout, pads, tactile_noise,
+                               rows=window_rows(batch)) if m.training else batch["obs"]
         composed, _, w = model.losses(obs, batch["action"], gen, draws=tcfg.noise_draws, shard=batch.get("shard"))
         return composed, {"weights": [round(float(x), 4) for x in w]}
 
@@ -248,7 +257,8 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
                       gate=gate)
 
     def loss_fn(m, batch, gen):
-        obs = augment_training(batch["obs"], cameras, camera_dropout, pads, tactile_noise) if m.training else batch["obs"]
+        obs = augment_training(batch["obs"], cameras, camera_dropout, pads, tactile_noise,
+                               rows=window_rows(batch)) if m.training else batch["obs"]
         composed, own, w = m.losses(obs, batch["action"], gen, draws=tcfg.noise_draws, shard=batch.get("shard"))
         total = composed + expert_loss_weight * sum(own)
         return total, {"composed": round(float(composed.detach()), 5), "weights": [round(float(x), 4) for x in w]}

@@ -19,6 +19,7 @@ from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.data.sampler import WindowSampler
 from consensus_cli.diffusion import NoiseSchedule
 from consensus_cli.errors import ConsensusError
+from consensus_cli.networks.encoders import drawing_rows
 from consensus_cli.policy.checkpoint import EXPERT_KIND, file_kind, load_tensors
 from consensus_cli.policy.config import ExpertConfig
 from consensus_cli.policy.expert import ModalityExpert
@@ -114,10 +115,10 @@ def options_set(**options) -> dict:
 
 def expert_loss(model: ModalityExpert, batch: dict, gen, draws: int = 1, camera_dropout: float = 0.0,
                 cameras: Sequence[str] = (), tactile_noise: float = 0.0, pads: Sequence[str] = ()):
-    obs = batch["obs"]
+    obs, shard = batch["obs"], batch.get("shard")
     if model.training:
-        obs = augment_training(obs, cameras, camera_dropout, pads, tactile_noise)
-    shard = batch.get("shard")
+        obs = augment_training(obs, cameras, camera_dropout, pads, tactile_noise,
+                               rows=None if shard is None else shard.window_rows)
     if shard is None:
         total, per = model.loss(obs, batch["action"], gen, draws=draws)
     else:
@@ -129,7 +130,8 @@ def sharded_expert_loss(model: ModalityExpert, obs: dict, actions: torch.Tensor,
     """ModalityExpert.loss on this rank's rows of a global batch: the noise and steps are those one process
     draws for the whole batch (trainer.training_draws), so that the ranks together train as one process."""
     noise, k, a_k = training_draws(model.schedule, model.normalize_actions(actions), gen, draws, shard)
-    conds = model.conditions(model.normalize_obs(obs))
+    with drawing_rows(model, shard.window_rows):  # random crops drawn for the global batch, as one process does
+        conds = model.conditions(model.normalize_obs(obs))
     per = torch.stack([F.mse_loss(sp(a_k, k, c.repeat(draws, 1)), noise) for sp, c in zip(model.subpolicies, conds)])
     return per.sum(), per.detach()
 

@@ -160,6 +160,11 @@ class Shard:
     stop: int
     size: int
 
+    @property
+    def window_rows(self) -> tuple[int, int, int]:
+        """(start, stop, size): what augmentation and random crops draw for (data/augment.py, drawing_rows)."""
+        return self.start, self.stop, self.size
+
     def rows(self, draws: int, device) -> Tensor:
         """Indices of this rank's rows among the draws * size rows of draws stacked draw after draw."""
         return torch.cat([torch.arange(d * self.size + self.start, d * self.size + self.stop, device=device)
@@ -188,7 +193,6 @@ class _LossModule(nn.Module):
         return self.loss_fn(self.model, batch, gen)
 
 
-RANK_SEED_STRIDE = 1_000_003  # rank r > 0 seeds torch's global RNG (crops, augmentation) with seed + r * this
 
 
 class _Batches(torch.utils.data.Dataset):
@@ -252,9 +256,9 @@ class Trainer:
         world = ddp.init_from_env(cfg.device)
         total = cfg.total_steps(len(self.train))
         warmup = max(1, min(cfg.warmup_steps, total // 10))
-        # the image encoders' random crops draw from torch's RNG: rank 0 draws as one process would, other ranks
-        # from their own streams (their rows are other windows)
-        torch.manual_seed(cfg.seed + RANK_SEED_STRIDE * world.rank)
+        # random crops and augmentation draw from torch's RNG: every rank draws them for the whole global batch
+        # (augment_training's rows, drawing_rows) from the same stream, as one process does, and keeps its rows
+        torch.manual_seed(cfg.seed)
         rng = np.random.default_rng(cfg.seed)  # the same on every rank: every rank draws the same global batch
         gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed + 1)  # noise draws, made for the global batch
         self.model.to(cfg.device).train()
@@ -462,7 +466,7 @@ class Trainer:
             if self.device.type == "cuda" and f"{prefix}cuda" in tensors:
                 torch.cuda.set_rng_state(tensors[f"{prefix}cuda"], self.device)
         else:  # a rank the saved run did not have: a stream of its own
-            torch.manual_seed(self.cfg.seed + RANK_SEED_STRIDE * world.rank + step)
+            torch.manual_seed(self.cfg.seed + step)
         if meta.get("noise_device", "cpu") == self.device.type:
             gen.set_state(tensors["rng.noise"])
         else:  # a generator's state is for its device type: the noise draws go on from a seed of their own
