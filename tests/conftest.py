@@ -74,3 +74,11 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+def one_line_error(res, pattern):
+    """A CLI result that failed with exactly one line, 'error: ...', containing ``pattern``."""
+    assert res.exit_code != 0
+    lines = [line for line in res.output.strip().splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:"), res.output
+    assert pattern in lines[0], lines[0]

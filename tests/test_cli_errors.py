@@ -5,6 +5,8 @@ import pytest
 from safetensors.numpy import save_file
 from typer.testing import CliRunner
 
+from conftest import one_line_error
+
 from consensus_cli.cli.app import app
 from consensus_cli.data.synthetic import SyntheticConfig, write_synthetic
 
@@ -17,11 +19,6 @@ def run(*args):
     return res
 
 
-def one_line_error(res, pattern):
-    assert res.exit_code != 0
-    lines = [l for l in res.output.strip().splitlines() if l.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error:"), res.output
-    assert pattern in lines[0], lines[0]
 
 
 @pytest.fixture(scope="module")

@@ -33,19 +33,9 @@ class Recording(ComposedPolicy):
 @pytest.fixture(scope="module")
 def tiny_policy(tmp_path_factory):
     """Untrained tiny rgb and tactile experts with the simulator's shapes, composed 0.5 / 0.5 with the gate."""
-    from consensus_cli.experiments.bench import NetSpec, _train_shapes, build_expert
-    from consensus_cli.policy.expert_file import load_expert, save_expert
-    from consensus_cli.policy.manifest import write_manifest
+    from consensus_cli.experiments.bench import build_default_policies
 
-    d = tmp_path_factory.mktemp("lockstep")
-    shapes = _train_shapes()
-    files = []
-    for i, m in enumerate(("rgb", "tactile")):
-        e = build_expert(NetSpec(m, 2, "tiny", "none", "modality", ()), shapes[m], "sim", seed=i)
-        save_expert(d / f"{m}.st", e, {"task": "occluded_marker"})
-        files.append(load_expert(d / f"{m}.st"))
-    write_manifest(d / "policy.json", files, weights=[0.5, 0.5], gate=SilenceGate())
-    return d / "policy.json"
+    return build_default_policies(tmp_path_factory.mktemp("lockstep"), "tiny", gate=SilenceGate())[0]
 
 
 def _recording(path):

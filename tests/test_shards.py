@@ -9,6 +9,8 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from conftest import one_line_error
+
 from consensus_cli.cli.app import app
 from consensus_cli.errors import ConsensusError
 from consensus_cli.evaluation.shards import Shard, parse_shard, shard_out, shard_seeds
@@ -30,30 +32,20 @@ def ok(*args):
     return res
 
 
-def one_line_error(res, pattern):
-    assert res.exit_code != 0
-    lines = [l for l in res.output.strip().splitlines() if l.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error:"), res.output
-    assert pattern in lines[0], lines[0]
 
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """Untrained tiny rgb and tactile experts with the simulator's shapes, composed 0.5 / 0.5 with the gate,
     and the same experts composed 0.3 / 0.7 (another policy)."""
-    from consensus_cli.experiments.bench import NetSpec, _train_shapes, build_expert
+    from consensus_cli.experiments.bench import build_default_policies
     from consensus_cli.policy.composed import SilenceGate
-    from consensus_cli.policy.expert_file import load_expert, save_expert
+    from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.policy.manifest import write_manifest
 
     d = tmp_path_factory.mktemp("shards")
-    shapes = _train_shapes()
-    files = []
-    for i, m in enumerate(("rgb", "tactile")):
-        e = build_expert(NetSpec(m, 2, "tiny", "none", "modality", ()), shapes[m], "sim", seed=i)
-        save_expert(d / f"{m}.st", e, {"task": "occluded_marker"})
-        files.append(load_expert(d / f"{m}.st"))
-    write_manifest(d / "policy.json", files, weights=[0.5, 0.5], gate=SilenceGate())
+    build_default_policies(d, "tiny", gate=SilenceGate())
+    files = [load_expert(d / f"{m}.st") for m in ("rgb", "tactile")]
     write_manifest(d / "other.json", files, weights=[0.3, 0.7], gate=SilenceGate())
     return d
 

@@ -44,9 +44,9 @@ def zero_history(policy) -> dict[str, np.ndarray]:
     return hist
 
 
-def build_default_policies(workdir: Path, size: str = "small", seed: int = 0) -> tuple[Path, Path]:
+def build_default_policies(workdir: Path, size: str = "small", seed: int = 0, gate=None) -> tuple[Path, Path]:
     """Randomly initialised rgb and tactile experts (K = 2) of ``size`` for the simulator's shapes, composed
-    0.5/0.5 (policy.json), and the rgb expert alone (rgb.st)."""
+    0.5/0.5 (policy.json, with the silence ``gate`` if given), and the rgb expert alone (rgb.st)."""
     from consensus_cli.policy.expert_file import load_expert, save_expert
     from consensus_cli.policy.manifest import write_manifest
 
@@ -58,7 +58,7 @@ def build_default_policies(workdir: Path, size: str = "small", seed: int = 0) ->
                                        seed=seed + i), {"task": "occluded_marker", "note": "bench: random init"})
         files.append(load_expert(path))
     manifest = workdir / "policy.json"
-    write_manifest(manifest, files, weights=[0.5, 0.5])
+    write_manifest(manifest, files, weights=[0.5, 0.5], gate=gate)
     return manifest, workdir / "rgb.st"
 
 
