@@ -89,3 +89,12 @@ def test_the_composition_has_one_home():
         assert "consensus_cli.policy.composition" in edges[user], user
     for path in (ROOT / "policy" / "composed.py", ROOT / "training" / "train_composed.py"):
         assert "einsum" not in path.read_text(), path  # the weighted sum is composition.composed_noise
+
+
+def test_the_cli_starts_without_torch():
+    """`consensus --help` / `--version` build the whole command tree without importing torch (well under a second)."""
+    import subprocess
+    import sys
+
+    code = "import sys, consensus_cli.cli.app; print('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"

@@ -11,7 +11,6 @@ from consensus_cli.cli.common import DEFAULT_DATA, console, guarded, next_step, 
 from consensus_cli.cli.train_cmds import TORCHRUN_HELP
 from consensus_cli.devices import DEVICE_HELP, PRECISION_HELP
 from consensus_cli.errors import ConsensusError
-from consensus_cli.training.trainer import TrainConfig
 
 
 def register(app: typer.Typer) -> None:
@@ -76,6 +75,8 @@ def compose_cmd(
     if (weights is None) == (router is None):
         raise ConsensusError("give exactly one of --weights (e.g. 0.5,0.5 or equal) and --router (learned or a file)")
     if router == "learned":  # the device first: a missing GPU is one line before any file is read
+        from consensus_cli.training.trainer import TrainConfig  # torch: not at CLI start-up
+
         tcfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, precision=precision)
         tcfg.check()
     for flag, value in (("--camera-dropout", camera_dropout), ("--tactile-noise", tactile_noise)):
@@ -188,6 +189,8 @@ def train_cmd(
     gate = SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera)
     if steps is None and epochs is None:
         steps = 600
+    from consensus_cli.training.trainer import TrainConfig  # torch: not at CLI start-up
+
     tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
                        precision=precision, noise_draws=noise_draws)
     with distributed.session():

@@ -9,7 +9,6 @@ import typer
 
 from consensus_cli.cli.common import DEFAULT_DATA, console, guarded, next_step, out, parse_csv
 from consensus_cli.devices import DEVICE_HELP, PRECISION_HELP
-from consensus_cli.training.trainer import TrainConfig
 
 TORCHRUN_HELP = ("Several GPUs or machines: run it under torchrun (data parallel, --batch-size is the global batch), "
                  "e.g. torchrun --nproc-per-node 4 -m consensus_cli train-expert ...; several machines: add torchrun's "
@@ -57,6 +56,8 @@ def train_expert_cmd(
     out_path = out_path or Path(f"{modality.replace('+', '_')}.st")
     if steps is None and epochs is None:
         steps = 600
+    from consensus_cli.training.trainer import TrainConfig  # torch: not at CLI start-up
+
     tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
                        precision=precision, noise_draws=noise_draws)
     with distributed.session():
