@@ -18,6 +18,50 @@ _API = {"load_policy": "consensus_cli.policy.composed", "ComposedPolicy": "conse
 __all__ = ["ConsensusError", "__version__", *_API]
 
 
+def _register_with_gymnasium() -> None:
+    """Make ``gymnasium.make("consensus/OccludedMarker-v0")`` work after ``import consensus_cli``.
+
+    Gymnasium 1.x dropped plugin entry points, and importing it here would slow every CLI start, so the tasks
+    are registered now if gymnasium is already imported, else right after it is (a one-shot import hook).
+    """
+    import sys
+
+    def register() -> None:
+        from consensus_cli.sim.registry import register_all
+
+        register_all()
+
+    if "gymnasium" in sys.modules:
+        register()
+        return
+
+    import importlib.abc
+    import importlib.util
+
+    class _AfterGymnasium(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):
+            if name != "gymnasium":
+                return None
+            sys.meta_path.remove(self)
+            spec = importlib.util.find_spec(name)
+            if spec is None or spec.loader is None or not hasattr(spec.loader, "exec_module"):
+                return spec
+            exec_module = spec.loader.exec_module
+
+            def exec_then_register(module):
+                exec_module(module)
+                register()
+
+            spec.loader.exec_module = exec_then_register
+            return spec
+
+    if not any(type(f).__name__ == "_AfterGymnasium" for f in sys.meta_path):
+        sys.meta_path.insert(0, _AfterGymnasium())
+
+
+_register_with_gymnasium()
+
+
 def __getattr__(name: str):
     if name in _API:
         import importlib

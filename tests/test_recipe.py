@@ -4,7 +4,7 @@ up-to-date steps on a re-run, and re-runs only what depends on a changed section
 from __future__ import annotations
 
 import json
-import tomllib
+from consensus_cli.experiments.recipe import tomllib  # tomli on Python 3.10
 from pathlib import Path
 
 import pytest

@@ -4,7 +4,7 @@ demonstrations and evaluation seeds; the report's per-seed table and the targets
 from __future__ import annotations
 
 import json
-import tomllib
+from consensus_cli.experiments.recipe import tomllib  # tomli on Python 3.10
 from pathlib import Path
 
 import pytest

@@ -4,7 +4,7 @@ both runs share, and a claim whose inputs were not produced says so instead of p
 from __future__ import annotations
 
 import json
-import tomllib
+from consensus_cli.experiments.recipe import tomllib  # tomli on Python 3.10
 from pathlib import Path
 
 import pytest

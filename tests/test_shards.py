@@ -206,7 +206,7 @@ def test_cuda_chunks_equal_cpu_within_tolerance_and_rollouts_run(tiny, one_threa
 
 
 def test_recipe_device_key_reaches_every_network_step_and_not_the_keys():
-    import tomllib
+    from consensus_cli.experiments.recipe import tomllib  # tomli on Python 3.10
     from pathlib import Path
 
     from consensus_cli.experiments.pipeline import build_steps

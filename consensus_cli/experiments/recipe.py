@@ -49,7 +49,10 @@ import hashlib
 import json
 import math
 import os
-import tomllib
+try:
+    import tomllib  # novermin (tomli below on 3.10)
+except ModuleNotFoundError:  # Python 3.10: the same parser, packaged as tomli
+    import tomli as tomllib
 import types
 import typing
 from dataclasses import dataclass, field
@@ -609,11 +612,30 @@ def _no_overlap(seeds: range, collect: CollectSpec, where: str) -> None:
             f"evaluate on unseen configurations, e.g. {where} = {max(1000, tried.stop)}")
 
 
-def load_recipe(path: str | os.PathLike) -> Recipe:
-    """Read and validate a recipe file."""
+def bundled_recipes() -> dict[str, Path]:
+    """The recipes installed with the package (consensus_cli/recipes/*.toml), by name."""
+    here = Path(__file__).resolve().parent.parent / "recipes"
+    return {p.stem: p for p in sorted(here.glob("*.toml"))}
+
+
+def resolve_recipe(path: str | os.PathLike) -> Path:
+    """A recipe file: the path if it exists, else a bundled recipe by name (`quickstart`, `occluded_marker.toml`)."""
     path = Path(path)
-    if not path.is_file():
-        raise ConsensusError(f"recipe '{path}' does not exist: see recipes/*.toml for examples")
+    if path.is_file():
+        return path
+    bundled = bundled_recipes()
+    name = path.name[:-len(".toml")] if path.name.endswith(".toml") else path.name
+    if len(path.parts) == 1 and name in bundled:
+        return bundled[name]
+    if path.is_dir():
+        raise ConsensusError(f"recipe '{path}' is a directory: give a .toml file or a bundled recipe's name")
+    raise ConsensusError(f"recipe '{path}' does not exist: give a .toml file or a bundled recipe's name "
+                         f"({', '.join(bundled) or 'none installed'})")
+
+
+def load_recipe(path: str | os.PathLike) -> Recipe:
+    """Read and validate a recipe file, or a recipe installed with the package, by name."""
+    path = resolve_recipe(path)
     try:
         doc = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:

@@ -2,7 +2,7 @@
 
 ``make_env("occluded-marker", **kwargs)`` (or ``"puzzle-insertion"``, ``"spoon-reorientation"``) builds the env directly (no
 gymnasium wrappers, so the env is exactly as deterministic as its seed). ``gymnasium.make("consensus/OccludedMarker-v0")``
-works too once ``consensus_cli.sim`` is imported. Keyword arguments override fields of the task's
+works too after ``import consensus_cli``. Keyword arguments override fields of the task's
 config (e.g. ``time_limit_s=20``) or of :class:`~consensus_cli.sim.env.SimConfig`.
 """
 
@@ -79,10 +79,15 @@ def scripted_expert(task_name: str):
     return _load(TASKS[canonical_task(task_name)][2])()
 
 
+# control steps to each task's default time limit (time_limit_s / control_dt_s; a test pins them to the envs):
+# gymnasium's TimeLimit wrapper. Give `max_episode_steps=` to gymnasium.make with a longer `time_limit_s=`.
+MAX_EPISODE_STEPS: dict[str, int] = {"occluded_marker": 140, "puzzle_insertion": 250, "spoon_reorientation": 200}
+
+
 def register_all() -> None:
-    """Register every task with gymnasium (idempotent)."""
+    """Register every task with gymnasium (idempotent). ``import consensus_cli`` arranges this for you."""
     import gymnasium
 
-    for gym_id, entry, _ in TASKS.values():
+    for name, (gym_id, entry, _) in TASKS.items():
         if gym_id not in gymnasium.registry:
-            gymnasium.register(id=gym_id, entry_point=entry)
+            gymnasium.register(id=gym_id, entry_point=entry, max_episode_steps=MAX_EPISODE_STEPS[name])
