@@ -99,8 +99,8 @@ def test_impossible_options(tiny_expert, tmp_path):
     one_line_error(run("compose", tiny_expert, "--weights", "0.5,0.5", "--out", tmp_path / "p.json"), "2 weights for 1 experts")
     one_line_error(run("compose", tiny_expert, "--weights", "-1", "--out", tmp_path / "p.json"), "non-negative")
     one_line_error(run("compose", tiny_expert, "--out", tmp_path / "p.json"), "exactly one of --weights")
-    one_line_error(run("compose", tiny_expert, "--weights", "1", "--sampler", "euler", "--out", tmp_path / "p.json"),
-                   "sampler must be one of")
+    bad = run("compose", tiny_expert, "--weights", "1", "--sampler", "euler", "--out", tmp_path / "p.json")
+    assert bad.exit_code == 2 and "'euler' is not one of 'ddpm', 'ddim'" in " ".join(bad.output.replace("│", " ").split())
     one_line_error(run("compose", tiny_expert, tiny_expert, "--weights", "0.5,0.5", "--prior", tiny_expert,
                        "--out", tmp_path / "p.json"), "a prior must be a state expert")
     one_line_error(run("compose", tiny_expert, "--weights", "1", "--prior", tiny_expert, "--prior-strength", "2",
@@ -111,7 +111,7 @@ def test_impossible_options(tiny_expert, tmp_path):
 def test_failed_training_leaves_the_existing_expert_untouched(tiny_expert, tiny_data):
     before = tiny_expert.read_bytes()
     one_line_error(run("train-expert", "--modality", "features", "--data", tiny_data, "--out", tiny_expert,
-                       "--steps", "0"), "--steps must be >= 1")
+                       "--steps", "0", "--force"), "--steps must be >= 1")
     assert tiny_expert.read_bytes() == before
 
 
@@ -132,5 +132,5 @@ def test_fusion_baselines_are_ordinary_expert_files(tiny_data, tmp_path, fusion)
     if fusion == "moe":  # a soft gate over the two modality features
         gate = policy.experts[0].subpolicies[0].last_gate
         assert gate.shape == (1, 2) and abs(float(gate.sum()) - 1) < 1e-5
-    one_line_error(run("train-expert", "--modality", "features+tactile", "--data", tiny_data, "--out", out),
+    one_line_error(run("train-expert", "--modality", "features+tactile", "--data", tiny_data, "--out", out, "--force"),
                    "--fusion concat or --fusion moe")

@@ -131,9 +131,9 @@ def test_rollout_and_render_cli(tmp_path):
     r = CliRunner().invoke(app, ["rollout", "scripted", "--perturb", "tactile-noise:2"])
     assert r.exit_code == 2 and r.output.strip().startswith("error:") and len(r.output.strip().splitlines()) == 1
     r = CliRunner().invoke(app, ["rollout", str(tmp_path / "missing.json"), "--task", "occluded-marker"])
-    assert r.exit_code == 2 and "not found" in r.output
+    assert r.exit_code == 2 and "does not exist" in r.output
     r = CliRunner().invoke(app, ["collect", "--task", "no-such-task"])
-    assert r.exit_code == 2 and "unknown task" in r.output
+    assert r.exit_code == 2 and "'no-such-task' is not one of" in " ".join(r.output.replace("│", " ").split())
     png = tmp_path / "frame.png"
     r = CliRunner().invoke(app, ["render", "--task", "occluded-marker", "--seed", "3", "--out", str(png)])
     assert r.exit_code == 0, r.output

@@ -8,35 +8,43 @@ from typing import Optional
 
 import typer
 
-from consensus_cli.cli.common import DEFAULT_DATA, guarded, next_step, out
+from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, TASK_NAMES, Sampler, Split, Task, force_option, guarded,
+                                      next_step, out)
 from consensus_cli.devices import DEVICE_HELP
+from consensus_cli.fileio import check_input, check_output
 
 
 def register(app: typer.Typer) -> None:
-    app.command("importance", help="Perturbation importance of each modality along rollouts (CSV + plot).")(guarded(importance_cmd))
-    app.command("modality-probe", help="Design check on demos: which modality predicts the next gripper command, where.")(guarded(modality_probe_cmd))
-    app.command("offline-eval", help="Action error of a policy's sampled chunks against held-out demonstrations (no simulator).")(guarded(offline_eval_cmd))
-    app.command("compare", help="Success over training seeds, and the paired difference of two methods, with bootstrap intervals.")(guarded(compare_cmd))
+    app.command("importance", help="Perturbation importance of each modality along rollouts (CSV + plot).",
+                context_settings=CONTEXT)(guarded(importance_cmd))
+    app.command("modality-probe", help="Design check on demos: which modality predicts the next gripper command, where.",
+                context_settings=CONTEXT)(guarded(modality_probe_cmd))
+    app.command("offline-eval", help="Action error of a policy's sampled chunks against held-out demonstrations (no simulator).",
+                context_settings=CONTEXT)(guarded(offline_eval_cmd))
+    app.command("compare", help="Success over training seeds, and the paired difference of two methods, with bootstrap intervals.",
+                context_settings=CONTEXT)(guarded(compare_cmd))
 
 
 def importance_cmd(
     policy: Path = typer.Argument(Path("policy.json"), help="Manifest (.json) or expert file (.st)."),
-    task: Optional[str] = typer.Option(None, help="Task \\[default: the experts' training task]."),
+    task: Optional[Task] = typer.Option(None, metavar="TASK", help=f"{TASK_NAMES} \\[default: the experts' training task]."),
     noise_sigma: float = typer.Option(0.1, "--noise-sigma", help="Std of the Gaussian added to a modality's normalized input."),
-    episodes: int = typer.Option(3, help="Rollout episodes."),
+    episodes: int = typer.Option(3, "--episodes", "-n", help="Rollout episodes."),
     seed: int = typer.Option(5000, help="First episode seed (must not overlap the training seeds)."),
     draws: int = typer.Option(2, help="Noise draws per step and modality."),
     ema_alpha: float = typer.Option(0.1, "--ema-alpha", help="EMA smoothing of the importance over time."),
     stride: int = typer.Option(1, help="Evaluate every N control steps."),
     max_steps: int = typer.Option(0, "--max-steps", help="Stop each episode after N control steps (0: whole episodes)."),
-    out_dir: Path = typer.Option(Path("imp"), "--out", help="Folder for importance.csv, .png and .json."),
+    out_dir: Path = typer.Option(Path("imp"), "--out", "-o", help="Folder for importance.csv, .png and .json."),
     workers: int = typer.Option(1, "--workers", "-j", help="Envs stepped in lockstep in worker processes, chunks "
-                                                           "batched across them (same rows as 1)."),
+                                                           "batched across them (same rows as 1; capped at 2 per CPU "
+                                                           "and the episodes)."),
     device: str = typer.Option("auto", "--device", help="Where the policy runs (the envs stay on the CPU): " + DEVICE_HELP
                                + " Under torchrun each process takes its own GPU."),
     shard: Optional[str] = typer.Option(None, "--shard", help="I/N: shard I (0-based) of N, a contiguous block of the "
                                                               "episodes; auto: from RANK/WORLD_SIZE or the SLURM array; "
                                                               "{shard} in --out becomes IofN; join with `consensus merge`."),
+    force: bool = force_option("the importance files in --out"),
 ):
     from rich.progress import Progress
 
@@ -48,8 +56,14 @@ def importance_cmd(
     cfg = ImportanceConfig(noise_sigma=noise_sigma, episodes=episodes, seed=seed, draws=draws, ema_alpha=ema_alpha,
                            stride=stride, max_steps=max_steps)
     cfg.check()
+    from consensus_cli.procs import cap_workers
+
+    cap_workers(workers, episodes, quiet=True)  # 0 or less: one line now; the runner caps (and says so)
     the_shard = parse_shard(shard)
     out_dir = shard_out(out_dir, the_shard, auto=str(shard).strip().lower() == "auto")
+    check_input(policy, "policy", "manifest (.json) or expert file (.st)")
+    check_output(out_dir, force, "--out", what="importance folder", folder=True,
+                 exists_ok=not (out_dir / "importance.json").exists())
     lo, hi = (0, episodes) if the_shard is None else the_shard.block(episodes)
     with Progress(console=console, transient=True) as prog:
         bar = prog.add_task("importance", total=max(0, hi - lo))
@@ -69,14 +83,15 @@ def importance_cmd(
 def offline_eval_cmd(
     policy: Path = typer.Argument(Path("policy.json"), help="Manifest (.json) or expert file (.st)."),
     data: Path = typer.Option(DEFAULT_DATA, help="Dataset with the demonstrations to compare against."),
-    split: str = typer.Option("valid", help="valid or train."),
+    split: Split = typer.Option("valid", help="Which split's demonstrations to compare against."),
     windows: int = typer.Option(64, help="Observation windows to sample (seeded)."),
-    seed: int = typer.Option(0),
-    sampler: Optional[str] = typer.Option(None, help="Override the policy's sampler: ddpm or ddim."),
+    seed: int = typer.Option(0, help="Seed of the window draw and the sampler noise."),
+    sampler: Optional[Sampler] = typer.Option(None, help="Override the policy's sampler."),
     sampler_steps: int = typer.Option(8, "--sampler-steps", help="With --sampler ddim."),
     eta: float = typer.Option(0.0, "--eta", help="With --sampler ddim: 0 deterministic, 1 ancestral."),
-    out_path: Optional[Path] = typer.Option(None, "--out", help="Write the numbers as JSON."),
+    out_path: Optional[Path] = typer.Option(None, "--out", "-o", help="Write the numbers as JSON."),
     device: str = typer.Option("auto", "--device", help="Where the policy samples its chunks: " + DEVICE_HELP),
+    force: bool = force_option("the --out JSON"),
 ):
     from consensus_cli.cli.compose_cmds import _sampler
     from consensus_cli.evaluation.offline import offline_action_error
@@ -84,6 +99,10 @@ def offline_eval_cmd(
     from consensus_cli.fileio import write_json_atomic
 
     dev = eval_device(device)  # a missing GPU is one line before any file is read
+    check_input(policy, "policy", "manifest (.json) or expert file (.st)")
+    check_input(data, "--data", "dataset (.h5)")
+    if out_path is not None:
+        check_output(out_path, force, "--out", what="JSON")
     smp = _sampler(sampler, sampler_steps, eta) if sampler is not None else None
     r = offline_action_error(policy, data, split=split, windows=windows, seed=seed, sampler=smp, device=dev)
     pe = r["position_error_m"]
@@ -114,13 +133,18 @@ def modality_probe_cmd(
     lookahead: int = typer.Option(8, help="Predict the gripper command this many steps ahead."),
     steps: int = typer.Option(400, help="Full-batch Adam steps per classifier."),
     hidden: int = typer.Option(64, help="Hidden units of each classifier."),
-    seed: int = typer.Option(0),
-    out_path: Optional[Path] = typer.Option(None, "--out", help="Write the numbers as JSON."),
+    seed: int = typer.Option(0, help="Seed of the classifiers' initialization."),
+    out_path: Optional[Path] = typer.Option(None, "--out", "-o", help="Write the numbers as JSON."),
+    force: bool = force_option("the --out JSON"),
 ):
     from rich.table import Table
 
     from consensus_cli.evaluation.modality_probe import ProbeConfig, modality_probe
     from consensus_cli.fileio import write_json_atomic
+
+    check_input(data, "data", "dataset (.h5)")
+    if out_path is not None:
+        check_output(out_path, force, "--out", what="JSON")
 
     r = modality_probe(data, ProbeConfig(lookahead=lookahead, steps=steps, hidden=hidden, seed=seed))
     fmt = lambda v: "-" if v is None else f"{v:.2f}"
@@ -140,7 +164,8 @@ def modality_probe_cmd(
 def compare_cmd(
     files: list[str] = typer.Argument(..., help="Rollout results (`consensus rollout --out`), one per training seed: "
                                                 "A1.json A2.json ... [vs B1.json B2.json ...]."),
-    out_path: Optional[Path] = typer.Option(None, "--out", help="Write the numbers as JSON."),
+    out_path: Optional[Path] = typer.Option(None, "--out", "-o", help="Write the numbers as JSON."),
+    force: bool = force_option("the --out JSON"),
 ):
     """Method A over its training seeds; with `vs`, the difference A - B paired on the evaluation seeds (the i-th
     file of each side together, every A file against one B file, or, for sides of other sizes, every A file
@@ -155,6 +180,10 @@ def compare_cmd(
         raise ConsensusError("write the files as A1.json ... vs B1.json ...: one 'vs', with files on both sides")
     cut = files.index("vs") if "vs" in files else len(files)
     a, b = files[:cut], files[cut + 1:]
+    for f in a + b:
+        check_input(f, "rollout result", "rollout JSON (`consensus rollout --out`)")
+    if out_path is not None:
+        check_output(out_path, force, "--out", what="JSON")
     r = compare_results(a, b)
     table = Table(title="success over training seeds (95% interval: bootstrap over training and evaluation seeds)")
     for col in ("method", "per training seed", "mean", "95% interval"):

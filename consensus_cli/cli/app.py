@@ -13,7 +13,8 @@ app = typer.Typer(
     name="consensus",
     help="Multi-modal robot policies from modality-specific diffusion experts composed by consensus weights.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,  # --install-completion / --show-completion (bash, zsh, fish, PowerShell)
+    context_settings={"help_option_names": ["-h", "--help"]},
     pretty_exceptions_enable=False,
 )
 

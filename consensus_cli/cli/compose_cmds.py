@@ -7,16 +7,19 @@ from typing import List, Optional
 
 import typer
 
-from consensus_cli.cli.common import DEFAULT_DATA, console, guarded, next_step, out, parse_csv
+from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, JointRouter, Precision, Sampler, Size, Variant, Views,
+                                      alias, console, force_option, guarded, next_step, out, parse_csv)
 from consensus_cli.cli.train_cmds import TORCHRUN_HELP
 from consensus_cli.devices import DEVICE_HELP, PRECISION_HELP
 from consensus_cli.errors import ConsensusError
+from consensus_cli.fileio import check_input, check_output
 
 
 def register(app: typer.Typer) -> None:
-    app.command("compose", help="Bind expert files into a manifest with manual weights or a (learned) router.")(guarded(compose_cmd))
+    app.command("compose", help="Bind expert files into a manifest with manual weights or a (learned) router.",
+                context_settings=CONTEXT)(guarded(compose_cmd))
     app.command("train", help="Train several modality experts and their router jointly on the composed loss. "
-                + TORCHRUN_HELP)(guarded(train_cmd))
+                + TORCHRUN_HELP, context_settings=CONTEXT)(guarded(train_cmd))
 
 
 def _sampler(sampler: str, steps: int, eta: float):
@@ -32,10 +35,11 @@ def compose_cmd(
     experts: List[Path] = typer.Argument(..., help="Expert files (.st) to compose."),
     weights: Optional[str] = typer.Option(None, help="Manual consensus weights, e.g. 0.5,0.5, or 'equal'."),
     router: Optional[str] = typer.Option(None, help="'learned' to train a router on --data, or a router file to bind."),
-    variant: str = typer.Option("modality", help="Router variant: modality (paper), subpolicy (public code), timestep."),
+    variant: Variant = typer.Option("modality", help="Router variant: modality (paper), subpolicy (public code), timestep."),
     data: Path = typer.Option(DEFAULT_DATA, help="Dataset for --router learned."),
-    out_path: Path = typer.Option(Path("policy.json"), "--out", help="Manifest to write."),
-    sampler: str = typer.Option("ddim", help="ddpm or ddim."),
+    out_path: Path = typer.Option(Path("policy.json"), "--out", "-o", help="Manifest to write (--router learned: "
+                                  "also <out>.router.st)."),
+    sampler: Sampler = typer.Option("ddim", help="Denoising sampler of the composed policy."),
     sampler_steps: int = typer.Option(16, "--sampler-steps", help="Denoising steps for ddim (ddpm runs all)."),
     eta: float = typer.Option(0.0, "--eta", help="ddim stochasticity: 0 deterministic, 1 ancestral (see diffusion/samplers.py)."),
     n_action_steps: int = typer.Option(8, "--n-action-steps", help="Actions executed per sampled chunk."),
@@ -60,20 +64,33 @@ def compose_cmd(
     tactile_noise: float = typer.Option(0.0, "--tactile-noise", help="--router learned: training windows' pads get "
                                         "noise up to this level, as train-expert --tactile-noise. Extension."),
     steps: int = typer.Option(300, help="Router training steps (--router learned)."),
-    batch_size: int = typer.Option(32, "--batch-size"),
+    batch_size: int = typer.Option(32, "--batch-size", help="Router training windows per step (--router learned)."),
     lr: float = typer.Option(1e-3, help="Router learning rate."),
-    seed: int = typer.Option(0),
+    seed: int = typer.Option(0, help="Seed of the router training (--router learned)."),
     device: str = typer.Option("auto", "--device", help="--router learned: where the router trains: " + DEVICE_HELP),
-    precision: str = typer.Option("fp32", "--precision", help="--router learned: " + PRECISION_HELP),
-    quiet: bool = typer.Option(False, "--quiet"),
+    precision: Precision = typer.Option("fp32", "--precision", help="--router learned: " + PRECISION_HELP),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+    force: bool = force_option("the manifest (and its router file)"),
 ):
     from consensus_cli.policy.composed import SilenceGate, check_prior
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.policy.manifest import check_compatible, normalize_weights, parse_weights, write_manifest
+    from consensus_cli.policy.manifest import check_compose_options, check_n_action_steps
     from consensus_cli.training.train_expert import read_action_stats
 
     if (weights is None) == (router is None):
         raise ConsensusError("give exactly one of --weights (e.g. 0.5,0.5 or equal) and --router (learned or a file)")
+    check_compose_options(len(experts))  # the number of experts, before any file is read
+    for e in experts:
+        check_input(e, "expert", "expert file (.st)")
+    for flag, path in (("--prior", prior), ("--action-stats", action_stats),
+                       ("--router", None if router in (None, "learned") else Path(router)),
+                       ("--data", data if router == "learned" else None)):
+        if path is not None:
+            check_input(path, flag, "file")
+    check_output(out_path, force, "--out", what="manifest (.json)")
+    if router == "learned":
+        check_output(out_path.with_suffix(".router.st"), force, "--out", what="router file (.router.st)")
     if router == "learned":  # the device first: a missing GPU is one line before any file is read
         from consensus_cli.training.trainer import TrainConfig  # torch: not at CLI start-up
 
@@ -84,11 +101,13 @@ def compose_cmd(
             raise ConsensusError(f"{flag} is a router-training option: use it with --router learned")
     gate = SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera)
     smp = _sampler(sampler, sampler_steps, eta)
+    check_compose_options(len(experts), smp)
     stats = None
     if action_stats is not None:
         s = read_action_stats(action_stats)
         stats = {"source": action_stats.name, "min": s["min"].tolist(), "max": s["max"].tolist()}
     files = [load_expert(p) for p in experts]
+    check_n_action_steps(n_action_steps, files)  # the range the experts allow, before any router training
     prior_file = None if prior is None else load_expert(prior)
     check_prior(prior_file, prior_strength)  # before any router training
     if prior_file is not None:
@@ -142,26 +161,27 @@ def compose_cmd(
 
 def train_cmd(
     modalities: str = typer.Option(..., "--modalities", help="Comma-separated modalities, e.g. rgb,tactile."),
-    data: Path = typer.Option(DEFAULT_DATA, "--data"),
-    out_dir: Path = typer.Option(Path("run"), "--out-dir", help="Folder for the expert files, router and manifest."),
-    router: str = typer.Option("learned", help="learned (router trained jointly) or equal (fixed equal weights)."),
-    variant: str = typer.Option("modality", help="Router variant: modality, subpolicy, timestep."),
+    data: Path = typer.Option(DEFAULT_DATA, "--data", help="Demonstration dataset (HDF5)."),
+    out_dir: Path = typer.Option(Path("run"), "--out", "-o", help="Folder for the expert files, router and manifest."),
+    out_dir_old: Optional[Path] = typer.Option(None, "--out-dir", hidden=True, help="Old spelling of --out."),
+    router: JointRouter = typer.Option("learned", help="learned (router trained jointly) or equal (fixed equal weights)."),
+    variant: Variant = typer.Option("modality", help="Router variant: modality, subpolicy, timestep."),
     expert_loss_weight: float = typer.Option(1.0, "--expert-loss-weight", help="Weight of each expert's own loss (0 = public code)."),
-    size: str = typer.Option("small"),
-    subpolicies: int = typer.Option(2, "--subpolicies", "-K"),
-    views: str = typer.Option("modality"),
+    size: Size = typer.Option("small", help="Network size of every expert."),
+    subpolicies: int = typer.Option(2, "--subpolicies", "-K", help="Sub-policies K per expert."),
+    views: Views = typer.Option("modality", help="'modality': each sub-policy its own view; 'init': same input, other init."),
     steps: Optional[int] = typer.Option(None, help="Optimizer steps \\[default: 600 unless --epochs]."),
-    epochs: Optional[int] = typer.Option(None),
-    batch_size: int = typer.Option(32, "--batch-size"),
-    lr: float = typer.Option(3e-4),
-    seed: int = typer.Option(0),
+    epochs: Optional[int] = typer.Option(None, help="Passes over the training windows (instead of --steps)."),
+    batch_size: int = typer.Option(32, "--batch-size", help="Training windows per optimizer step."),
+    lr: float = typer.Option(3e-4, help="AdamW learning rate (cosine schedule with warm-up)."),
+    seed: int = typer.Option(0, help="Seed of the initialization, the batches and the noise."),
     noise_draws: int = typer.Option(1, "--noise-draws", help="(noise, step) draws per window, each observation encoded once."),
     device: str = typer.Option("auto", "--device", help=DEVICE_HELP + " Under torchrun each process takes its own GPU."),
-    precision: str = typer.Option("fp32", "--precision", help=PRECISION_HELP),
-    resume: bool = typer.Option(False, "--resume", help="Continue from <out-dir>/train.state (saved during "
+    precision: Precision = typer.Option("fp32", "--precision", help=PRECISION_HELP),
+    resume: bool = typer.Option(False, "--resume", help="Continue from <out>/train.state (saved during "
                                 "training) with more --steps, also under torchrun."),
-    sampler: str = typer.Option("ddim"),
-    sampler_steps: int = typer.Option(16, "--sampler-steps"),
+    sampler: Sampler = typer.Option("ddim", help="Denoising sampler written into the manifest."),
+    sampler_steps: int = typer.Option(16, "--sampler-steps", help="Denoising steps for ddim (ddpm runs all)."),
     eta: float = typer.Option(0.0, "--eta", help="ddim stochasticity: 0 deterministic, 1 ancestral."),
     init: Optional[str] = typer.Option(None, "--init", help="Comma-separated expert files, one per modality in the "
                                        "order of --modalities, to start from (fine-tune separately trained experts "
@@ -180,8 +200,14 @@ def train_cmd(
                                          "rate, as train-expert --camera-dropout. Extension."),
     tactile_noise: float = typer.Option(0.0, "--tactile-noise", help="Training windows' pads get noise up to this "
                                         "level, as train-expert --tactile-noise. Extension."),
-    quiet: bool = typer.Option(False, "--quiet"),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+    force: bool = force_option("a finished run in the folder (its manifest)"),
 ):
+    out_dir = alias(out_dir_old, out_dir)
+    check_input(data, "--data", "dataset (.h5)")
+    check_output(out_dir, True, "--out", what="run", folder=True)
+    check_output(out_dir / "policy.json", force or resume, "--out", what="manifest",
+                 replace_hint="--force (or --resume)")
     from consensus_cli.policy.composed import SilenceGate
     from consensus_cli.training import distributed
     from consensus_cli.training.train_composed import train_joint

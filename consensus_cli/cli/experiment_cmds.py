@@ -8,13 +8,17 @@ from typing import Optional
 
 import typer
 
-from consensus_cli.cli.common import console, guarded, next_step, out, parse_csv
+from consensus_cli.cli.common import CONTEXT, TASK_NAMES, Size, Task, alias, console, force_option, guarded, next_step, out, parse_csv
 from consensus_cli.devices import DEVICE_HELP
+from consensus_cli.errors import ConsensusError
+from consensus_cli.fileio import check_input, check_output
 
 
 def register(app: typer.Typer) -> None:
-    app.command("run", help="Execute a recipe (recipes/*.toml) end to end; up-to-date steps are skipped.")(guarded(run_cmd))
-    app.command("bench", help="Env steps/s with all sensors, and time per chunk of a composed policy vs a single expert.")(guarded(bench_cmd))
+    app.command("run", help="Execute a recipe (recipes/*.toml) end to end; up-to-date steps are skipped.",
+                context_settings=CONTEXT)(guarded(run_cmd))
+    app.command("bench", help="Env steps/s with all sensors, and time per chunk of a composed policy vs a single expert.",
+                context_settings=CONTEXT)(guarded(bench_cmd))
 
 
 def run_cmd(
@@ -30,6 +34,8 @@ def run_cmd(
     from consensus_cli.experiments.pipeline import run_recipe
     from consensus_cli.experiments.recipe import load_recipe
 
+    check_input(recipe, "recipe", "recipe (.toml)")
+    check_output(out_dir, True, "--out", what="run", folder=True)  # a run folder resumes: never refused
     r = load_recipe(recipe)
     if plan or estimate:
         _print_plan(r, recipe, out_dir, parse_csv(only), force, estimate)
@@ -90,26 +96,31 @@ def _print_plan(r, recipe: Path, out_dir: Path, only: list[str], force: bool, es
 
 
 def bench_cmd(
-    task: str = typer.Option("occluded-marker", "--task"),
-    policy: Optional[Path] = typer.Option(None, "--policy", help="Composed policy manifest (.json)."),
+    policy_arg: Optional[Path] = typer.Argument(None, metavar="POLICY",
+                                                help="Composed policy manifest (.json) \\[default: experts of --size "
+                                                     "built here]."),
+    task: Task = typer.Option("occluded-marker", "--task", metavar="TASK", help=f"Task whose env is timed: {TASK_NAMES}."),
+    policy_old: Optional[Path] = typer.Option(None, "--policy", hidden=True, help="Old spelling of the POLICY argument."),
     single: Optional[Path] = typer.Option(None, "--single", help="Single expert file (.st) to compare against."),
-    size: str = typer.Option("small", "--size", help="Network size of the experts built without --policy/--single."),
+    size: Size = typer.Option("small", "--size", help="Network size of the experts built without POLICY/--single."),
     env_steps: int = typer.Option(200, "--env-steps", help="Env steps to time."),
     repeats: int = typer.Option(5, "--repeats", help="Timed chunks per variant (median reported)."),
     ddpm_repeats: int = typer.Option(1, "--ddpm-repeats", help="Timed DDPM-100 chunks of the composed policy (0: skip)."),
     threads: Optional[int] = typer.Option(None, "--threads", help="Torch threads for the real-time factor (default: one per core)."),
     rollout_episodes: int = typer.Option(0, "--rollout-episodes",
                                          help="Episodes to time serial against lockstep rollouts of the composed policy (0: skip)."),
-    rollout_workers: int = typer.Option(2, "--rollout-workers", help="Env workers of the lockstep rollouts."),
+    rollout_workers: int = typer.Option(2, "--rollout-workers", help="Env workers of the lockstep rollouts (capped "
+                                        "at 2 per CPU and the episodes)."),
     train_modalities: str = typer.Option("rgb,tactile", "--train-modalities",
                                          help="Modalities whose training step to time (comma-separated)."),
-    train_size: str = typer.Option("small", "--train-size", help="Network size for the training timing."),
-    train_batch_size: int = typer.Option(32, "--train-batch-size"),
+    train_size: Size = typer.Option("small", "--train-size", help="Network size for the training timing."),
+    train_batch_size: int = typer.Option(32, "--train-batch-size", help="Batch size of the timed training steps."),
     train_steps: int = typer.Option(3, "--train-steps", help="Timed training steps per modality (0: skip)."),
     baseline: Optional[Path] = typer.Option(None, "--baseline", help="An earlier `bench --out` JSON to compare against."),
-    out_path: Optional[Path] = typer.Option(None, "--out", help="Write the numbers as JSON."),
+    out_path: Optional[Path] = typer.Option(None, "--out", "-o", help="Write the numbers as JSON."),
     device: str = typer.Option("auto", "--device", help="Where chunks, the rollouts' policy and training steps run "
                                                         "(the env stays on the CPU): " + DEVICE_HELP),
+    force: bool = force_option("the --out JSON"),
 ):
     from rich.table import Table
 
@@ -117,6 +128,14 @@ def bench_cmd(
     from consensus_cli.experiments.bench import run_bench
     from consensus_cli.fileio import read_json, write_json_atomic
 
+    if policy_arg is not None and policy_old is not None and policy_arg != policy_old:
+        raise ConsensusError(f"bench got two policies, {policy_arg} and --policy {policy_old}: give one (the argument)")
+    policy = alias(policy_old, policy_arg)
+    for flag, path in (("policy", policy), ("--single", single), ("--baseline", baseline)):
+        if path is not None:
+            check_input(path, flag, "file")
+    if out_path is not None:
+        check_output(out_path, force, "--out", what="JSON")
     dev = resolve_device(device)  # a missing GPU is one line before anything is timed
     mods = tuple(m.strip() for m in train_modalities.split(",") if m.strip())
     base = read_json(baseline, "bench result") if baseline is not None else None

@@ -8,28 +8,30 @@ from typing import List, Optional
 
 import typer
 
-from consensus_cli.cli.common import DEFAULT_DATA, guarded, next_step
+from consensus_cli.cli.common import CONTEXT, DEFAULT_DATA, TASK_NAMES, Task, force_option, guarded, next_step
 from consensus_cli.devices import DEVICE_HELP
 from consensus_cli.errors import ConsensusError
-from consensus_cli.sim.registry import TASKS
+from consensus_cli.fileio import check_input, check_output
 
 DEFAULT_COLLECT_EPISODES = 10  # small, for a quick first dataset; the paper used 80 (marker), 60 (spoon), 50 (puzzle)
-TASK_NAMES = ", ".join(name.replace("_", "-") for name in TASKS)
 
 
 def collect(
-    task: str = typer.Option("occluded-marker", "--task", help=f"task: {TASK_NAMES}"),
+    task: Task = typer.Option("occluded-marker", "--task", metavar="TASK",
+                            help=f"Task to demonstrate: {TASK_NAMES} (or an alias such as marker)."),
     episodes: int = typer.Option(DEFAULT_COLLECT_EPISODES, "--episodes", "-n",
                                  help=f"successful demonstrations to keep (default {DEFAULT_COLLECT_EPISODES}; the paper used 80 for the marker, 60 for the spoon, 50 for the puzzle)"),
     out: Path = typer.Option(DEFAULT_DATA, "--out", "-o", help="dataset to write (HDF5, robomimic layout)"),
     seed: int = typer.Option(0, "--seed", help="first seed; seeds seed, seed+1, ... are tried in order"),
-    workers: int = typer.Option(1, "--workers", "-j", help="parallel processes (same result as serial)"),
+    workers: int = typer.Option(1, "--workers", "-j", help="parallel processes (same result as serial; capped at the "
+                                "CPUs and the episodes)"),
     valid_fraction: float = typer.Option(0.1, "--valid-fraction", help="fraction of demos in the validation split"),
     perturb: Optional[List[str]] = typer.Option(None, "--perturb", "-p",
                                                 help="recovery demonstrations (extension): run some seeds under this "
                                                      "perturbation, as rollout's -p (e.g. snatch); repeatable"),
     perturb_fraction: float = typer.Option(0.25, "--perturb-fraction",
                                            help="fraction of the seeds run under --perturb (chosen by seed)"),
+    force: bool = force_option("the dataset"),
 ) -> None:
     """Run the scripted expert and write its successful episodes as a dataset."""
     from rich.console import Console
@@ -39,7 +41,11 @@ def collect(
     from consensus_cli.sim import canonical_task
     from consensus_cli.sim.collect import collect_demos
 
+    from consensus_cli.procs import cap_workers
+
     name = canonical_task(task)
+    check_output(out, force, "--out", what="dataset (.h5)")
+    workers = cap_workers(workers, episodes, what="episodes to collect")  # before the progress bar
     console = Console(stderr=True)
     with Progress(TextColumn("collect"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[note]}"),
                   TimeElapsedColumn(), console=console, transient=True) as prog:
@@ -68,13 +74,16 @@ def collect(
 
 
 def render(
-    task: str = typer.Option("occluded-marker", "--task", help=f"task: {TASK_NAMES}"),
-    seed: int = typer.Option(3, "--seed"),
+    task: Task = typer.Option("occluded-marker", "--task", metavar="TASK", help=f"Task to render: {TASK_NAMES}."),
+    seed: int = typer.Option(3, "--seed", help="Seed of the scene (object placement)."),
     out: Path = typer.Option(Path("frame.png"), "--out", "-o", help="PNG to write"),
     steps: int = typer.Option(0, "--steps", help="scripted-expert steps to run before rendering"),
+    force: bool = force_option("the PNG"),
 ) -> None:
     """Write one composite frame: third-person view, both cameras, both tactile images."""
     from consensus_cli.sim.render import render_task_frame
+
+    check_output(out, force, "--out", what="PNG")
 
     frame = render_task_frame(task, seed, out, steps=steps)
     typer.echo(f"wrote {out} ({frame.shape[1]}x{frame.shape[0]})")
@@ -82,20 +91,21 @@ def render(
 
 def rollout(
     policy: str = typer.Argument("policy.json", help="manifest (.json) or expert file (.st); 'scripted' for the scripted expert"),
-    task: Optional[str] = typer.Option(None, "--task", help="task; defaults to the task the policy was trained on"),
-    episodes: int = typer.Option(50, "--episodes", "-n"),
+    task: Optional[Task] = typer.Option(None, "--task", metavar="TASK",
+                                        help=f"{TASK_NAMES}; defaults to the task the policy was trained on"),
+    episodes: int = typer.Option(50, "--episodes", "-n", help="Episodes to run, on seeds --seed, --seed+1, ..."),
     seed: int = typer.Option(1000, "--seed", help="first evaluation seed (must not overlap the training data's seeds)"),
     perturb: List[str] = typer.Option([], "--perturb", "-p",
                                       help="perturbation spec, repeatable: snatch[@N], occlude-camera:rgb_left@20, "
                                            "reposition, tactile-noise:0.1, camera-noise:0.05"),
     video: Optional[Path] = typer.Option(None, "--video", help="write an mp4 of the first --video-episodes episodes"),
-    video_episodes: int = typer.Option(1, "--video-episodes"),
+    video_episodes: int = typer.Option(1, "--video-episodes", help="With --video: how many episodes it shows."),
     workers: int = typer.Option(1, "--workers", "-j",
                                 help="envs stepped in lockstep, each in its own process, with the policy's chunks "
                                      "batched across them (same per-seed results as 1, the serial reference; more envs than "
                                      "cores, e.g. 4 on 2, keep the cores busy while chunks are sampled); "
                                      "the scripted expert runs whole episodes in that many processes; "
-                                     "-p reposition always runs serially"),
+                                     "-p reposition always runs serially; capped at 2 per CPU and the episodes"),
     out: Path = typer.Option(Path("results.json"), "--out", "-o",
                              help="results JSON (summary and per episode); with --shard, {shard} in it becomes IofN"),
     device: str = typer.Option("auto", "--device", help="where the policy runs (the envs stay on the CPU): " + DEVICE_HELP
@@ -106,6 +116,7 @@ def rollout(
                                              "join the shards with `consensus merge`"),
     time_limit: Optional[float] = typer.Option(None, "--time-limit",
                                                help="episode time limit in simulated seconds \\[default: the task's]"),
+    force: bool = force_option("the results JSON (and --video)"),
 ) -> None:
     """Evaluate a policy in simulation: success rate (95% Wilson CI), completion time, sub-task rates."""
     from rich.console import Console
@@ -123,8 +134,14 @@ def rollout(
     perts = parse_perturbations(perturb)  # fail fast on a bad spec, before loading anything
     the_shard = parse_shard(shard)
     out = shard_out(out, the_shard, auto=str(shard).strip().lower() == "auto")
+    check_output(out, force, "--out", what="results JSON")
+    if video is not None:
+        check_output(video, force, "--video", what="video (.mp4)")
     if episodes < 1:
         raise ConsensusError(f"--episodes must be >= 1, got {episodes}")
+    from consensus_cli.procs import cap_workers
+
+    cap_workers(workers, episodes, quiet=True)  # 0 or less: one line now; the runner caps (and says so)
     if time_limit is not None and not time_limit > 0:
         raise ConsensusError(f"--time-limit must be > 0 simulated seconds, got {time_limit}")
     if the_shard is not None and any(pz.kind == "reposition" for pz in perts):
@@ -139,8 +156,7 @@ def rollout(
         factory = functools.partial(scripted_expert, pol_task)
         dev_used = "cpu"  # no network
     else:
-        if not Path(policy).exists():
-            raise ConsensusError(f"policy file {policy} not found: pass a manifest (.json) or expert file (.st)")
+        check_input(policy, "policy", "manifest (.json) or expert file (.st)")
         from consensus_cli.policy.composed import load_policy
 
         loaded = load_policy(policy, device=dev)  # in this process; lockstep env workers stay on the CPU
@@ -203,19 +219,25 @@ def merge(
     shards: List[Path] = typer.Argument(..., help="the shards: rollout result files (`rollout --shard I/N --out ...`) "
                                                   "or importance folders (`importance --shard I/N --out ...`)"),
     out: Path = typer.Option(..., "--out", "-o", help="the merged rollout JSON, or the merged importance folder"),
+    force: bool = force_option("the merged file (or folder)"),
 ) -> None:
     """Join the shards of one sharded rollout (or importance) run into exactly the file(s) one unsharded run writes."""
     from consensus_cli.evaluation.importance import merge_importance
     from consensus_cli.evaluation.shards import merge_kind, merge_rollouts
     from consensus_cli.fileio import write_json_atomic
 
+    for s in shards:
+        check_input(s, "shard", "shard's file or folder", folder=s.is_dir())
     kind = merge_kind(shards)
     if kind == "importance":
+        check_output(out, force, "--out", what="merged importance folder", folder=True,
+                     exists_ok=not (out / "importance.json").exists())
         summary = merge_importance(shards, out)
         typer.echo(f"wrote {out}/importance.csv, importance.png, importance.json: {len(shards)} shards, "
                    f"{summary['n_rows']} rows")
         next_step(f"open {out}/importance.png")
         return
+    check_output(out, force, "--out", what="merged rollout JSON")
     result = merge_rollouts(shards)
     write_json_atomic(out, result)
     lo, hi = result["success_ci95"]
@@ -226,7 +248,7 @@ def merge(
 
 def register(app: typer.Typer) -> None:
     """Add the simulation commands to `app`."""
-    app.command("collect")(guarded(collect))
-    app.command("render")(guarded(render))
-    app.command("rollout")(guarded(rollout))
-    app.command("merge")(guarded(merge))
+    app.command("collect", context_settings=CONTEXT)(guarded(collect))
+    app.command("render", context_settings=CONTEXT)(guarded(render))
+    app.command("rollout", context_settings=CONTEXT)(guarded(rollout))
+    app.command("merge", context_settings=CONTEXT)(guarded(merge))

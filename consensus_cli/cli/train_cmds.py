@@ -7,8 +7,10 @@ from typing import Optional
 
 import typer
 
-from consensus_cli.cli.common import DEFAULT_DATA, console, guarded, next_step, out, parse_csv
+from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, Fusion, Precision, Size, Views, console, force_option,
+                                      guarded, next_step, out, parse_csv)
 from consensus_cli.devices import DEVICE_HELP, PRECISION_HELP
+from consensus_cli.fileio import check_input, check_output
 
 TORCHRUN_HELP = ("Several GPUs or machines: run it under torchrun (data parallel, --batch-size is the global batch), "
                  "e.g. torchrun --nproc-per-node 4 -m consensus_cli train-expert ...; several machines: add torchrun's "
@@ -17,24 +19,25 @@ TORCHRUN_HELP = ("Several GPUs or machines: run it under torchrun (data parallel
 
 def register(app: typer.Typer) -> None:
     app.command("train-expert", help="Train one modality expert (K diffusion sub-policies) into a .st file. "
-                + TORCHRUN_HELP)(guarded(train_expert_cmd))
-    app.command("inspect", help="Show an expert file, router file, manifest or dataset as a table.")(guarded(inspect_cmd))
+                + TORCHRUN_HELP, context_settings=CONTEXT)(guarded(train_expert_cmd))
+    app.command("inspect", help="Show an expert file, router file, manifest or dataset as a table.",
+                context_settings=CONTEXT)(guarded(inspect_cmd))
 
 
 def train_expert_cmd(
     modality: str = typer.Option(..., "--modality", "-m", help="rgb, tactile, pointcloud, features, or e.g. rgb+tactile with --fusion."),
     data: Path = typer.Option(DEFAULT_DATA, "--data", help="Demonstration dataset (HDF5)."),
-    out_path: Optional[Path] = typer.Option(None, "--out", help="Expert file to write \\[default: <modality>.st]."),
-    size: str = typer.Option("small", help="Network size: tiny, small, paper, paper-baseline."),
+    out_path: Optional[Path] = typer.Option(None, "--out", "-o", help="Expert file to write \\[default: <modality>.st]."),
+    size: Size = typer.Option("small", help="Network size."),
     subpolicies: int = typer.Option(2, "--subpolicies", "-K", help="Sub-policies K per expert (fusion baselines: 1)."),
-    views: str = typer.Option("modality", help="'modality': each sub-policy its own view; 'init': same input, other init."),
-    fusion: str = typer.Option("none", help="Baselines over joined modalities: concat or moe."),
+    views: Views = typer.Option("modality", help="'modality': each sub-policy its own view; 'init': same input, other init."),
+    fusion: Fusion = typer.Option("none", help="Baselines over joined modalities: concat or moe (none: one modality)."),
     obs_keys: Optional[str] = typer.Option(None, "--obs-keys", help="Comma-separated subset of the modality's keys."),
     state_fields: Optional[str] = typer.Option(None, "--state-fields", help="Robot-state fields to read, comma-separated, "
                                                "from ee_pos, ee_rot6d, gripper_width, joints \\[default: all]."),
     steps: Optional[int] = typer.Option(None, help="Optimizer steps \\[default: 600 unless --epochs]."),
     epochs: Optional[int] = typer.Option(None, help="Passes over the training windows (instead of --steps)."),
-    batch_size: int = typer.Option(32, "--batch-size"),
+    batch_size: int = typer.Option(32, "--batch-size", help="Training windows per optimizer step."),
     lr: float = typer.Option(3e-4, help="AdamW learning rate (cosine schedule with warm-up)."),
     noise_draws: int = typer.Option(1, "--noise-draws", help="(noise, step) draws per window, the observation encoded "
                                     "once: more denoising targets per step for little extra time on images."),
@@ -43,17 +46,23 @@ def train_expert_cmd(
     tactile_noise: float = typer.Option(0.0, "--tactile-noise", help="Gaussian noise on the tactile pads of each "
                                         "training window, its level drawn from U(0, SIGMA): a sensor's noise floor, so "
                                         "noise is not read as touch; 0: off. Extension."),
-    seed: int = typer.Option(0),
+    seed: int = typer.Option(0, help="Seed of the initialization, the batches and the noise (same seed, same expert)."),
     device: str = typer.Option("auto", "--device", help=DEVICE_HELP + " Under torchrun each process takes its own GPU."),
-    precision: str = typer.Option("fp32", "--precision", help=PRECISION_HELP),
-    resume: bool = typer.Option(False, "--resume", help="Continue from <out>.state (saved during training), also under torchrun."),
+    precision: Precision = typer.Option("fp32", "--precision", help=PRECISION_HELP),
+    resume: bool = typer.Option(False, "--resume", help="Continue from <out>.state (saved during training), also under "
+                                "torchrun; replaces --out."),
     action_stats: Optional[Path] = typer.Option(None, "--action-stats", help="Dataset or expert whose action normalization to use (to compose experts trained on different data)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+    force: bool = force_option("the expert file"),
 ):
     from consensus_cli.training import distributed
     from consensus_cli.training.train_expert import train_expert
 
     out_path = out_path or Path(f"{modality.replace('+', '_')}.st")
+    check_input(data, "--data", "dataset (.h5)")
+    if action_stats is not None:
+        check_input(action_stats, "--action-stats", "dataset or expert file")
+    check_output(out_path, force or resume, "--out", what="expert file (.st)", replace_hint="--force (or --resume)")
     if steps is None and epochs is None:
         steps = 600
     from consensus_cli.training.trainer import TrainConfig  # torch: not at CLI start-up
@@ -84,5 +93,7 @@ def train_expert_cmd(
 
 def inspect_cmd(path: Path = typer.Argument(..., help="A .st expert/router file, a manifest .json or a dataset .h5.")):
     from consensus_cli.inspect import inspect_path
+
+    check_input(path, "inspect", "expert, router, manifest or dataset file")
 
     out.print(inspect_path(path))

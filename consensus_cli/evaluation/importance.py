@@ -148,7 +148,9 @@ def run_importance(policy_path: str | os.PathLike, *, task: str | None = None, c
     mods = perturbed_modalities(policy)
     if not mods:
         raise ConsensusError(f"policy '{policy_path}' reads no modality besides robot state: nothing to perturb")
-    n = min(workers, hi - lo)
+    from consensus_cli.procs import cap_workers
+
+    n = cap_workers(workers, hi - lo, per_cpu=2)  # lockstep envs, as rollout's
     pending = list(range(lo, hi))
     rows: list[dict] = []
     n_obs = policy.n_obs_steps

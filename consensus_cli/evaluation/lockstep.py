@@ -138,6 +138,9 @@ class _Server:
 
 def _worker_main(conn, parent_pid: int, task: str, env_kwargs: dict, perturbations: list, keys) -> None:
     """A worker's life: build the env, then serve reset/step commands until closed or orphaned."""
+    from consensus_cli.procs import die_with_parent
+
+    die_with_parent(parent_pid)  # also when the parent is SIGKILLed and cannot close us
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the parent, which closes the workers
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     with contextlib.suppress(OSError):
@@ -303,8 +306,10 @@ def lockstep_rollouts(policy, *, task: str, seeds: Sequence[int], perturbations:
     if not supports_lockstep(policy):
         raise ConsensusError(f"{type(policy).__name__} has no act_many: lockstep rollouts need a composed policy")
     keys = list(getattr(policy, "obs_keys", None) or [])
+    from consensus_cli.procs import cap_workers
+
     pending = deque(int(s) for s in seeds)
-    n = max(1, min(int(workers), len(pending)))
+    n = cap_workers(workers, len(pending), per_cpu=2)  # envs wait while the policy samples: 2 per core pay
     results, frames = [], {}
     max_wait = max(1, int(getattr(policy, "n_action_steps", 8))) * max(1, n - 1)
     slots: list[_Slot | None] = [None] * n

@@ -189,10 +189,11 @@ def pool_rollouts(policy, policy_factory, *, task: str, jobs: list[tuple[int, bo
     """Episodes in `workers` spawned processes, each running whole episodes with its own env and policy copy
     (``batch=1``: chunks at batch 1, as before lockstep evaluation). Returns (results in job order, frames)."""
     from consensus_cli.evaluation.lockstep import POLICY_BATCH
+    from consensus_cli.procs import cap_workers, worker_initializer
 
     results, videos = [], []
     ctx = mp.get_context("spawn")
-    with ctx.Pool(min(workers, len(jobs)), initializer=_worker_init,
+    with ctx.Pool(cap_workers(workers, len(jobs)), initializer=worker_initializer(_worker_init),
                   initargs=(task, env_kwargs, perturbations, policy if policy_factory is None else None, policy_factory,
                             POLICY_BATCH if batch is None else batch)) as pool:
         for res, frames in pool.imap(_worker_run, jobs, chunksize=1):

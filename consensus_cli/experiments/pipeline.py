@@ -575,7 +575,9 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
     for stage in STAGES:
         todo = sorted((s for s in steps if s.kind in stage and pending(s)), key=lambda s: stage.index(s.kind))
         if set(stage) <= set(PARALLEL_KINDS) and recipe.workers >= 2 and len(todo) >= 2:
-            n = min(recipe.workers, len(todo))
+            from consensus_cli.procs import cap_workers, worker_initializer
+
+            n = cap_workers(recipe.workers, len(todo), flag="the recipe's workers", what="trainings in this stage")
             threads = max(1, (os.cpu_count() or 1) // n)
             for s in todo:
                 missing = [i for i in s.inputs if not (out / i).is_file()]
@@ -583,7 +585,8 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
                     raise ConsensusError(f"step {s.id} needs {', '.join(missing)} in {out}: run the recipe without --only")
             log(f"run   {', '.join(s.id for s in todo)} in {n} processes ...")
             t_group = time.perf_counter()
-            with cf.ProcessPoolExecutor(n, mp_context=mp.get_context("spawn")) as pool:
+            with cf.ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"),
+                                        initializer=worker_initializer()) as pool:
                 futs = {pool.submit(_in_process, s.action, str(out), kwargs_of(s), threads,
                                     {"step": s.id, "run_key": ledger.run_key(s), "outputs": s.outputs}): s
                         for s in todo}

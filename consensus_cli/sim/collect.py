@@ -89,8 +89,9 @@ def collect_demos(task: str, episodes: int, seed: int = 0, *, workers: int = 1, 
 
     if episodes < 1:
         raise ConsensusError(f"--episodes must be >= 1, got {episodes}")
-    if workers < 1:
-        raise ConsensusError(f"--workers must be >= 1, got {workers}")
+    from consensus_cli.procs import cap_workers, worker_initializer
+
+    workers = cap_workers(workers, episodes, what="episodes to collect")
     if seed < 0:
         raise ConsensusError(f"--seed must be >= 0, got {seed}")
     task = canonical_task(task)
@@ -106,7 +107,7 @@ def collect_demos(task: str, episodes: int, seed: int = 0, *, workers: int = 1, 
     try:
         if workers > 1:
             env.close()
-            pool = mp.get_context("spawn").Pool(workers, initializer=_init,
+            pool = mp.get_context("spawn").Pool(workers, initializer=worker_initializer(_init),
                                                 initargs=(task, env_kwargs, tuple(specs), perturb_fraction))
         else:
             _init(task, env_kwargs, tuple(specs), perturb_fraction, env=env)
