@@ -26,7 +26,7 @@ def test_dataset_write_read_round_trip(tmp_path):
     path = tmp_path / "d.h5"
     write_dataset(path, eps, task="t", env_args={"a": 1}, valid_fraction=0.25, seed=0)
     with DemoDataset(path) as ds:
-        assert ds.task == "t" and ds.env_args == {"a": 1}
+        assert ds.task == "t" and ds.env_args == {"a": 1, "type": 2}  # robomimic EnvType.GYM_TYPE added
         assert ds.demo_names[:3] == ["demo_0", "demo_1", "demo_2"] and ds.demo_names[-1] == "demo_11"
         assert sorted(ds.split("train") + ds.split("valid"), key=lambda n: int(n[5:])) == ds.demo_names
         assert len(ds.split("valid")) == 3

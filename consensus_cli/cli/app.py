@@ -18,7 +18,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-COMMAND_MODULES = ["train_cmds", "compose_cmds", "sim_cmds", "analysis_cmds", "experiment_cmds"]
+COMMAND_MODULES = ["train_cmds", "compose_cmds", "sim_cmds", "analysis_cmds", "experiment_cmds", "interop_cmds"]
 
 
 def _version(value: bool):

@@ -28,6 +28,7 @@ from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import atomic_path, sha256_file
 
 FORMAT_VERSION = 1
+ROBOMIMIC_ENV_TYPE_GYM = 2  # robomimic.envs.env_base.EnvType.GYM_TYPE
 ACTIONS = "actions"
 
 
@@ -119,7 +120,8 @@ def write_dataset(
             data = f.create_group("data")
             data.attrs["total"] = int(sum(len(ep) for ep in episodes))
             data.attrs["task"] = task
-            data.attrs["env_args"] = json.dumps(env_args, sort_keys=True)
+            # robomimic reads env_args["type"], its EnvType (1 robosuite, 2 gym, 3 ig_momart): ours is a Gymnasium env
+            data.attrs["env_args"] = json.dumps({"type": ROBOMIMIC_ENV_TYPE_GYM, **env_args}, sort_keys=True)
             data.attrs["format_version"] = FORMAT_VERSION
             for name, ep in zip(names, episodes):
                 g = data.create_group(name)

@@ -284,24 +284,14 @@ def run_rollouts(
 
 
 def write_video(path, episodes_frames: list[list[np.ndarray]], fps: int = 10) -> None:
-    """Write frames (RGB) as an mp4 (cv2 mp4v), atomically."""
-    import cv2
-
-    from consensus_cli.fileio import atomic_path
+    """Write frames (RGB) as an mp4 that browsers play (H.264 where PyAV has it), atomically: the package's one
+    video writer, data/interop/video.py."""
+    from consensus_cli.data.interop.video import write_mp4
 
     frames = [f for ep in episodes_frames for f in ep]
     if not frames:
         raise ConsensusError("no frames to write to the video")
-    h, w = frames[0].shape[:2]
-    with atomic_path(path) as tmp:
-        tmp_mp4 = tmp.with_suffix(".mp4")
-        writer = cv2.VideoWriter(str(tmp_mp4), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-        if not writer.isOpened():
-            raise ConsensusError(f"cannot open a video writer for {path}: check the folder and the .mp4 name")
-        for f in frames:
-            writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-        writer.release()
-        tmp_mp4.replace(tmp)
+    write_mp4(path, frames, fps)
 
 
 def time_rollouts(policy_path, task: str | None = None, episodes: int = 4, workers: int = 2, *, seed: int = 100_000,
