@@ -122,8 +122,9 @@ def test_export_cli_and_its_one_line_errors(ours, tmp_path):
     assert "LeRobotDataset v3" in res.output and "libx264rgb" in res.output
     one_line_error(runner.invoke(app, ["export", "lerobot", str(ours), "--out", str(tmp_path / "lr")]),
                    "already exists")
-    one_line_error(runner.invoke(app, ["export", "lerobot", str(ours), "--out", str(tmp_path / "x"), "--tactile", "foo"]),
-                   "--tactile 'foo'")
+    res = runner.invoke(app, ["export", "lerobot", str(ours), "--out", str(tmp_path / "x"), "--tactile", "foo"])
+    assert res.exit_code == 2 and "'vector'" in res.output and "'image'" in res.output  # a choice: usage error
+    assert not (tmp_path / "x").exists()
     one_line_error(runner.invoke(app, ["export", "lerobot", str(ours), "--out", str(tmp_path / "y"), "--fps", "7.5"]),
                    "whole-number fps")
     assert not (tmp_path / "x").exists() and not list(tmp_path.glob(".tmp-*"))
@@ -294,3 +295,15 @@ def test_rollout_video_uses_the_shared_writer(tmp_path):
 def test_written_datasets_carry_robomimic_env_type(ours):
     with h5py.File(ours, "r") as f:
         assert json.loads(f["data"].attrs["env_args"])["type"] == 2  # EnvType.GYM_TYPE
+
+
+def test_import_refuses_an_existing_output_without_force(ours, tmp_path):
+    lr = tmp_path / "lr"
+    assert runner.invoke(app, ["export", "lerobot", str(ours), "-o", str(lr), "--lossless"]).exit_code == 0
+    dst = tmp_path / "back.h5"
+    dst.write_bytes(b"keep me")
+    one_line_error(runner.invoke(app, ["import", "lerobot", str(lr), "-o", str(dst)]), "already exists")
+    assert dst.read_bytes() == b"keep me"
+    res = runner.invoke(app, ["import", "lerobot", str(lr), "-o", str(dst), "--force"])
+    assert res.exit_code == 0, res.output
+    assert dst.read_bytes()[:8] == b"\x89HDF\r\n\x1a\n"

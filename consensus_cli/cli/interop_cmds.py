@@ -5,17 +5,28 @@ Nothing heavy is imported at CLI start: the converters (pyarrow, zarr, av) load 
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
-from consensus_cli.cli.common import DEFAULT_DATA, guarded, next_step, out
+from consensus_cli.cli.common import DEFAULT_DATA, force_option, guarded, next_step, out
+from consensus_cli.fileio import check_input, check_output
 
 MAP_HELP = ("SRC=OUR: source key -> our key (actions, rewards, dones, robot_state, rgb_<camera>, tactile_<pad>, "
             "features_<name>, pointcloud); join low-dim keys with '+' (a+b=robot_state); ':HxW' reshapes "
             "(v=tactile_left:12x32). Repeat for each key; replaces the format's default for that key.")
 VALID_HELP = "Fraction of demos for the validation split when the source has no split of its own."
+
+
+
+class PadsAs(str, Enum):
+    """How `export lerobot` writes tactile pads."""
+
+    vector = "vector"
+    image = "image"
+
 
 import_app = typer.Typer(help="Convert a dataset from another project's layout into our HDF5 (demos.h5).",
                          no_args_is_help=True)
@@ -56,13 +67,15 @@ def _check_fraction(valid_fraction: float) -> None:
 @guarded
 def import_lerobot_cmd(
     src: Path = typer.Argument(..., help="The dataset's root folder (with meta/info.json)."),
-    dst: Path = typer.Option(DEFAULT_DATA, "--out", help="Dataset to write."),
+    dst: Path = typer.Option(DEFAULT_DATA, "--out", "-o", help="Dataset to write."),
     maps: Optional[List[str]] = typer.Option(None, "--map", help=MAP_HELP),
     task: Optional[str] = typer.Option(None, "--task", help="Task name to record [default: the source's]."),
     valid_fraction: float = typer.Option(0.1, "--valid-fraction", help=VALID_HELP),
     seed: int = typer.Option(0, "--seed", help="Seed of the drawn validation split."),
+    force: bool = force_option("the dataset"),
 ):
     _check_fraction(valid_fraction)
+    check_output(dst, force, "--out", what="dataset (.h5)")
     _import("lerobot", "import_lerobot", src, dst, maps, task, valid_fraction, seed)
 
 
@@ -71,13 +84,15 @@ def import_lerobot_cmd(
 @guarded
 def import_zarr_cmd(
     src: Path = typer.Argument(..., help="The replay buffer (.zarr folder or .zarr.zip)."),
-    dst: Path = typer.Option(DEFAULT_DATA, "--out", help="Dataset to write."),
+    dst: Path = typer.Option(DEFAULT_DATA, "--out", "-o", help="Dataset to write."),
     maps: Optional[List[str]] = typer.Option(None, "--map", help=MAP_HELP),
     task: Optional[str] = typer.Option(None, "--task", help="Task name to record [default: the file's name]."),
     valid_fraction: float = typer.Option(0.1, "--valid-fraction", help=VALID_HELP),
     seed: int = typer.Option(0, "--seed", help="Seed of the drawn validation split."),
+    force: bool = force_option("the dataset"),
 ):
     _check_fraction(valid_fraction)
+    check_output(dst, force, "--out", what="dataset (.h5)")
     _import("zarr_replay", "import_zarr", src, dst, maps, task, valid_fraction, seed)
 
 
@@ -85,13 +100,15 @@ def import_zarr_cmd(
 @guarded
 def import_robomimic_cmd(
     src: Path = typer.Argument(..., help="The robomimic .hdf5 file."),
-    dst: Path = typer.Option(DEFAULT_DATA, "--out", help="Dataset to write."),
+    dst: Path = typer.Option(DEFAULT_DATA, "--out", "-o", help="Dataset to write."),
     maps: Optional[List[str]] = typer.Option(None, "--map", help=MAP_HELP),
     task: Optional[str] = typer.Option(None, "--task", help="Task name to record [default: env_args' env_name]."),
     valid_fraction: float = typer.Option(0.1, "--valid-fraction", help=VALID_HELP),
     seed: int = typer.Option(0, "--seed", help="Seed of the drawn validation split."),
+    force: bool = force_option("the dataset"),
 ):
     _check_fraction(valid_fraction)
+    check_output(dst, force, "--out", what="dataset (.h5)")
     _import("robomimic", "import_robomimic", src, dst, maps, task, valid_fraction, seed)
 
 
@@ -99,9 +116,9 @@ def import_robomimic_cmd(
 @guarded
 def export_lerobot_cmd(
     data: Path = typer.Argument(DEFAULT_DATA, help="Our dataset (HDF5)."),
-    dst: Path = typer.Option(..., "--out", help="Folder to create (new or empty)."),
+    dst: Path = typer.Option(..., "--out", "-o", help="Folder to create (new or empty)."),
     fps: Optional[float] = typer.Option(None, "--fps", help="Frame rate [default: the data's control rate, else 10]."),
-    tactile: str = typer.Option("vector", "--tactile", help="vector: pads as float (H, W) features, exact; "
+    tactile: PadsAs = typer.Option("vector", "--tactile", help="vector: pads as float (H, W) features, exact; "
                                 "image: pads as grey-level videos."),
     lossless: bool = typer.Option(False, "--lossless", help="Lossless H.264 (RGB, crf 0): frames decode exactly, "
                                   "files are larger and browsers do not play them."),
@@ -109,7 +126,8 @@ def export_lerobot_cmd(
 ):
     from consensus_cli.data.interop.lerobot import export_lerobot
 
-    s = export_lerobot(data, dst, fps=fps, tactile=tactile, lossless=lossless, robot_type=robot_type)
+    check_input(data, "DATA", "dataset (.h5)")
+    s = export_lerobot(data, dst, fps=fps, tactile=getattr(tactile, "value", tactile), lossless=lossless, robot_type=robot_type)
     videos = f", videos {', '.join(s['videos'])} ({s['codec']})" if s["videos"] else ""
     out.print(f"wrote {dst}: LeRobotDataset v3, {s['episodes']} episodes, {s['frames']} frames at {s['fps']} fps"
               f"{videos}", soft_wrap=True)
