@@ -45,6 +45,12 @@ def importance_cmd(
                                                               "episodes; auto: from RANK/WORLD_SIZE or the SLURM array; "
                                                               "{shard} in --out becomes IofN; join with `consensus merge`."),
     force: bool = force_option("the importance files in --out"),
+    health_check: bool = typer.Option(False, "--health-check",
+                                      help="Drop an expert whose sensor stream goes NaN, frozen or black, from the "
+                                           "chunks and the rows (docs/extensions.md); the summary lists the faults."),
+    health_frozen_steps: Optional[int] = typer.Option(None, "--health-frozen-steps",
+                                                      help="With --health-check: identical readings in a row that "
+                                                           "make a stream frozen \\[default: 10]."),
 ):
     from rich.progress import Progress
 
@@ -56,6 +62,9 @@ def importance_cmd(
     cfg = ImportanceConfig(noise_sigma=noise_sigma, episodes=episodes, seed=seed, draws=draws, ema_alpha=ema_alpha,
                            stride=stride, max_steps=max_steps)
     cfg.check()
+    from consensus_cli.policy.health import health_from_options
+
+    health = health_from_options(health_check, health_frozen_steps)
     from consensus_cli.procs import cap_workers
 
     cap_workers(workers, episodes, quiet=True)  # 0 or less: one line now; the runner caps (and says so)
@@ -66,14 +75,22 @@ def importance_cmd(
                  exists_ok=not (out_dir / "importance.json").exists())
     lo, hi = (0, episodes) if the_shard is None else the_shard.block(episodes)
     with Progress(console=console, transient=True) as prog:
-        bar = prog.add_task("importance", total=max(0, hi - lo))
+        bar = prog.add_task("importance (chunks)", total=None)  # one advance per importance chunk call
+
+        def chunk(advance: int = 0, total: int | None = None) -> None:
+            prog.update(bar, advance=advance, total=total)
+
         summary = run_importance(policy, task=task, cfg=cfg, out_dir=out_dir, workers=workers, device=device,
-                                 shard=the_shard, progress=lambda ep, ok: prog.update(bar, advance=1))
+                                 shard=the_shard, health=health, chunk_progress=chunk)
     fmt = lambda d: ", ".join(f"{k} {v:.4f}" if v is not None else f"{k} -" for k, v in d.items())
     out.print(f"wrote {out_dir}/importance.csv, importance.png, importance.json"
               + ("" if the_shard is None else f" (shard {the_shard}: episodes {lo}..{hi - 1} of {episodes})"))
     out.print(f"mean importance before first contact: {fmt(summary['pre_contact'])}")
     out.print(f"mean importance after first contact:  {fmt(summary['post_contact'])}")
+    if "sensor_faults" in summary:
+        sf = summary["sensor_faults"]
+        out.print(f"sensor faults: {sf['episodes_with_faults']}/{sf['episodes_checked']} episodes"
+                  + "".join(f", {k} x{v}" for k, v in sf["faults"].items()))
     if the_shard is not None:
         next_step(f"consensus merge <the {the_shard.count} shards' folders> --out <merged folder>")
         return

@@ -97,7 +97,9 @@ def rollout(
     seed: int = typer.Option(1000, "--seed", help="first evaluation seed (must not overlap the training data's seeds)"),
     perturb: List[str] = typer.Option([], "--perturb", "-p",
                                       help="perturbation spec, repeatable: snatch[@N], occlude-camera:rgb_left@20, "
-                                           "reposition, tactile-noise:0.1, camera-noise:0.05"),
+                                           "reposition, tactile-noise:0.1, camera-noise:0.05; sensor faults "
+                                           "camera-nan|camera-frozen|camera-black:rgb_left@N, "
+                                           "tactile-nan|tactile-frozen|tactile-dead:left@N"),
     video: Optional[Path] = typer.Option(None, "--video", help="write an mp4 of the first --video-episodes episodes"),
     video_episodes: int = typer.Option(1, "--video-episodes", help="With --video: how many episodes it shows."),
     workers: int = typer.Option(1, "--workers", "-j",
@@ -117,6 +119,12 @@ def rollout(
     time_limit: Optional[float] = typer.Option(None, "--time-limit",
                                                help="episode time limit in simulated seconds \\[default: the task's]"),
     force: bool = force_option("the results JSON (and --video)"),
+    health_check: bool = typer.Option(False, "--health-check",
+                                      help="drop an expert whose sensor stream goes NaN, frozen or black, per chunk "
+                                           "(docs/extensions.md); the results list the fault events"),
+    health_frozen_steps: Optional[int] = typer.Option(None, "--health-frozen-steps",
+                                                      help="with --health-check: identical readings in a row that "
+                                                           "make a stream frozen \\[default: 10]"),
 ) -> None:
     """Evaluate a policy in simulation: success rate (95% Wilson CI), completion time, sub-task rates."""
     from rich.console import Console
@@ -132,6 +140,11 @@ def rollout(
     from consensus_cli.evaluation.shards import eval_device, parse_shard, rollout_result, shard_out, shard_record, shard_seeds
 
     perts = parse_perturbations(perturb)  # fail fast on a bad spec, before loading anything
+    from consensus_cli.policy.health import health_from_options
+
+    health = health_from_options(health_check, health_frozen_steps)
+    if health is not None and policy == "scripted":
+        raise ConsensusError("--health-check watches a composed policy's experts; the scripted expert has none: drop it")
     the_shard = parse_shard(shard)
     out = shard_out(out, the_shard, auto=str(shard).strip().lower() == "auto")
     check_output(out, force, "--out", what="results JSON")
@@ -160,6 +173,7 @@ def rollout(
         from consensus_cli.policy.composed import load_policy
 
         loaded = load_policy(policy, device=dev)  # in this process; lockstep env workers stay on the CPU
+        loaded.health = health
         pol_task, train_seeds = getattr(loaded, "task", None), getattr(loaded, "train_seeds", None)
         factory, dev_used = None, str(dev)
     use_task = task or pol_task
@@ -170,24 +184,27 @@ def rollout(
     console = Console(stderr=True)
     with Progress(TextColumn("rollout"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[note]}"),
                   TimeElapsedColumn(), console=console, transient=True) as prog:
-        bar = prog.add_task("rollout", total=run_episodes, note="")
+        bar = prog.add_task("rollout", total=None, note="chunks")  # one advance per policy chunk
         done = {"n": 0, "ok": 0}
 
         def tick(r) -> None:
             done["n"] += 1
             done["ok"] += int(r.success)
-            prog.update(bar, completed=done["n"], note=f"{done['ok']}/{done['n']} succeeded")
+            prog.update(bar, note=f"chunks; {done['n']}/{run_episodes} episodes, {done['ok']} succeeded")
+
+        def chunk(advance: int = 0, total: int | None = None) -> None:
+            prog.update(bar, advance=advance, total=total)
 
         if policy != "scripted":  # workers > 1: lockstep, the one policy in this process (on --device)
             summary, frames = run_rollouts(loaded, task=use_task, episodes=run_episodes, seed=run_seed,
                                            perturbations=perturb, workers=workers, train_seeds=train_seeds,
                                            env_kwargs=env_kwargs, video_episodes=video_episodes if video else 0,
-                                           progress=tick)
+                                           progress=tick, chunk_progress=chunk)
         else:
             summary, frames = run_rollouts(policy_factory=factory, task=use_task, episodes=run_episodes, seed=run_seed,
                                            perturbations=perturb, workers=workers, train_seeds=train_seeds,
                                            env_kwargs=env_kwargs, video_episodes=video_episodes if video else 0,
-                                           progress=tick)
+                                           progress=tick, chunk_progress=chunk)
     result = rollout_result(summary, policy)
     if the_shard is not None:
         result["shard"] = shard_record(the_shard, seed, episodes, policy, dev_used)
@@ -206,6 +223,11 @@ def rollout(
         table.add_row(f"  {k}", f"{v:.2f}")
     if result["perturbations"]:
         table.add_row("perturbations", ", ".join(result["perturbations"]))
+    if "sensor_faults" in result:
+        sf = result["sensor_faults"]
+        table.add_row("sensor faults", f"{sf['episodes_with_faults']}/{sf['episodes_checked']} episodes"
+                      + "".join(f", {k} x{v}" for k, v in sf["faults"].items())
+                      + (f", {sf['fail_safe_episodes']} held (fail-safe)" if sf["fail_safe_episodes"] else ""))
     Console().print(table)
     typer.echo(f"wrote {out}" + (f" and {video}" if video else ""))
     compare = f"consensus compare {out} vs <other rollout>.json"

@@ -23,13 +23,33 @@ class EpisodeResult:
     events: list[dict] = field(default_factory=list)
     policy_info: dict[str, list] = field(default_factory=dict)  # per-step numeric last_info entries
     error: str | None = None
+    faults: list[dict] | None = None  # with the health check: sensor fault events (step, expert, kind, key)
 
     def to_dict(self) -> dict:
         return {
             "seed": self.seed, "success": self.success, "completion_time_s": self.completion_time_s,
             "steps": self.steps, "subtasks": self.subtasks, "events": self.events,
             "policy_info": self.policy_info, **({"error": self.error} if self.error else {}),
+            **({"faults": self.faults} if self.faults is not None else {}),
         }
+
+
+def fault_events(state) -> list[dict] | None:
+    """The sensor fault events of a robot loop's state (``state.health``, policy/health.py), None without
+    the health check."""
+    health = getattr(state, "health", None)
+    return None if health is None else [dict(e) for e in health.events]
+
+
+def chunk_units(policy, max_steps: int) -> int:
+    """Progress units of one episode: the most chunks it can sample (ceil(max_steps / n_action_steps)) for a
+    policy that reports its chunks (``last_info["new_chunk"]``), else 1 (one per episode)."""
+    n = getattr(policy, "n_action_steps", None)
+    return max(1, -(-int(max_steps) // int(n))) if isinstance(n, int) and n > 0 else 1
+
+
+def new_chunk(last_info) -> bool:
+    return isinstance(last_info, dict) and bool(last_info.get("new_chunk"))
 
 
 def _numeric(v) -> Any:

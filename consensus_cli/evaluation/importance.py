@@ -67,9 +67,11 @@ def perturbed_modalities(policy: ComposedPolicy) -> list[str]:
 
 
 def chunk_importance(policy: ComposedPolicy, history: dict[str, np.ndarray], modalities: Sequence[str], sigma: float,
-                     draws: int, noise_seed: int, pert_gen: torch.Generator) -> tuple[dict[str, float], np.ndarray]:
+                     draws: int, noise_seed: int, pert_gen: torch.Generator,
+                     faulty: np.ndarray | None = None) -> tuple[dict[str, float], np.ndarray]:
     """I_m for one observation history {key: (n_obs, ...)}, every modality in `modalities`; returns
-    ({modality: importance}, the unperturbed chunk's consensus weights per expert)."""
+    ({modality: importance}, the unperturbed chunk's consensus weights per expert). ``faulty`` ((N,) bool, the
+    health check's): those experts are dropped from every row, as the rollout drops them."""
     owners: list[str | None] = [None] + [m for m in modalities for _ in range(draws)]  # row r perturbs owners[r]
     if policy.gate is None:
         calls = [list(range(len(owners)))]
@@ -91,7 +93,8 @@ def chunk_importance(policy: ComposedPolicy, history: dict[str, np.ndarray], mod
 
         batch = {k: np.repeat(v[None], len(rows), axis=0) for k, v in history.items()}
         gens = [torch.Generator(device=policy.device).manual_seed(noise_seed) for _ in rows]  # the sampler's, on its device
-        res = policy.predict_chunk(batch, generator=gens, transform=transform)
+        faults = None if faulty is None else np.repeat(np.asarray(faulty, bool)[None], len(rows), axis=0)
+        res = policy.predict_chunk(batch, generator=gens, transform=transform, faults=faults)
         a = policy.action_normalizer.normalize(torch.from_numpy(res.actions).to(policy.device)).cpu()
         for b, r in enumerate(rows):
             actions[r] = a[b]
@@ -116,18 +119,25 @@ class _Episode:
     hist: list = field(default_factory=list)
     ema: dict = field(default_factory=dict)
     t: int = 0
+    evals: int = 0  # importance evaluations so far (per-chunk progress)
 
 
 def run_importance(policy_path: str | os.PathLike, *, task: str | None = None, cfg: ImportanceConfig | None = None,
                    out_dir: str | os.PathLike = "imp", progress=None, workers: int = 1, device="cpu",
-                   shard=None) -> dict:
+                   shard=None, health=None, chunk_progress=None) -> dict:
     """Roll the policy out and record per-step, per-modality importance; writes CSV, PNG and JSON.
 
     ``workers > 1``: that many envs in lockstep worker processes (the same rows as ``workers=1``); the envs
     stay on the CPU, the policy runs on ``device`` (auto, cpu, cuda[:N], mps) in this process. ``shard``
     (:class:`~consensus_cli.evaluation.shards.Shard`): only that block of the episodes, the summary carrying
-    a ``shard`` record; ``consensus merge`` joins the shards' folders into the unsharded one."""
+    a ``shard`` record; ``consensus merge`` joins the shards' folders into the unsharded one. ``health``
+    (:class:`~consensus_cli.policy.health.HealthCheck`): the rollout's sensor health check; the experts it
+    finds faulty are dropped from the actions' chunks and from the importance rows alike, and the summary
+    lists the fault events. ``chunk_progress(advance=0, total=None)``: called first with ``total`` (the
+    episodes x the most importance evaluations one can have), then once per evaluation (one batched chunk
+    call), and with an episode's unused rest when it ends."""
     from consensus_cli.evaluation.lockstep import EnvWorkers, LocalEnvs, act_padded, policy_threads
+    from consensus_cli.evaluation.episode import fault_events
     from consensus_cli.evaluation.rollout import check_policy_keys, check_seed_overlap
     from consensus_cli.sim import canonical_task
 
@@ -143,6 +153,7 @@ def run_importance(policy_path: str | os.PathLike, *, task: str | None = None, c
         raise ConsensusError(f"--shard {shard}: {cfg.episodes} episodes leave shard {shard.index} none; "
                              f"use at most {cfg.episodes} shards")
     policy = load_policy(policy_path, device=dev)
+    policy.health = health
     task = canonical_task(task or policy.task or "")
     check_seed_overlap(range(cfg.seed, cfg.seed + cfg.episodes), policy.train_seeds)
     mods = perturbed_modalities(policy)
@@ -154,6 +165,15 @@ def run_importance(policy_path: str | os.PathLike, *, task: str | None = None, c
     pending = list(range(lo, hi))
     rows: list[dict] = []
     n_obs = policy.n_obs_steps
+    from consensus_cli.sim import task_configs
+
+    task_cfg, sim_cfg = task_configs(task)
+    cap = int(round(task_cfg.time_limit_s / sim_cfg.control_dt_s))
+    cap = min(cap, cfg.max_steps) if cfg.max_steps else cap
+    units = max(1, -(-cap // cfg.stride))  # importance evaluations an episode can have
+    if chunk_progress is not None:
+        chunk_progress(total=units * (hi - lo))
+    faults: dict[int, list] = {}
     Envs = LocalEnvs if n == 1 else EnvWorkers
     with policy_threads(policy), Envs(n, task, {}, (), policy.obs_keys) as envs:
         slots: list[_Episode | None] = [None] * n
@@ -180,6 +200,9 @@ def run_importance(policy_path: str | os.PathLike, *, task: str | None = None, c
             started(i)
         while any(s is not None for s in slots):
             live = [i for i, s in enumerate(slots) if s is not None]
+            # the actions first: with the health check the monitors then have seen this step's observation,
+            # and the rows drop what the chunks drop (the rows' draws do not depend on the actions' sampling)
+            actions = act_padded(policy, [slots[i].state for i in live], [slots[i].obs for i in live])
             for i in live:
                 e = slots[i]
                 o = e.obs
@@ -189,8 +212,13 @@ def run_importance(policy_path: str | os.PathLike, *, task: str | None = None, c
                     row = {"episode": e.index, "seed": e.seed, "step": e.t,
                            "sim_time_s": float(e.info.get("sim_time_s", 0.0)),
                            "in_contact": bool(e.info.get("in_contact", False))}
+                    monitor = getattr(e.state, "health", None)
                     imps, weights = chunk_importance(policy, history, mods, cfg.noise_sigma, cfg.draws,
-                                                     e.seed * 1000 + e.t, e.pert_gen)
+                                                     e.seed * 1000 + e.t, e.pert_gen,
+                                                     None if monitor is None else monitor.faulty())
+                    if chunk_progress is not None and e.evals < units:
+                        e.evals += 1
+                        chunk_progress(advance=1)
                     for m in mods:
                         imp = imps[m]
                         e.ema[m] = imp if e.ema[m] is None else cfg.ema_alpha * imp + (1 - cfg.ema_alpha) * e.ema[m]
@@ -199,7 +227,6 @@ def run_importance(policy_path: str | os.PathLike, *, task: str | None = None, c
                     for name, w in zip(policy.modalities, weights):
                         row[f"weight_{name}"] = float(w)
                     rows.append(row)
-            actions = act_padded(policy, [slots[i].state for i in live], [slots[i].obs for i in live])
             for i, a in zip(live, actions):
                 envs.send(i, "step", a)
             ended = []
@@ -211,6 +238,10 @@ def run_importance(policy_path: str | os.PathLike, *, task: str | None = None, c
                 if r["done"] or (cfg.max_steps and e.t >= cfg.max_steps):
                     if progress:
                         progress(e.index, bool(e.info.get("success", False)))
+                    if chunk_progress is not None:
+                        chunk_progress(advance=units - e.evals)
+                    if health is not None:
+                        faults[e.index] = fault_events(e.state)
                     ended.append(i)
                 else:
                     e.obs = r["obs"]
@@ -224,15 +255,22 @@ def run_importance(policy_path: str | os.PathLike, *, task: str | None = None, c
 
         record = shard_record(shard, cfg.seed, cfg.episodes, policy_path, dev)
     return write_importance(out_dir, rows, mods, list(policy.modalities), policy=str(policy_path), task=task,
-                            cfg=cfg, shard=record)
+                            cfg=cfg, shard=record, faults=None if health is None else faults)
 
 
 def write_importance(out_dir: str | os.PathLike, rows: list[dict], mods: list[str], weight_names: list[str], *,
-                     policy: str, task: str, cfg: ImportanceConfig, shard: dict | None = None) -> dict:
-    """importance.csv, .json and .png of these rows into `out_dir` (a run's and `merge`'s writer); the summary."""
+                     policy: str, task: str, cfg: ImportanceConfig, shard: dict | None = None,
+                     faults: dict[int, list] | None = None) -> dict:
+    """importance.csv, .json and .png of these rows into `out_dir` (a run's and `merge`'s writer); the summary.
+    ``faults`` ({episode: fault events}, with the health check) goes into the summary as "sensor_faults"."""
     rows = sorted(rows, key=lambda r: (r["episode"], r["step"]))
     summary = summarize(rows, mods, weight_names)
     summary.update({"policy": str(policy), "task": task, "config": dict(cfg.__dict__), "modalities": list(mods)})
+    if faults is not None:
+        from consensus_cli.policy.health import summarize_faults
+
+        summary["sensor_faults"] = {**(summarize_faults([faults[k] for k in sorted(faults)]) or {}),
+                                    "per_episode": {str(k): faults[k] for k in sorted(faults)}}
     if shard is not None:
         summary["shard"] = shard
     out_dir = Path(out_dir)

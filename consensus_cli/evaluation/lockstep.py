@@ -41,7 +41,8 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from consensus_cli.errors import ConsensusError
-from consensus_cli.evaluation.episode import check_policy_keys, compose_video_frame, episode_result, record_policy_info
+from consensus_cli.evaluation.episode import (check_policy_keys, compose_video_frame, episode_result, fault_events,
+                                              new_chunk, record_policy_info)
 
 POLICY_BATCH = 2  # samples per chunk call, serial and lockstep (padded): the same shapes, the same bits
 POLICY_THREADS = 1  # torch threads of the process that holds the policy during rollouts
@@ -288,18 +289,22 @@ class _Slot:
     frames: list | None = None
     waited: int = 0  # other envs' replies since this env began to wait for a full batch
     resetting: bool = False
+    chunks: int = 0  # chunks sampled for this episode (per-chunk progress)
 
 
 def lockstep_rollouts(policy, *, task: str, seeds: Sequence[int], perturbations: Sequence[str] = (), workers: int = 2,
                       env_kwargs: dict | None = None, record: set[int] | frozenset = frozenset(),
-                      progress: Callable | None = None, batch: int = POLICY_BATCH):
+                      progress: Callable | None = None, batch: int = POLICY_BATCH,
+                      chunk_progress: Callable[..., None] | None = None, units: int = 1):
     """Episodes on `seeds` with `workers` envs in lockstep; returns (EpisodeResults in seed order, {seed: frames}
     for the seeds in `record`). Each result equals ``run_episode``'s for its seed, bit for bit.
 
     The loop is driven by the envs' replies: an env whose chunk still holds actions gets its next one at
     once, so it steps while this process samples other envs' chunks; envs that need a chunk wait for
     ``batch`` of them to need one (at most about one chunk's worth of the others' steps), then get it
-    from one call. With more envs than cores (e.g. 4 on 2) the cores stay busy while the policy samples."""
+    from one call. With more envs than cores (e.g. 4 on 2) the cores stay busy while the policy samples.
+    ``chunk_progress(advance=k)``: once per chunk sampled, and with an episode's unused chunks when it ends
+    (``units`` per episode in all: ``episode.chunk_units``, as a serial run counts them)."""
     from multiprocessing.connection import wait as wait_any
 
 
@@ -332,6 +337,9 @@ def lockstep_rollouts(policy, *, task: str, seeds: Sequence[int], perturbations:
             actions = act_padded(policy, [slots[i].state for i in idx], [slots[i].obs for i in idx], batch)
             for i, a in zip(idx, actions):
                 record_policy_info(slots[i].policy_info, slots[i].state.last_info)
+                if chunk_progress is not None and new_chunk(slots[i].state.last_info) and slots[i].chunks < units:
+                    slots[i].chunks += 1
+                    chunk_progress(advance=1)
                 slots[i].waited = 0
                 envs.send(i, "step", a)
                 ready.discard(i)
@@ -351,6 +359,9 @@ def lockstep_rollouts(policy, *, task: str, seeds: Sequence[int], perturbations:
             if r.get("done"):
                 res = r["result"]
                 res.policy_info = s.policy_info
+                res.faults = fault_events(s.state)
+                if chunk_progress is not None:
+                    chunk_progress(advance=units - s.chunks)
                 results.append(res)
                 if s.frames is not None:
                     frames[s.seed] = s.frames

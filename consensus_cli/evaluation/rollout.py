@@ -34,7 +34,9 @@ import numpy as np
 
 from consensus_cli.errors import ConsensusError
 from consensus_cli.evaluation.episode import (EpisodeResult, check_policy_keys,  # noqa: F401 (re-exported)
-                                              compose_video_frame, episode_result, record_policy_info)
+                                              chunk_units, compose_video_frame, episode_result, fault_events,
+                                              new_chunk, record_policy_info)
+from consensus_cli.policy.health import summarize_faults
 
 
 
@@ -119,16 +121,24 @@ class RolloutSummary:
             "subtask_rates": {k: float(np.mean([e.subtasks.get(k, False) for e in self.episodes]))
                               for k in self.subtask_keys},
             "per_episode": [e.to_dict() for e in self.episodes],
+            **self._faults(),
         }
+
+    def _faults(self) -> dict:
+        """With the health check: its record over the episodes (derived from them, so a merge rebuilds it)."""
+        summary = summarize_faults([e.faults for e in self.episodes])
+        return {} if summary is None else {"sensor_faults": summary}
 
 
 def run_episode(env, policy, seed: int, *, record_frames: bool = False, options: dict | None = None,
-                batch: int | None = None):
+                batch: int | None = None, chunk_progress: Callable[..., None] | None = None):
     """One episode; returns (EpisodeResult, frames or None).
 
     A policy with ``act_many`` (the composed policy) samples its chunks in a batch of ``batch`` rows
     (default ``lockstep.POLICY_BATCH``; the other rows are throwaway copies), as lockstep runs do, so
-    the two give bitwise equal episodes; ``batch=1`` is the plain ``policy.act``."""
+    the two give bitwise equal episodes; ``batch=1`` is the plain ``policy.act``. ``chunk_progress(advance=k)``
+    is called once per chunk sampled and, at the end, with the chunks the episode left unused
+    (``episode.chunk_units`` per episode in all)."""
     from consensus_cli.evaluation.lockstep import POLICY_BATCH, act_padded, supports_lockstep
 
     if hasattr(policy, "attach_env"):
@@ -141,7 +151,8 @@ def run_episode(env, policy, seed: int, *, record_frames: bool = False, options:
     padded = batch > 1 and supports_lockstep(policy)
     frames = [compose_video_frame(env, obs)] if record_frames else None
     policy_info: dict[str, list] = {}
-    steps, error = 0, None
+    steps, error, chunks = 0, None, 0
+    units = chunk_units(policy, env.unwrapped.max_steps)
     while True:
         pobs = {k: obs[k] for k in keys if k in obs} if keys else obs
         if padded:
@@ -149,6 +160,9 @@ def run_episode(env, policy, seed: int, *, record_frames: bool = False, options:
         else:
             action = np.asarray(policy.act(pobs), dtype=np.float32).reshape(-1)
         record_policy_info(policy_info, getattr(policy, "last_info", None))
+        if chunk_progress is not None and new_chunk(getattr(policy, "last_info", None)) and chunks < units:
+            chunks += 1
+            chunk_progress(advance=1)
         try:
             obs, _, term, trunc, info = env.step(action)
         except ConsensusError as e:  # a bad action ends the episode as a failure
@@ -158,7 +172,11 @@ def run_episode(env, policy, seed: int, *, record_frames: bool = False, options:
             frames.append(compose_video_frame(env, obs))
         if term or trunc:
             break
-    return episode_result(env, seed, steps, info, error, policy_info), frames
+    if chunk_progress is not None:
+        chunk_progress(advance=units - chunks)
+    result = episode_result(env, seed, steps, info, error, policy_info)
+    result.faults = fault_events(getattr(policy, "state", None))
+    return result, frames
 
 
 # --- pool worker processes (policies without act_many; the pre-lockstep path) --------------------------
@@ -219,6 +237,7 @@ def run_rollouts(
     video_episodes: int = 0,
     progress: Callable[[EpisodeResult], None] | None = None,
     engine: str = "auto",
+    chunk_progress: Callable[..., None] | None = None,
 ) -> tuple[RolloutSummary, list[list[np.ndarray]]]:
     """Run `episodes` episodes on seeds seed..seed+episodes-1; returns (summary, video frames per episode).
 
@@ -226,7 +245,10 @@ def run_rollouts(
     lockstep with batched policy calls when the policy has ``act_many`` (same per-seed results as
     serial), else whole episodes in a pool of processes (``engine="pool"`` forces the pool).
     `video_episodes` first episodes keep their frames. `train_seeds` (range / list / (start, stop))
-    are refused as evaluation seeds.
+    are refused as evaluation seeds. ``chunk_progress(advance=0, total=None)``: per-chunk progress, first
+    called with ``total`` (episodes x the most chunks an episode can sample), then with ``advance`` once per
+    chunk sampled (serial and lockstep alike) and with the unused rest when an episode ends; a pool of
+    whole episodes advances by an episode's share when it ends.
     """
     from consensus_cli.evaluation.lockstep import lockstep_rollouts, policy_threads, supports_lockstep
     from consensus_cli.sim import canonical_task, make_env
@@ -256,12 +278,15 @@ def run_rollouts(
     pol = None
     if workers == 1 or engine == "auto":
         pol = policy_factory() if policy_factory is not None else policy
+    units = chunk_units(pol if pol is not None else policy, probe.max_steps)
+    if chunk_progress is not None:
+        chunk_progress(total=units * len(seeds))
     if workers == 1:
         env = apply_perturbations(probe, spec_strs)
         try:
             with policy_threads(pol):
                 for s, rec in jobs:
-                    res, frames = run_episode(env, pol, s, record_frames=rec)
+                    res, frames = run_episode(env, pol, s, record_frames=rec, chunk_progress=chunk_progress)
                     results.append(res)
                     if frames:
                         videos.append(frames)
@@ -273,12 +298,18 @@ def run_rollouts(
         probe.close()
         results, by_seed = lockstep_rollouts(pol, task=task, seeds=seeds, perturbations=spec_strs, workers=workers,
                                              env_kwargs=env_kwargs, record={s for s, rec in jobs if rec},
-                                             progress=progress)
+                                             progress=progress, chunk_progress=chunk_progress, units=units)
         videos = [by_seed[s] for s, rec in jobs if rec and by_seed.get(s)]
     else:
         probe.close()
+        def whole(res) -> None:  # a pool's episodes report at their end: an episode's share of the units
+            if chunk_progress is not None:
+                chunk_progress(advance=units)
+            if progress:
+                progress(res)
+
         results, videos = pool_rollouts(policy, policy_factory, task=task, jobs=jobs, perturbations=spec_strs,
-                                        workers=workers, env_kwargs=env_kwargs, progress=progress)
+                                        workers=workers, env_kwargs=env_kwargs, progress=whole)
     results.sort(key=lambda r: r.seed)
     return RolloutSummary(task, results, time_limit, spec_strs, seeds), videos
 

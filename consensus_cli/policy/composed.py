@@ -7,7 +7,8 @@ values or a learned router, computed once per chunk from the observation history
 `timestep` router). A single expert file is the N = 1 case.
 
 Experts whose modality is missing at run time (key absent, or flagged failed) are dropped and the
-remaining weights renormalized.
+remaining weights renormalized; so are, per sample, experts whose sensor streams the optional health check
+(policy/health.py, ``health=``) finds faulty (NaN, frozen, black), with a fail-safe hold when none is left.
 
 The consensus weights, the gate's renormalization, the prior correction and the weighted sum live in
 policy/composition.py (shared with the composed training loss); the silence gate in policy/gate.py.
@@ -39,6 +40,7 @@ from consensus_cli.policy.expert_file import ExpertFile, load_expert
 from consensus_cli.policy.composition import (check_prior, composed_noise, manual_subpolicy_weights,  # noqa: F401
                                               member_coefficients, prior_coefficient, prior_corrected, renormalize)
 from consensus_cli.policy.gate import SilenceGate, gate_options, gate_weights, silent_experts
+from consensus_cli.policy.health import HealthCheck, HealthMonitor
 from consensus_cli.policy.manifest import (apply_action_stats, check_compatible, load_manifest_experts,
                                            load_manifest_prior, load_manifest_router, normalize_weights,
                                            read_gate, read_manifest, read_sampler)
@@ -61,6 +63,7 @@ class ChunkResult:
     modalities: list[str] = field(default_factory=list)
     prior_coefficients: np.ndarray | None = None  # (B,) c of the prior correction, with a prior
     gated: np.ndarray | None = None  # (B, N) experts the silence gate left out, with the gate
+    faulty: np.ndarray | None = None  # (B, N) experts the health check dropped (faulty sensor streams), with faults
 
     def info_of(self, b: int) -> dict:
         """What a robot loop records about sample b's chunk: weights, prior coefficient, gated, dropped."""
@@ -69,6 +72,8 @@ class ChunkResult:
             info["prior_coefficient"] = round(float(self.prior_coefficients[b]), 4)
         if self.gated is not None:
             info["gated"] = [m for m, g in zip(self.modalities, self.gated[b].tolist()) if g]
+        if self.faulty is not None and self.faulty[b].any():
+            info["faulty"] = [m for m, f in zip(self.modalities, self.faulty[b].tolist()) if f]
         if self.dropped:
             info["dropped"] = list(self.dropped)
             info["note"] = f"dropped {', '.join(self.dropped)} (missing or failed); remaining weights renormalized"
@@ -86,7 +91,7 @@ class ComposedPolicy:
     def __init__(self, experts: Sequence[ExpertFile], weights: Sequence[float] | None = None, router=None,
                  sampler: SamplerConfig = SamplerConfig("ddim", 16), n_action_steps: int | None = None,
                  device: str = "cpu", manifest_path: Path | None = None, prior: ExpertFile | None = None,
-                 prior_strength: float = 1.0, gate: SilenceGate | None = None):
+                 prior_strength: float = 1.0, gate: SilenceGate | None = None, health: HealthCheck | None = None):
         if not experts:
             raise ConsensusError("a composed policy needs at least one expert")
         if (weights is None) == (router is None):
@@ -121,6 +126,7 @@ class ComposedPolicy:
         self.train_seeds = sorted({s for ef in experts for s in ef.provenance.get("collection_seeds", [])})
         self.failed: set[str] = set()
         self.reference = False  # True: sample with the plain per-sub-policy loop (the stacked path's reference)
+        self.health = health  # the sensor health check (policy/health.py): None, off (the default)
         self._stacks: dict[tuple, list] = {}  # stacked U-Nets per set of members in use (weights snapshotted)
         self.reset()
 
@@ -172,26 +178,52 @@ class ComposedPolicy:
                 for e in self.experts]
 
     def _subpolicy_weights(self, embeddings: list[Tensor | None], keep: list[bool], k: Tensor | None, B: int,
-                           silent: Tensor | None = None):
+                           silent: Tensor | None = None, faults: np.ndarray | None = None):
         if self.router is None:
             w = [wi.to(self.device).expand(B, -1) for wi in manual_subpolicy_weights(self.weights, self.experts)]
             w = renormalize(w, keep)
         else:
             w = self.router(embeddings, k=k, available=keep)
+        if faults is not None:
+            w = self._drop_faulty(w, embeddings, keep, k, faults)
         return w if silent is None else gate_weights(w, silent)[0]
+
+    def _drop_faulty(self, w: list[Tensor], embeddings: list[Tensor | None], keep: list[bool], k: Tensor | None,
+                     faults: np.ndarray) -> list[Tensor]:
+        """The health check's drop: sample b's faulty experts (``faults[b, i]``) get weight 0 and the rest
+        renormalize, as if those experts were missing (manual weights through ``renormalize``; the router
+        without their embeddings), each such sample on its own. Samples without a fault keep their weights
+        untouched (so a fault in one row never changes another's bits), and so do samples whose every expert
+        is faulty: the fail-safe holds those, their chunk is thrown away."""
+        rows = [b for b in range(faults.shape[0]) if faults[b].any()
+                and any(kp and not f for kp, f in zip(keep, faults[b]))]
+        if not rows:
+            return w
+        w = [wi.clone() for wi in w]
+        for b in rows:
+            keep_b = [bool(kp and not f) for kp, f in zip(keep, faults[b])]
+            if self.router is None:
+                wb = renormalize([wi[b:b + 1] for wi in w], keep_b)
+            else:
+                wb = self.router([e[b:b + 1] if (e is not None and kb) else None for e, kb in zip(embeddings, keep_b)],
+                                 k=None if k is None else k[b:b + 1], available=keep_b)
+            for wi, x in zip(w, wb):
+                wi[b] = x[0]
+        return w
 
     # --- sampling -----------------------------------------------------------------------------------
     @torch.no_grad()
     def predict_chunk(self, obs_history: dict[str, np.ndarray], generator: Generators = None,
                       noise: Tensor | None = None, transform: InputTransform | None = None,
-                      reference: bool | None = None) -> ChunkResult:
+                      reference: bool | None = None, faults: np.ndarray | None = None) -> ChunkResult:
         """Sample one action chunk from {key: (n_obs, ...)} or batched {key: (B, n_obs, ...)} history.
 
         ``generator``: one for the batch, or one per sample (then sample b draws what a batch of one with
         generator b draws). ``reference`` (default: the policy's ``reference`` attribute, False) runs the
         plain per-sub-policy loop instead of the stacked U-Nets; both give the same prediction up to float
-        rounding."""
-        chunk = self.composition(obs_history, transform, reference)
+        rounding. ``faults`` ((B, N) bool, the health check's): expert i is dropped from sample b's consensus
+        where ``faults[b, i]``, its inputs in that sample made finite first."""
+        chunk = self.composition(obs_history, transform, reference, faults)
         a0 = sample(chunk.eps, (chunk.batch, self.horizon, self.action_dim), self.schedule, self.sampler,
                     generator=generator, device=self.device, noise=noise)
         actions = self.action_normalizer.unnormalize(a0).cpu().numpy()
@@ -199,14 +231,19 @@ class ComposedPolicy:
         per_expert = np.stack([s.sum(-1) for s in sub], -1)
         return ChunkResult(actions=actions, weights=per_expert, subpolicy_weights=sub, dropped=chunk.dropped,
                            modalities=list(self.modalities), prior_coefficients=chunk.prior_coefficients,
-                           gated=chunk.gated)
+                           gated=chunk.gated, faulty=chunk.faulty)
 
     @torch.no_grad()
     def composition(self, obs_history: dict[str, np.ndarray], transform: InputTransform | None = None,
-                    reference: bool | None = None) -> "Composition":
+                    reference: bool | None = None, faults: np.ndarray | None = None) -> "Composition":
         """Encode the history once and return the composed noise predictor eps(a^k, k) of this chunk."""
         batched = self._is_batched(obs_history)
         obs = {k: (v if batched else v[None]) for k, v in obs_history.items()}
+        if faults is not None:
+            faults = np.asarray(faults, dtype=bool).reshape(len(next(iter(obs.values()))), len(self.experts))
+            faults = faults if faults.any() else None
+        if faults is not None:  # a faulty stream's NaN must not reach the sums: 0 x NaN is NaN
+            obs = {k: _finite_rows(v, np.flatnonzero(faults.any(-1))) for k, v in obs.items()}
         keep = self.available(set(obs))
         dropped = [m for m, kp in zip(self.modalities, keep) if not kp]
         if not any(keep):
@@ -230,11 +267,11 @@ class ComposedPolicy:
             conds.append(e.conditions(nobs))
         embeddings = [None if c is None else ModalityExpert.embedding(c) for c in conds]
         timestep_router = self.router is not None and self.router.per_step
-        fixed = None if timestep_router else self._subpolicy_weights(embeddings, keep, None, B)
+        fixed = None if timestep_router else self._subpolicy_weights(embeddings, keep, None, B, faults=faults)
         silent = None
         if self.gate is not None:  # the gate, fixed per chunk: silent experts, where an expert with weight is left
             ref = fixed if fixed is not None else self._subpolicy_weights(
-                embeddings, keep, torch.zeros(B, dtype=torch.long, device=self.device), B)
+                embeddings, keep, torch.zeros(B, dtype=torch.long, device=self.device), B, faults=faults)
             quiet = self.gate.silent(self.experts, gate_obs, keep).to(self.device)
             gated, silent = gate_weights(ref, quiet)
             fixed = gated if fixed is not None else None
@@ -242,11 +279,13 @@ class ComposedPolicy:
         in_use = torch.full((B,), float(sum(keep)), device=self.device)
         if silent is not None:
             in_use = in_use - silent.sum(-1)
+        if faults is not None:  # the experts dropped for a fault are not in use either (a fail-safe row keeps one)
+            in_use = (in_use - torch.as_tensor(faults & np.asarray(keep), device=self.device).sum(-1)).clamp_min(1)
         c_prior = prior_coefficient(self.prior_strength, in_use) if self.prior is not None else torch.zeros(B, device=self.device)
         prior_cond = self.prior.conditions(self.prior.normalize_obs(tens)) if bool(torch.any(c_prior > 0)) else None
 
         w_of = (lambda k: fixed) if fixed is not None else (
-            lambda k: self._subpolicy_weights(embeddings, keep, k, B, silent))
+            lambda k: self._subpolicy_weights(embeddings, keep, k, B, silent, faults))
         members = [(("expert", i, j), sp, c[j]) for i, (e, c) in enumerate(zip(self.experts, conds)) if c is not None
                    for j, sp in enumerate(e.subpolicies)]
         if prior_cond is not None:
@@ -259,7 +298,7 @@ class ComposedPolicy:
 
         return Composition(eps_fn, B, dropped, first,
                            c_prior.cpu().numpy() if self.prior is not None else None,
-                           None if silent is None else silent.cpu().numpy())
+                           None if silent is None else silent.cpu().numpy(), faults)
 
     def _reference_eps(self, conds, w_of, first: list, prior_cond, c_prior: Tensor) -> Callable[[Tensor, Tensor], Tensor]:
         """The plain loop, expert by expert and sub-policy by sub-policy: what the stacked path must equal."""
@@ -329,9 +368,12 @@ class ComposedPolicy:
         self.state.last_info = value
 
     def new_episode(self, seed: int = 0) -> "EpisodeState":
-        """A fresh robot-loop state (history, action queue, noise generator seeded with ``seed``)."""
+        """A fresh robot-loop state (history, action queue, noise generator seeded with ``seed``; with the health
+        check, a fresh sensor health monitor)."""
+        health = None if self.health is None else self.health.monitor(
+            [(m, e.obs_keys) for m, e in zip(self.modalities, self.experts)])
         return EpisodeState(deque(maxlen=self.n_obs_steps), deque(),
-                            torch.Generator(device=self.device).manual_seed(int(seed)))
+                            torch.Generator(device=self.device).manual_seed(int(seed)), health=health)
 
     def set_failed(self, modalities: Sequence[str]) -> None:
         """Flag modalities as failed sensors: their experts are dropped from the next chunk on."""
@@ -346,12 +388,20 @@ class ComposedPolicy:
 
         Every loop whose action queue is empty gets its chunk from one batched ``predict_chunk`` (one per
         set of observation keys), each sample with its own generator: loop e draws exactly what it would
-        draw alone, so E loops stepped together reproduce E loops run one after another."""
+        draw alone, so E loops stepped together reproduce E loops run one after another.
+
+        With the health check (``self.health``) every loop's monitor sees its observation first; a chunk drops
+        the experts faulty at that moment. A loop whose every expert is faulty holds position (the fail-safe,
+        policy/health.py) instead of taking its chunk, which is still sampled beside the others and thrown
+        away, so the other loops' calls keep their shapes."""
         if len(states) != len(observations):
             raise ConsensusError(f"{len(states)} episode states for {len(observations)} observations")
         need: dict[tuple, list[int]] = {}
+        hold: set[int] = set()
         for n, (st, obs) in enumerate(zip(states, observations)):
             obs = {k: np.asarray(v) for k, v in obs.items()}
+            if st.health is not None:
+                st.health.observe(obs)
             if not st.obs:
                 for _ in range(self.n_obs_steps - 1):
                     st.obs.append(obs)  # pad the history by repeating the first frame
@@ -361,14 +411,29 @@ class ComposedPolicy:
             else:
                 keys = set.intersection(*(set(o) for o in st.obs)) & set(self.obs_keys)
                 need.setdefault(tuple(sorted(keys)), []).append(n)
+                if st.health is not None and st.health.fail_safe:
+                    hold.add(n)
         start = self.n_obs_steps - 1
         for keys, idx in need.items():
             history = {k: np.stack([np.stack([o[k] for o in states[n].obs]) for n in idx]) for k in keys}
-            res = self.predict_chunk(history, generator=[states[n].generator for n in idx])
+            faults = None
+            if any(states[n].health is not None for n in idx):
+                faults = np.stack([states[n].health.faulty() if states[n].health is not None
+                                   else np.zeros(len(self.experts), bool) for n in idx])
+            res = self.predict_chunk(history, generator=[states[n].generator for n in idx], faults=faults)
             for b, n in enumerate(idx):
+                if n in hold:
+                    states[n].last_info = {"weights": {m: 0.0 for m in self.modalities}, "fail_safe": True,
+                                           "faulty": list(self.modalities), "new_chunk": False}
+                    continue
                 states[n].actions.extend(res.actions[b, start:start + self.n_action_steps])
                 states[n].last_info = {**res.info_of(b), "new_chunk": True}
-        return [st.actions.popleft().astype(np.float32) for st in states]
+        out = []
+        for n, st in enumerate(states):
+            a = st.health.hold_action(st.last_action) if n in hold else st.actions.popleft().astype(np.float32)
+            st.last_action = a
+            out.append(a)
+        return out
 
 
 @dataclass
@@ -383,6 +448,7 @@ class Composition:
     first_weights: list
     prior_coefficients: np.ndarray | None
     gated: np.ndarray | None
+    faulty: np.ndarray | None = None
 
 
 @dataclass
@@ -394,6 +460,18 @@ class EpisodeState:
     actions: deque
     generator: torch.Generator
     last_info: dict = field(default_factory=dict)
+    health: HealthMonitor | None = None  # with the health check: this loop's sensor health (policy/health.py)
+    last_action: np.ndarray | None = None  # the action returned last (the fail-safe keeps its gripper command)
+
+
+def _finite_rows(v: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``v`` with its non-finite values in batch rows ``rows`` set to 0 (a copy; ``v`` itself when finite)."""
+    v = np.asarray(v)
+    if v.dtype.kind not in "fc" or bool(np.all(np.isfinite(v[rows]))):
+        return v
+    v = v.copy()
+    v[rows] = np.nan_to_num(v[rows], nan=0.0, posinf=0.0, neginf=0.0)
+    return v
 
 
 def load_policy(path: str | os.PathLike, device: str = "cpu") -> ComposedPolicy:

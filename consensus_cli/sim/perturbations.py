@@ -16,7 +16,20 @@ Spec syntax: ``NAME[:ARG][@STEP]`` (repeatable on the command line, one perturba
 ``tactile-noise:SIGMA[@N]`` Gaussian noise N(0, SIGMA^2) on both tactile images, clipped to [0, 1]
 ``camera-noise:SIGMA[@N]``  Gaussian noise N(0, SIGMA^2) on every RGB image, in units of full
                            intensity (SIGMA=0.1 is 25.5 grey levels), clipped to [0, 255]
+``camera-nan:CAM[@N]``     sensor fault: camera CAM's stream goes NaN from step N on (a float32
+                           image of NaN where the uint8 image was)
+``camera-frozen:CAM[@N]``  sensor fault: camera CAM keeps returning its step-N image
+``camera-black:CAM[@N]``   sensor fault: camera CAM's image goes black from step N on (the stream
+                           only: unlike occlude-camera, its depth still reaches the point cloud)
+``tactile-nan:PAD[@N]``    sensor fault: pad PAD (``tactile_left``/``tactile_right``, or
+                           ``left``/``right``) reads NaN from step N on
+``tactile-frozen:PAD[@N]`` sensor fault: pad PAD keeps returning its step-N reading
+``tactile-dead:PAD[@N]``   sensor fault: pad PAD reads zero from step N on, touched or not
 =========================  ======================================================================
+
+The sensor faults act on the observation last (after any noise), so a frozen stream repeats its noisy
+frame; the optional health check of the composed policy (``rollout --health-check``,
+consensus_cli/policy/health.py) is what detects them.
 
 SIGMA must be a number in (0, 1]. The noise is drawn from the env's ``perturb_rng`` (derived from
 the episode seed), so perturbed rollouts stay deterministic.
@@ -34,8 +47,11 @@ import numpy as np
 
 from consensus_cli.errors import ConsensusError
 
-KINDS = ("snatch", "occlude-camera", "reposition", "tactile-noise", "camera-noise")
+SENSOR_FAULTS = ("camera-nan", "camera-frozen", "camera-black", "tactile-nan", "tactile-frozen", "tactile-dead")
+KINDS = ("snatch", "occlude-camera", "reposition", "tactile-noise", "camera-noise") + SENSOR_FAULTS
 CAMERA_ALIASES = {"left": "rgb_left", "right": "rgb_right", "rgb_left": "rgb_left", "rgb_right": "rgb_right"}
+PAD_ALIASES = {"left": "tactile_left", "right": "tactile_right", "tactile_left": "tactile_left",
+               "tactile_right": "tactile_right"}
 _SPEC_RE = re.compile(r"^(?P<name>[a-z_-]+)(?::(?P<arg>[^@]+))?(?:@(?P<step>[^@]+))?$")
 
 
@@ -45,16 +61,20 @@ class Perturbation:
     camera: str | None = None
     sigma: float | None = None
     start_step: int = 0
+    sensor: str | None = None  # the observation key a sensor fault hits
 
     def __str__(self) -> str:
         arg = f":{self.camera}" if self.camera else (f":{self.sigma:g}" if self.sigma is not None else "")
+        arg = f":{self.sensor}" if self.sensor else arg
         at = f"@{self.start_step}" if self.start_step else ""
         return f"{self.kind}{arg}{at}"
 
 
 def _help() -> str:
     return ("use snatch[@STEP], occlude-camera:rgb_left|rgb_right[@STEP], reposition, "
-            "tactile-noise:SIGMA[@STEP], camera-noise:SIGMA[@STEP] (SIGMA in (0, 1])")
+            "tactile-noise:SIGMA[@STEP], camera-noise:SIGMA[@STEP] (SIGMA in (0, 1]), or a sensor fault "
+            "camera-nan|camera-frozen|camera-black:rgb_left|rgb_right[@STEP], "
+            "tactile-nan|tactile-frozen|tactile-dead:left|right[@STEP]")
 
 
 def parse_perturbation(text: str) -> Perturbation:
@@ -88,6 +108,17 @@ def parse_perturbation(text: str) -> Perturbation:
         if cam is None:
             raise ConsensusError(f"unknown camera {arg!r} in {text!r}: use one of rgb_left, rgb_right")
         return Perturbation(name, camera=cam, start_step=step)
+    if name in SENSOR_FAULTS:
+        camera = name.startswith("camera-")
+        aliases = CAMERA_ALIASES if camera else PAD_ALIASES
+        if arg is None:
+            raise ConsensusError(f"sensor fault {name!r} needs a {'camera' if camera else 'pad'}, e.g. "
+                                 f"{name}:{'rgb_left' if camera else 'left'}@20")
+        key = aliases.get(arg.strip())
+        if key is None:
+            raise ConsensusError(f"unknown {'camera' if camera else 'pad'} {arg!r} in {text!r}: use one of "
+                                 f"{', '.join(sorted(set(aliases.values())))}")
+        return Perturbation(name, start_step=step, sensor=key)
     if arg is None:
         raise ConsensusError(f"perturbation {name!r} needs a sigma, e.g. {name}:0.05")
     try:
@@ -105,8 +136,10 @@ def parse_perturbations(texts: Sequence[str] | None) -> list[Perturbation]:
     seen: set[tuple] = set()
     for t in texts or ():
         pert = parse_perturbation(t)
-        key = (pert.kind, pert.camera)
+        key = (pert.kind, pert.camera) if pert.sensor is None else ("sensor-fault", pert.sensor)
         if key in seen:
+            if pert.sensor is not None:
+                raise ConsensusError(f"sensor {pert.sensor} has two faults ({pert}); give one fault per sensor")
             raise ConsensusError(f"perturbation {pert.kind}{':' + pert.camera if pert.camera else ''} given twice; give it once")
         seen.add(key)
         out.append(pert)
@@ -139,6 +172,7 @@ class PerturbedEnv(gym.Wrapper):
         obs, info = self.env.reset(seed=seed, options=options)
         self.events = []
         self._snatched = False
+        self._frozen: dict[str, np.ndarray] = {}
         return self._noisy(obs), self._info(info)
 
     def step(self, action):
@@ -190,6 +224,24 @@ class PerturbedEnv(gym.Wrapper):
                         continue
                     noisy = out[k].astype(np.float64) + rng.normal(0.0, 255.0 * pz.sigma, out[k].shape)
                     out[k] = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+        return self._sensor_faults(out)
+
+    def _sensor_faults(self, out: dict) -> dict:
+        """The sensor faults from their step on (see the module docstring), each started once in the events."""
+        step = self.base.steps
+        for kind in SENSOR_FAULTS:
+            for pz in self._by_kind.get(kind, []):
+                if step < pz.start_step or pz.sensor not in out:
+                    continue
+                k = pz.sensor
+                if kind.endswith("-frozen"):
+                    out[k] = self._frozen.setdefault(k, out[k].copy()).copy()
+                elif kind.endswith("-nan"):
+                    out[k] = np.full(out[k].shape, np.nan, np.float32)
+                else:  # camera-black, tactile-dead: zeros
+                    out[k] = np.zeros_like(out[k])
+                if not any(e.get("fault") == str(pz) for e in self.events):
+                    self.events.append({"step": step, "event": f"{kind} {k}", "fault": str(pz)})
         return out
 
     def _info(self, info: dict) -> dict:
@@ -209,4 +261,6 @@ def apply_perturbations(env: gym.Env, specs: Sequence[str | Perturbation] | None
     for pz in perts:
         if pz.camera and pz.camera not in cams:
             raise ConsensusError(f"camera {pz.camera!r} is not in this env (cameras: {sorted(cams)})")
+        if pz.kind.startswith("camera-") and pz.sensor and pz.sensor not in cams:
+            raise ConsensusError(f"sensor fault {pz}: camera {pz.sensor!r} is not in this env (cameras: {sorted(cams)})")
     return PerturbedEnv(env, perts)
