@@ -125,6 +125,22 @@ def test_faulty_robot_state_is_every_expert_and_the_fail_safe_holds():
         _run([_obs(0, state=bad)]).hold_action(None)
     with pytest.raises(ConsensusError, match="frozen-steps"):
         HealthCheck(frozen_steps=1)
+    # an expert of manual weight 0 never composes: the others faulty is the fail-safe
+    nan_cam = np.full((4, 5, 3), np.nan, np.float32)
+    mon = HealthCheck().monitor(EXPERTS, [True, False])
+    mon.observe(_obs(0, cam=nan_cam))
+    assert mon.faults() == ["nan", None] and mon.fail_safe
+
+
+def test_zero_weight_survivor_is_held_not_an_error(tiny_policy, one_thread):
+    base = _policy(tiny_policy)
+    pol = ComposedPolicy(base.expert_files, weights=[1.0, 0.0], health=HealthCheck())
+    obs = {k: v[0, -1] for k, v in _history(pol, B=1).items()}
+    obs["rgb_left"] = np.full(obs["rgb_left"].shape, np.nan, np.float32)
+    pol.reset()
+    action = pol.act(obs)
+    assert pol.state.health.fail_safe and pol.last_info["fail_safe"]
+    np.testing.assert_array_equal(action[:9], obs["robot_state"][:9])
 
 
 # --- the composed policy's drop, on both paths -----------------------------------------------------

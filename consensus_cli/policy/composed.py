@@ -194,9 +194,10 @@ class ComposedPolicy:
         renormalize, as if those experts were missing (manual weights through ``renormalize``; the router
         without their embeddings), each such sample on its own. Samples without a fault keep their weights
         untouched (so a fault in one row never changes another's bits), and so do samples whose every expert
-        is faulty: the fail-safe holds those, their chunk is thrown away."""
+        is faulty (or whose healthy experts all have weight 0): the fail-safe holds those, their chunk is
+        thrown away."""
         rows = [b for b in range(faults.shape[0]) if faults[b].any()
-                and any(kp and not f for kp, f in zip(keep, faults[b]))]
+                and sum(float(wi[b].sum()) for wi, kp, f in zip(w, keep, faults[b]) if kp and not f) > 0]
         if not rows:
             return w
         w = [wi.clone() for wi in w]
@@ -371,7 +372,8 @@ class ComposedPolicy:
         """A fresh robot-loop state (history, action queue, noise generator seeded with ``seed``; with the health
         check, a fresh sensor health monitor)."""
         health = None if self.health is None else self.health.monitor(
-            [(m, e.obs_keys) for m, e in zip(self.modalities, self.experts)])
+            [(m, e.obs_keys) for m, e in zip(self.modalities, self.experts)],
+            None if self.weights is None else [w > 0 for w in self.weights])
         return EpisodeState(deque(maxlen=self.n_obs_steps), deque(),
                             torch.Generator(device=self.device).manual_seed(int(seed)), health=health)
 

@@ -29,7 +29,8 @@ The rules, per stream (``step`` is the observation's index in the episode, 0 for
 The robot state joins every expert, so a non-finite robot state makes every expert faulty (``nan``). A
 frozen or constant robot state is not a fault: a robot standing still reads a constant state.
 
-Fail-safe: when every expert of a sample is faulty, no chunk is sampled; the policy holds position (the
+Fail-safe: when every expert of a sample is faulty (every one with a weight: a manual weight of 0 never
+composes), no chunk is sampled; the policy holds position (the
 robot pose when it began, the last gripper command) one step at a time, recording a ``fail-safe`` event,
 until a stream recovers. Faults clear when their rule stops holding (a ``cleared`` event); the expert then
 rejoins the consensus at its next chunk.
@@ -78,9 +79,11 @@ class HealthCheck:
     def to_dict(self) -> dict:
         return asdict(self)
 
-    def monitor(self, experts: Sequence[tuple[str, Sequence[str]]]) -> "HealthMonitor":
-        """A fresh monitor for experts given as (name, obs keys) pairs."""
-        return HealthMonitor(self, experts)
+    def monitor(self, experts: Sequence[tuple[str, Sequence[str]]],
+                weighted: Sequence[bool] | None = None) -> "HealthMonitor":
+        """A fresh monitor for experts given as (name, obs keys) pairs; ``weighted``: which of them carry weight
+        (manual weight 0 never composes, so it does not count against the fail-safe; default all)."""
+        return HealthMonitor(self, experts, weighted=None if weighted is None else [bool(x) for x in weighted])
 
 
 @dataclass
@@ -97,6 +100,7 @@ class HealthMonitor:
 
     check: HealthCheck
     experts: Sequence[tuple[str, Sequence[str]]]
+    weighted: list[bool] | None = None
     step: int = -1
     events: list[dict] = field(default_factory=list)
     streams: dict[str, _Stream] = field(default_factory=dict)
@@ -194,7 +198,8 @@ class HealthMonitor:
                 if found is not None:
                     self.events.append({"step": self.step, "expert": name, "kind": found[0], "key": found[1]})
             self._expert_faults[i] = found
-        all_bad = bool(self.experts) and all(f is not None for f in self._expert_faults)
+        weighted = self.weighted or [True] * len(self.experts)
+        all_bad = any(weighted) and all(f is not None for f, w in zip(self._expert_faults, weighted) if w)
         if all_bad and not self._fail_safe:
             self._hold = None if self.pose is None else self.pose.copy()  # where the fail-safe holds
         if all_bad != self._fail_safe:
