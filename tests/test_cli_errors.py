@@ -134,3 +134,73 @@ def test_fusion_baselines_are_ordinary_expert_files(tiny_data, tmp_path, fusion)
         assert gate.shape == (1, 2) and abs(float(gate.sum()) - 1) < 1e-5
     one_line_error(run("train-expert", "--modality", "features+tactile", "--data", tiny_data, "--out", out, "--force"),
                    "--fusion concat or --fusion moe")
+
+
+def test_existing_outputs_are_refused_without_force(tiny_expert, tiny_data, tmp_path):
+    """Every command that writes a file refuses to replace one silently; --force replaces it."""
+    taken = tmp_path / "taken"
+    taken.write_text("keep me")
+    imp = tmp_path / "imp"
+    imp.mkdir()
+    (imp / "importance.json").write_text("{}")
+    hint = "already exists: pass --force"
+    for args in (["collect", "-n", "1", "-o", taken], ["render", "-o", taken],
+                 ["train-expert", "-m", "features", "--data", tiny_data, "-o", taken],
+                 ["compose", tiny_expert, "--weights", "1", "-o", taken],
+                 ["rollout", "scripted", "-n", "1", "-o", taken],
+                 ["rollout", "scripted", "-n", "1", "-o", tmp_path / "r.json", "--video", taken],
+                 ["importance", tiny_expert, "-o", imp], ["offline-eval", tiny_expert, "--data", tiny_data, "-o", taken],
+                 ["modality-probe", tiny_data, "-o", taken], ["compare", taken, "-o", taken],
+                 ["bench", "-o", taken], ["merge", taken, "-o", taken]):
+        one_line_error(run(*args), hint)
+    assert taken.read_text() == "keep me" and not (tmp_path / "r.json").exists()
+    one_line_error(run("train-expert", "-m", "features", "--data", tiny_data, "-o", taken), "pass --force (or --resume)")
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "policy.json").write_text("{}")
+    one_line_error(run("train", "--modalities", "features", "--data", tiny_data, "-o", run_dir), "pass --force (or --resume)")
+    res = run("compose", tiny_expert, "--weights", "1", "-o", taken, "--force")
+    assert res.exit_code == 0, res.output
+    assert '"experts"' in taken.read_text()
+
+
+def test_unusable_output_places_are_one_line(tiny_expert, tmp_path, monkeypatch):
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "loop").symlink_to(tmp_path / "loop")
+    one_line_error(run("compose", tiny_expert, "--weights", "1", "-o", tmp_path), "is a folder: give a file name")
+    one_line_error(run("collect", "-o", tmp_path, "--force"), "is a folder: give a file name for the dataset")
+    one_line_error(run("compose", tiny_expert, "--weights", "1", "-o", tmp_path / "file" / "p.json"),
+                   f"'{tmp_path / 'file'}' is a file, so no folder can be made there")
+    one_line_error(run("compose", tiny_expert, "--weights", "1", "-o", tmp_path / "loop"), "is a symbolic link loop")
+    one_line_error(run("importance", tiny_expert, "-o", tmp_path / "file"), "is a file, not a folder")
+    one_line_error(run("run", "recipes/mini.toml", "-o", tmp_path / "file"), "is a file, not a folder")
+    import consensus_cli.fileio as fileio
+
+    real = fileio.os.access
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    monkeypatch.setattr(fileio.os, "access", lambda p, mode: False if str(p) == str(locked) else real(p, mode))
+    one_line_error(run("compose", tiny_expert, "--weights", "1", "-o", locked / "new" / "p.json"),
+                   f"cannot write in '{locked}' (to make '{locked / 'new'}'): permission denied")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "locked", "loop"] and not list(locked.iterdir())
+
+
+def test_unusable_inputs_say_what_is_wrong(tiny_expert, tiny_data, tmp_path, monkeypatch):
+    """Not "does not exist" for everything: a folder, a symlink loop, a broken link, an unreadable file."""
+    (tmp_path / "loop").symlink_to(tmp_path / "loop")
+    (tmp_path / "broken").symlink_to(tmp_path / "gone.h5")
+    out = ("-o", tmp_path / "x.st")
+    for data, msg in ((tmp_path, "is a folder, not a file"), (tmp_path / "loop", "is a symbolic link loop"),
+                      (tmp_path / "broken", f"is a broken symbolic link (to '{tmp_path / 'gone.h5'}')"),
+                      (tmp_path / "none.h5", "does not exist")):
+        one_line_error(run("train-expert", "-m", "features", "--data", data, *out), f"--data '{data}' {msg}")
+    one_line_error(run("inspect", tmp_path), "is a folder, not a file")
+    one_line_error(run("compose", tmp_path / "loop", "--weights", "1", "-o", tmp_path / "p.json"), "symbolic link loop")
+    one_line_error(run("rollout", tmp_path, "-o", tmp_path / "r.json"), "is a folder, not a file")
+    one_line_error(run("run", tmp_path, "-o", tmp_path / "run"), f"recipe '{tmp_path}' is a folder")
+    import consensus_cli.fileio as fileio
+
+    real = fileio.os.access
+    monkeypatch.setattr(fileio.os, "access", lambda p, mode: False if str(p) == str(tiny_expert) else real(p, mode))
+    one_line_error(run("rollout", tiny_expert, "-o", tmp_path / "r.json"), "is not readable by this user")
+    assert not (tmp_path / "x.st").exists() and not (tmp_path / "run").exists() and not (tmp_path / "r.json").exists()
