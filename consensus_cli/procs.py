@@ -58,8 +58,8 @@ def cap_workers(requested: int, work: int, *, flag: str = "--workers", what: str
             why.append(f"this process may use {cpus} CPU{'s' if cpus != 1 else ''}"
                        + (f" ({per_cpu} workers each)" if per_cpu != 1 else ""))
         if work < n:
-            why.append(f"there {'is' if work == 1 else 'are'} {work} {what}")
-        msg = f"{flag} {n} capped to {capped}: {' and '.join(why)}"
+            why.append(f"{what}: {work}")
+        msg = f"{flag} {n} capped to {capped}: {'; '.join(why)}"
         if msg not in _said:
             _said.add(msg)
             print(msg, file=sys.stderr, flush=True)

@@ -141,6 +141,25 @@ def test_lockstep_env_workers_die_with_a_killed_parent(tmp_path):
     _kill_and_check_workers_go(proc, 2)
 
 
+def test_without_pdeathsig_a_watcher_thread_ends_the_orphan(tmp_path):
+    """Where prctl is not there (macOS, BSD) die_with_parent's thread sees the parent gone and exits."""
+    code = ("import multiprocessing as mp, sys, time\n"
+            "def child():\n"
+            "    sys.platform = 'darwin'  # no prctl: only the watcher thread\n"
+            "    from consensus_cli.procs import die_with_parent\n"
+            "    die_with_parent()\n"
+            "    time.sleep(600)\n"
+            "if __name__ == '__main__':\n"
+            "    p = mp.get_context('spawn').Process(target=child, daemon=False)\n"
+            "    p.start()\n"
+            "    time.sleep(600)\n")
+    script = tmp_path / "orphan.py"
+    script.write_text(code)
+    proc = subprocess.Popen([sys.executable, str(script)], env=ENV, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    _kill_and_check_workers_go(proc, 1, settle_s=1.5)
+
+
 RECIPE = """
 name = "resume"
 task = "occluded-marker"
