@@ -70,7 +70,7 @@ def read_json(path: str | os.PathLike, what: str = "JSON file") -> dict:
     """A JSON object from ``path``, or a ConsensusError naming the file and what is wrong with it."""
     from consensus_cli.errors import ConsensusError
 
-    path = Path(path)
+    path = check_input(path, what, "JSON file")  # a folder, a link loop, unreadable: said as such
     try:
         obj = json.loads(path.read_text())
     except FileNotFoundError:

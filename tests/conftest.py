@@ -82,3 +82,45 @@ def one_line_error(res, pattern):
     lines = [line for line in res.output.strip().splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error:"), res.output
     assert pattern in lines[0], lines[0]
+
+
+def rewrite_meta(src, dst, edit=None, tensors=None):
+    """Copy the safetensors file ``src`` to ``dst`` with its consensus metadata changed in place by
+    ``edit(meta)`` and/or its tensors by ``tensors(dict)``."""
+    import json
+
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    with safe_open(str(src), framework="pt") as f:
+        meta = json.loads(f.metadata()["consensus"])
+        ts = {k: f.get_tensor(k) for k in f.keys()}
+    if edit is not None:
+        edit(meta)
+    if tensors is not None:
+        tensors(ts)
+    save_file(ts, str(dst), metadata={"consensus": json.dumps(meta)})
+    return dst
+
+
+def write_tiny_experts(d):
+    """demos.h5 and a.st, b.st (tiny features experts, seeded, not trained) in the folder d; their ExpertFiles."""
+    from consensus_cli.data.dataset import DemoDataset
+    from consensus_cli.diffusion import NoiseSchedule
+    from consensus_cli.policy.config import ExpertConfig
+    from consensus_cli.policy.expert import ModalityExpert
+    from consensus_cli.policy.expert_file import load_expert, save_expert
+
+    data = d / "demos.h5"
+    write_synthetic(data, SyntheticConfig(sources={"features_a": "a", "features_b": "b"}, n_demos=6, length=20), seed=0)
+    torch.manual_seed(0)
+    out = []
+    with DemoDataset(data) as ds:
+        for name in ("a", "b"):
+            keys = [f"features_{name}", "robot_state"]
+            cfg = ExpertConfig.with_size("tiny", modality="features", obs_keys=keys[:1], num_subpolicies=1)
+            expert = ModalityExpert(cfg, {k: ds.obs_shapes[k] for k in keys}, dict(ds.stats), NoiseSchedule())
+            save_expert(d / f"{name}.st", expert, {"dataset": data.name, "task": ds.task,
+                                                   "collection_seeds": list(ds.collection_seeds)})
+            out.append(load_expert(d / f"{name}.st"))
+    return out

@@ -383,13 +383,13 @@ def test_silence_gate_round_trips_through_the_manifest(trained_split_experts, tm
     assert "gate_silent" not in json.loads(m.read_text()) and not load_policy(m).gate_silent
     write_manifest(m, [load_expert(pa), load_expert(pb)], weights=[0.5, 0.5], gate=SilenceGate())
     assert json.loads(m.read_text())["gate_silent"] is True and load_policy(m).gate_silent
-    _refused_on_load(m, "'gate_silent' must be true or false", gate_silent="yes")
+    _refused_on_load(m, "gate_silent must be true or false, got 'yes'", gate_silent="yes")
     # the threshold and the closed width: written only when set, read back, checked (the dead-camera rule:
     # tests/test_router.py, on camera experts)
     files = [load_expert(pa), load_expert(pb)]
     for key, value, bads in (
-            ("gate_threshold", 0.5, (("high", "must be a number"), (-1, "finite number >= 0"))),
-            ("gate_closed_width", 0.005, ((True, "must be a number"), (float("inf"), "finite number >= 0")))):
+            ("gate_threshold", 0.5, (("high", "must be a number"), (-1, "must be >= 0, got -1"))),
+            ("gate_closed_width", 0.005, ((True, "must be a number"), (float("inf"), "must be")))):
         write_manifest(m, files, weights=[0.5, 0.5], gate=SilenceGate())
         assert key not in json.loads(m.read_text()) and not getattr(load_policy(m), key)
         write_manifest(m, files, weights=[0.5, 0.5], gate=SilenceGate.from_options(True, **{key: value}))

@@ -61,6 +61,7 @@ from typing import Any
 
 from consensus_cli.errors import ConsensusError
 from consensus_cli.evaluation.importance import ImportanceConfig
+from consensus_cli.schema import Anything, Bool, Float, Int, List, Map, Obj, Spec, Str, validate
 
 POLICY_KINDS = ("expert", "manual", "router", "joint")
 ROUTER_VARIANTS = ("modality", "subpolicy", "timestep")
@@ -250,51 +251,82 @@ def section_hash(obj: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-# --- generic typed parsing ----------------------------------------------------------------------
-def _type_name(tp) -> str:
+# --- generic typed parsing: the schema checker (consensus_cli/schema.py) on the dataclasses' fields ---------
+MAX_EPISODES = 100_000  # collect, evaluate, robustness, importance episodes
+MAX_STEPS = 10_000_000  # optimizer steps of a training
+MAX_SEED = 2 ** 31 - 1
+MAX_WORKERS = 256
+MAX_REPLICATES = 100
+MAX_BATCH = 65_536
+MAX_NOISE_DRAWS = 64
+
+_TABLE = "a table"
+
+
+def _seed(lo: int = 0) -> Int:
+    return Int(lo, MAX_SEED)
+
+
+def _bounds() -> dict[type, dict[str, Spec]]:
+    """The bound of every field whose size drives an allocation or a loop (the rest: its type alone)."""
+    from consensus_cli.diffusion.samplers import SAMPLERS
+    from consensus_cli.policy.checkpoint import MAX_EXPERTS
+    from consensus_cli.policy.config import MAX_DIFFUSION_STEPS, MAX_HORIZON, MAX_SUBPOLICIES
+
+    trained = {"steps": Int(1, MAX_STEPS), "batch_size": Int(1, MAX_BATCH), "K": Int(1, MAX_SUBPOLICIES),
+               "noise_draws": Int(1, MAX_NOISE_DRAWS), "seed": _seed(), "lr": Float(0.0, lo_open=True)}
+    return {
+        CollectSpec: {"episodes": Int(1, MAX_EPISODES), "seed": _seed(), "workers": Int(1, MAX_WORKERS),
+                      "env": Map(Anything(), desc=_TABLE), "perturb": List(Str(), max_len=64)},
+        TrainSpec: dict(trained),
+        PolicySpec: {**trained, "steps": Int(0, MAX_STEPS), "experts": List(Str(), max_len=MAX_EXPERTS),
+                     "weights": List(Float(), max_len=MAX_EXPERTS), "modalities": List(Str(), max_len=MAX_EXPERTS),
+                     "init": List(Str(), max_len=MAX_EXPERTS)},
+        EvalSpec: {"episodes": Int(1, MAX_EPISODES), "seed": _seed(), "workers": Int(1, MAX_WORKERS),
+                   "sampler": Str(choices=SAMPLERS), "sampler_steps": Int(1, MAX_DIFFUSION_STEPS),
+                   "n_action_steps": Int(1, MAX_HORIZON), "env": Map(Anything(), desc=_TABLE)},
+        RobustnessSpec: {"episodes": Int(0, MAX_EPISODES), "seed": _seed(-1), "conditions": Map(Anything(), desc=_TABLE)},
+        ImportanceSpec: {"episodes": Int(1, MAX_EPISODES), "seed": _seed(), "draws": Int(1, MAX_NOISE_DRAWS),
+                         "stride": Int(1, 1_000_000), "max_steps": Int(0, 10_000_000)},
+        TargetSpec: {},
+    }
+
+
+def _spec_of(tp) -> Spec:
+    """The checker of a field's type hint (TOML has no null, so `X | None` is an X when given)."""
     origin = typing.get_origin(tp)
+    if origin is types.UnionType:
+        (inner,) = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _spec_of(inner)
     if origin is list:
-        return f"a list of {typing.get_args(tp)[0].__name__}"
-    return {int: "an integer", float: "a number", str: "a string", bool: "true/false", dict: "a table"}.get(tp, str(tp))
+        return List(_spec_of(typing.get_args(tp)[0]), max_len=1024)
+    return {int: Int(), float: Float(), str: Str(max_len=4096), bool: Bool(), dict: Map(Anything(), desc=_TABLE)}[tp]
 
 
 def _coerce(value, tp, where: str):
-    origin = typing.get_origin(tp)
-    if origin is types.UnionType:  # `X | None`: TOML has no null, so a given value is an X
-        (inner,) = [a for a in typing.get_args(tp) if a is not type(None)]
-        return _coerce(value, inner, where)
-    if origin is list:
-        (inner,) = typing.get_args(tp)
-        if not isinstance(value, list):
-            raise ConsensusError(f"{where} must be {_type_name(tp)}, got {value!r}")
-        return [_coerce(v, inner, f"{where}[{i}]") for i, v in enumerate(value)]
-    if tp is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-        return float(value)
-    if tp is int and isinstance(value, int) and not isinstance(value, bool):
-        return value
-    if tp in (str, bool, dict) and isinstance(value, tp):
-        return value
-    raise ConsensusError(f"{where} must be {_type_name(tp)}, got {value!r}")
+    return validate(value, _spec_of(tp), root=where)
+
+
+_SCHEMAS: dict[type, Obj] = {}
+
+
+def _schema(cls) -> Obj:
+    """The dataclass's table: its fields, their types and bounds, required ones; unknown keys refused (a typo
+    in a recipe would silently run another experiment)."""
+    if cls not in _SCHEMAS:
+        hints = typing.get_type_hints(cls)
+        fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in ("path", "raw")}
+        bounds = _bounds().get(cls, {})
+        _SCHEMAS[cls] = Obj({n: bounds.get(n) or _spec_of(hints[n]) for n in fields},
+                            required=tuple(n for n, f in fields.items() if f.default is dataclasses.MISSING
+                                           and f.default_factory is dataclasses.MISSING),
+                            unknown="refuse", desc=_TABLE)
+    return _SCHEMAS[cls]
 
 
 def _build(cls, table, where: str):
-    """Build dataclass `cls` from a TOML table, refusing unknown keys and missing required ones."""
-    if not isinstance(table, dict):
-        raise ConsensusError(f"{where} must be a table, got {table!r}")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in ("path", "raw")}
-    unknown = sorted(set(table) - set(fields))
-    if unknown:
-        raise ConsensusError(f"{where}: unknown key '{unknown[0]}' (allowed: {', '.join(fields)})")
-    kwargs = {}
-    for name, f in fields.items():
-        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-        if name not in table:
-            if required:
-                raise ConsensusError(f"{where}.{name} is missing: it is required")
-            continue
-        kwargs[name] = _coerce(table[name], hints[name], f"{where}.{name}")
-    return cls(**kwargs)
+    """Build dataclass `cls` from a TOML table, refusing unknown keys, missing required ones and values out of bounds."""
+    return cls(**validate(table, _schema(cls), root=where))
 
 
 def _check(cond: bool, where: str, msg: str) -> None:
@@ -361,9 +393,9 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         task = canonical_task(_coerce(doc["task"], str, "task"))
     except ConsensusError as e:
         raise ConsensusError(f"task: {e}") from None
-    workers = _coerce(doc.get("workers", 1), int, "workers")
+    workers = validate(doc.get("workers", 1), Int(hi=MAX_WORKERS), root="workers")
     _check(workers >= 1, "workers", f"must be >= 1, got {workers}")
-    replicates = _coerce(doc.get("replicates", 1), int, "replicates")
+    replicates = validate(doc.get("replicates", 1), Int(hi=MAX_REPLICATES), root="replicates")
     _check(replicates >= 1, "replicates", f"must be >= 1 (the number of training seeds), got {replicates}")
     device = _coerce(doc.get("device", "auto"), str, "device").strip().lower()
     _check(device in ("auto", "cpu", "cuda", "mps") or (device.startswith("cuda:") and device[5:].isdigit()), "device",

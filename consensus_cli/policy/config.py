@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, field
 
 from consensus_cli.data.keys import ROBOT_STATE_LAYOUT
 from consensus_cli.errors import ConsensusError
+from consensus_cli.schema import Bool, Float, Int, List, Obj, Str
 
 FUSIONS = ("none", "concat", "moe")
 VIEWS = ("modality", "init")
@@ -106,3 +107,62 @@ class ExpertConfig:
         if unknown:
             raise ConsensusError(f"expert config has unknown fields {sorted(unknown)}: the file comes from a newer consensus")
         return cls(**d)
+
+
+# --- the schema of a config in a file ----------------------------------------------------------------
+# Every size that drives an allocation or a loop is bounded: a file's metadata builds the networks before
+# its tensors are loaded. The bounds hold the "paper-baseline" widths with room to spare.
+MAX_SUBPOLICIES = 16  # K
+MAX_HORIZON = 256
+MAX_OBS_STEPS = 32
+MAX_ACTION_DIM = 64
+MAX_WIDTH = 4096  # U-Net, point-set and feature MLP widths
+MAX_ENCODER_WIDTH = 1024  # image and tactile trunk widths, embedding sizes
+MAX_DEPTH = 6  # entries of a width list
+MAX_DIFFUSION_STEPS = 1000  # schedule num_train_steps, sampler steps
+
+
+def _widths(hi: int, min_len: int = 1) -> List:
+    return List(Int(1, hi), min_len=min_len, max_len=MAX_DEPTH)
+
+
+def _config_rules(c: dict):
+    if c["n_obs_steps"] > c["horizon"]:
+        return "n_obs_steps", f"{c['n_obs_steps']} exceeds the horizon {c['horizon']}"
+    if c["n_action_steps"] > c["horizon"] - c["n_obs_steps"] + 1:
+        return "n_action_steps", (f"{c['n_action_steps']} exceeds horizon - n_obs_steps + 1 = "
+                                  f"{c['horizon'] - c['n_obs_steps'] + 1}")
+    multiple = 2 ** (len(c["down_dims"]) - 1)
+    if c["horizon"] % multiple:
+        return "horizon", f"{c['horizon']} is not divisible by 2**(len(down_dims) - 1) = {multiple}"
+    if c["kernel_size"] % 2 != 1:
+        return "kernel_size", f"must be odd (it preserves the horizon), got {c['kernel_size']}"
+    if len(set(c["state_fields"])) != len(c["state_fields"]):
+        return "state_fields", "names a field twice"
+    if "+" in c["modality"] and c["fusion"] == "none":
+        return "fusion", f"must be concat or moe for the joined modality {c['modality']!r}"
+    return None
+
+
+_CONFIG_FIELDS = {
+    "modality": Str(max_len=64, nonempty=True), "obs_keys": List(Str(max_len=64, nonempty=True), max_len=32),
+    "state_fields": List(Str(choices=tuple(ROBOT_STATE_LAYOUT)), max_len=len(ROBOT_STATE_LAYOUT)),
+    "num_subpolicies": Int(1, MAX_SUBPOLICIES), "views": Str(choices=VIEWS), "fusion": Str(choices=FUSIONS),
+    "horizon": Int(1, MAX_HORIZON), "n_obs_steps": Int(1, MAX_OBS_STEPS), "n_action_steps": Int(1, MAX_HORIZON),
+    "action_dim": Int(1, MAX_ACTION_DIM), "size": Str(max_len=32), "down_dims": _widths(MAX_WIDTH),
+    "kernel_size": Int(1, 15), "n_groups": Int(1, 64), "step_embed_dim": Int(2, MAX_ENCODER_WIDTH),
+    "embed_dim": Int(1, MAX_ENCODER_WIDTH), "state_embed_dim": Int(1, MAX_ENCODER_WIDTH),
+    "image_widths": _widths(MAX_ENCODER_WIDTH), "tactile_widths": _widths(MAX_ENCODER_WIDTH),
+    "num_keypoints": Int(1, 256), "point_hidden": _widths(MAX_WIDTH), "feature_hidden": _widths(MAX_WIDTH, 0),
+    "crop_ratio": Float(0.0, 1.0, lo_open=True), "local_radius": Float(0.0, 10.0, lo_open=True),
+}
+# unknown keys refused: a field this consensus does not know may change the network it would rebuild
+CONFIG_SCHEMA = Obj(_CONFIG_FIELDS, required=tuple(_CONFIG_FIELDS), unknown="refuse", checks=(_config_rules,))
+assert set(_CONFIG_FIELDS) == {f.name for f in dataclasses.fields(ExpertConfig)}  # one field list, one schema
+
+# the noise schedule (diffusion.NoiseSchedule): every expert file and training state carries it
+SCHEDULE_SCHEMA = Obj({
+    "num_train_steps": Int(1, MAX_DIFFUSION_STEPS), "beta_schedule": Str(choices=("squaredcos_cap_v2", "linear")),
+    "prediction": Str(choices=("epsilon",)), "clip_sample": Bool(), "clip_range": Float(0.0, 1e6, lo_open=True),
+    "variance": Str(choices=("fixed_small",)),
+}, required=("num_train_steps",), unknown="refuse")

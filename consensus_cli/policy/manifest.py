@@ -29,15 +29,92 @@ import numpy as np
 import torch
 
 from consensus_cli.diffusion import SamplerConfig
+from consensus_cli.diffusion.samplers import SAMPLERS
 from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import sha256_file, write_json_atomic
+from consensus_cli.policy.checkpoint import MAX_EXPERTS, ROUTER_VARIANTS
+from consensus_cli.policy.config import MAX_ACTION_DIM, MAX_DIFFUSION_STEPS, MAX_HORIZON
 from consensus_cli.policy.expert_file import ExpertFile, load_expert
 from consensus_cli.policy.gate import SilenceGate, gate_options
+from consensus_cli.schema import (MAX_PATH_LEN, SHA256, Anything, Bool, Const, Float, Int, List, Nullable, Obj, Str,
+                                  Tagged, validate)
 
 MANIFEST_KIND = "consensus-manifest"
 FORMAT_VERSION = 1
 STATS_TOL = 1e-3  # action stats must agree to this fraction of each dimension's range
 SHARED_STATS_MAX_DEVIATION = 0.25  # with --action-stats: refuse experts whose own stats are this far off
+MAX_MANIFEST_BYTES = 16 << 20  # a manifest is a few kB; anything this large is not one
+FIX = "recompose it with `consensus compose`"
+
+# --- the manifest's schema (docs/file-formats.md): checked on every read, and before every write ----------
+_PATH = Str(max_len=MAX_PATH_LEN, nonempty=True, pattern="[^\x00]+", what="a path (no NUL character)")
+_FILE = {"path": _PATH, "sha256": SHA256}
+
+
+def _some_weight(w: dict):
+    return None if sum(w["values"]) > 0 else ("values", "are all zero: at least one expert needs a positive weight")
+
+
+def _stats_rule(s: dict):
+    if len(s["min"]) != len(s["max"]):
+        return "max", f"has {len(s['max'])} entries, min has {len(s['min'])}"
+    low = [i for i, (a, b) in enumerate(zip(s["min"], s["max"])) if a > b]
+    return None if not low else (f"min[{low[0]}]", f"{s['min'][low[0]]} is above max[{low[0]}] = {s['max'][low[0]]}")
+
+
+def _manifest_rules(m: dict):
+    w = m["weights"]
+    if w["mode"] == "manual" and len(w["values"]) != len(m["experts"]):
+        return "weights.values", f"has {len(w['values'])} weights for {len(m['experts'])} experts: give one per expert"
+    return None
+
+
+MANIFEST_SCHEMA = Obj({
+    "kind": Const(MANIFEST_KIND), "format_version": Int(1, FORMAT_VERSION),
+    "experts": List(Obj({**_FILE, "modality": Str(max_len=64)}, required=("path", "sha256"), unknown="warn"),
+                    1, MAX_EXPERTS),
+    "weights": Tagged("mode", {
+        "manual": Obj({"mode": Anything(), "values": List(Float(0.0), 1, MAX_EXPERTS)}, required=("values",),
+                      unknown="warn", checks=(_some_weight,)),
+        "router": Obj({"mode": Anything(), **_FILE, "variant": Nullable(Str(choices=ROUTER_VARIANTS))},
+                      required=("path", "sha256"), unknown="warn")}),
+    "sampler": Obj({"kind": Str(choices=SAMPLERS), "steps": Int(1, MAX_DIFFUSION_STEPS), "eta": Float(0.0, 1.0)},
+                   required=("kind", "steps"), unknown="refuse"),
+    "n_action_steps": Int(1, MAX_HORIZON),
+    "action_stats": Nullable(Obj({"source": Str(max_len=MAX_PATH_LEN), "min": List(Float(), 1, MAX_ACTION_DIM),
+                                  "max": List(Float(), 1, MAX_ACTION_DIM)}, required=("min", "max"), unknown="warn",
+                                 checks=(_stats_rule,))),
+    "prior": Obj({**_FILE, "strength": Float(0.0, 1.0)}, required=("path", "sha256"), unknown="warn"),
+    "gate_silent": Bool(), "gate_threshold": Float(0.0), "gate_closed_width": Float(0.0), "gate_dead_camera": Bool(),
+}, required=("kind", "format_version", "experts", "weights", "sampler"), unknown="warn", checks=(_manifest_rules,))
+
+
+def check_manifest(path: str | os.PathLike, m, fix: str = FIX) -> dict:
+    """A parsed manifest checked against MANIFEST_SCHEMA before any field is used: its kind, a format version
+    this consensus reads, every field's type and bound (at most MAX_EXPERTS experts). Returns it normalized."""
+    if not isinstance(m, dict) or m.get("kind") != MANIFEST_KIND:
+        raise ConsensusError(f"'{path}' is not a consensus manifest (no kind '{MANIFEST_KIND}')")
+    v = m.get("format_version")
+    if isinstance(v, int) and not isinstance(v, bool) and v > FORMAT_VERSION:
+        raise ConsensusError(f"manifest '{path}' is format {v}, newer than this consensus ({FORMAT_VERSION}); upgrade")
+    return validate(m, MANIFEST_SCHEMA, source=f"manifest '{path}'", fix=fix)
+
+
+def check_n_action_steps(n_action_steps, experts: Sequence[ExpertFile], where: str = "--n-action-steps") -> None:
+    """Actions executed per chunk: 1 .. horizon - n_obs_steps + 1 of the experts (the composed policy's range)."""
+    ref = experts[0].expert.cfg
+    hi = ref.horizon - ref.n_obs_steps + 1
+    if isinstance(n_action_steps, bool) or not isinstance(n_action_steps, int) or not 1 <= n_action_steps <= hi:
+        raise ConsensusError(f"{where} {n_action_steps!r} is out of range: the experts (horizon {ref.horizon}, "
+                             f"n_obs_steps {ref.n_obs_steps}) execute 1 to {hi} actions per chunk")
+
+
+def check_compose_options(n_experts: int, sampler: SamplerConfig | None = None) -> None:
+    """What compose can refuse before it reads a file: the number of experts and the sampler's bounds."""
+    if n_experts > MAX_EXPERTS:
+        raise ConsensusError(f"{n_experts} experts given: a composition holds at most {MAX_EXPERTS}")
+    if sampler is not None and not 1 <= sampler.steps <= MAX_DIFFUSION_STEPS:
+        raise ConsensusError(f"--sampler-steps {sampler.steps} is out of range: give 1 to {MAX_DIFFUSION_STEPS}")
 
 
 def _rel(path: Path, base: Path) -> str:
@@ -131,28 +208,25 @@ def write_manifest(path: str | os.PathLike, experts: Sequence[ExpertFile], *, we
     if prior is not None:
         manifest["prior"] = {"path": _rel(prior.path, base), "sha256": prior.sha256, "strength": float(prior_strength)}
     manifest.update(gate_options(gate))
+    check_n_action_steps(manifest["n_action_steps"], experts)
+    check_manifest(path, json.loads(json.dumps(manifest)), fix="fix the composition's options")  # never write what read_manifest refuses
     write_json_atomic(path, manifest)
     return manifest
 
 
 def read_manifest(path: str | os.PathLike) -> dict:
+    """A manifest file, checked against MANIFEST_SCHEMA before any of its fields is used."""
     path = Path(path)
     if not path.is_file():
         raise ConsensusError(f"manifest '{path}' does not exist: make one with `consensus compose`")
+    if path.stat().st_size > MAX_MANIFEST_BYTES:
+        raise ConsensusError(f"'{path}' is {path.stat().st_size} bytes, too large for a manifest "
+                             f"(at most {MAX_MANIFEST_BYTES}); {FIX}")
     try:
         m = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError, OSError):
         raise ConsensusError(f"'{path}' is not valid JSON; recreate it with `consensus compose`") from None
-    if not isinstance(m, dict) or m.get("kind") != MANIFEST_KIND:
-        raise ConsensusError(f"'{path}' is not a consensus manifest (no kind '{MANIFEST_KIND}')")
-    if int(m.get("format_version", 0)) > FORMAT_VERSION:
-        raise ConsensusError(f"manifest '{path}' is format {m.get('format_version')}, newer than this consensus; upgrade")
-    for field in ("experts", "weights", "sampler"):
-        if field not in m:
-            raise ConsensusError(f"manifest '{path}' lacks '{field}'; recreate it with `consensus compose`")
-    if not m["experts"]:
-        raise ConsensusError(f"manifest '{path}' lists no experts")
-    return m
+    return check_manifest(path, m)
 
 
 def load_manifest_experts(path: str | os.PathLike, m: dict, device: str = "cpu") -> list[ExpertFile]:
@@ -169,9 +243,16 @@ def load_manifest_prior(path: str | os.PathLike, m: dict, device: str = "cpu") -
     return _load_listed_expert(path, pr, "prior", device), float(pr.get("strength", 1.0))
 
 
+def _is_file(p: Path) -> bool:
+    try:
+        return p.is_file()
+    except (OSError, ValueError):  # a name too long for the file system
+        return False
+
+
 def _load_listed_expert(path: str | os.PathLike, e: dict, what: str, device: str) -> ExpertFile:
     p = Path(path).parent / e["path"]
-    if not p.is_file():
+    if not _is_file(p):
         raise ConsensusError(f"manifest '{path}': {what} '{e['path']}' not found (looked at {p}); "
                              "keep expert files beside the manifest or recompose")
     ef = load_expert(p, device)
@@ -224,7 +305,7 @@ def load_manifest_router(path: str | os.PathLike, m: dict, experts: Sequence[Exp
     if w.get("mode") != "router":
         raise ConsensusError(f"manifest '{path}': unknown weights mode '{w.get('mode')}' (manual or router)")
     rp = Path(path).parent / w["path"]
-    if not rp.is_file():
+    if not _is_file(rp):
         raise ConsensusError(f"manifest '{path}': router file '{w['path']}' not found")
     if sha256_file(rp) != w["sha256"]:
         raise ConsensusError(f"manifest '{path}': router '{w['path']}' changed since composing; recompose")

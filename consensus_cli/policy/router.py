@@ -20,8 +20,7 @@ from torch import Tensor, nn
 
 from consensus_cli.errors import ConsensusError
 from consensus_cli.networks import SinusoidalStepEmbedding
-
-ROUTER_VARIANTS = ("modality", "subpolicy", "timestep")
+from consensus_cli.policy.checkpoint import ROUTER_VARIANTS  # noqa: F401  (the router file's schema lists them)
 
 
 class Router(nn.Module):
@@ -104,9 +103,16 @@ def load_router(path, experts, device: str = "cpu") -> tuple[Router, dict]:
             raise ConsensusError(f"router '{path}' was trained for expert {i} = {want.get('path')} "
                                  f"(sha256 {want.get('sha256', '')[:12]}…), but '{ef.path}' has sha256 {ef.sha256[:12]}…; "
                                  "retrain the router for these experts")
-    try:
-        router = Router.from_config(meta["router_config"])
-        router.load_state_dict(tensors)
-    except (KeyError, RuntimeError) as e:
-        raise ConsensusError(f"router file '{path}' is inconsistent ({str(e).splitlines()[0][:80]}); retrain it") from None
+    with torch.device("meta"):  # the router the metadata describes, without memory: compared with the tensors first
+        want = {k: tuple(v.shape) for k, v in Router.from_config(meta["router_config"]).state_dict().items()}
+    have = {k: tuple(v.shape) for k, v in tensors.items()}
+    if want != have:
+        bad = sorted(set(want) ^ set(have)) or [k for k in want if want[k] != have[k]]
+        raise ConsensusError(f"router file '{path}' is inconsistent (tensor {bad[0]} does not fit its router_config); "
+                             "retrain it")
+    for k, v in tensors.items():
+        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            raise ConsensusError(f"router file '{path}': tensor {k} holds non-finite values (NaN or Inf); retrain it")
+    router = Router.from_config(meta["router_config"])
+    router.load_state_dict(tensors)
     return router.to(device).eval(), meta
