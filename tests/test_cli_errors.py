@@ -111,7 +111,7 @@ def test_impossible_options(tiny_expert, tmp_path):
 def test_failed_training_leaves_the_existing_expert_untouched(tiny_expert, tiny_data):
     before = tiny_expert.read_bytes()
     one_line_error(run("train-expert", "--modality", "features", "--data", tiny_data, "--out", tiny_expert,
-                       "--steps", "0", "--force"), "--steps must be >= 1")
+                       "--steps", "0", "--force"), "--steps must be an integer >= 1, got 0")
     assert tiny_expert.read_bytes() == before
 
 

@@ -136,7 +136,7 @@ def test_joint_training_writes_recomposable_experts_router_and_manifest(split_da
                                    "--steps", "20", "--batch-size", "16", "--quiet"])
     assert res.exit_code == 0, res.output
     assert sorted(p.name for p in run.iterdir() if not p.name.endswith(".state")) == \
-        ["features_a.st", "features_b.st", "policy.json", "policy.router.st"]
+        ["features_a.st", "features_b.st", "policy.json", "policy.router.st", "train.loss.png", "train.tb"]
     policy = load_policy(run / "policy.json")
     assert policy.router is not None and len(policy.experts) == 2
     res = CliRunner().invoke(app, ["compose", str(run / "features_a.st"), str(run / "features_b.st"), "--weights", "1,3",
@@ -392,7 +392,7 @@ def test_dead_camera_gate_trains_routers_and_round_trips(two_camera_data, tmp_pa
     bad = json.loads(m.read_text())
     bad["gate_dead_camera"] = 1
     m.write_text(json.dumps(bad))
-    with pytest.raises(ConsensusError, match="'gate_dead_camera' must be true or false"):
+    with pytest.raises(ConsensusError, match="gate_dead_camera must be true or false, got 1"):
         load_policy(m)
     res = CliRunner().invoke(app, ["compose", str(tac), "--weights", "1", "--gate-silent", "--gate-dead-camera",
                                    "--out", str(tmp_path / "t.json")])

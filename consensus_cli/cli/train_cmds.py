@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+import shlex
+import sys
 from pathlib import Path
 from typing import Optional
 
@@ -15,6 +19,32 @@ from consensus_cli.fileio import check_input, check_output
 TORCHRUN_HELP = ("Several GPUs or machines: run it under torchrun (data parallel, --batch-size is the global batch), "
                  "e.g. torchrun --nproc-per-node 4 -m consensus_cli train-expert ...; several machines: add torchrun's "
                  "--nnodes N --node-rank I --rdzv-endpoint HOST:PORT on each (docs/gpu-and-clusters.md).")
+
+
+def resume_command(argv: list[str] | None = None) -> str:
+    """The command line that continues this one: the same arguments with --resume (under torchrun: with torchrun's
+    own options, which this process cannot see)."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if "--resume" not in args:
+        args.append("--resume")
+    prog = "consensus" if int(os.environ.get("WORLD_SIZE", "1") or 1) <= 1 else "torchrun <the same torchrun options> -m consensus_cli"
+    return f"{prog} {shlex.join(args)}"
+
+
+@contextlib.contextmanager
+def resumable_exit():
+    """Around a training command: Ctrl-C, once the trainer saved its state, is one line saying where and the exact
+    command that resumes it, and exit code 130 (the shell's code for SIGINT)."""
+    try:
+        yield
+    except KeyboardInterrupt as e:
+        from consensus_cli.training.trainer import TrainingInterrupted
+
+        if not isinstance(e, TrainingInterrupted):
+            raise
+        if e.main:
+            typer.echo(f"{e}; resume with: {resume_command()}", err=True)
+        raise typer.Exit(code=130) from None
 
 
 def register(app: typer.Typer) -> None:
@@ -69,7 +99,7 @@ def train_expert_cmd(
 
     tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
                        precision=precision, noise_draws=noise_draws)
-    with distributed.session():
+    with resumable_exit(), distributed.session():
         expert, result = train_expert(data, modality, out_path, size=size, num_subpolicies=subpolicies, views=views,
                                       fusion=fusion, obs_keys=parse_csv(obs_keys) or None,
                                       state_fields=parse_csv(state_fields) or None, train_cfg=tcfg,

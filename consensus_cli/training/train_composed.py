@@ -37,8 +37,10 @@ from consensus_cli.policy.manifest import check_compatible, write_manifest
 from consensus_cli.policy.router import Router, save_router
 from consensus_cli.training.train_expert import (load_splits, options_set, select_obs_keys, split_modality_spec,
                                                  training_provenance)
+from consensus_cli.training.curves import log_paths
 from consensus_cli.training.distributed import is_main_process
-from consensus_cli.training.trainer import Shard, TrainConfig, Trainer, TrainResult, seeded_init, training_draws
+from consensus_cli.training.trainer import (Shard, TrainConfig, Trainer, TrainResult, check_finite, check_number,
+                                            seeded_init, training_draws)
 
 
 def window_rows(batch: dict) -> tuple[int, int, int] | None:
@@ -161,7 +163,9 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
 
     trainer = Trainer(holder, loss_fn, splits.train, splits.valid, tcfg, label=f"router ({variant})",
                       console=console, show_progress=show_progress)
-    ema_holder, result = trainer.fit(state_path=None)
+    log_dir, curve = log_paths(router_out)  # <router>.tb/ and <router>.loss.png
+    ema_holder, result = trainer.fit(state_path=None, log_dir=log_dir, curve_path=curve)
+    check_finite(ema_holder.router, "the router", router_out)
     spread = router_weight_spread([ef.expert for ef in experts], ema_holder.router.eval(),
                                   splits.valid or splits.train, seed=tcfg.seed)
     result.extra["weight_spread"] = spread
@@ -216,8 +220,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     tcfg.check()  # the device first: a missing GPU is one line before any data is read
     if router not in ("learned", "equal"):
         raise ConsensusError(f"--router must be 'learned' or 'equal' for joint training, got '{router}'")
-    if expert_loss_weight < 0:
-        raise ConsensusError(f"--expert-loss-weight must be >= 0, got {expert_loss_weight}")
+    check_number(expert_loss_weight, "--expert-loss-weight", low=0)
     if not modalities:
         raise ConsensusError("--modalities is empty: name at least one, e.g. rgb,tactile")
     if init is not None and state_fields:
@@ -265,10 +268,13 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
 
     trainer = Trainer(model, loss_fn, splits.train, splits.valid, tcfg, label=f"joint {'+'.join(names)}",
                       console=console, show_progress=show_progress)
-    ema_model, result = trainer.fit(state_path=out_dir / "train.state", resume=resume)
+    log_dir, curve = log_paths(out_dir / "train")  # train.tb/ and train.loss.png beside train.state
+    ema_model, result = trainer.fit(state_path=out_dir / "train.state", resume=resume, log_dir=log_dir,
+                                    curve_path=curve)
     manifest = out_dir / "policy.json"
     if not is_main_process():  # under torchrun, rank 0 alone writes
         return manifest, result
+    check_finite(ema_model, "the joint model", out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     extra = {"init": [{"path": ef.path.name, "sha256": ef.sha256} for ef in starts]} if starts else {}
     extra.update(options_set(noise_draws=tcfg.noise_draws, **gate_options(gate),

@@ -25,8 +25,10 @@ from consensus_cli.policy.config import ExpertConfig
 from consensus_cli.policy.expert import ModalityExpert
 from consensus_cli.policy.expert_file import save_expert
 from consensus_cli.policy.modalities import get_modality
+from consensus_cli.training.curves import log_paths
 from consensus_cli.training.distributed import is_main_process
-from consensus_cli.training.trainer import TrainConfig, Trainer, TrainResult, seeded_init, training_draws
+from consensus_cli.training.trainer import (TrainConfig, Trainer, TrainResult, check_finite, seeded_init,
+                                            training_draws)
 
 
 def split_modality_spec(spec: str) -> tuple[str, list[str] | None]:
@@ -174,10 +176,12 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
     trainer = Trainer(expert, loss_fn, splits.train, splits.valid, train_cfg, label=f"expert {modality}",
                       console=console, show_progress=show_progress)
     state_path = Path(str(out) + ".state")
-    ema_expert, result = trainer.fit(state_path=state_path, resume=resume)
+    log_dir, curve = log_paths(out)  # <out>.tb/ and <out>.loss.png
+    ema_expert, result = trainer.fit(state_path=state_path, resume=resume, log_dir=log_dir, curve_path=curve)
     extra = options_set(noise_draws=train_cfg.noise_draws, camera_dropout=camera_dropout, tactile_noise=tactile_noise)
     provenance = training_provenance(splits, train_cfg, result, **extra,
                                      epochs=round(result.steps * train_cfg.batch_size / max(1, len(splits.train)), 2))
     if is_main_process():  # under torchrun, rank 0 alone writes
+        check_finite(ema_expert, f"the {modality} expert", out)
         save_expert(out, ema_expert, provenance)
     return ema_expert, result

@@ -19,6 +19,8 @@ from __future__ import annotations
 import copy
 import math
 import os
+import signal
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -37,8 +39,32 @@ from consensus_cli.errors import ConsensusError
 from consensus_cli.policy.checkpoint import TRAIN_STATE_KIND, load_tensors, save_tensors
 from consensus_cli.policy.expert import to_tensors
 from consensus_cli.training import distributed as ddp
+from consensus_cli.training.curves import RunLog
 
 LossFn = Callable[[nn.Module, dict, torch.Generator], tuple[Tensor, dict]]
+
+
+MAX_SEED = 2**62  # seeds (and seed + step, drawn for resumed streams) stay inside torch's 64-bit generators
+
+
+def check_number(value, option: str, *, low: float | None = None, high: float | None = None, low_open: bool = False,
+                 high_open: bool = False, integer: bool = False, hint: str = "") -> None:
+    """One line for an option that is not a finite number (an integer where `integer`) in its range."""
+    lo = "" if low is None else ("(" if low_open else "[") + f"{low:g}"
+    hi = "" if high is None else f"{high:g}" + (")" if high_open else "]")
+    want = ("an integer" if integer else "a finite number") + (
+        f" in {lo}, {hi}" if low is not None and high is not None
+        else f" {'>' if low_open else '>='} {low:g}" if low is not None
+        else f" {'<' if high_open else '<='} {high:g}" if high is not None else "")
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+    if ok and integer:
+        ok = isinstance(value, (int, np.integer)) or (math.isfinite(value) and float(value).is_integer())
+    if ok:
+        v = float(value)
+        ok = (math.isfinite(v) and (low is None or (v > low if low_open else v >= low))
+              and (high is None or (v < high if high_open else v <= high)))
+    if not ok:
+        raise ConsensusError(f"{option} must be {want}, got {value!r}" + (f" ({hint})" if hint else ""))
 
 
 @dataclass
@@ -73,10 +99,28 @@ class TrainConfig:
         return epochs * math.ceil(n_samples / self.batch_size)
 
     def check(self) -> None:
-        if self.batch_size < 1:
-            raise ConsensusError(f"--batch-size must be >= 1, got {self.batch_size}")
-        if self.noise_draws < 1:
-            raise ConsensusError(f"--noise-draws must be >= 1, got {self.noise_draws}")
+        """Every number a finite value in its range (one line naming the option otherwise), then the device."""
+        if self.steps is not None:
+            check_number(self.steps, "--steps", low=1, integer=True)
+        if self.epochs is not None:
+            check_number(self.epochs, "--epochs", low=1, integer=True)
+        check_number(self.batch_size, "--batch-size", low=1, integer=True)
+        check_number(self.lr, "--lr", low=0, high=1, low_open=True, hint="e.g. 3e-4")
+        check_number(self.seed, "--seed", low=0, high=MAX_SEED, integer=True)
+        check_number(self.noise_draws, "--noise-draws", low=1, integer=True)
+        check_number(self.weight_decay, "weight_decay", low=0)
+        if not isinstance(self.betas, (tuple, list)) or len(self.betas) != 2:
+            raise ConsensusError(f"betas must be two numbers in [0, 1), got {self.betas!r}")
+        for b in self.betas:
+            check_number(b, "betas", low=0, high=1, high_open=True)
+        check_number(self.warmup_steps, "warmup_steps", low=0, integer=True)
+        check_number(self.ema_power, "ema_power", low=0, low_open=True)
+        check_number(self.ema_max_decay, "ema_max_decay", low=0, high=1)
+        check_number(self.val_every, "val_every", low=0, integer=True)
+        check_number(self.val_max_samples, "val_max_samples", low=1, integer=True)
+        check_number(self.grad_clip, "grad_clip", low=0)
+        if self.stop_after is not None:
+            check_number(self.stop_after, "stop_after", low=1, integer=True)
         if self.loader_workers is not None and self.loader_workers < 0:
             raise ConsensusError(f"loader_workers must be >= 0, got {self.loader_workers}")
         self.device = ddp.rank_device(self.device)  # 'auto' -> 'cpu' or 'cuda:0' (under torchrun: cuda:LOCAL_RANK)
@@ -208,6 +252,55 @@ class _Batches(torch.utils.data.Dataset):
                       "action": torch.from_numpy(np.ascontiguousarray(b["action"]))}
 
 
+def nonfinite_tensors(named) -> list[str]:
+    """Names of the floating-point tensors among (name, tensor) pairs that hold NaN or inf."""
+    floats = [(n, t) for n, t in named if torch.is_tensor(t) and t.is_floating_point()]
+    return [n for n, t in floats if not bool(torch.isfinite(t).all())]
+
+
+def check_finite(model: nn.Module, what: str, path) -> None:
+    """Refuse to write a model with NaN or inf in its weights (the file at `path` stays as it was)."""
+    bad = nonfinite_tensors(model.state_dict().items())
+    if bad:
+        raise ConsensusError(f"{what} has NaN or inf in {len(bad)} weight tensors (e.g. {bad[0]}): training "
+                             f"diverged; nothing was written to '{path}'; lower --lr or check the data")
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a training that saved its resumable state first (the CLI prints where, and exits 130)."""
+
+    def __init__(self, step: int, total: int, state_path: Path, main: bool = True):
+        super().__init__(f"interrupted at step {step} of {total}: saved the training state to '{state_path}'")
+        self.step, self.total, self.state_path, self.main = step, total, state_path, main
+
+
+class _StopRequest:
+    """While entered (in the main thread, where Ctrl-C is not ignored): the first SIGINT asks the loop to stop after
+    its step; a second one raises KeyboardInterrupt at once, as Ctrl-C does without it."""
+
+    def __init__(self, enabled: bool = True):
+        self.enabled, self.requested, self._previous = enabled, False, None
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def __enter__(self):
+        if self.enabled and threading.current_thread() is threading.main_thread():
+            previous = signal.getsignal(signal.SIGINT)
+            if previous is not signal.SIG_IGN:  # a shell's background job ignores Ctrl-C: so do we
+                self._previous = previous
+                signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None
+        return False
+
+
 class Trainer:
     def __init__(self, model: nn.Module, loss_fn: LossFn, train: WindowSampler, valid: WindowSampler | None,
                  cfg: TrainConfig, label: str = "train", console: Console | None = None, show_progress: bool = True):
@@ -250,8 +343,15 @@ class Trainer:
         model.train(was)
         return total / count
 
-    def fit(self, state_path: str | os.PathLike | None = None, resume: bool = False) -> tuple[nn.Module, TrainResult]:
-        """Train; returns (EMA model, result). With resume, continue from state_path's saved state."""
+    def fit(self, state_path: str | os.PathLike | None = None, resume: bool = False,
+            log_dir: str | os.PathLike | None = None,
+            curve_path: str | os.PathLike | None = None) -> tuple[nn.Module, TrainResult]:
+        """Train; returns (EMA model, result). With resume, continue from state_path's saved state.
+
+        ``log_dir``: TensorBoard event files; ``curve_path``: the loss-curve PNG (training/curves.py); rank 0 alone
+        writes them. With a ``state_path``, Ctrl-C (SIGINT) finishes the step under way, saves the state there and
+        raises TrainingInterrupted; a second Ctrl-C stops at once. A non-finite loss, validation loss or weight
+        stops the run with a ConsensusError before anything non-finite is saved."""
         cfg = self.cfg
         world = ddp.init_from_env(cfg.device)
         total = cfg.total_steps(len(self.train))
@@ -288,8 +388,12 @@ class Trainer:
         val = None
         if not resume:
             history.append({"step": 0, "train_loss": None, "val_loss": self.validate(ema.model)})
+        self._saved = (start if resume else None)  # the step of the last good state on disk
         show = self.show_progress and world.is_main
-        with Progress(*cols, console=self.console, disable=not show, transient=False) as prog:
+        log = RunLog(log_dir, curve_path, start, resume, self.label) if world.is_main else RunLog(None, None, 0, False, "")
+        stop = _StopRequest(enabled=state_path is not None)
+        diverged = lambda step, what: self._diverged(step, total, what, state_path)
+        with Progress(*cols, console=self.console, disable=not show, transient=False) as prog, stop:
             task = prog.add_task(self.label, total=total, completed=start, loss="-", val="-", sps="-")
             end = total if cfg.stop_after is None else min(total, start + cfg.stop_after)
             draw = lambda: rng.choice(len(self.train), size=min(cfg.batch_size, len(self.train)), replace=False)
@@ -302,7 +406,7 @@ class Trainer:
                         with self.precision.autocast():
                             loss, logs = self.loss_fn(self.model, b, gen)
                         if not torch.isfinite(loss):
-                            raise ConsensusError(f"training diverged at step {step} (loss {float(loss)}); lower --lr or check the data")
+                            raise diverged(step, f"loss {float(loss.detach())}")
                     else:
                         with self.precision.autocast():
                             loss, logs = net(b, gen)
@@ -310,11 +414,14 @@ class Trainer:
                         # each rank's loss is a mean over its rows; weighted by its share, DDP's average of the
                         # gradients is the gradient of the mean over the global batch
                         loss = loss * ((shard.stop - shard.start) * world.size / shard.size)
-                        mean = loss.detach().float().clone()
-                        torch.distributed.all_reduce(mean)
-                        mean /= world.size
+                        # the loss and a Ctrl-C on any rank in one reduction: every rank stops at the same step
+                        red = torch.stack([loss.detach().float(),
+                                           torch.tensor(float(stop.requested), device=loss.device)])
+                        torch.distributed.all_reduce(red)
+                        mean, stopping = red[0] / world.size, bool(red[1] > 0)
                         if not torch.isfinite(mean):  # every rank sees the same value, so all stop together
-                            raise ConsensusError(f"training diverged at step {step} (loss {float(mean)}); lower --lr or check the data")
+                            raise diverged(step, f"loss {float(mean)}")
+                    lr_now = float(opt.param_groups[0]["lr"])
                     opt.zero_grad(set_to_none=True)
                     if scaler is None:
                         loss.backward()
@@ -334,20 +441,38 @@ class Trainer:
                     train_time += time.perf_counter() - t0
                     lv = float(loss.detach()) if net is None else float(mean)
                     loss_ema = lv if loss_ema is None else 0.95 * loss_ema + 0.05 * lv
+                    log.step(step + 1, lv, lr_now)
                     if (step + 1) % val_every == 0 or step + 1 in (total, end):
                         val = self.validate(ema.model)
+                        if val is not None and not math.isfinite(val):
+                            raise diverged(step, f"validation loss {val}")
                         history.append({"step": step + 1, "train_loss": loss_ema, "val_loss": val, **logs})
+                        log.validation(step + 1, loss_ema, val)
                         if state_path is not None:
-                            self._save(state_path, step + 1, opt, sched, ema, rng_state, gen, history, scaler, world)
+                            self._save(state_path, step + 1, opt, sched, ema, rng_state, gen, history, scaler, world,
+                                       total)
                     sps = seen / max(train_time, 1e-9)
                     prog.update(task, advance=1, loss=f"{loss_ema:.4f}", val="-" if val is None else f"{val:.4f}",
                                 sps=f"{sps:.0f}")
+                    if (stop.requested if net is None else stopping) and step + 1 < end:
+                        if self._saved != step + 1:
+                            self._save(state_path, step + 1, opt, sched, ema, rng_state, gen, history, scaler, world,
+                                       total)
+                        raise TrainingInterrupted(step + 1, total, Path(state_path), world.is_main)
             finally:
                 batches.close()
+                log.close(history)
         elapsed = max(train_time, 1e-9)  # optimisation only, validation excluded
         result = TrainResult(steps=end, train_loss=float(loss_ema), val_loss=val, history=history,
                              samples_per_s=seen / elapsed)
         return ema.model, result
+
+    def _diverged(self, step: int, total: int, what: str, state_path) -> ConsensusError:
+        kept = ("" if state_path is None else
+                f"; the last good training state (step {self._saved}) stays in '{state_path}'" if self._saved
+                else "; nothing was saved")
+        return ConsensusError(f"training diverged at step {step + 1} of {total} ({what}): lower --lr (it is "
+                              f"{self.cfg.lr:g}) or check the data{kept}")
 
     def _batches(self, start: int, end: int, draw: Callable[[], np.ndarray], rng: np.random.Generator, world: ddp.World):
         """(global indices, sampler state after their draw, this rank's batch on the device) for each step.
@@ -417,10 +542,18 @@ class Trainer:
             out["cuda"] = torch.cuda.get_rng_state(self.device)
         return out
 
-    def _save(self, path, step, opt, sched, ema, rng_state, gen, history, scaler=None, world=None) -> None:
+    def _save(self, path, step, opt, sched, ema, rng_state, gen, history, scaler=None, world=None,
+              total: int | None = None) -> None:
         world = world or ddp.World()
+        # never a state with NaN or inf in it: the weights are alike on every rank, so every rank stops here alike
+        bad = nonfinite_tensors(list(self.model.state_dict().items()) + list(ema.model.state_dict().items())
+                                + list(_flat_optimizer_state(opt, self.params).items()))
+        if bad:
+            raise self._diverged(step - 1, total or step, f"{len(bad)} weight tensors hold NaN or inf, e.g. {bad[0]}",
+                                 path)
         per_rank = ddp.all_gather_states(self._rng_states()) if world.distributed else [self._rng_states()]
         if not world.is_main:
+            self._saved = step
             return  # rank 0 alone writes; the others only gave it their RNG states
         tensors = {f"model.{k}": v for k, v in self.model.state_dict().items()}
         tensors.update({f"ema.{k}": v for k, v in ema.model.state_dict().items()})
@@ -440,6 +573,7 @@ class Trainer:
         if scaler is not None:
             meta["grad_scaler"] = scaler.state_dict()
         save_tensors(path, tensors, TRAIN_STATE_KIND, meta)
+        self._saved = step
 
     def _restore(self, path, opt, sched, ema, rng, gen, scaler=None, world=None):
         world = world or ddp.World()
