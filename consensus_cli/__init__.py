@@ -13,7 +13,12 @@ from consensus_cli.errors import ConsensusError  # noqa: E402
 
 # The library's front door, imported on first use so that `import consensus_cli` (and the CLI's --help)
 # stays light: name -> module that defines it.
-_API = {"load_policy": "consensus_cli.policy.composed", "ComposedPolicy": "consensus_cli.policy.composed"}
+# train_expert -> one .st file; compose -> a manifest binding .st files with manual or learned weights;
+# load_policy -> a ComposedPolicy (act / predict_chunk); rollout -> a simulated evaluation's summary.
+_API = {"train_expert": "consensus_cli.training.train_expert", "TrainConfig": "consensus_cli.training.trainer",
+        "compose": "consensus_cli.training.compose", "load_policy": "consensus_cli.policy.composed",
+        "ComposedPolicy": "consensus_cli.policy.composed", "rollout": "consensus_cli.evaluation.rollout",
+        "make_env": "consensus_cli.sim"}
 
 __all__ = ["ConsensusError", "__version__", *_API]
 

@@ -27,11 +27,14 @@ p = argparse.ArgumentParser()
 p.add_argument("--steps", type=int, default=800)
 p.add_argument("--size", default="tiny")
 p.add_argument("--out", type=Path, default=Path("synth"))
+p.add_argument("--router-steps", type=int, default=300)
+p.add_argument("--windows", type=int, default=96, help="validation windows the numbers average over")
 args = p.parse_args()
 args.out.mkdir(parents=True, exist_ok=True)
 
 
-def valid_batch(path, n=96, seed=2):
+def valid_batch(path, seed=2):
+    n = args.windows
     with DemoDataset(path) as ds:
         s = WindowSampler(ds.read_episodes("valid") + ds.read_episodes("train")[:4], ds.obs_keys)
     return s.batch(np.random.default_rng(seed).choice(len(s), n, replace=False))
@@ -61,7 +64,7 @@ for name, pol in [("features_a alone", ComposedPolicy(files[:1], weights=[1.0], 
 
 data, paths = experts_for("regime", 1)
 experts, router, _ = train_router(paths, data, args.out / "regime.router.st",
-                                  train_cfg=TrainConfig(steps=300, batch_size=32, lr=3e-3), show_progress=False)
+                                  train_cfg=TrainConfig(steps=args.router_steps, batch_size=32, lr=3e-3), show_progress=False)
 b = valid_batch(data, seed=3)
 res = ComposedPolicy(experts, router=router).predict_chunk(b["obs"], generator=torch.Generator().manual_seed(0))
 r1 = b["obs"]["robot_state"][:, -1, 0] > 0

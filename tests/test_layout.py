@@ -8,7 +8,7 @@ import consensus_cli
 
 ROOT = Path(consensus_cli.__file__).parent
 # a package may import the packages of its own layer and the layers below; sim stands beside the policy
-LAYER = {"errors": 0, "fileio": 0, "data": 1, "networks": 1, "diffusion": 1, "devices": 1, "procs": 0, "sim": 2, "policy": 2,
+LAYER = {"errors": 0, "fileio": 0, "data": 1, "networks": 1, "diffusion": 1, "devices": 1, "schema": 0, "procs": 0, "sim": 2, "policy": 2,
          "training": 3, "evaluation": 3, "inspect": 3, "experiments": 4, "cli": 5, "__main__": 6}
 KNOWN_CIRCLES = [{"consensus_cli.experiments.pipeline", "consensus_cli.experiments.report"}]  # left to mend
 

@@ -69,3 +69,13 @@ def test_metadata_has_license_and_no_forced_python_cap():
     assert meta["requires-python"] == ">=3.10"
     assert meta["license"] == "MIT" and (ROOT / "LICENSE").is_file()
     assert meta["authors"] and meta["urls"]
+
+
+def test_the_top_level_api_resolves_every_name_it_lists():
+    import consensus_cli
+
+    for name in consensus_cli.__all__:
+        assert getattr(consensus_cli, name) is not None, name
+    assert {"train_expert", "compose", "load_policy", "rollout"} <= set(consensus_cli.__all__)
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        consensus_cli.nope

@@ -9,7 +9,7 @@ import typer
 
 from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, JointRouter, Precision, Sampler, Size, Variant, Views,
                                       alias, console, force_option, guarded, next_step, out, parse_csv)
-from consensus_cli.cli.train_cmds import TORCHRUN_HELP
+from consensus_cli.cli.train_cmds import TORCHRUN_HELP, resumable_exit
 from consensus_cli.devices import DEVICE_HELP, PRECISION_HELP
 from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import check_input, check_output
@@ -72,11 +72,9 @@ def compose_cmd(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
     force: bool = force_option("the manifest (and its router file)"),
 ):
-    from consensus_cli.policy.composed import SilenceGate, check_prior
-    from consensus_cli.policy.expert_file import load_expert
-    from consensus_cli.policy.manifest import check_compatible, normalize_weights, parse_weights, write_manifest
-    from consensus_cli.policy.manifest import check_compose_options, check_n_action_steps
-    from consensus_cli.training.train_expert import read_action_stats
+    from consensus_cli.policy.composed import SilenceGate
+    from consensus_cli.policy.manifest import check_compose_options
+    from consensus_cli.training.compose import compose
 
     if (weights is None) == (router is None):
         raise ConsensusError("give exactly one of --weights (e.g. 0.5,0.5 or equal) and --router (learned or a file)")
@@ -89,69 +87,36 @@ def compose_cmd(
         if path is not None:
             check_input(path, flag, "file")
     check_output(out_path, force, "--out", what="manifest (.json)")
+    tcfg = None
     if router == "learned":
         check_output(out_path.with_suffix(".router.st"), force, "--out", what="router file (.router.st)")
-    if router == "learned":  # the device first: a missing GPU is one line before any file is read
         from consensus_cli.training.trainer import TrainConfig  # torch: not at CLI start-up
 
+        # the device first: a missing GPU is one line before any file is read
         tcfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, precision=precision)
         tcfg.check()
     for flag, value in (("--camera-dropout", camera_dropout), ("--tactile-noise", tactile_noise)):
         if value and router != "learned":
             raise ConsensusError(f"{flag} is a router-training option: use it with --router learned")
     gate = SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera)
-    smp = _sampler(sampler, sampler_steps, eta)
-    check_compose_options(len(experts), smp)
-    stats = None
-    if action_stats is not None:
-        s = read_action_stats(action_stats)
-        stats = {"source": action_stats.name, "min": s["min"].tolist(), "max": s["max"].tolist()}
-    files = [load_expert(p) for p in experts]
-    check_n_action_steps(n_action_steps, files)  # the range the experts allow, before any router training
-    prior_file = None if prior is None else load_expert(prior)
-    check_prior(prior_file, prior_strength)  # before any router training
-    if prior_file is not None:
-        if len(files) < 2:
-            out.print("[yellow]note:[/yellow] with one expert the prior has no effect (c = strength x (N - 1) = 0)")
-    for note in check_compatible(files + ([prior_file] if prior_file else []), stats):
+    c = compose(experts, out_path, weights=weights, router=router, data=data, variant=getattr(variant, "value", variant),
+                sampler=_sampler(sampler, sampler_steps, eta), n_action_steps=n_action_steps,
+                action_stats=action_stats, prior=prior, prior_strength=prior_strength, gate=gate, train_cfg=tcfg,
+                camera_dropout=camera_dropout, tactile_noise=tactile_noise, console=console,
+                show_progress=not quiet)
+    for note in c.notes:
         out.print(f"[yellow]note:[/yellow] {note}")
-    pkw = dict(prior=prior_file, prior_strength=prior_strength)
-    gkw = dict(gate=gate)
-    if weights is not None:
-        values, changed = normalize_weights(parse_weights(weights, len(files)), len(files))
-        if changed:
-            out.print(f"weights normalized to sum to one: {', '.join(f'{v:.4g}' for v in values)}")
-        write_manifest(out_path, files, weights=values, sampler=smp, n_action_steps=n_action_steps, action_stats=stats,
-                       **gkw, **pkw)
-        desc = ", ".join(f"{f.modality} {v:.3g}" for f, v in zip(files, values))
-    elif router == "learned":
-        from consensus_cli.training.train_composed import train_router
-
-        router_path = out_path.with_suffix(".router.st")
-        files, r, result = train_router(experts, data, router_path, variant=variant, train_cfg=tcfg,
-                                        console=console, show_progress=not quiet, camera_dropout=camera_dropout,
-                                        tactile_noise=tactile_noise,
-                                        **gkw, **pkw)
-        write_manifest(out_path, files, router_path=router_path, router_variant=variant, sampler=smp,
-                       n_action_steps=n_action_steps, action_stats=stats, **gkw, **pkw)
+    if c.weights_normalized:
+        out.print(f"weights normalized to sum to one: {', '.join(f'{v:.4g}' for v in c.weights)}")
+    files, desc = c.experts, c.describe()
+    if c.router_result is not None:
         from consensus_cli.training.train_composed import DEAD_ROUTER_SPREAD
 
-        w = result.history[-1].get("weights") if result.history else None
-        spread = result.extra.get("weight_spread") or []
-        desc = (f"learned {variant} router {router_path} (val loss {result.val_loss:.4f}; mean weights {w}; "
-                f"spread over observations {spread})")
+        spread = c.router_result.extra.get("weight_spread") or []
         if spread and max(spread) < DEAD_ROUTER_SPREAD:
             console.print(f"[yellow]warning: the router's weights do not depend on the observation (spread "
                           f"{max(spread):.1e}): it is a constant weighting: too few --steps, or a hidden layer killed by too high a --lr (try 1e-3).[/]")
-    else:
-        from consensus_cli.policy.router import load_router
-
-        router_path = Path(router)
-        r, meta = load_router(router_path, files)
-        write_manifest(out_path, files, router_path=router_path, router_variant=meta.get("variant"), sampler=smp,
-                       n_action_steps=n_action_steps, action_stats=stats, **gkw, **pkw)
-        desc = f"router {router_path} ({meta.get('variant')})"
-    if prior_file is not None:
+    if prior is not None:
         desc += f"; prior {prior} at strength {prior_strength:g}"
     if gate is not None:
         desc += "; " + gate.describe()
@@ -219,7 +184,7 @@ def train_cmd(
 
     tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
                        precision=precision, noise_draws=noise_draws)
-    with distributed.session():
+    with resumable_exit(), distributed.session():
         manifest, result = train_joint(data, parse_csv(modalities), out_dir, router=router, variant=variant,
                                        expert_loss_weight=expert_loss_weight, size=size, num_subpolicies=subpolicies,
                                        views=views, train_cfg=tcfg, sampler=_sampler(sampler, sampler_steps, eta),

@@ -314,6 +314,33 @@ def run_rollouts(
     return RolloutSummary(task, results, time_limit, spec_strs, seeds), videos
 
 
+def rollout(policy, task: str | None = None, *, episodes: int = 1, seed: int = 1000,
+            perturbations: Sequence[str] = (), workers: int = 1, time_limit_s: float | None = None,
+            device: str = "cpu", health_check: bool = False) -> RolloutSummary:
+    """Evaluate ``policy`` in simulation, as ``consensus rollout`` does: a manifest or expert file path, or a loaded
+    policy. ``task`` defaults to the one the policy was trained on; seeds ``seed..seed+episodes-1`` (refused where
+    they overlap the training data's); ``time_limit_s`` shortens or lengthens the task's episodes. Returns the
+    summary (``.to_dict()`` is the results JSON's content)."""
+    if isinstance(policy, (str, os.PathLike)):
+        from consensus_cli.fileio import check_input
+        from consensus_cli.policy.composed import load_policy
+
+        policy = load_policy(check_input(policy, "policy", "manifest (.json) or expert file (.st)"), device=device)
+    if health_check:
+        from consensus_cli.policy.health import health_from_options
+
+        policy.health = health_from_options(True, None)
+    task = task or getattr(policy, "task", None)
+    if not task:
+        raise ConsensusError("the policy does not say which task it was trained on: pass task=")
+    if time_limit_s is not None and not time_limit_s > 0:
+        raise ConsensusError(f"time_limit_s must be > 0 simulated seconds, got {time_limit_s}")
+    env_kwargs = {} if time_limit_s is None else {"time_limit_s": float(time_limit_s)}
+    summary, _ = run_rollouts(policy, task=task, episodes=episodes, seed=seed, perturbations=perturbations,
+                              workers=workers, env_kwargs=env_kwargs, train_seeds=getattr(policy, "train_seeds", None))
+    return summary
+
+
 def write_video(path, episodes_frames: list[list[np.ndarray]], fps: int = 10) -> None:
     """Write frames (RGB) as an mp4 that browsers play (H.264 where PyAV has it), atomically: the package's one
     video writer, data/interop/video.py."""

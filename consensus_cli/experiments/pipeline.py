@@ -188,22 +188,16 @@ def _compose(out: Path, *, name: str, experts: list[str], weights: list[float] |
              gate_threshold: float = 0.0, gate_closed_width: float = 0.0, gate_dead_camera: bool = False) -> dict:
     from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.policy.composed import SilenceGate
-    from consensus_cli.policy.expert_file import load_expert
-    from consensus_cli.policy.manifest import check_compatible, normalize_weights, write_manifest
+    from consensus_cli.training.compose import compose
 
-    files = [load_expert(out / p) for p in experts]
-    pf = load_expert(out / prior) if prior else None
-    check_compatible(files + ([pf] if pf else []))
-    smp = SamplerConfig(sampler, sampler_steps, eta)
-    path = out / "policies" / f"{name}.json"
-    pkw = dict(prior=pf, prior_strength=prior_strength,
-               gate=SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera))
-    if router is None:
-        values, _ = normalize_weights(weights, len(files))
-        write_manifest(path, files, weights=values, sampler=smp, n_action_steps=n_action_steps, **pkw)
-    else:
-        write_manifest(path, files, router_path=out / router, router_variant=variant, sampler=smp,
-                       n_action_steps=n_action_steps, **pkw)
+    c = compose([out / p for p in experts], out / "policies" / f"{name}.json", weights=weights,
+                router=None if router is None else out / router, sampler=SamplerConfig(sampler, sampler_steps, eta),
+                n_action_steps=n_action_steps, prior=out / prior if prior else None, prior_strength=prior_strength,
+                gate=SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera))
+    if router is not None and None not in (variant, c.router_variant) and c.router_variant != variant:
+        raise ConsensusError(f"compose {name}: the router file {router} is a {c.router_variant} router, the recipe "
+                             f"says {variant}")
+    files = c.experts
     return {"experts": [f.modality for f in files]}
 
 
