@@ -132,3 +132,10 @@ def resolve_precision(name: str | None, device: "torch.device | str", flag: str 
         raise ConsensusError(f"{flag} bf16: {torch.cuda.get_device_name(device)} has no bfloat16 support "
                              f"(Ampere or newer has); use {flag} fp16 or fp32")
     return Precision(text, device.type)
+
+
+def check_device_options(device, precision=None) -> None:
+    """--device (and --precision) checked before any file is read: a missing GPU is one line, at once."""
+    dev = resolve_device(getattr(device, "value", device))
+    if precision is not None:
+        resolve_precision(getattr(precision, "value", precision), dev)

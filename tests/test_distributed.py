@@ -94,7 +94,7 @@ def test_two_processes_train_as_one_and_resume_as_one(ddp_data, tmp_path):
     assert_same_training(tmp_path / "one.st", tmp_path / "two.st")
     # rank 0 alone writes and reports: one 'wrote' line, the expert and its state, no temporary files left
     assert res.stdout.count("wrote ") == 1 and "x 2 processes" in " ".join(res.stdout.split()), res.stdout
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["one.st", "one.st.state", "two.st", "two.st.state"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["one.st", "one.st.loss.png", "one.st.state", "one.st.tb", "two.st", "two.st.loss.png", "two.st.state", "two.st.tb"]
     # --resume under torchrun with more --steps continues as a one-process resume does
     one_process(ddp_data, tmp_path / "one.st", 10, resume=True)
     torchrun(*expert_args(ddp_data, tmp_path / "two.st", 10, "--resume"))

@@ -9,7 +9,7 @@ import typer
 
 from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, JointRouter, Precision, Sampler, Size, Variant, Views,
                                       alias, console, force_option, guarded, next_step, out, parse_csv)
-from consensus_cli.cli.train_cmds import TORCHRUN_HELP, resumable_exit
+from consensus_cli.cli.train_cmds import resumable_exit, torchrun_help
 from consensus_cli.devices import DEVICE_HELP, PRECISION_HELP
 from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import check_input, check_output
@@ -19,7 +19,7 @@ def register(app: typer.Typer) -> None:
     app.command("compose", help="Bind expert files into a manifest with manual weights or a (learned) router.",
                 context_settings=CONTEXT)(guarded(compose_cmd))
     app.command("train", help="Train several modality experts and their router jointly on the composed loss. "
-                + TORCHRUN_HELP, context_settings=CONTEXT)(guarded(train_cmd))
+                + torchrun_help("train"), context_settings=CONTEXT)(guarded(train_cmd))
 
 
 def _sampler(sampler: str, steps: int, eta: float):
@@ -79,6 +79,10 @@ def compose_cmd(
     if (weights is None) == (router is None):
         raise ConsensusError("give exactly one of --weights (e.g. 0.5,0.5 or equal) and --router (learned or a file)")
     check_compose_options(len(experts))  # the number of experts, before any file is read
+    if router == "learned":
+        from consensus_cli.devices import check_device_options
+
+        check_device_options(device, precision)  # the device first: a missing GPU is one line before any file is read
     for e in experts:
         check_input(e, "expert", "expert file (.st)")
     for flag, path in (("--prior", prior), ("--action-stats", action_stats),
@@ -169,6 +173,9 @@ def train_cmd(
     force: bool = force_option("a finished run in the folder (its manifest)"),
 ):
     out_dir = alias(out_dir_old, out_dir)
+    from consensus_cli.devices import check_device_options
+
+    check_device_options(device, precision)  # the device first: a missing GPU is one line before any file is read
     check_input(data, "--data", "dataset (.h5)")
     check_output(out_dir, True, "--out", what="run", folder=True)
     check_output(out_dir / "policy.json", force or resume, "--out", what="manifest",

@@ -16,9 +16,10 @@ from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, Fusion, Precision, 
 from consensus_cli.devices import DEVICE_HELP, PRECISION_HELP
 from consensus_cli.fileio import check_input, check_output
 
-TORCHRUN_HELP = ("Several GPUs or machines: run it under torchrun (data parallel, --batch-size is the global batch), "
-                 "e.g. torchrun --nproc-per-node 4 -m consensus_cli train-expert ...; several machines: add torchrun's "
-                 "--nnodes N --node-rank I --rdzv-endpoint HOST:PORT on each (docs/gpu-and-clusters.md).")
+def torchrun_help(command: str) -> str:
+    return ("Several GPUs or machines: run it under torchrun (data parallel, --batch-size is the global batch), "
+            f"e.g. torchrun --nproc-per-node 4 -m consensus_cli {command} ...; several machines: add torchrun's "
+            "--nnodes N --node-rank I --rdzv-endpoint HOST:PORT on each (docs/gpu-and-clusters.md).")
 
 
 def resume_command(argv: list[str] | None = None) -> str:
@@ -49,7 +50,7 @@ def resumable_exit():
 
 def register(app: typer.Typer) -> None:
     app.command("train-expert", help="Train one modality expert (K diffusion sub-policies) into a .st file. "
-                + TORCHRUN_HELP, context_settings=CONTEXT)(guarded(train_expert_cmd))
+                + torchrun_help("train-expert"), context_settings=CONTEXT)(guarded(train_expert_cmd))
     app.command("inspect", help="Show an expert file, router file, manifest or dataset as a table.",
                 context_settings=CONTEXT)(guarded(inspect_cmd))
 
@@ -88,6 +89,9 @@ def train_expert_cmd(
     from consensus_cli.training import distributed
     from consensus_cli.training.train_expert import train_expert
 
+    from consensus_cli.devices import check_device_options
+
+    check_device_options(device, precision)  # the device first: a missing GPU is one line before any file is read
     out_path = out_path or Path(f"{modality.replace('+', '_')}.st")
     check_input(data, "--data", "dataset (.h5)")
     if action_stats is not None:
