@@ -10,7 +10,6 @@ ROOT = Path(consensus_cli.__file__).parent
 # a package may import the packages of its own layer and the layers below; sim stands beside the policy
 LAYER = {"errors": 0, "fileio": 0, "data": 1, "networks": 1, "diffusion": 1, "devices": 1, "schema": 0, "procs": 0, "sim": 2, "policy": 2,
          "training": 3, "evaluation": 3, "inspect": 3, "experiments": 4, "cli": 5, "__main__": 6}
-KNOWN_CIRCLES = [{"consensus_cli.experiments.pipeline", "consensus_cli.experiments.report"}]  # left to mend
 
 
 def _modules() -> dict[str, Path]:
@@ -72,8 +71,8 @@ def _layer(module: str) -> int:
     return 0 if len(parts) == 1 else LAYER[parts[1]]  # the package root holds the version and the error type
 
 
-def test_no_import_circle_but_the_known_one():
-    assert sorted(map(sorted, _circles(_imports()))) == sorted(map(sorted, KNOWN_CIRCLES))
+def test_no_import_circle():
+    assert _circles(_imports()) == []
 
 
 def test_imports_point_down_the_layers():

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from consensus_cli.cli.app import app
 from consensus_cli.experiments.pipeline import DATA, Ledger, build_steps
-from consensus_cli.experiments.plan import (CostModel, _makespan, estimate_plan, format_seconds, net_of_train,
+from consensus_cli.experiments.plan import (_makespan, estimate_plan, format_seconds,
                                             plan_recipe)
 from consensus_cli.experiments.recipe import load_recipe
 from consensus_cli.policy.checkpoint import TRAIN_STATE_KIND, save_tensors
@@ -75,23 +75,9 @@ def test_estimate_times_each_step_and_schedules_the_stages(tmp_path, workers):
     assert by["compose:equal"].seconds == 0.0
     if workers == 1:  # every stage runs its steps one after another
         assert total == pytest.approx(sum(p.seconds for p in planned))
-    else:  # the three trainings share two workers, timed beside a neighbour training
+    else:  # the three trainings share two workers: the stage's wall time is its makespan, said as such
         assert total < sum(p.seconds for p in planned)
-        assert any("beside 1 other training" in m for m in lines), lines
-
-
-def test_parallel_trainings_are_timed_beside_a_neighbour_that_trains_too(tmp_path):
-    recipe = dataclasses.replace(load_recipe(MINI), workers=2)
-    cost = CostModel(recipe, timed_steps=1)
-    net = net_of_train(recipe.trained("tactile"))
-    alone = cost.train_step(net, 4, 1, 1)
-    with cost.beside(1, net, 4, 1) as neighbours:
-        assert len(neighbours) == 1 and neighbours[0].poll() is None  # training while the timing runs
-        near = cost.train_step(net, 4, 1, 1)
-    assert neighbours[0].poll() is not None  # stopped on leaving
-    assert alone is not near and near.per > 0  # measured again, not the cached timing alone
-    assert cost.train_step(net, 4, 1, 1) is alone
-
+        assert any("share 2 processes" in m for m in lines), lines
 
 
 def test_makespan_of_workers_taking_steps_in_order():

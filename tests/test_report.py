@@ -107,7 +107,7 @@ def test_wall_time_target_sums_the_steps_and_counts_a_parallel_group_once(tmp_pa
     assert e["met"] is None and e["value"] is None and "not run" in e["detail"]
     trainings = [s.id for s in steps if s.kind == "train"]
     assert len(trainings) >= 2
-    ledger = {"steps": {s.id: {"seconds": 10.0} for s in steps}}
+    ledger = {"step_ids": [s.id for s in steps], "steps": {s.id: {"seconds": 10.0} for s in steps}}
     for sid in trainings:  # these ran side by side: their group took 12 s of wall time, not 10 s each
         ledger["steps"][sid].update(group="train x2 @ 12:00:00", group_wall_s=12.0)
     (tmp_path / "steps.json").write_text(json.dumps(ledger))

@@ -514,6 +514,7 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
     steps = build_steps(recipe, show_progress=show_progress and recipe.workers == 1)
     check_only(steps, only)
     ledger = Ledger(out, recipe)
+    ledger.data["step_ids"] = [s.id for s in steps]  # the report's wall time: which steps the recipe has
     outcomes: list[StepOutcome] = []
     t_all = time.perf_counter()
 

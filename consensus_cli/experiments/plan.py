@@ -11,18 +11,16 @@ Estimates are measured here, not looked up: a few optimizer steps of every disti
 gets), env steps of the task with its scripted expert, and the denoising passes of each policy's experts at
 batch 1. A training is its steps times the measured seconds per step; routers cost the forward passes of
 their frozen experts; rollouts, collection and importance are upper bounds, every episode to the time limit
-(policies that succeed end sooner: about half of it on the marker task). Trainings that run side by side
-share caches and the memory bus, so a parallel stage's networks are timed beside neighbour processes that
-train its first network, one per other worker (a rollout's own workers are not: rollouts are upper bounds
-anyway). Other work on the machine slows every timing (the estimate says so when the load is high).
+(policies that succeed end sooner: about half of it on the marker task). Each training is timed alone with
+the threads a worker of its stage gets; trainings that run side by side also share caches and the memory
+bus, so a parallel stage can take somewhat longer than estimated (the estimate says so). Other work on the
+machine slows every timing (the estimate says so when the load is high).
 Parallel stages are scheduled as the runner schedules them (workers take the steps in order), so the total
 counts each group's wall time once.
 """
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
 import math
 import os
 import statistics
@@ -125,24 +123,6 @@ def net_of_train(t: TrainSpec) -> NetSpec:
     return NetSpec(t.modality, t.K, t.size, t.fusion, t.views, tuple(t.state_fields))
 
 
-def busy_worker(spec: str) -> None:
-    """The body of a neighbour process (``python -m consensus_cli.experiments.plan SPEC``): trains a network of
-    the given configuration on one thread until it is stopped, after printing "ready" once it is warm."""
-    import json
-
-    d = json.loads(spec)
-    torch.set_num_threads(1)
-    net = NetSpec(**{**d["net"], "state_fields": tuple(d["net"]["state_fields"])})
-    shapes = {k: tuple(v) for k, v in d["shapes"].items()}
-    expert = build_expert(net, shapes, "the neighbour's shapes")
-    obs, act = random_inputs(expert, shapes, d["batch_size"])
-    step = training_step_fn(expert, obs, act, d["noise_draws"])
-    step()
-    print("ready", flush=True)
-    while True:
-        step()
-
-
 class CostModel:
     """Measured costs on this machine, each configuration timed once (``timed_steps`` after a warm-up)."""
 
@@ -152,7 +132,6 @@ class CostModel:
         self.shapes = _sim_shapes(recipe)
         self._experts: dict[NetSpec, torch.nn.Module] = {}
         self._cache: dict = {}
-        self._neighbours = 0  # processes training beside the timed work (see beside)
 
     def _expert(self, net: NetSpec):
         if net not in self._experts:
@@ -162,44 +141,10 @@ class CostModel:
     def _batch(self, expert, batch_size: int) -> tuple[dict, torch.Tensor]:
         return random_inputs(expert, self.shapes, batch_size)
 
-    @contextlib.contextmanager
-    def beside(self, neighbours: int, net: NetSpec, batch_size: int, noise_draws: int):
-        """Time what runs inside beside ``neighbours`` processes that each train ``net`` on one thread, as the
-        other workers of a parallel stage do: they share the caches and the memory bus with the timed work."""
-        if neighbours < 1:
-            yield []
-            return
-        import json
-
-        spec = json.dumps({"net": dataclasses.asdict(net), "shapes": self.shapes, "batch_size": batch_size,
-                           "noise_draws": noise_draws})
-        env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-        self.log(f"starting {neighbours} neighbour process{'es' if neighbours > 1 else ''} training {net.modality} ...")
-        procs = [subprocess.Popen([sys.executable, "-m", "consensus_cli.experiments.plan", spec], env=env,
-                                  stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-                 for _ in range(neighbours)]
-        try:
-            for pr in procs:
-                if pr.stdout.readline().strip() != "ready":
-                    raise ConsensusError("a neighbour process for --estimate failed to start; run --estimate "
-                                         "again, or with recipe workers = 1")
-            before, self._neighbours = self._neighbours, neighbours
-            try:
-                yield procs
-            finally:
-                self._neighbours = before
-        finally:
-            for pr in procs:
-                pr.kill()
-                pr.wait()
-
     def _timed(self, key: tuple, threads: int, fn: Callable[[], None], what: str = "") -> "Timing":
-        key = (*key, self._neighbours)
         if key not in self._cache:
             if what:
-                near = self._neighbours
-                beside = f" beside {near} other training{'s' if near > 1 else ''}" if near else ""
-                self.log(f"timing {what}{beside} ...")
+                self.log(f"timing {what} ...")
             before = torch.get_num_threads()
             torch.set_num_threads(max(1, threads))
             try:
@@ -395,15 +340,6 @@ def step_seconds(cost: CostModel, recipe: Recipe, step: Step, done_steps: int, t
     return 0.0, False  # compose, report: seconds at most
 
 
-def _workload(recipe: Recipe, step: Step) -> tuple[NetSpec, int, int]:
-    """(network, batch size, noise draws) of a training step: what a neighbour process runs beside the timings."""
-    if step.kind == "train":
-        t = recipe.trained(step.kwargs["name"])
-        return net_of_train(t), t.batch_size, t.noise_draws
-    p = recipe.policy(step.kwargs["name"])
-    return policy_nets(recipe, p)[0], p.batch_size, p.noise_draws
-
-
 def _makespan(durations: Sequence[float], workers: int) -> float:
     """Wall time of jobs taken in order by the first free of `workers` workers."""
     free = [0.0] * max(1, workers)
@@ -440,9 +376,11 @@ def estimate_plan(recipe: Recipe, planned: list[PlannedStep], steps: list[Step],
         parallel = set(stage) <= set(PARALLEL_KINDS) and recipe.workers >= 2 and len(todo) >= 2
         n = min(recipe.workers, len(todo)) if parallel else 1
         threads = max(1, cores // n) if parallel else torch.get_num_threads()
-        with cost.beside(n - 1, *_workload(recipe, todo[0][1])) if n > 1 else contextlib.nullcontext():
-            for ps, s in todo:
-                ps.seconds, ps.upper_bound = step_seconds(cost, recipe, s, ps.done_steps, threads, parallel)
+        for ps, s in todo:
+            ps.seconds, ps.upper_bound = step_seconds(cost, recipe, s, ps.done_steps, threads, parallel)
+        if n > 1:
+            log(f"note: {len(todo)} {'/'.join(stage)} steps share {n} processes; timed one at a time, so side by "
+                "side (sharing caches and the memory bus) they can take longer than estimated")
         secs = [ps.seconds for ps, _ in todo]
         total += _makespan(secs, n) if parallel else sum(secs)
     for ps in planned:
@@ -457,7 +395,3 @@ def format_seconds(s: float | None, upper_bound: bool = False) -> str:
     text = f"{s:.0f} s" if s < 90 else (f"{s / 60:.1f} min" if s < 5400 else f"{s / 3600:.2f} h")
     return text + (" (limit)" if upper_bound else "")
 
-
-
-if __name__ == "__main__":  # a neighbour process of CostModel.beside
-    busy_worker(sys.argv[1])

@@ -214,12 +214,10 @@ def evaluate_target(t: TargetSpec, out: Path, recipe: Recipe | None = None) -> d
     """{'value': measured number or None, 'met': bool or None, 'detail': how it was computed, 'sources': [...]}.
 
     'met' is None when an input was not produced, and also (with 'untestable': True) for a bound on a loss
-    (``at_least <= 0``) against a policy that never succeeded on the shared seeds. A wall-time target needs
-    the recipe (its steps) and is None until every step has run with a known time."""
+    (``at_least <= 0``) against a policy that never succeeded on the shared seeds. A wall-time target is None
+    until every step of the recipe (steps.json lists them) has run with a known time."""
     if t.kind == "wall-time":
-        if recipe is None:
-            raise ValueError("a wall-time target is evaluated against its recipe's steps")
-        wt = wall_time(recipe, _load(out, "steps.json") or {"steps": {}})
+        wt = wall_time(_load(out, "steps.json") or {})
         v = wt["total_s"] / 60
         src = ["steps.json"]
         if wt["not_run"] or wt["adopted"]:
@@ -312,18 +310,19 @@ def _subtasks(r: dict) -> str:
     return ", ".join(f"{k} {v:.2f}" for k, v in st.items()) or "–"
 
 
-def wall_time(recipe: Recipe, ledger: dict) -> dict:
-    """The recipe's measured wall time from its ledger (steps.json): steps that ran in parallel count once,
-    as their group's wall time. {'total_s', 'rows': [(step id, ledger entry or None, note)], 'not_run':
-    ids without an entry, 'adopted': how many steps' times are unknown (adopted from a worker's receipt)}."""
-    from consensus_cli.experiments.pipeline import build_steps
-
+def wall_time(ledger: dict) -> dict:
+    """The recipe's measured wall time from its ledger (steps.json, which lists the recipe's steps as
+    ``step_ids``): steps that ran in parallel count once, as their group's wall time. {'total_s', 'rows': [(step
+    id, ledger entry or None, note)], 'not_run': ids without an entry, 'adopted': how many steps' times are
+    unknown (adopted from a worker's receipt)}."""
+    if "step_ids" not in ledger:  # the recipe never ran here
+        return {"total_s": 0.0, "rows": [], "not_run": ["every step (steps.json records no run)"], "adopted": 0}
     total, groups, adopted, rows, not_run = 0.0, {}, 0, [], []
-    for step in build_steps(recipe):
-        e = ledger.get("steps", {}).get(step.id)
+    for sid in ledger["step_ids"]:
+        e = ledger.get("steps", {}).get(sid)
         note = ""
         if e is None:
-            not_run.append(step.id)
+            not_run.append(sid)
         elif e.get("group"):  # ran in parallel with others: count the group's wall time once
             groups[e["group"]] = float(e["group_wall_s"])
             note = f" (in parallel: {e['group']}, {e['group_wall_s']:.1f} s for the group)"
@@ -332,7 +331,7 @@ def wall_time(recipe: Recipe, ledger: dict) -> dict:
             note = " (adopted from a worker's receipt; not in the total)"
         else:
             total += float(e.get("seconds") or 0.0)
-        rows.append((step.id, e, note))
+        rows.append((sid, e, note))
     return {"total_s": total + sum(groups.values()), "rows": rows, "not_run": not_run, "adopted": adopted}
 
 
@@ -486,7 +485,7 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
               f"{os.environ.get('OMP_NUM_THREADS', 'unset')}, {recipe.workers} training process(es)); "
               "source: [steps.json](steps.json). The report step itself is not counted.", "",
               "| step | wall time (s) | finished |", "|---|---|---|"]
-    wt = wall_time(recipe, ledger)
+    wt = wall_time(ledger)
     for sid, e, note in wt["rows"]:
         lines.append(f"| {sid} | not run | |" if e is None else f"| {sid} | {e.get('seconds', 0):.1f}{note} | {e.get('finished_at', '')} |")
     total = wt["total_s"]
