@@ -1,0 +1,60 @@
+"""The by-hand sequence on a small case gives exactly the bytes it gave before the redesign.
+
+collect (one marker episode, seed 0) -> train-expert tactile and rgb (tiny, 3 steps) -> compose 0.5/0.5, each as
+a user runs it (a fresh process, one thread). The SHA-256 of every output is pinned: a refactoring that changes
+a dataset, an expert or a manifest by one bit fails here. Measured 2026-12-24: the experts and the manifest are
+the bytes that commit 72500ab (before the composition, the loaders and the experiments were redesigned) writes
+from the same dataset; the dataset differs from that commit's only by the robomimic `env_args["type"]` added
+for issue 33. A change that means to change the outputs updates the hashes here and says why in its commit.
+
+Floating-point results depend on the torch build and the CPU's kernels, so the pin holds where it was taken
+(torch 2.13.0, CPU capability AVX512); elsewhere the test still asserts that two runs give the same bytes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+PINNED_ON = ("2.13.0+cpu", "AVX512")
+PINNED = {
+    "demos.h5": "9492199532553863a6e79953ae332a3caefed5a9c52ab80559b65a51de2c393c",
+    "tac.st": "fdc68ba3c2895167294467c373dc1dbaab762b98faeecb624cadcea8ab5a053c",
+    "rgb.st": "b4afc1da78f7a8cbdd4db5aab67e27e12ef9c53ff57b9ed8091f793f055f2858",
+    "policy.json": "6ed6fc68b4b732c7ca3e38829c274f14a3a0c1b2f9ae58ec6fcf76c758062c01",
+}
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+COMMANDS = [
+    ["collect", "--task", "occluded-marker", "-n", "1", "--seed", "0", "-o", "demos.h5"],
+    ["train-expert", "-m", "tactile", "--data", "demos.h5", "-o", "tac.st", "--size", "tiny", "-K", "1",
+     "--steps", "3", "--batch-size", "4", "--quiet"],
+    ["train-expert", "-m", "rgb", "--data", "demos.h5", "-o", "rgb.st", "--size", "tiny", "-K", "1",
+     "--steps", "3", "--batch-size", "4", "--quiet"],
+    ["compose", "rgb.st", "tac.st", "--weights", "0.5,0.5", "-o", "policy.json"],
+]
+
+
+def _sequence(folder: Path) -> dict[str, str]:
+    folder.mkdir()
+    for cmd in COMMANDS:
+        res = subprocess.run([sys.executable, "-m", "consensus_cli", *cmd], cwd=folder, env=ENV,
+                             capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0, (cmd, res.stdout[-1000:], res.stderr[-2000:])
+    return {name: hashlib.sha256((folder / name).read_bytes()).hexdigest() for name in PINNED}
+
+
+def test_the_by_hand_sequence_writes_the_pinned_bytes(tmp_path):
+    first = _sequence(tmp_path / "a")
+    here = (torch.__version__, torch.backends.cpu.get_cpu_capability())
+    if here == PINNED_ON:
+        assert first == PINNED, "outputs changed: if that is intended, update PINNED and say why in the commit"
+    else:
+        assert _sequence(tmp_path / "b") == first, "the same seeds must give the same bytes"
+        pytest.skip(f"hashes pinned on torch {PINNED_ON[0]} / {PINNED_ON[1]}, this is {here[0]} / {here[1]}: "
+                    "checked run-to-run identity only")
