@@ -259,3 +259,36 @@ def test_modality_unnormalize_inverts_normalize(name, raw):
     back = mod.unnormalize(mod.normalize(x, norm), norm)
     assert back.shape == x.shape
     np.testing.assert_allclose(back.numpy(), raw.astype(np.float32), atol=1e-4)
+
+
+@pytest.mark.parametrize("K, views, want", [(1, "modality", ["fine"]), (2, "modality", ["coarse", "fine"]),
+                                            (2, "init", ["fine", "fine"]), (3, "modality", ["coarse", "fine", "coarse"])])
+def test_one_sub_policy_and_views_init_read_the_full_resolution_pad(K, views, want):
+    """A view that is the whole input: the fusion baselines (K = 1) and the public code's init mode see the full
+    12x32 pad, not its 4x4 pooling; K >= 2 with per-modality views keeps coarse and fine."""
+    from consensus_cli.policy.config import ExpertConfig
+    from consensus_cli.policy.expert import SubPolicy
+
+    cfg = ExpertConfig.with_size("tiny", modality="tactile", obs_keys=["tactile_left"], num_subpolicies=K, views=views)
+    shapes = {"tactile_left": (12, 32), "robot_state": (16,)}
+    got = [SubPolicy(cfg, shapes, j).views["tactile_left"] for j in range(K)]
+    assert got == want
+    assert [SubPolicy(cfg, shapes, j).encoders["tactile_left"].pool for j in range(K)] == \
+        [4 if v == "coarse" else 1 for v in want]
+
+
+def test_expert_files_without_a_view_rule_rebuild_the_views_they_were_trained_with(tmp_path):
+    """Files written before the rule changed have no view_rule: read as rule 1, their K = 1 tactile expert keeps
+    the pooled pad it was trained on."""
+    from consensus_cli.policy.config import ExpertConfig
+
+    d = ExpertConfig.with_size("tiny", modality="tactile", obs_keys=["tactile_left"], num_subpolicies=1).to_dict()
+    assert d["view_rule"] == 2
+    old = {k: v for k, v in d.items() if k != "view_rule"}
+    cfg = ExpertConfig.from_dict(old)
+    assert cfg.view_rule == 1
+    from consensus_cli.policy.expert import SubPolicy
+
+    assert SubPolicy(cfg, {"tactile_left": (12, 32), "robot_state": (16,)}, 0).views["tactile_left"] == "coarse"
+    with pytest.raises(Exception, match="view_rule"):
+        ExpertConfig(view_rule=3)

@@ -2,10 +2,14 @@
 
 collect (one marker episode, seed 0) -> train-expert tactile and rgb (tiny, 3 steps) -> compose 0.5/0.5, each as
 a user runs it (a fresh process, one thread). The SHA-256 of every output is pinned: a refactoring that changes
-a dataset, an expert or a manifest by one bit fails here. Measured 2026-12-24: the experts and the manifest are
-the bytes that commit 72500ab (before the composition, the loaders and the experiments were redesigned) writes
-from the same dataset; the dataset differs from that commit's only by the robomimic `env_args["type"]` added
-for issue 33. A change that means to change the outputs updates the hashes here and says why in its commit.
+a dataset, an expert or a manifest by one bit fails here. A change that means to change the outputs updates the
+hashes here and says why in its commit. History of the pin (2026-12-24):
+- first pinned: the experts and the manifest were the bytes that commit 72500ab (before the composition, the
+  loaders and the experiments were redesigned) writes from the same dataset; the dataset differed from that
+  commit's only by the robomimic `env_args["type"]` added for issue 33;
+- then the view rule (a K = 1 expert reads the full-resolution pad, issue 31): tac.st has other weights (its
+  encoder sees the 12x32 pad, not the 3x8 pooling), rgb.st the same tensors and one more config field
+  (view_rule), so the manifest's hashes changed too; demos.h5 unchanged.
 
 Floating-point results depend on the torch build and the CPU's kernels, so the pin holds where it was taken
 (torch 2.13.0, CPU capability AVX512); elsewhere the test still asserts that two runs give the same bytes.
@@ -25,9 +29,9 @@ import torch
 PINNED_ON = ("2.13.0+cpu", "AVX512")
 PINNED = {
     "demos.h5": "9492199532553863a6e79953ae332a3caefed5a9c52ab80559b65a51de2c393c",
-    "tac.st": "fdc68ba3c2895167294467c373dc1dbaab762b98faeecb624cadcea8ab5a053c",
-    "rgb.st": "b4afc1da78f7a8cbdd4db5aab67e27e12ef9c53ff57b9ed8091f793f055f2858",
-    "policy.json": "6ed6fc68b4b732c7ca3e38829c274f14a3a0c1b2f9ae58ec6fcf76c758062c01",
+    "tac.st": "b0945d4166d8cce4210f5e953aba7aeb85a0a835a950b668c16887a3a348e69f",
+    "rgb.st": "4a4ec88105c5bec3a59354426f5acccfdaf7e0683f7d744e47dce46954395b21",
+    "policy.json": "9ebe4754adddc8392fa49460776f104e5d7100ea3d2999a9b2c24923a4de4787",
 }
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 COMMANDS = [

@@ -59,12 +59,19 @@ class ExpertConfig:
     feature_hidden: tuple[int, ...] = (128,)
     crop_ratio: float = 0.9  # random crop in training, centre crop at evaluation
     local_radius: float = 0.12  # point cloud 'local' view: points within this distance (m) of the gripper
+    # Which view a sub-policy sees (Modality.view). 2: one sub-policy (K = 1) and views "init" see the whole
+    # input (the full 12x32 pad, the whole frame, every point), as the public code's experts do. 1: the rule of
+    # files written before 2026-12-24, where they saw the first view (for tactile the 4x4-pooled pad); a file
+    # without the field is read as 1, so old experts rebuild the networks they were trained as.
+    view_rule: int = 2
 
     def __post_init__(self):
         if self.fusion not in FUSIONS:
             raise ConsensusError(f"unknown fusion '{self.fusion}': choose one of {', '.join(FUSIONS)}")
         if self.views not in VIEWS:
             raise ConsensusError(f"unknown views '{self.views}': choose one of {', '.join(VIEWS)}")
+        if self.view_rule not in (1, 2):
+            raise ConsensusError(f"unknown view_rule {self.view_rule}: 2 (or 1, for files written before 2026-12-24)")
         if self.num_subpolicies < 1:
             raise ConsensusError(f"an expert needs K >= 1 sub-policies, got {self.num_subpolicies}")
         if "+" in self.modality and self.fusion == "none":
@@ -106,7 +113,7 @@ class ExpertConfig:
         unknown = set(d) - known
         if unknown:
             raise ConsensusError(f"expert config has unknown fields {sorted(unknown)}: the file comes from a newer consensus")
-        return cls(**d)
+        return cls(**{"view_rule": 1, **d})  # a config without view_rule comes from an older file
 
 
 # --- the schema of a config in a file ----------------------------------------------------------------
@@ -155,9 +162,11 @@ _CONFIG_FIELDS = {
     "image_widths": _widths(MAX_ENCODER_WIDTH), "tactile_widths": _widths(MAX_ENCODER_WIDTH),
     "num_keypoints": Int(1, 256), "point_hidden": _widths(MAX_WIDTH), "feature_hidden": _widths(MAX_WIDTH, 0),
     "crop_ratio": Float(0.0, 1.0, lo_open=True), "local_radius": Float(0.0, 10.0, lo_open=True),
+    "view_rule": Int(1, 2),
 }
 # unknown keys refused: a field this consensus does not know may change the network it would rebuild
-CONFIG_SCHEMA = Obj(_CONFIG_FIELDS, required=tuple(_CONFIG_FIELDS), unknown="refuse", checks=(_config_rules,))
+CONFIG_SCHEMA = Obj(_CONFIG_FIELDS, required=tuple(k for k in _CONFIG_FIELDS if k != "view_rule"), unknown="refuse",
+                    checks=(_config_rules,))
 assert set(_CONFIG_FIELDS) == {f.name for f in dataclasses.fields(ExpertConfig)}  # one field list, one schema
 
 # the noise schedule (diffusion.NoiseSchedule): every expert file and training state carries it

@@ -37,7 +37,7 @@ class SubPolicy(nn.Module):
         self.encoders = nn.ModuleDict()
         for key in self.keys:
             mod = get_modality(modality_of_key(key))
-            self.views[key] = mod.view(j, cfg.views)
+            self.views[key] = mod.view(j, cfg.views, cfg.num_subpolicies, cfg.view_rule)
             self.encoders[key] = mod.build_encoder(tuple(obs_shapes[key]), self.views[key], cfg)
         state_index = cfg.state_index(obs_shapes[ROBOT_STATE_KEY][-1])
         self.register_buffer("state_index", torch.tensor(state_index, dtype=torch.long), persistent=False)

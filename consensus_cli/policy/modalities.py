@@ -5,8 +5,9 @@ Adding a modality is one class here plus ``@register_modality``; nothing else ch
 
 Views (the paper's figure): rgb context (whole frame) vs local (a centre crop at full resolution),
 tactile coarse (4x4-pooled pad) vs fine (full 12x32), point cloud global vs local (points near the
-gripper). With ``views = "init"`` every sub-policy sees the first view and they differ only by
-initialisation, as in the paper's public code.
+gripper). With ``views = "init"`` every sub-policy sees the whole input (the whole frame, the full pad, every
+point) and they differ only by initialisation, as in the paper's public code; so does the one sub-policy of a
+K = 1 expert, and so the fusion baselines read the full-resolution pad.
 """
 
 from __future__ import annotations
@@ -60,9 +61,18 @@ class Modality:
     def select_keys(self, available: Sequence[str]) -> list[str]:
         return sorted(k for k in available if self.owns(k))
 
-    def view(self, j: int, views: str) -> str:
-        """The view sub-policy j sees."""
-        return self.views[0] if views == "init" else self.views[j % len(self.views)]
+    def view(self, j: int, views: str, num_subpolicies: int = 2, rule: int = 2) -> str:
+        """The view sub-policy j of K = ``num_subpolicies`` sees: its own (``views`` "modality", K >= 2), or the
+        whole input (``whole``) when every sub-policy sees the same (``views`` "init", or K = 1). ``rule`` 1 is
+        the rule of older expert files: the first view in both of those cases."""
+        if views == "init" or num_subpolicies == 1:
+            return self.views[0] if rule == 1 else self.whole
+        return self.views[j % len(self.views)]
+
+    @property
+    def whole(self) -> str:
+        """The view that is the whole input (the first, unless a subclass says otherwise)."""
+        return self.views[0]
 
     def normalize(self, x: Tensor, norm: MinMaxNormalizer | None) -> Tensor:
         """Raw batch (B, n_obs, ...) -> the normalized float input the encoders read."""
@@ -130,6 +140,7 @@ class _TactileView(nn.Module):
 class Tactile(Modality):
     name = "tactile"
     views = ("coarse", "fine")
+    whole = "fine"  # the full-resolution pad; coarse is its 4x4 pooling
     senses_grasp = True
 
     def normalize(self, x, norm):
