@@ -14,6 +14,7 @@ import typer
 from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, Fusion, Precision, Size, Views, console, force_option,
                                       guarded, next_step, out, parse_csv)
 from consensus_cli.devices import DEVICE_HELP, PRECISION_HELP
+from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import check_input, check_output
 
 def torchrun_help(command: str) -> str:
@@ -30,6 +31,21 @@ def resume_command(argv: list[str] | None = None) -> str:
         args.append("--resume")
     prog = "consensus" if int(os.environ.get("WORLD_SIZE", "1") or 1) <= 1 else "torchrun <the same torchrun options> -m consensus_cli"
     return f"{prog} {shlex.join(args)}"
+
+
+def parse_match_params(text: str) -> int:
+    """--match-params: a parameter count, or expert files whose parameters it sums."""
+    text = text.strip()
+    if text.replace("_", "").replace(",", "").isdigit():  # 7157936, 7_157_936 or 7,157,936
+        return int(text.replace("_", "").replace(",", ""))
+    files = parse_csv(text)
+    if not files:
+        raise ConsensusError("--match-params is empty: give a parameter count or expert files, e.g. rgb.st,tac.st")
+    for f in files:
+        check_input(Path(f), "--match-params", "expert file (.st) or a parameter count")
+    from consensus_cli.training.train_expert import file_parameters
+
+    return file_parameters(files)
 
 
 @contextlib.contextmanager
@@ -83,6 +99,11 @@ def train_expert_cmd(
     resume: bool = typer.Option(False, "--resume", help="Continue from <out>.state (saved during training), also under "
                                 "torchrun; replaces --out."),
     action_stats: Optional[Path] = typer.Option(None, "--action-stats", help="Dataset or expert whose action normalization to use (to compose experts trained on different data)."),
+    match_params: Optional[str] = typer.Option(None, "--match-params", metavar="N|FILES",
+                                               help="Scale every width so the expert has N parameters, or as many as "
+                                                    "these expert files together (comma-separated, e.g. the "
+                                                    "composition's rgb.st,tac.st), within 10%: a parameter-matched "
+                                                    "baseline."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
     force: bool = force_option("the expert file"),
 ):
@@ -103,12 +124,14 @@ def train_expert_cmd(
 
     tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
                        precision=precision, noise_draws=noise_draws)
+    parameters = None if match_params is None else parse_match_params(match_params)
     with resumable_exit(), distributed.session():
         expert, result = train_expert(data, modality, out_path, size=size, num_subpolicies=subpolicies, views=views,
                                       fusion=fusion, obs_keys=parse_csv(obs_keys) or None,
                                       state_fields=parse_csv(state_fields) or None, train_cfg=tcfg,
                                       camera_dropout=camera_dropout, tactile_noise=tactile_noise,
-                                      action_stats=action_stats, resume=resume, console=console, show_progress=not quiet)
+                                      action_stats=action_stats, resume=resume, console=console, show_progress=not quiet,
+                                      parameters=parameters)
         world = distributed.current_world()
     if not world.is_main:
         return  # rank 0 wrote the file and reports it
@@ -116,7 +139,8 @@ def train_expert_cmd(
     val = "-" if result.val_loss is None else f"{result.val_loss:.4f}"
     out.print(f"wrote {out_path}: {modality} expert, K={len(expert.subpolicies)}, {count_parameters(expert):,} parameters, "
               f"{result.steps} steps, train loss {result.train_loss:.4f}, val loss {val}, {result.samples_per_s:.0f} samples/s"
-              f" on {tcfg.device}" + (f" x {world.size} processes" if world.distributed else "")
+              + ("" if parameters is None else f" (matched to {parameters:,})")
+              + f" on {tcfg.device}" + (f" x {world.size} processes" if world.distributed else "")
               + ("" if tcfg.precision == "fp32" else f" ({tcfg.precision})"))
     state = Path(str(out_path) + ".state")
     if state.is_file():

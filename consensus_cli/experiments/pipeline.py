@@ -97,18 +97,24 @@ def _train_cfg(steps: int, batch_size: int, lr: float, seed: int, noise_draws: i
 def _train(out: Path, *, name: str, modality: str, steps: int, K: int, size: str, batch_size: int, lr: float,
            fusion: str, views: str, seed: int, state_fields: list[str] | None = None, noise_draws: int = 1,
            camera_dropout: float = 0.0, tactile_noise: float = 0.0, show_progress: bool = False,
-           resume_key: str = "", device: str = "auto") -> dict:
-    from consensus_cli.training.train_expert import train_expert
+           resume_key: str = "", device: str = "auto", match_params: list[str] | None = None,
+           match_specs: list[dict] | None = None) -> dict:
+    from consensus_cli.training.train_expert import expert_parameters, train_expert
 
+    parameters = None  # a matched baseline: the parameters of the named entries, counted from the data's shapes
+    if match_specs:
+        parameters = sum(expert_parameters(out / DATA, m["modality"], m["size"], m["K"], m["views"], m["fusion"],
+                                           m["state_fields"]) for m in match_specs)
     path = out / "experts" / f"{name}.st"
     state = training_state(out, "train", name)
     resume = _resumable(state, resume_key)
     _, res = train_expert(out / DATA, modality, path, size=size, num_subpolicies=K, views=views, fusion=fusion,
                           state_fields=state_fields, train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws, device),
                           camera_dropout=camera_dropout, tactile_noise=tactile_noise, show_progress=show_progress,
-                          resume=resume)
+                          resume=resume, parameters=parameters)
     _finished(state)
-    return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss, "resumed": resume}
+    return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss, "resumed": resume,
+            **({} if parameters is None else {"matched_parameters": parameters})}
 
 
 def training_state(out: Path, kind: str, name: str) -> Path:
@@ -274,7 +280,7 @@ def _policy_files(p: PolicySpec) -> tuple[list[str], str | None]:
 
 # Options added after run folders existed, with their defaults: a section carries one only when it is set,
 # so those run folders stay up to date.
-LATER_OPTIONS = {"state_fields": [], "noise_draws": 1, "gate_silent": False, "gate_threshold": 0.0,
+LATER_OPTIONS = {"match_params": [], "state_fields": [], "noise_draws": 1, "gate_silent": False, "gate_threshold": 0.0,
                  "gate_closed_width": 0.0, "gate_dead_camera": False, "camera_dropout": 0.0, "tactile_noise": 0.0}
 
 
@@ -295,8 +301,13 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
                                      perturb_fraction=c.perturb_fraction)))
     for t in recipe.train:
         sec = _unless_default(dataclasses.asdict(t))
+        matched = [dataclasses.asdict(recipe.trained(n)) for n in t.match_params]
+        if matched:  # the matched entries' networks are part of what this one trains
+            sec["match_specs"] = [{k: m[k] for k in ("modality", "size", "K", "views", "fusion", "state_fields")}
+                                  for m in matched]
         steps.append(Step(f"train:{t.name}", "train", sec, [DATA], [f"experts/{t.name}.st"], _train,
-                          dict(**dataclasses.asdict(t), show_progress=show_progress, device=recipe.device)))
+                          dict(**dataclasses.asdict(t), show_progress=show_progress, device=recipe.device,
+                               match_specs=sec.get("match_specs"))))
     ev = recipe.evaluate
     sampler = dict(sampler=ev.sampler, sampler_steps=ev.sampler_steps)
     if ev.sampler == "ddim" and ev.eta > 0:  # only when set, so run folders from before eta existed stay up to date

@@ -10,7 +10,8 @@ train, how to compose them into named policies, and how to evaluate them.
     [collect]       episodes, seed, workers, valid_fraction, env = {...},
                     perturb = ["snatch"], perturb_fraction (recovery demonstrations, an extension)
     [[train]]       name, modality, K, size, steps, batch_size, lr, fusion, views, seed, state_fields,
-                    noise_draws, camera_dropout, tactile_noise
+                    noise_draws, camera_dropout, tactile_noise, match_params = ["rgb", "tactile"] (widths
+                    scaled to those entries' parameters together: a parameter-matched baseline)
     [[policy]]      name, kind = "expert" | "manual" | "router" | "joint", ... (joint: noise_draws, state_fields;
                     router, joint: camera_dropout, tactile_noise)
     [evaluate]      episodes, seed, workers, sampler, sampler_steps, eta, n_action_steps, policies, env
@@ -99,6 +100,7 @@ class TrainSpec:
     noise_draws: int = 1  # (noise, k) draws per window in each step
     camera_dropout: float = 0.0  # probability that a training window loses one camera (rgb modalities)
     tactile_noise: float = 0.0  # highest level of the Gaussian noise on a training window's tactile pads (extension)
+    match_params: list[str] = field(default_factory=list)  # [[train]] names: widths scaled to their parameters' sum
 
 
 @dataclass
@@ -441,6 +443,10 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         _check(t.tactile_noise == 0 or "tactile" in split_modality_spec(t.modality)[0].split("+"), f"{w}.tactile_noise",
                f"adds noise to tactile pads, but modality {t.modality!r} reads none")
         _check_state_fields(t.state_fields, f"{w}.state_fields")
+        names = [u.name for u in train]
+        for n in t.match_params:
+            _check(n in names and n != t.name, f"{w}.match_params",
+                   f"names [[train]] entries other than this one, got {n!r} (entries: {', '.join(names)})")
         joined = "+" in t.modality
         _check(joined == (t.fusion != "none"), f"{w}.fusion",
                "must be concat or moe exactly when modality joins several with '+'" +

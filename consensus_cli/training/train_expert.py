@@ -138,14 +138,93 @@ def sharded_expert_loss(model: ModalityExpert, obs: dict, actions: torch.Tensor,
     return per.sum(), per.detach()
 
 
+def expert_config(modality: str, keys: Sequence[str], size: str = "small", num_subpolicies: int = 2,
+                  views: str = "modality", fusion: str = "none", state_fields: Sequence[str] | None = None) -> ExpertConfig:
+    """The network train_expert builds for these options (a fusion baseline is one policy unless K is given)."""
+    k = 1 if fusion != "none" and num_subpolicies == 2 else num_subpolicies
+    return ExpertConfig.with_size(size, modality=modality, obs_keys=list(keys), num_subpolicies=k, views=views,
+                                  fusion=fusion, state_fields=tuple(state_fields or ()))
+
+
+def expert_parameters(data: str | os.PathLike, modality: str, size: str = "small", num_subpolicies: int = 2,
+                      views: str = "modality", fusion: str = "none", state_fields: Sequence[str] | None = None) -> int:
+    """Parameters of the expert train_expert would train on ``data`` with these options (nothing is trained)."""
+    with DemoDataset(data) as ds:
+        keys = select_obs_keys(modality, ds.obs_keys, str(data))
+        shapes, stats = dict(ds.obs_shapes), dict(ds.stats)
+    cfg = expert_config(modality, keys, size, num_subpolicies, views, fusion, state_fields)
+    return count_expert_parameters(cfg, shapes, stats)
+
+
+MATCH_TOLERANCE = 0.10  # a matched baseline's parameters within 10% of its target
+
+
+def scale_widths(cfg: ExpertConfig, factor: float) -> ExpertConfig:
+    """``cfg`` with every width (U-Net levels, image and tactile trunks, point and feature MLPs) times ``factor``,
+    rounded to a multiple of the GroupNorm groups (at least one group's worth)."""
+    import dataclasses
+
+    g = max(1, cfg.n_groups)
+
+    def scaled(widths):
+        return tuple(max(g, int(round(w * factor / g)) * g) if w else w for w in widths)
+
+    return dataclasses.replace(cfg, down_dims=scaled(cfg.down_dims), image_widths=scaled(cfg.image_widths),
+                               tactile_widths=scaled(cfg.tactile_widths), point_hidden=scaled(cfg.point_hidden),
+                               feature_hidden=scaled(cfg.feature_hidden))
+
+
+def count_expert_parameters(cfg: ExpertConfig, obs_shapes: dict, stats: dict) -> int:
+    with torch.device("meta"):  # shapes only: no memory, no initialisation
+        expert = ModalityExpert(cfg, obs_shapes, stats, NoiseSchedule())
+    return int(sum(p.numel() for p in expert.parameters()))
+
+
+def match_parameters(cfg: ExpertConfig, obs_shapes: dict, stats: dict, target: int) -> ExpertConfig:
+    """The width-scaled ``cfg`` whose expert has the parameter count closest to ``target`` (a bisection on the
+    width factor; parameters grow about as its square), refused in one line when none is within 10%."""
+    if target < 1:
+        raise ConsensusError(f"--match-params: the target must be >= 1 parameters, got {target}")
+    count = lambda f: count_expert_parameters(scale_widths(cfg, f), obs_shapes, stats)
+    lo, hi = 1 / 64, 64.0
+    best = (abs(count(1.0) - target), 1.0)
+    for _ in range(40):
+        mid = (lo * hi) ** 0.5
+        n = count(mid)
+        best = min(best, (abs(n - target), mid))
+        if n == target:
+            break
+        lo, hi = (mid, hi) if n < target else (lo, mid)
+        if hi / lo < 1.0005:
+            break
+    factor = best[1]
+    n = count(factor)
+    if abs(n - target) > MATCH_TOLERANCE * target:
+        raise ConsensusError(f"--match-params: no width scaling of this {cfg.modality} network comes within "
+                             f"{MATCH_TOLERANCE:.0%} of {target:,} parameters (closest {n:,}); choose another --size")
+    return scale_widths(cfg, factor)
+
+
+def file_parameters(paths: Sequence[str | os.PathLike]) -> int:
+    """Parameters of the experts in these files (a composition's experts; its router adds well under 1%)."""
+    from consensus_cli.networks import count_parameters
+    from consensus_cli.policy.expert_file import load_expert
+
+    return int(sum(count_parameters(load_expert(p).expert) for p in paths))
+
+
 def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike, *, cfg: ExpertConfig | None = None,
                  size: str = "small", num_subpolicies: int = 2, views: str = "modality", fusion: str = "none",
                  obs_keys: Sequence[str] | None = None, state_fields: Sequence[str] | None = None,
                  train_cfg: TrainConfig | None = None, camera_dropout: float = 0.0, tactile_noise: float = 0.0,
                  action_stats: str | os.PathLike | None = None, resume: bool = False,
                  schedule: NoiseSchedule | None = None, console: Console | None = None,
-                 show_progress: bool = True) -> tuple[ModalityExpert, TrainResult]:
+                 show_progress: bool = True, parameters: int | None = None) -> tuple[ModalityExpert, TrainResult]:
     """Train one expert on `data` and write it to `out` (atomically). Returns the EMA expert.
+
+    ``parameters``: scale the network's widths (U-Net and encoders alike) so that the expert has this many
+    parameters, within 10% (:func:`match_parameters`): a baseline with the parameter count of the composition it
+    is compared with (e.g. :func:`file_parameters` of its expert files).
 
     ``camera_dropout``: the probability that a training window loses one of its cameras; ``tactile_noise``: the
     highest level of the Gaussian noise added to the tactile pads of a training window (both data/augment.py).
@@ -160,9 +239,7 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
         keys = select_obs_keys(modality, ds.obs_keys, str(data), obs_keys)
     cameras, pads = augmented_keys(keys, camera_dropout, tactile_noise)
     if cfg is None:
-        k = 1 if fusion != "none" and num_subpolicies == 2 else num_subpolicies  # baselines: one policy
-        cfg = ExpertConfig.with_size(size, modality=modality, obs_keys=keys, num_subpolicies=k, views=views, fusion=fusion,
-                                     state_fields=tuple(state_fields or ()))
+        cfg = expert_config(modality, keys, size, num_subpolicies, views, fusion, state_fields)
     else:
         cfg.obs_keys = keys
     splits = load_splits(data, keys, cfg)
@@ -170,6 +247,9 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
     if action_stats is not None:
         stats = {**stats, "actions": read_action_stats(action_stats)}
         splits.provenance["action_stats_from"] = Path(action_stats).name
+    if parameters is not None:
+        cfg = match_parameters(cfg, splits.obs_shapes, stats, int(parameters))
+        splits.provenance["matched_parameters"] = int(parameters)
     expert = seeded_init(train_cfg.seed, lambda: ModalityExpert(cfg, splits.obs_shapes, stats, schedule or NoiseSchedule()))
     loss_fn = functools.partial(expert_loss, draws=train_cfg.noise_draws, camera_dropout=camera_dropout, cameras=cameras,
                                 tactile_noise=tactile_noise, pads=pads)
