@@ -79,6 +79,9 @@ def test_the_cli_choices_are_the_library_lists():
     assert args(common.Size) == tuple(NETWORK_SIZES) and args(common.Precision) == PRECISIONS
     assert args(common.Sampler) == SAMPLERS and args(common.Views) == VIEWS and args(common.Fusion) == FUSIONS
     assert args(common.Variant) == ROUTER_VARIANTS
+    from consensus_cli.training.train_composed import ROUTER_WINDOWS
+
+    assert args(common.RouterWindows) == ROUTER_WINDOWS
 
 
 def test_the_same_flags_everywhere():

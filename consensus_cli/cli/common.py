@@ -27,6 +27,7 @@ Fusion = Literal["none", "concat", "moe"]  # policy.config.FUSIONS
 Variant = Literal["modality", "subpolicy", "timestep"]  # policy.router.ROUTER_VARIANTS
 Split = Literal["valid", "train"]
 JointRouter = Literal["learned", "equal"]
+RouterWindows = Literal["router", "all"]  # training.train_composed.ROUTER_WINDOWS
 TASK_NAMES = ", ".join(TASK_CHOICES)
 
 

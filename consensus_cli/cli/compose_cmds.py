@@ -7,7 +7,7 @@ from typing import List, Optional
 
 import typer
 
-from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, JointRouter, Precision, Sampler, Size, Variant, Views,
+from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, JointRouter, Precision, RouterWindows, Sampler, Size, Variant, Views,
                                       alias, console, force_option, guarded, next_step, out, parse_csv)
 from consensus_cli.cli.train_cmds import resumable_exit, torchrun_help
 from consensus_cli.devices import DEVICE_HELP, PRECISION_HELP
@@ -63,6 +63,10 @@ def compose_cmd(
                                          "camera at this rate, as train-expert --camera-dropout. Extension."),
     tactile_noise: float = typer.Option(0.0, "--tactile-noise", help="--router learned: training windows' pads get "
                                         "noise up to this level, as train-expert --tactile-noise. Extension."),
+    router_windows: RouterWindows = typer.Option("router", "--router-windows",
+                                                 help="--router learned: 'router' fits on the demos the dataset holds "
+                                                      "out from the experts (collect --router-fraction) where it has "
+                                                      "them, else on every training demo; 'all': every training demo."),
     steps: int = typer.Option(300, help="Router training steps (--router learned)."),
     batch_size: int = typer.Option(32, "--batch-size", help="Router training windows per step (--router learned)."),
     lr: float = typer.Option(1e-3, help="Router learning rate."),
@@ -106,7 +110,8 @@ def compose_cmd(
     c = compose(experts, out_path, weights=weights, router=router, data=data, variant=getattr(variant, "value", variant),
                 sampler=_sampler(sampler, sampler_steps, eta), n_action_steps=n_action_steps,
                 action_stats=action_stats, prior=prior, prior_strength=prior_strength, gate=gate, train_cfg=tcfg,
-                camera_dropout=camera_dropout, tactile_noise=tactile_noise, console=console,
+                camera_dropout=camera_dropout, tactile_noise=tactile_noise,
+                router_windows=getattr(router_windows, "value", router_windows), console=console,
                 show_progress=not quiet)
     for note in c.notes:
         out.print(f"[yellow]note:[/yellow] {note}")

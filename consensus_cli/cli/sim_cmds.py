@@ -31,6 +31,10 @@ def collect(
                                                      "perturbation, as rollout's -p (e.g. snatch); repeatable"),
     perturb_fraction: float = typer.Option(0.25, "--perturb-fraction",
                                            help="fraction of the seeds run under --perturb (chosen by seed)"),
+    router_fraction: float = typer.Option(0.0, "--router-fraction",
+                                          help="fraction of the training demos held out from the experts "
+                                               "(mask/train_router), for a learned router to fit on windows its "
+                                               "experts never trained on; 0: none"),
     force: bool = force_option("the dataset"),
 ) -> None:
     """Run the scripted expert and write its successful episodes as a dataset."""
@@ -45,6 +49,9 @@ def collect(
 
     name = canonical_task(task)
     check_output(out, force, "--out", what="dataset (.h5)")
+    for flag, value in (("--valid-fraction", valid_fraction), ("--router-fraction", router_fraction)):
+        if not 0.0 <= value < 1.0:  # before the collection, not after it
+            raise ConsensusError(f"{flag} must be in [0, 1), got {value}")
     workers = cap_workers(workers, episodes, what="episodes to collect")  # before the progress bar
     console = Console(stderr=True)
     with Progress(TextColumn("collect"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[note]}"),
@@ -58,7 +65,8 @@ def collect(
 
         res = collect_demos(name, episodes, seed, workers=workers, progress=tick, perturbations=perturb,
                             perturb_fraction=perturb_fraction)
-    write_dataset(out, res.episodes, task=name, env_args=res.env_args, valid_fraction=valid_fraction, seed=seed)
+    write_dataset(out, res.episodes, task=name, env_args=res.env_args, valid_fraction=valid_fraction, seed=seed,
+                  router_fraction=router_fraction)
     steps = sum(len(e) for e in res.episodes)
     times = [e.attrs["completion_time_s"] for e in res.episodes]
     typer.echo(

@@ -8,6 +8,8 @@
         obs/<key> (T, ...)    images uint8 channel-last, everything else float32
         states/<key> (T, ...) privileged simulator state (analysis only, never a policy input)
     mask/train, mask/valid    demo names
+    mask/train_router         optional: training demos held out from the experts, for fitting a router on
+                              windows its frozen experts never trained on (collect --router-fraction)
     stats/<key>/{min,max,mean,std}   normalization stats of actions and non-image observations
 
 Reading checks the file once per load, with one vectorised numpy pass per array (never per sample), and
@@ -130,16 +132,32 @@ def write_dataset(
     env_args: dict,
     valid_fraction: float = 0.1,
     seed: int = 0,
+    router_fraction: float = 0.0,
 ) -> None:
-    """Write episodes as one HDF5 file (atomically), with the train/valid split and normalization stats."""
+    """Write episodes as one HDF5 file (atomically), with the train/valid split and normalization stats.
+
+    ``router_fraction`` > 0 also writes mask/train_router: that fraction of the training demos (at least one,
+    and at least one left to the experts), drawn with ``seed`` after the validation demos, which expert
+    training leaves out and a learned router fits on."""
     _validate_episodes(episodes)
     if not 0.0 <= valid_fraction < 1.0:
         raise ConsensusError(f"valid_fraction must be in [0, 1), got {valid_fraction}")
+    if not 0.0 <= router_fraction < 1.0:
+        raise ConsensusError(f"router_fraction must be in [0, 1), got {router_fraction}")
     names = [f"demo_{i}" for i in range(len(episodes))]
     rng = np.random.default_rng(seed)
     n_valid = int(round(valid_fraction * len(names))) if len(names) > 1 else 0
     n_valid = min(max(n_valid, 1 if valid_fraction > 0 and len(names) > 1 else 0), len(names) - 1)
-    valid = set(rng.permutation(len(names))[:n_valid].tolist())
+    order = rng.permutation(len(names))
+    valid = set(order[:n_valid].tolist())
+    router: set[int] = set()
+    if router_fraction > 0:  # drawn from what is left after the validation demos (the same valid split as without)
+        rest = order[n_valid:].tolist()
+        if len(rest) < 2:
+            raise ConsensusError(f"router_fraction {router_fraction} needs at least 2 training demos (one for the "
+                                 f"experts, one for the router), got {len(rest)}: collect more episodes")
+        n_router = min(max(1, int(round(router_fraction * len(rest)))), len(rest) - 1)
+        router = set(rest[-n_router:])
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             data = f.create_group("data")
@@ -162,6 +180,9 @@ def write_dataset(
                     g.create_dataset(f"states/{k}", data=np.asarray(v))
             f.create_dataset("mask/train", data=np.array([n for i, n in enumerate(names) if i not in valid], dtype="S"))
             f.create_dataset("mask/valid", data=np.array([n for i, n in enumerate(names) if i in valid], dtype="S"))
+            if router:
+                f.create_dataset("mask/train_router", data=np.array([n for i, n in enumerate(names) if i in router],
+                                                                     dtype="S"))
             keys = [ACTIONS] + [k for k in sorted(episodes[0].obs) if not is_image_key(k)]
             for k in keys:
                 st = compute_stats(ep.actions if k == ACTIONS else ep.obs[k] for ep in episodes)
@@ -331,8 +352,32 @@ class DemoDataset:
     def obs_keys(self) -> list[str]:
         return sorted(self.obs_shapes)
 
+    @property
+    def has_router_split(self) -> bool:
+        return "train_router" in self._f["mask"]
+
+    def training_demos(self, windows: str = "experts") -> list[str]:
+        """The training demos for ``windows``: "experts" (mask/train less mask/train_router, when the dataset
+        holds one out), "router" (mask/train_router, else all of mask/train), or "all" (mask/train)."""
+        train = self.split("train")
+        if windows == "all" or not self.has_router_split:
+            return train
+        held = self.split("train_router")
+        outside = sorted(set(held) - set(train))
+        if outside:
+            raise self._fail(None, "mask/train_router", f"names {outside[0]!r}, which is not a training demo",
+                             "the router's demos are a subset of mask/train")
+        if windows == "router":
+            return held
+        if windows != "experts":
+            raise ConsensusError(f"unknown training windows {windows!r}: experts, router or all")
+        kept = [n for n in train if n not in set(held)]
+        if not kept:
+            raise self._fail(None, "mask/train_router", "holds every training demo out, leaving none to the experts")
+        return kept
+
     def split(self, name: str) -> list[str]:
-        """Demo names of mask/<name> (train or valid), numerically sorted."""
+        """Demo names of mask/<name> (train, valid or train_router), numerically sorted."""
         node = self._f.get(f"mask/{name}")
         if node is None:
             raise ConsensusError(f"'{self.path}' has no mask/{name} split")

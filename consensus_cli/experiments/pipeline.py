@@ -75,13 +75,14 @@ class StepOutcome:
 
 # --- the steps, as pure functions of (run folder, arguments) ------------------------------------
 def _collect(out: Path, *, task: str, episodes: int, seed: int, workers: int, env: dict, valid_fraction: float,
-             perturb: list[str] | None = None, perturb_fraction: float = 0.25) -> dict:
+             perturb: list[str] | None = None, perturb_fraction: float = 0.25, router_fraction: float = 0.0) -> dict:
     from consensus_cli.data.dataset import write_dataset
     from consensus_cli.sim.collect import collect_demos
 
     res = collect_demos(task, episodes, seed, workers=workers, env_kwargs=env, perturbations=perturb,
                         perturb_fraction=perturb_fraction)
-    write_dataset(out / DATA, res.episodes, task=task, env_args=res.env_args, valid_fraction=valid_fraction, seed=seed)
+    write_dataset(out / DATA, res.episodes, task=task, env_args=res.env_args, valid_fraction=valid_fraction, seed=seed,
+                  router_fraction=router_fraction)
     info = {"demos": len(res.episodes), "failed_seeds": len(res.failed), "seeds": [res.tried[0], res.tried[-1]]}
     if perturb:
         info["recovery_demos"] = res.env_args["recovery_perturbations"]["kept_perturbed"]
@@ -295,10 +296,12 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
     if not c.perturb:  # without recovery demonstrations the key is what it was before they existed
         for key in ("perturb", "perturb_fraction"):
             del section[key]
+    if not c.router_fraction:  # likewise without a router split
+        del section["router_fraction"]
     steps.append(Step("collect", "collect", section, [], [DATA],
                       _collect, dict(task=recipe.task, episodes=c.episodes, seed=c.seed, workers=c.workers,
                                      env=c.env, valid_fraction=c.valid_fraction, perturb=list(c.perturb),
-                                     perturb_fraction=c.perturb_fraction)))
+                                     perturb_fraction=c.perturb_fraction, router_fraction=c.router_fraction)))
     for t in recipe.train:
         sec = _unless_default(dataclasses.asdict(t))
         matched = [dataclasses.asdict(recipe.trained(n)) for n in t.match_params]

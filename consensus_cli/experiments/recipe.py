@@ -7,7 +7,7 @@ train, how to compose them into named policies, and how to evaluate them.
     replicates = 3                    # optional: every training and evaluation repeated with 3 training seeds
     device = "auto"                   # optional: where networks train and evaluate (auto, cpu, cuda, cuda:N, mps)
 
-    [collect]       episodes, seed, workers, valid_fraction, env = {...},
+    [collect]       episodes, seed, workers, valid_fraction, router_fraction, env = {...},
                     perturb = ["snatch"], perturb_fraction (recovery demonstrations, an extension)
     [[train]]       name, modality, K, size, steps, batch_size, lr, fusion, views, seed, state_fields,
                     noise_draws, camera_dropout, tactile_noise, match_params = ["rgb", "tactile"] (widths
@@ -75,6 +75,7 @@ class CollectSpec:
     seed: int = 0  # seeds seed, seed+1, ... are tried (at most 2*episodes+10 of them)
     workers: int = 1
     valid_fraction: float = 0.1
+    router_fraction: float = 0.0  # training demos held out from the experts for the learned routers (mask/train_router)
     env: dict = field(default_factory=dict)  # env config overrides
     perturb: list[str] = field(default_factory=list)  # recovery demonstrations (extension): rollout specs
     perturb_fraction: float = 0.25  # the fraction of seeds run under `perturb`
@@ -408,6 +409,8 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     _check(collect.seed >= 0, "collect.seed", f"must be >= 0, got {collect.seed}")
     _check(collect.workers >= 1, "collect.workers", f"must be >= 1, got {collect.workers}")
     _check(0.0 <= collect.valid_fraction < 1.0, "collect.valid_fraction", f"must be in [0, 1), got {collect.valid_fraction}")
+    _check(0.0 <= collect.router_fraction < 1.0, "collect.router_fraction",
+           f"must be in [0, 1), got {collect.router_fraction}")
     try:
         from consensus_cli.sim.collect import check_collect_perturbations
 

@@ -45,7 +45,7 @@ def compose(experts: Sequence[str | os.PathLike], out: str | os.PathLike, *,
             data: str | os.PathLike | None = None, variant: str = "modality", sampler=None,
             n_action_steps: int = 8, action_stats: str | os.PathLike | None = None,
             prior: str | os.PathLike | None = None, prior_strength: float = 1.0, gate=None, train_cfg=None,
-            camera_dropout: float = 0.0, tactile_noise: float = 0.0, console=None,
+            camera_dropout: float = 0.0, tactile_noise: float = 0.0, router_windows: str = "router", console=None,
             show_progress: bool = False) -> ComposeResult:
     """Write the manifest ``out`` composing ``experts`` (expert files).
 
@@ -54,7 +54,8 @@ def compose(experts: Sequence[str | os.PathLike], out: str | os.PathLike, *,
     ``<out>.router.st``), any other value is a router file to bind. ``sampler`` is a
     :class:`~consensus_cli.diffusion.SamplerConfig` (default DDIM, 16 steps); ``action_stats`` a dataset or
     expert whose action normalization all experts share; ``prior``/``gate``: the extensions of
-    docs/extensions.md.
+    docs/extensions.md. ``router_windows``: "router" fits a learned router on the demos the dataset holds out
+    from the experts (collect --router-fraction) where it has them, "all" on every training demo.
     """
     from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.policy.composed import check_prior
@@ -101,7 +102,7 @@ def compose(experts: Sequence[str | os.PathLike], out: str | os.PathLike, *,
         files, _, result = train_router(list(experts), data, router_path, variant=variant, train_cfg=train_cfg,
                                         console=console, show_progress=show_progress, camera_dropout=camera_dropout,
                                         tactile_noise=tactile_noise, prior=prior_file,
-                                        prior_strength=prior_strength, gate=gate)
+                                        prior_strength=prior_strength, gate=gate, windows=router_windows)
         write_manifest(out, files, router_path=router_path, router_variant=variant, **kw)
         return ComposeResult(out, files, router_path=router_path, router_variant=variant, router_result=result,
                            notes=notes)

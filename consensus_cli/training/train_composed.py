@@ -43,6 +43,9 @@ from consensus_cli.training.trainer import (Shard, TrainConfig, Trainer, TrainRe
                                             seeded_init, training_draws)
 
 
+ROUTER_WINDOWS = ("router", "all")  # which training demos a router fits on (fit_router)
+
+
 def window_rows(batch: dict) -> tuple[int, int, int] | None:
     """This rank's (start, stop, size) of the global batch under data parallelism, else None."""
     shard = batch.get("shard")
@@ -104,19 +107,23 @@ def train_router(expert_paths: Sequence[str | os.PathLike], data: str | os.PathL
                  *, variant: str = "modality", train_cfg: TrainConfig | None = None, console: Console | None = None,
                  show_progress: bool = True, hidden: int = 128, prior: ExpertFile | None = None,
                  prior_strength: float = 1.0, gate: SilenceGate | None = None,
-                 camera_dropout: float = 0.0, tactile_noise: float = 0.0) -> tuple[list[ExpertFile], Router, TrainResult]:
+                 camera_dropout: float = 0.0, tactile_noise: float = 0.0,
+                 windows: str = "router") -> tuple[list[ExpertFile], Router, TrainResult]:
     """Fit a router on frozen experts by minimizing MSE(sum_i w_i eps_i, noise) over the dataset
     (with a prior: the prior-corrected composition of policy/composed.py; with a ``gate``: the
     weights gated as the policy will gate them, so silent windows train only the other experts' weights;
     with ``camera_dropout``: training windows lose a camera at that rate, as train-expert's, so the router
     sees what one blacked-out camera does to the experts; with ``tactile_noise``: the pads of training windows
-    get noise up to that level, as train-expert's, so the router sees what a noise floor does to them)."""
+    get noise up to that level, as train-expert's, so the router sees what a noise floor does to them).
+    ``windows`` "router" (the default) fits on the demos the dataset holds out from the experts
+    (mask/train_router, collect --router-fraction) where it has them, else on every training demo; "all" on
+    every training demo, the windows the frozen experts were trained on too."""
     tcfg = train_cfg or TrainConfig(steps=300)
     tcfg.check()  # resolves the device the experts load onto
     experts = [load_expert(p, tcfg.device) for p in expert_paths]
     router, result = fit_router(experts, data, router_out, variant=variant, train_cfg=tcfg, console=console,
                                 show_progress=show_progress, hidden=hidden, prior=prior, prior_strength=prior_strength,
-                                gate=gate, camera_dropout=camera_dropout, tactile_noise=tactile_noise)
+                                gate=gate, camera_dropout=camera_dropout, tactile_noise=tactile_noise, windows=windows)
     return experts, router, result
 
 
@@ -124,8 +131,11 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
                variant: str = "modality", train_cfg: TrainConfig | None = None, console: Console | None = None,
                show_progress: bool = True, hidden: int = 128, prior: ExpertFile | None = None,
                prior_strength: float = 1.0, gate: SilenceGate | None = None,
-               camera_dropout: float = 0.0, tactile_noise: float = 0.0) -> tuple[Router, TrainResult]:
+               camera_dropout: float = 0.0, tactile_noise: float = 0.0,
+               windows: str = "router") -> tuple[Router, TrainResult]:
     """`train_router` on experts already loaded."""
+    if windows not in ROUTER_WINDOWS:
+        raise ConsensusError(f"--router-windows must be 'router' or 'all', got {windows!r}")
     tcfg = train_cfg or TrainConfig(steps=300)
     tcfg.check()
     check_prior(prior, prior_strength)
@@ -135,7 +145,7 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
     cfg0 = experts[0].expert.cfg
     splits = load_splits(data, keys, ExpertConfig(modality=cfg0.modality, obs_keys=keys, horizon=cfg0.horizon,
                                                   n_obs_steps=cfg0.n_obs_steps, n_action_steps=cfg0.n_action_steps,
-                                                  action_dim=cfg0.action_dim))
+                                                  action_dim=cfg0.action_dim), windows=windows)
     for ef in experts:
         ef.expert.requires_grad_(False).eval()
     router = seeded_init(tcfg.seed, lambda: Router([ef.expert.embedding_dim for ef in experts],
@@ -241,7 +251,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
                                     state_fields=tuple(state_fields or ()))
              for m, ks in zip(modalities, keys_per)])
     read_cfg = dataclasses.replace(cfgs[0]) if starts else cfgs[0]  # load_splits sets action_dim from the data
-    splits = load_splits(data, sorted({k for ks in keys_per for k in ks}), read_cfg)
+    splits = load_splits(data, sorted({k for ks in keys_per for k in ks}), read_cfg, windows="all")  # trained together
     if starts:
         if read_cfg.action_dim != cfgs[0].action_dim:
             raise ConsensusError(f"the dataset '{data}' has {read_cfg.action_dim}-d actions, but the --init experts "

@@ -80,7 +80,10 @@ class DataSplits:
     provenance: dict
 
 
-def load_splits(data: str | os.PathLike, keys: Sequence[str], cfg: ExpertConfig) -> DataSplits:
+def load_splits(data: str | os.PathLike, keys: Sequence[str], cfg: ExpertConfig, windows: str = "experts") -> DataSplits:
+    """The training and validation windows of ``keys``. ``windows``: which training demos (DemoDataset.
+    training_demos): "experts" leaves out the demos a dataset holds out for routers, "router" takes only those
+    (all training demos when the dataset holds none out), "all" every training demo."""
     with DemoDataset(data) as ds:
         read = list(keys) + [ROBOT_STATE_KEY]
         for k in read:
@@ -88,12 +91,15 @@ def load_splits(data: str | os.PathLike, keys: Sequence[str], cfg: ExpertConfig)
                 raise ConsensusError(f"dataset '{data}' has no observation '{k}'")
         if ds.action_dim != cfg.action_dim:
             cfg.action_dim = ds.action_dim
-        train_eps = ds.read_episodes("train", read)
+        train_names = ds.training_demos(windows)
+        train_eps = [ds.read_episode(n, read) for n in train_names]
         valid_names = ds.split("valid")
         valid_eps = [ds.read_episode(n, read) for n in valid_names]
         mk = lambda eps: WindowSampler(eps, read, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps)
         prov = {"dataset": Path(data).name, "dataset_sha256": ds.sha256(), "task": ds.task, "env_args": ds.env_args,
                 "n_demos": len(ds.demo_names), "collection_seeds": ds.collection_seeds}
+        if ds.has_router_split:  # recorded only where it applies, so files trained without it read as before
+            prov["training_demos"] = {"windows": windows, "n": len(train_names)}
         return DataSplits(train=mk(train_eps), valid=mk(valid_eps) if valid_eps else None,
                           obs_shapes=dict(ds.obs_shapes), stats=dict(ds.stats), provenance=prov)
 
