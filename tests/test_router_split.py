@@ -93,3 +93,14 @@ def test_recipes_without_a_router_split_keep_their_collect_section():
     doc["collect"]["router_fraction"] = 0.25
     collect = next(s for s in build_steps(parse_recipe(doc)) if s.id == "collect")
     assert collect.section["router_fraction"] == 0.25 and collect.kwargs["router_fraction"] == 0.25
+
+
+def test_a_fusion_baseline_trains_on_every_training_demo(tmp_path):
+    """It has no router to hand the held-out demos to: the same demonstrations as the composition as a whole."""
+    p = _write(tmp_path / "held.h5", 0.25)
+    with DemoDataset(p) as ds:
+        n_train = len(ds.split("train"))
+    out = tmp_path / "cat.st"
+    train_expert(p, "features+features", out, size="tiny", fusion="concat", obs_keys=["features_a", "features_b"],
+                 train_cfg=TrainConfig(steps=2, batch_size=8, seed=0), show_progress=False)
+    assert load_expert(out).provenance["training_demos"] == {"windows": "all", "n": n_train}

@@ -248,7 +248,9 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
         cfg = expert_config(modality, keys, size, num_subpolicies, views, fusion, state_fields)
     else:
         cfg.obs_keys = keys
-    splits = load_splits(data, keys, cfg)
+    # demos a dataset holds out are the routers' (mask/train_router); a fusion baseline has no router, so it trains
+    # on every training demo: the composition (experts + router) and the baseline see the same demonstrations
+    splits = load_splits(data, keys, cfg, windows="all" if cfg.fusion != "none" else "experts")
     stats = splits.stats
     if action_stats is not None:
         stats = {**stats, "actions": read_action_stats(action_stats)}
