@@ -82,6 +82,9 @@ def test_the_cli_choices_are_the_library_lists():
     from consensus_cli.training.train_composed import ROUTER_WINDOWS
 
     assert args(common.RouterWindows) == ROUTER_WINDOWS
+    from consensus_cli.policy.pack import STORAGES
+
+    assert set(args(common.Storage)) == set(STORAGES)
 
 
 def test_the_same_flags_everywhere():

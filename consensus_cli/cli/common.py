@@ -28,6 +28,7 @@ Variant = Literal["modality", "subpolicy", "timestep"]  # policy.router.ROUTER_V
 Split = Literal["valid", "train"]
 JointRouter = Literal["learned", "equal"]
 RouterWindows = Literal["router", "all"]  # training.train_composed.ROUTER_WINDOWS
+Storage = Literal["fp16", "fp32"]  # policy.pack.STORAGES
 TASK_NAMES = ", ".join(TASK_CHOICES)
 
 

@@ -7,7 +7,7 @@ from typing import List, Optional
 
 import typer
 
-from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, JointRouter, Precision, RouterWindows, Sampler, Size, Variant, Views,
+from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, JointRouter, Precision, RouterWindows, Sampler, Size, Storage, Variant, Views,
                                       alias, console, force_option, guarded, next_step, out, parse_csv)
 from consensus_cli.cli.train_cmds import resumable_exit, torchrun_help
 from consensus_cli.devices import DEVICE_HELP, PRECISION_HELP
@@ -18,6 +18,8 @@ from consensus_cli.fileio import check_input, check_output
 def register(app: typer.Typer) -> None:
     app.command("compose", help="Bind expert files into a manifest with manual weights or a (learned) router.",
                 context_settings=CONTEXT)(guarded(compose_cmd))
+    app.command("pack", help="Copy manifests and every file they name into one folder to share (experts "
+                "optionally as float16).", context_settings=CONTEXT)(guarded(pack_cmd))
     app.command("train", help="Train several modality experts and their router jointly on the composed loss. "
                 + torchrun_help("train"), context_settings=CONTEXT)(guarded(train_cmd))
 
@@ -131,6 +133,25 @@ def compose_cmd(
         desc += "; " + gate.describe()
     out.print(f"wrote {out_path}: {len(files)} experts ({', '.join(f.modality for f in files)}), {desc}")
     next_step(f"consensus rollout {out_path}   |   consensus importance {out_path} --noise-sigma 0.1")
+
+
+def pack_cmd(
+    manifests: List[Path] = typer.Argument(..., help="Manifests (.json) to pack; files they share are written once."),
+    out_dir: Path = typer.Option(..., "--out", "-o", help="Folder to write the manifests and their files into."),
+    storage: Storage = typer.Option("fp16", "--storage", help="Expert weights: fp16 halves the files (normalization "
+                                    "stats stay fp32; weights are upcast on load), fp32 copies them exactly."),
+    force: bool = force_option("files in --out"),
+):
+    from consensus_cli.policy.pack import pack
+
+    for m in manifests:
+        check_input(m, "manifest", "manifest (.json)")
+    check_output(out_dir, force, "--out", what="folder", folder=True,
+                 exists_ok=out_dir.is_dir() and not any(out_dir.iterdir()))  # an empty folder is no output yet
+    result = pack(manifests, out_dir, storage=getattr(storage, "value", storage))
+    out.print(f"wrote {len(result.manifests)} manifests and {len(result.files)} files to {out_dir} "
+              f"({result.total_bytes / 1e6:.1f} MB, experts as {storage})")
+    next_step(f"consensus rollout {result.manifests[0]}")
 
 
 def train_cmd(
