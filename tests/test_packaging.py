@@ -58,6 +58,19 @@ def test_bundled_recipes_resolve_by_name_from_anywhere(tmp_path, monkeypatch):
         resolve_recipe(tmp_path / "quickstart")
 
 
+def test_consensus_run_takes_a_bundled_recipe_by_name(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from consensus_cli.cli.app import app
+
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(app, ["run", "quickstart", "--out", "runs/q", "--plan"])
+    assert res.exit_code == 0, res.output
+    assert "collect" in res.output and not (tmp_path / "runs").exists()  # a plan writes nothing
+    res = CliRunner().invoke(app, ["run", "no_such_recipe", "--out", "runs/q", "--plan"])
+    assert res.exit_code == 2 and "bundled recipe" in res.output
+
+
 def test_the_checkout_recipes_folder_is_the_bundled_one():
     assert (ROOT / "recipes").resolve() == bundled_recipes()["quickstart"].parent
 

@@ -32,9 +32,9 @@ def run_cmd(
                                   help="With --plan (implied): time each step's work on this machine first (about a minute)."),
 ):
     from consensus_cli.experiments.pipeline import run_recipe
-    from consensus_cli.experiments.recipe import load_recipe
+    from consensus_cli.experiments.recipe import load_recipe, resolve_recipe
 
-    check_input(recipe, "recipe", "recipe (.toml)")
+    check_input(resolve_recipe(recipe), "recipe", "recipe (.toml)")  # a file, or a bundled recipe by name
     check_output(out_dir, True, "--out", what="run", folder=True)  # a run folder resumes: never refused
     r = load_recipe(recipe)
     if plan or estimate:
