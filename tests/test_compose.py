@@ -272,7 +272,7 @@ def test_silence_gate_threshold_keeps_a_noise_floor_gated_and_opens_on_contact()
     for bad, msg in ((-0.1, "finite number >= 0"), (float("nan"), "finite number >= 0")):
         with pytest.raises(ConsensusError, match=msg):
             _gated_pair(True, threshold=bad)
-    with pytest.raises(ConsensusError, match="add --gate-silent"):
+    with pytest.raises(ConsensusError, match="add gate_silent"):
         _gated_pair(False, threshold=0.5)
 
 
@@ -306,7 +306,7 @@ def test_silence_gate_keeps_touch_in_while_the_gripper_is_closed():
     for bad, msg in ((-0.01, "finite number >= 0"), (float("nan"), "finite number >= 0")):
         with pytest.raises(ConsensusError, match=msg):
             SilenceGate.from_options(True, gate_closed_width=bad)
-    with pytest.raises(ConsensusError, match="add --gate-silent"):
+    with pytest.raises(ConsensusError, match="add gate_silent"):
         SilenceGate.from_options(False, gate_closed_width=0.005)
 
 
@@ -338,7 +338,7 @@ def test_dead_camera_gate_hands_over_to_the_live_cameras_expert(tmp_path):
     np.testing.assert_allclose(plain.weights, [[0.9, 0.1]] * B, atol=1e-6)
     assert "black" in dead.describe() and dead.options()["gate_dead_camera"] is True
     assert "gate_dead_camera" not in SilenceGate().options()
-    with pytest.raises(ConsensusError, match="add --gate-silent"):
+    with pytest.raises(ConsensusError, match="add gate_silent"):
         SilenceGate.from_options(False, gate_dead_camera=True)
     ComposedPolicy(files[1:], gate=dead, weights=[1.0], sampler=SamplerConfig("ddpm"))  # one camera is enough
     files[1].expert.obs_keys = ["features_x", "robot_state"]
@@ -394,11 +394,11 @@ def test_silence_gate_round_trips_through_the_manifest(trained_split_experts, tm
         assert key not in json.loads(m.read_text()) and not getattr(load_policy(m), key)
         write_manifest(m, files, weights=[0.5, 0.5], gate=SilenceGate.from_options(True, **{key: value}))
         assert json.loads(m.read_text())[key] == value and getattr(load_policy(m), key) == value
-        with pytest.raises(ConsensusError, match="add --gate-silent"):
+        with pytest.raises(ConsensusError, match="add gate_silent"):
             write_manifest(tmp_path / "other.json", files, weights=[0.5, 0.5],
                            gate=SilenceGate.from_options(False, **{key: value}))
         assert not (tmp_path / "other.json").exists()
-        _refused_on_load(m, "add --gate-silent", gate_silent=None)
+        _refused_on_load(m, "add gate_silent", gate_silent=None)
         for bad_value, msg in bads:
             write_manifest(m, files, weights=[0.5, 0.5], gate=SilenceGate.from_options(True, **{key: value}))
             _refused_on_load(m, msg, **{key: bad_value})

@@ -64,6 +64,11 @@ def force_option(what: str = "the output"):
     return typer.Option(False, "--force", help=f"Replace {what} if it exists (without it an existing output is refused).")
 
 
+def flag(key: str) -> str:
+    """The command-line flag of an option the library names by its key: gate_threshold -> --gate-threshold."""
+    return "--" + key.replace("_", "-")
+
+
 def alias(old, new):
     """The value of an option whose old, hidden spelling (e.g. --out-dir for --out) was given, else the new one's."""
     return new if old is None else old

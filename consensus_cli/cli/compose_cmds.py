@@ -8,7 +8,7 @@ from typing import List, Optional
 import typer
 
 from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, JointRouter, Precision, RouterWindows, Sampler, Size, Storage, Variant, Views,
-                                      alias, console, force_option, guarded, next_step, out, parse_csv)
+                                      alias, console, flag, force_option, guarded, next_step, out, parse_csv)
 from consensus_cli.cli.train_cmds import resumable_exit, torchrun_help
 from consensus_cli.devices import DEVICE_HELP, PRECISION_HELP
 from consensus_cli.errors import ConsensusError
@@ -91,11 +91,11 @@ def compose_cmd(
         check_device_options(device, precision)  # the device first: a missing GPU is one line before any file is read
     for e in experts:
         check_input(e, "expert", "expert file (.st)")
-    for flag, path in (("--prior", prior), ("--action-stats", action_stats),
-                       ("--router", None if router in (None, "learned") else Path(router)),
-                       ("--data", data if router == "learned" else None)):
+    for option, path in (("--prior", prior), ("--action-stats", action_stats),
+                         ("--router", None if router in (None, "learned") else Path(router)),
+                         ("--data", data if router == "learned" else None)):
         if path is not None:
-            check_input(path, flag, "file")
+            check_input(path, option, "file")
     check_output(out_path, force, "--out", what="manifest (.json)")
     tcfg = None
     if router == "learned":
@@ -105,10 +105,10 @@ def compose_cmd(
         # the device first: a missing GPU is one line before any file is read
         tcfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, precision=precision)
         tcfg.check()
-    for flag, value in (("--camera-dropout", camera_dropout), ("--tactile-noise", tactile_noise)):
+    for option, value in (("--camera-dropout", camera_dropout), ("--tactile-noise", tactile_noise)):
         if value and router != "learned":
-            raise ConsensusError(f"{flag} is a router-training option: use it with --router learned")
-    gate = SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera)
+            raise ConsensusError(f"{option} is a router-training option: use it with --router learned")
+    gate = SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera, name=flag)
     c = compose(experts, out_path, weights=weights, router=router, data=data, variant=getattr(variant, "value", variant),
                 sampler=_sampler(sampler, sampler_steps, eta), n_action_steps=n_action_steps,
                 action_stats=action_stats, prior=prior, prior_strength=prior_strength, gate=gate, train_cfg=tcfg,
@@ -210,7 +210,7 @@ def train_cmd(
     from consensus_cli.training import distributed
     from consensus_cli.training.train_composed import train_joint
 
-    gate = SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera)
+    gate = SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera, name=flag)
     if steps is None and epochs is None:
         steps = 600
     from consensus_cli.training.trainer import TrainConfig  # torch: not at CLI start-up

@@ -133,6 +133,13 @@ class PolicySpec:
     noise_draws: int = 1  # kind joint: (noise, k) draws per window in each step
     state_fields: list[str] = field(default_factory=list)  # kind joint from scratch: robot-state fields read (empty: all)
 
+    def silence_gate(self, name=str):
+        """The policy's silence gate (None without gate_silent), built and checked by the gate itself."""
+        from consensus_cli.policy.gate import SilenceGate
+
+        return SilenceGate.from_options(self.gate_silent, self.gate_threshold, self.gate_closed_width,
+                                        self.gate_dead_camera, name=name)
+
 
 @dataclass
 class EvalSpec:
@@ -481,11 +488,7 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         if p.gate_silent:
             _check(p.kind in ("manual", "router", "joint"), f"{w}.gate_silent",
                    f"applies to manual, router and joint policies, not {p.kind!r}")
-        for opt in ("gate_threshold", "gate_closed_width"):
-            v = getattr(p, opt)
-            _check(math.isfinite(v) and v >= 0, f"{w}.{opt}", f"must be a finite number >= 0, got {v}")
-        for opt in ("gate_threshold", "gate_closed_width", "gate_dead_camera"):
-            _check(not getattr(p, opt) or p.gate_silent, f"{w}.{opt}", "sets the silence gate: add gate_silent = true, or drop it")
+        p.silence_gate(name=lambda key, w=w: f"{w}.{key}")  # the gate's own check, naming the recipe's fields
         expert_specs = p.modalities if p.kind == "joint" else [next((t.modality for t in train if t.name == e), "") for e in p.experts]
         reads = {m for spec in expert_specs for m in split_modality_spec(spec)[0].split("+")}  # the modalities its experts read
         _check(not p.gate_dead_camera or "rgb" in reads, f"{w}.gate_dead_camera",

@@ -15,7 +15,6 @@ from pathlib import Path
 from consensus_cli.evaluation.compare import bootstrap_ci
 from consensus_cli.experiments.recipe import PolicySpec, Recipe, TargetSpec, replica_name
 from consensus_cli.fileio import atomic_path, write_text_atomic
-from consensus_cli.policy.composed import SilenceGate
 
 
 def result_path(policy: str, condition: str | None = None) -> str:
@@ -40,7 +39,7 @@ def describe(p: PolicySpec, recipe: Recipe) -> str:
         return f"{t.modality} expert (K={t.K})"
 
     prior = f", state prior divided out (strength {p.prior_strength:g})" if p.prior else ""
-    gate = SilenceGate.from_options(p.gate_silent, p.gate_threshold, p.gate_closed_width, p.gate_dead_camera)
+    gate = p.silence_gate()
     prior += ", " + gate.describe() if gate is not None else ""
     if p.kind == "expert":
         return tr(p.expert) + " alone"

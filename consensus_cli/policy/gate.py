@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
 from torch import Tensor
@@ -30,20 +30,20 @@ from consensus_cli.errors import ConsensusError
 from consensus_cli.policy.modalities import MODALITIES
 
 
-def _check_gate_option(value: float, gate_silent: bool, flag: str, what: str, units: str) -> float:
-    v = float(value)
-    if not math.isfinite(v) or v < 0:
-        raise ConsensusError(f"{flag} must be a finite number >= 0 ({units}), got {value}")
-    if v > 0 and not gate_silent:
-        raise ConsensusError(f"{flag} sets {what}: add --gate-silent, or drop it")
-    return v
+def _setting(value, key: str, gate_silent: bool, what: str, units: str, name: Callable[[str], str]) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+        raise ConsensusError(f"{name(key)} must be a finite number >= 0 ({units}), got {value!r}")
+    if value > 0 and not gate_silent:
+        raise ConsensusError(f"{name(key)} sets {what}: add {name('gate_silent')}, or drop it")
+    return float(value)
 
 
 @dataclass(frozen=True)
 class SilenceGate:
     """The silence gate's settings (an extension, see the module docstring): ``threshold`` in raw input units
     (0: exactly zero), ``closed_width`` in metres of gripper opening (0: off). A policy or a training run
-    without the gate holds None; build one from the command-line options with :meth:`from_options`."""
+    without the gate holds None; build one from the options manifests, recipes and the CLI share with
+    :meth:`from_options`, the one place they are checked."""
 
     threshold: float = 0.0
     closed_width: float = 0.0
@@ -51,16 +51,21 @@ class SilenceGate:
 
     @classmethod
     def from_options(cls, gate_silent: bool, gate_threshold: float = 0.0, gate_closed_width: float = 0.0,
-                     gate_dead_camera: bool = False) -> "SilenceGate | None":
-        """The gate asked for, validated; None without ``gate_silent`` (then its options must stay unset)."""
-        t = _check_gate_option(gate_threshold, gate_silent, "--gate-threshold", "the silence gate's threshold",
-                               "raw input units; tactile pads read [0, 1]")
-        w = _check_gate_option(gate_closed_width, gate_silent, "--gate-closed-width", "when the gate keeps touch in",
-                               "metres of gripper opening; 0: off")
+                     gate_dead_camera: bool = False, *, name: Callable[[str], str] = str) -> "SilenceGate | None":
+        """The gate asked for, validated; None without ``gate_silent`` (then its options must stay unset). The
+        options are the keys manifests and recipes use; an error names one as ``name(key)`` (the CLI passes
+        its flags' spelling, a recipe its field's place)."""
+        if not isinstance(gate_silent, bool):
+            raise ConsensusError(f"{name('gate_silent')} is true or false, got {gate_silent!r}")
+        t = _setting(gate_threshold, "gate_threshold", gate_silent, "the silence gate's threshold",
+                     "raw input units; tactile pads read [0, 1]", name)
+        w = _setting(gate_closed_width, "gate_closed_width", gate_silent, "when the gate keeps touch in",
+                     "metres of gripper opening; 0: off", name)
         if not isinstance(gate_dead_camera, bool):
-            raise ConsensusError(f"--gate-dead-camera is true or false, got {gate_dead_camera!r}")
+            raise ConsensusError(f"{name('gate_dead_camera')} is true or false, got {gate_dead_camera!r}")
         if gate_dead_camera and not gate_silent:
-            raise ConsensusError("--gate-dead-camera sets when the gate drops a camera expert: add --gate-silent, or drop it")
+            raise ConsensusError(f"{name('gate_dead_camera')} sets when the gate drops a camera expert: add "
+                                 f"{name('gate_silent')}, or drop it")
         return cls(t, w, gate_dead_camera) if gate_silent else None
 
     def options(self) -> dict:
@@ -77,7 +82,7 @@ class SilenceGate:
     def check_experts(self, experts: Sequence) -> None:
         """The dead-camera rule needs an expert that reads a camera; anything else is refused, not ignored."""
         if self.dead_camera and not any(is_image_key(k) for e in experts for k in e.obs_keys):
-            raise ConsensusError("--gate-dead-camera leaves out camera experts, but none of the experts reads a "
+            raise ConsensusError("gate_dead_camera (--gate-dead-camera) leaves out camera experts, but none of the experts reads a "
                                  "camera: drop it")
 
     def silent(self, experts: Sequence, obs: dict, keep: Sequence[bool] | None = None) -> Tensor:

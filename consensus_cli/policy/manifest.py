@@ -271,21 +271,12 @@ def apply_action_stats(experts: Sequence[ExpertFile], stats: dict) -> None:
 
 
 def read_gate(path: str | os.PathLike, m: dict) -> "SilenceGate | None":
-    """The manifest's silence gate (None without "gate_silent"), its fields checked."""
-    gate = m.get("gate_silent", False)
-    if not isinstance(gate, bool):
-        raise ConsensusError(f"manifest '{path}': 'gate_silent' must be true or false, got {gate!r}")
-    settings = {key: m.get(key, 0.0) for key in ("gate_threshold", "gate_closed_width")}
-    for key, value in settings.items():
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConsensusError(f"manifest '{path}': '{key}' must be a number, got {value!r}")
-    dead = m.get("gate_dead_camera", False)
-    if not isinstance(dead, bool):
-        raise ConsensusError(f"manifest '{path}': 'gate_dead_camera' must be true or false, got {dead!r}")
+    """The manifest's silence gate (None without "gate_silent"), its fields checked by the gate itself."""
     try:
-        return SilenceGate.from_options(gate, settings["gate_threshold"], settings["gate_closed_width"], dead)
+        return SilenceGate.from_options(m.get("gate_silent", False), m.get("gate_threshold", 0.0),
+                                        m.get("gate_closed_width", 0.0), m.get("gate_dead_camera", False))
     except ConsensusError as e:
-        raise ConsensusError(f"manifest '{path}': {e}") from None
+        raise ConsensusError(f"manifest '{path}': {e}; {FIX}") from None
 
 
 def read_sampler(path: str | os.PathLike, m: dict) -> SamplerConfig:
