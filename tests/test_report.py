@@ -63,8 +63,39 @@ def test_importance_ratio(tmp_path):
     assert e["value"] == pytest.approx(0.25) and e["met"] is False
 
 
+def test_weight_target_bounds_the_routers_mean_weight_in_a_phase(tmp_path):
+    e = evaluate_target(TargetSpec("rgb leads before contact", "weight", "rgb@pre", 0.6), tmp_path)
+    assert e["met"] is None  # no importance run: not run, not passed
+    (tmp_path / "importance").mkdir()
+    (tmp_path / "importance" / "importance.json").write_text(json.dumps(
+        {"pre_contact": {}, "post_contact": {}, "weights_pre_contact": {"rgb": 0.7, "tactile": 0.3},
+         "weights_post_contact": {"rgb": 0.55, "tactile": 0.45}}))
+    e = evaluate_target(TargetSpec("rgb leads before contact", "weight", "rgb@pre", 0.6), tmp_path)
+    assert e["value"] == pytest.approx(0.7) and e["met"] is True
+    e = evaluate_target(TargetSpec("touch leads after contact", "weight", "tactile@post", 0.5), tmp_path)
+    assert e["value"] == pytest.approx(0.45) and e["met"] is False
+    e = evaluate_target(TargetSpec("no such expert", "weight", "audio@post", 0.5), tmp_path)
+    assert e["met"] is None
+
+
+def test_every_result_row_states_its_training_windows():
+    doc = tomllib.loads(MINI.read_text())
+    recipe = parse_recipe(doc)
+    own = {t.name: t.steps * t.batch_size for t in recipe.train}
+    for p in recipe.policies:
+        n = recipe.training_windows(p.name) - (own[p.prior] if p.prior else 0)  # a prior's training counts too
+        if p.kind == "expert":
+            assert n == own[p.expert]
+        elif p.kind == "manual":
+            assert n == sum(own[e] for e in p.experts)
+        elif p.kind == "router":
+            assert n == sum(own[e] for e in p.experts) + p.steps * p.batch_size
+
+
 @pytest.mark.parametrize("edit, words", [
     ({"value": "nobody"}, "target[0].value"),
+    ({"kind": "weight", "value": "rgb@pre", "over": "tactile@pre"}, "target[0].over is not used"),
+    ({"kind": "weight", "value": "rgb", "over": ""}, "modality@pre"),
     ({"value": "equal@rain"}, "condition 'rain'"),
     ({"kind": "vibes"}, "target[0].kind"),
     ({"kind": "importance", "value": "rgb@during", "over": "tactile@pre"}, "modality@pre"),

@@ -17,14 +17,17 @@ train, how to compose them into named policies, and how to evaluate them.
     [evaluate]      episodes, seed, workers, sampler, sampler_steps, eta, n_action_steps, policies, env
     [robustness]    policies, episodes, seed, [robustness.conditions] name = ["spec", ...]
     [importance]    policy, noise_sigma, episodes, seed, draws, ema_alpha, stride, max_steps
-    [[target]]      claim, kind = "success" | "importance" | "wall-time", value, over, at_least, at_most
+    [[target]]      claim, kind = "success" | "importance" | "weight" | "wall-time", value, over, at_least,
+                    at_most
 
 A target states one of the paper's claims so the report can say, from the measured numbers, whether it
 holds. ``kind = "success"``: ``value`` and ``over`` are ``policy`` or ``policy@condition`` (a robustness
 condition), and the claim is success(value) - success(over) >= at_least (``over`` empty: success(value)
 >= at_least); a condition is compared with the unperturbed run on the same seeds. ``kind =
 "importance"``: ``value`` and ``over`` are ``modality@pre`` or ``modality@post`` (before / after first
-contact), and the claim is importance(value) / importance(over) >= at_least. ``kind = "wall-time"``: the
+contact), and the claim is importance(value) / importance(over) >= at_least. ``kind = "weight"``: ``value`` is
+``modality@pre`` or ``modality@post``, and the claim is that the importance policy's mean consensus weight on
+that modality in that phase is >= at_least (no ``over``). ``kind = "wall-time"``: the
 recipe's measured wall time (every step's, parallel groups counted once, as the report's table sums them)
 is at most ``at_most`` minutes; it has no ``value``, ``over`` or ``at_least``.
 
@@ -169,14 +172,14 @@ class ImportanceSpec(ImportanceConfig):
     policy: str = ""
 
 
-TARGET_KINDS = ("success", "importance", "wall-time")
+TARGET_KINDS = ("success", "importance", "weight", "wall-time")
 
 
 @dataclass
 class TargetSpec:
     claim: str  # the paper's claim in words, e.g. "learned router above concatenation by >= 15 points"
-    kind: str  # success | importance | wall-time
-    value: str = ""  # success: policy[@condition]; importance: modality@pre|post; wall-time: none
+    kind: str  # success | importance | weight | wall-time
+    value: str = ""  # success: policy[@condition]; importance, weight: modality@pre|post; wall-time: none
     at_least: float | None = None  # success, importance: the bound
     over: str = ""  # the reference it is compared with (difference for success, ratio for importance)
     at_most: float | None = None  # wall-time: the bound, in minutes
@@ -205,6 +208,15 @@ class Recipe:
 
     def policy(self, name: str) -> PolicySpec:
         return next(p for p in self.policies if p.name == name)
+
+    def training_windows(self, name: str) -> int:
+        """The training windows (steps x batch size) behind policy ``name``: its experts' trainings (and a
+        prior's), plus its router's or its joint training's. Noise draws per window are not counted."""
+        p = self.policy(name)
+        own = lambda t: t.steps * t.batch_size  # noqa: E731
+        experts = [p.expert] if p.kind == "expert" else list(p.init if p.kind == "joint" else p.experts)
+        n = sum(own(self.trained(e)) for e in experts) + (own(self.trained(p.prior)) if p.prior else 0)
+        return n + (own(p) if p.kind in ("router", "joint") else 0)
 
     def eval_policies(self) -> list[str]:
         return list(self.evaluate.policies) or [p.name for p in self.policies]
@@ -641,9 +653,10 @@ def _parse_targets(raw_targets, recipe: Recipe) -> list[TargetSpec]:
                 _check(not tail or head in robust, f"{w}.{fld}",
                        f"names {head!r} under a condition, but [robustness] does not run it")
             else:
-                _check(recipe.importance is not None, f"{w}.kind", "is importance, but the recipe has no [importance] section")
+                _check(recipe.importance is not None, f"{w}.kind", f"is {tg.kind}, but the recipe has no [importance] section")
                 _check(tail in ("pre", "post") and bool(head), f"{w}.{fld}", f"must be modality@pre or modality@post, got {ref!r}")
-        _check(tg.kind == "success" or bool(tg.over), f"{w}.over", "is required for an importance target (the ratio's reference)")
+        _check(tg.kind != "importance" or bool(tg.over), f"{w}.over", "is required for an importance target (the ratio's reference)")
+        _check(tg.kind != "weight" or not tg.over, f"{w}.over", "is not used by a weight target: at_least bounds the weight itself")
         targets.append(tg)
     return targets
 

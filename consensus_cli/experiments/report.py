@@ -235,9 +235,17 @@ def evaluate_target(t: TargetSpec, out: Path, recipe: Recipe | None = None) -> d
     if s is None:
         return {"value": None, "met": None, "detail": "importance not run", "sources": [rel]}
 
-    def imp(ref: str):
+    def imp(ref: str, what: str = ""):
         m, _, phase = ref.partition("@")
-        return (s.get("pre_contact" if phase == "pre" else "post_contact") or {}).get(m)
+        return (s.get(f"{what}{'pre' if phase == 'pre' else 'post'}_contact") or {}).get(m)
+
+    if t.kind == "weight":
+        v = imp(t.value, "weights_")
+        if not isinstance(v, (int, float)):
+            return {"value": None, "met": None, "sources": [rel],
+                    "detail": f"no consensus weight of {t.value} (a one-expert policy, or no contact in the episodes?)"}
+        return {"value": v, "met": v >= t.at_least, "sources": [rel],
+                "detail": f"mean consensus weight of {t.value.replace('@', ' ')}-contact over the analysed steps: {v:.3f}"}
 
     a, b = imp(t.value), imp(t.over)
     if not isinstance(a, (int, float)) or not isinstance(b, (int, float)) or b <= 0:
@@ -351,8 +359,8 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
 
     # results
     lines += ["## Results", "",
-              "| method | what | success (95% CI) | avg time (s) | parameters | sub-tasks reached | source |",
-              "|---|---|---|---|---|---|---|"]
+              "| method | what | success (95% CI) | avg time (s) | parameters | training windows | sub-tasks reached | source |",
+              "|---|---|---|---|---|---|---|---|"]
     labels, rates, cis = [], [], []
     base: dict[str, dict] = {}
     limit = None
@@ -361,7 +369,7 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
         r = _load(out, rel)
         what = describe(recipe.policy(name), recipe)
         if r is None:
-            lines.append(f"| {name} | {what} | not run | – | – | – | – |")
+            lines.append(f"| {name} | {what} | not run | – | – | – | – | – |")
             continue
         base[name] = r
         limit = r.get("time_limit_s", limit)
@@ -369,10 +377,12 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
         rates.append(r["success_rate"])
         cis.append(tuple(r["success_ci95"]))
         lines.append(f"| {name} | {what} | {_success(r)} | {r['mean_completion_time_s']:.1f} | "
-                     f"{_fmt_params(r.get('parameters'))} | {_subtasks(r)} | [{rel}]({rel}) |")
+                     f"{_fmt_params(r.get('parameters'))} | {_fmt_params(recipe.training_windows(name))} | "
+                     f"{_subtasks(r)} | [{rel}]({rel}) |")
     lines += ["", "Success: Wilson 95% interval. Avg time: mean completion time in simulated seconds, "
               f"failures counted as the time limit ({limit if limit is not None else '?'} s). "
-              "Parameters: all experts plus the router. Sub-tasks: fraction of episodes that achieved each stage.", ""]
+              "Parameters: all experts plus the router. Training windows: steps x batch size of every training behind the "
+              "policy (its experts', its router's or joint training's). Sub-tasks: fraction of episodes that achieved each stage.", ""]
     if recipe.replicates > 1:
         summary = _replicate_summary(recipe, base)
         lines += summary["lines"]
@@ -452,6 +462,12 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
                 fa = f"{a:.3f}" if isinstance(a, (int, float)) else "–"
                 fb = f"{b:.3f}" if isinstance(b, (int, float)) else "–"
                 lines.append(f"| {m} | {fa} | {fb} | {ch} |")
+            wpre, wpost = s.get("weights_pre_contact") or {}, s.get("weights_post_contact") or {}
+            for m in dict.fromkeys(list(wpre) + list(wpost)) if len(wpre) > 1 or len(wpost) > 1 else ():
+                a, b = wpre.get(m), wpost.get(m)
+                f = lambda x: f"{x:.3f}" if isinstance(x, (int, float)) else "–"  # noqa: E731
+                ch = f"{b - a:+.3f}" if isinstance(a, (int, float)) and isinstance(b, (int, float)) else "–"
+                lines.append(f"| consensus weight of {m} | {f(a)} | {f(b)} | {ch} |")
             lines.append("")
             if (out / "importance" / "importance.png").is_file():
                 lines += ["![perturbation importance](importance/importance.png)", ""]
