@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 from typing import Optional
@@ -34,7 +35,10 @@ def run_cmd(
     from consensus_cli.experiments.pipeline import run_recipe
     from consensus_cli.experiments.recipe import load_recipe, resolve_recipe
 
-    check_input(resolve_recipe(recipe), "recipe", "recipe (.toml)")  # a file, or a bundled recipe by name
+    if os.path.lexists(recipe) or len(recipe.parts) > 1:  # a path: what is wrong with it, if anything
+        check_input(recipe, "recipe", "recipe (.toml)")
+    else:
+        resolve_recipe(recipe)  # a bundled recipe by name, or the names there are
     check_output(out_dir, True, "--out", what="run", folder=True)  # a run folder resumes: never refused
     r = load_recipe(recipe)
     if plan or estimate:
