@@ -86,3 +86,22 @@ def test_makespan_of_workers_taking_steps_in_order():
     assert _makespan([2.0, 2.0], 1) == 4.0
     assert format_seconds(42) == "42 s" and format_seconds(600, True) == "10.0 min (limit)"
     assert format_seconds(3 * 3600 + 1800) == "3.50 h"
+
+
+def test_the_cost_model_builds_a_matched_baseline_at_its_matched_width():
+    """--estimate times the network train_expert will train: a match_params entry at the scaled widths."""
+    from consensus_cli.experiments.bench import net_parameters
+    from consensus_cli.experiments.plan import _sim_shapes, net_of_train
+    from consensus_cli.experiments.recipe import tomllib
+
+    doc = tomllib.loads((MINI.parent / "occluded_marker_fair.toml").read_text())
+    doc["replicates"] = 1
+    from consensus_cli.experiments.recipe import parse_recipe
+
+    recipe = parse_recipe(doc)
+    shapes, where = _sim_shapes(recipe), "the simulator"
+    plain, matched = net_of_train(recipe.trained("concat"), recipe), net_of_train(recipe.trained("concat_matched"), recipe)
+    target = sum(net_parameters(net_of_train(recipe.trained(n)), shapes, where) for n in ("rgb", "tactile"))
+    assert plain.parameters == 0 and matched.parameters == target
+    n = net_parameters(matched, shapes, where)
+    assert abs(n - target) <= 0.1 * target and n > 2 * net_parameters(plain, shapes, where)

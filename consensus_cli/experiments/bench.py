@@ -132,18 +132,33 @@ class NetSpec:
     fusion: str
     views: str
     state_fields: tuple[str, ...]
+    parameters: int = 0  # a parameter-matched baseline's target (match_params); 0: the size's own widths
+
+
+def net_config(net: NetSpec, shapes: dict[str, tuple], where: str):
+    """The ExpertConfig train_expert builds for this configuration (widths scaled to ``net.parameters``)."""
+    from consensus_cli.policy.config import ExpertConfig
+    from consensus_cli.training.train_expert import match_parameters, select_obs_keys
+
+    keys = select_obs_keys(net.modality, list(shapes), where)
+    cfg = ExpertConfig.with_size(net.size, modality=net.modality, obs_keys=keys, num_subpolicies=net.K,
+                                 views=net.views, fusion=net.fusion, state_fields=net.state_fields)
+    return match_parameters(cfg, shapes, None, net.parameters) if net.parameters else cfg
+
+
+def net_parameters(net: NetSpec, shapes: dict[str, tuple], where: str) -> int:
+    """Parameters of that expert, counted without memory (torch's meta device)."""
+    from consensus_cli.training.train_expert import count_expert_parameters
+
+    return count_expert_parameters(net_config(net, shapes, where), shapes, None)
 
 
 def build_expert(net: NetSpec, shapes: dict[str, tuple], where: str, seed: int = 0) -> torch.nn.Module:
     """A randomly initialised expert of this configuration for observations of these shapes."""
     from consensus_cli.diffusion import NoiseSchedule
-    from consensus_cli.policy.config import ExpertConfig
     from consensus_cli.policy.expert import ModalityExpert
-    from consensus_cli.training.train_expert import select_obs_keys
 
-    keys = select_obs_keys(net.modality, list(shapes), where)
-    cfg = ExpertConfig.with_size(net.size, modality=net.modality, obs_keys=keys, num_subpolicies=net.K,
-                                 views=net.views, fusion=net.fusion, state_fields=net.state_fields)
+    cfg = net_config(net, shapes, where)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         return ModalityExpert(cfg, shapes, None, NoiseSchedule())

@@ -27,6 +27,7 @@ import statistics
 import subprocess
 import sys
 import time
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -34,7 +35,7 @@ from typing import Callable, Sequence
 import torch
 
 from consensus_cli.errors import ConsensusError
-from consensus_cli.experiments.bench import NetSpec, build_expert, random_inputs, training_step_fn
+from consensus_cli.experiments.bench import NetSpec, build_expert, net_parameters, random_inputs, training_step_fn
 from consensus_cli.experiments.pipeline import (DATA, PARALLEL_KINDS, STAGES, Ledger, Step, build_steps, report_step,
                                                 training_state)
 from consensus_cli.experiments.recipe import PolicySpec, Recipe, TrainSpec
@@ -119,8 +120,16 @@ def _env(recipe: Recipe, overrides: dict):
     return make_env(recipe.task, **overrides)
 
 
-def net_of_train(t: TrainSpec) -> NetSpec:
-    return NetSpec(t.modality, t.K, t.size, t.fusion, t.views, tuple(t.state_fields))
+def net_of_train(t: TrainSpec, recipe: Recipe | None = None) -> NetSpec:
+    """What a [[train]] entry's network costs depend on; a matched baseline (match_params) with its widths
+    scaled to the named entries' parameters, as train_expert scales them (the recipe is needed for that)."""
+    net = NetSpec(t.modality, t.K, t.size, t.fusion, t.views, tuple(t.state_fields))
+    if t.match_params and recipe is not None:
+        shapes = _sim_shapes(recipe)
+        where = f"the {recipe.task} simulator"
+        target = sum(net_parameters(net_of_train(recipe.trained(n)), shapes, where) for n in t.match_params)
+        net = dataclasses.replace(net, parameters=target)
+    return net
 
 
 class CostModel:
@@ -270,11 +279,11 @@ class EnvCost:
 def policy_nets(recipe: Recipe, p: PolicySpec) -> list[NetSpec]:
     """The expert networks a policy runs at every denoising step."""
     if p.kind == "expert":
-        return [net_of_train(recipe.trained(p.expert))]
+        return [net_of_train(recipe.trained(p.expert), recipe)]
     if p.kind in ("manual", "router"):
-        return [net_of_train(recipe.trained(e)) for e in p.experts + ([p.prior] if p.prior else [])]
+        return [net_of_train(recipe.trained(e), recipe) for e in p.experts + ([p.prior] if p.prior else [])]
     if p.init:
-        return [net_of_train(recipe.trained(e)) for e in p.init]
+        return [net_of_train(recipe.trained(e), recipe) for e in p.init]
     return [NetSpec(m, p.K, p.size, "none", "modality", tuple(p.state_fields)) for m in p.modalities]
 
 
@@ -305,7 +314,7 @@ def step_seconds(cost: CostModel, recipe: Recipe, step: Step, done_steps: int, t
     start = cost.startup() if parallel else 0.0
     if step.kind == "train":
         t = recipe.trained(kw["name"])
-        return start + _training(cost, [net_of_train(t)], t.batch_size, t.noise_draws,
+        return start + _training(cost, [net_of_train(t, recipe)], t.batch_size, t.noise_draws,
                                  max(0, t.steps - done_steps), threads, frozen=False), False
     if step.kind in ("router", "joint"):
         p = recipe.policy(kw["name"])
