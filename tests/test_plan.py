@@ -101,7 +101,7 @@ def test_the_cost_model_builds_a_matched_baseline_at_its_matched_width():
     recipe = parse_recipe(doc)
     shapes, where = _sim_shapes(recipe), "the simulator"
     plain, matched = net_of_train(recipe.trained("concat"), recipe), net_of_train(recipe.trained("concat_matched"), recipe)
-    target = sum(net_parameters(net_of_train(recipe.trained(n)), shapes, where) for n in ("rgb", "tactile"))
+    target = sum(net_parameters(net_of_train(recipe.trained(n), recipe), shapes, where) for n in ("rgb", "tactile"))
     assert plain.parameters == 0 and matched.parameters == target
     n = net_parameters(matched, shapes, where)
     assert abs(n - target) <= 0.1 * target and n > 2 * net_parameters(plain, shapes, where)

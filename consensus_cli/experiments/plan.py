@@ -120,14 +120,14 @@ def _env(recipe: Recipe, overrides: dict):
     return make_env(recipe.task, **overrides)
 
 
-def net_of_train(t: TrainSpec, recipe: Recipe | None = None) -> NetSpec:
+def net_of_train(t: TrainSpec, recipe: Recipe) -> NetSpec:
     """What a [[train]] entry's network costs depend on; a matched baseline (match_params) with its widths
-    scaled to the named entries' parameters, as train_expert scales them (the recipe is needed for that)."""
+    scaled to the named entries' parameters, as train_expert scales them."""
     net = NetSpec(t.modality, t.K, t.size, t.fusion, t.views, tuple(t.state_fields))
-    if t.match_params and recipe is not None:
+    if t.match_params:
         shapes = _sim_shapes(recipe)
         where = f"the {recipe.task} simulator"
-        target = sum(net_parameters(net_of_train(recipe.trained(n)), shapes, where) for n in t.match_params)
+        target = sum(net_parameters(net_of_train(recipe.trained(n), recipe), shapes, where) for n in t.match_params)
         net = dataclasses.replace(net, parameters=target)
     return net
 

@@ -23,7 +23,6 @@ import torch
 from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import sha256_file, write_json_atomic
 from consensus_cli.policy.checkpoint import EXPERT_KIND, ROUTER_KIND, load_tensors, save_tensors
-from consensus_cli.policy.expert_file import load_expert
 from consensus_cli.policy.manifest import check_manifest, read_manifest
 
 STORAGES = ("fp32", "fp16")
@@ -49,23 +48,27 @@ def pack(manifests: Sequence[str | os.PathLike], out_dir: str | os.PathLike, sto
     if len(set(names)) != len(names):
         raise ConsensusError("two manifests to pack have the same file name; rename one (the packed folder holds both)")
     docs = []
+    params: dict[str, set[str]] = {}  # an expert file's sha256 -> the names of its parameters (not buffers)
     from consensus_cli.policy.composed import load_policy  # every hash and shape checked before writing anything
 
     for m in manifests:
-        load_policy(m)
-        docs.append((Path(m), read_manifest(m)))
+        policy, doc = load_policy(m), read_manifest(m)
+        for e, module in zip(doc["experts"] + ([doc["prior"]] if doc.get("prior") else []),
+                             policy.experts + ([policy.prior] if policy.prior is not None else [])):
+            params[e["sha256"]] = {n for n, _ in module.named_parameters()}
+        docs.append((Path(m), doc))
     result, taken = PackResult(), set(names)
     for src, m in docs:
         base = src.parent
         new = json.loads(json.dumps(m))
-        experts = []
         for e, ne in zip(m["experts"], new["experts"]):
-            ne["path"], ne["sha256"] = _pack_expert(base / e["path"], e["sha256"], out_dir, storage, result, taken)
-            experts.append(ne["sha256"])
+            ne["path"], ne["sha256"] = _pack_expert(base / e["path"], e["sha256"], params[e["sha256"]], out_dir,
+                                                    storage, result, taken)
         if m.get("prior") is not None:
             pr = m["prior"]
-            new["prior"]["path"], new["prior"]["sha256"] = _pack_expert(base / pr["path"], pr["sha256"], out_dir,
-                                                                        storage, result, taken)
+            new["prior"]["path"], new["prior"]["sha256"] = _pack_expert(base / pr["path"], pr["sha256"],
+                                                                        params[pr["sha256"]], out_dir, storage,
+                                                                        result, taken)
         if m["weights"]["mode"] == "router":
             w = m["weights"]
             new["weights"]["path"], new["weights"]["sha256"] = _pack_router(
@@ -87,11 +90,11 @@ def _name(src: Path, taken: set[str]) -> str:
     return name
 
 
-def _pack_expert(src: Path, sha: str, out_dir: Path, storage: str, result: PackResult, taken: set[str]):
+def _pack_expert(src: Path, sha: str, params: set[str], out_dir: Path, storage: str, result: PackResult,
+                 taken: set[str]):
     if sha not in result.files:
         tensors, meta = load_tensors(src, EXPERT_KIND, "expert file")
         if storage == "fp16":
-            params = {n for n, _ in load_expert(src).expert.named_parameters()}
             tensors = {k: v.half() if k in params and v.dtype == torch.float32 else v for k, v in tensors.items()}
         meta["provenance"] = {**meta.get("provenance", {}), "storage": storage, "packed_from": sha}
         dst = out_dir / _name(src, taken)
