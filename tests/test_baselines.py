@@ -105,7 +105,7 @@ def test_recipes_name_the_entries_a_baseline_matches():
     step = next(s for s in build_steps(recipe) if s.id == "train:cat")
     assert [m["modality"] for m in step.section["match_specs"]] == [recipe.trained(n).modality for n in names[:2]]
     plain = next(s for s in build_steps(recipe) if s.id == f"train:{names[0]}")
-    assert "match_params" not in plain.section and "match_specs" not in plain.section  # old run folders stay valid
+    assert plain.section["match_params"] == [] and "match_specs" not in plain.section
     doc["train"][-1]["match_params"] = ["cat"]
     with pytest.raises(ConsensusError, match=r"train\[\d+\]\.match_params names \[\[train\]\] entries other than"):
         parse_recipe(doc)

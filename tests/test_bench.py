@@ -3,7 +3,7 @@
 import pytest
 
 from consensus_cli.errors import ConsensusError
-from consensus_cli.experiments.bench import time_training
+from consensus_cli.evaluation.bench import time_training
 
 
 def test_training_throughput_times_a_real_step():
@@ -24,7 +24,7 @@ def test_bench_reports_every_ratio_in_one_run(tmp_path):
     randomly initialised experts, and compares against a baseline file; no timing is asserted, only the report."""
     import json
 
-    from consensus_cli.experiments.bench import run_bench
+    from consensus_cli.evaluation.bench import run_bench
 
     res = run_bench(env_steps=3, repeats=1, train_steps=0, size="tiny", threads=1, ddpm_repeats=1)
     assert set(res["chunks"]) == {"single", "composed", "composed_reference", "composed_ddpm"}

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from consensus_cli.experiments.bench import build_default_policies
+from consensus_cli.evaluation.bench import build_default_policies
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"

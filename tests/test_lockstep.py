@@ -33,7 +33,7 @@ class Recording(ComposedPolicy):
 @pytest.fixture(scope="module")
 def tiny_policy(tmp_path_factory):
     """Untrained tiny rgb and tactile experts with the simulator's shapes, composed 0.5 / 0.5 with the gate."""
-    from consensus_cli.experiments.bench import build_default_policies
+    from consensus_cli.evaluation.bench import build_default_policies
 
     return build_default_policies(tmp_path_factory.mktemp("lockstep"), "tiny", gate=SilenceGate())[0]
 

@@ -90,7 +90,7 @@ def test_makespan_of_workers_taking_steps_in_order():
 
 def test_the_cost_model_builds_a_matched_baseline_at_its_matched_width():
     """--estimate times the network train_expert will train: a match_params entry at the scaled widths."""
-    from consensus_cli.experiments.bench import net_parameters
+    from consensus_cli.evaluation.bench import net_parameters
     from consensus_cli.experiments.plan import _sim_shapes, net_of_train
     from consensus_cli.experiments.recipe import tomllib
 

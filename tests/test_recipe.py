@@ -142,38 +142,28 @@ def test_a_modality_restricted_to_one_camera_parses():
     parse_recipe(doc, "mini.toml")
 
 
-def test_recovery_demonstrations_enter_the_collect_key_only_when_set():
-    """Recipes without collect.perturb keep the collect step's key (their runs resume); with it the key
-    changes, so the data is collected again, and the step passes the specs on."""
+def test_a_step_section_is_the_recipe_entry_it_runs():
+    """A step's section is its recipe entry, every field: changing any one (here collect.perturb and a
+    policy's gate_dead_camera) changes that step's key and no other, and the step runs the entry itself."""
     from consensus_cli.experiments.pipeline import build_steps
+    from consensus_cli.experiments.recipe import section_hash
 
-    collect = lambda doc: next(s for s in build_steps(parse_recipe(doc, "mini")) if s.id == "collect")  # noqa: E731
-    plain = collect(mini_doc())
-    assert "perturb" not in plain.section and "perturb_fraction" not in plain.section
+    def keys(doc):
+        steps = build_steps(parse_recipe(doc, "mini"))
+        return {s.id: section_hash(s.section) for s in steps}, {s.id: s for s in steps}
+
+    plain, _ = keys(mini_doc())
     doc = mini_doc()
     doc["collect"].update(perturb=["snatch"], perturb_fraction=0.5)
-    rec = collect(doc)
-    assert rec.section["perturb"] == ["snatch"] and rec.section["perturb_fraction"] == 0.5
-    assert rec.kwargs["perturb"] == ["snatch"] and rec.kwargs["perturb_fraction"] == 0.5
-
-
-def test_dead_camera_gate_enters_the_router_and_compose_keys_only_when_set():
-    """A policy with gate_dead_camera trains its router and writes its manifest with it; one without keeps
-    the keys it had before the option existed, so its run folders stay up to date."""
-    from consensus_cli.experiments.pipeline import build_steps
-
-    def steps(doc):
-        return {s.id: s for s in build_steps(parse_recipe(doc, "mini"))}
-
-    plain = steps(mini_doc())
-    assert "gate_dead_camera" not in plain["router:learned"].section
-    assert "gate_dead_camera" not in plain["compose:learned"].section
+    rec, steps = keys(doc)
+    assert [k for k in plain if plain[k] != rec[k]] == ["collect"]
+    assert steps["collect"].kwargs["spec"].perturb == ["snatch"] and steps["collect"].kwargs["spec"].perturb_fraction == 0.5
     doc = mini_doc()
-    doc["policy"][2]["gate_dead_camera"] = True
-    dead = steps(doc)
-    assert dead["router:learned"].section["gate_dead_camera"] is True
-    assert dead["router:learned"].kwargs["gate_dead_camera"] is True
-    assert dead["compose:learned"].kwargs["gate_dead_camera"] is True
+    doc["policy"][2]["gate_silent"] = doc["policy"][2]["gate_dead_camera"] = True
+    dead, steps = keys(doc)
+    assert sorted(k for k in plain if plain[k] != dead[k]) == ["compose:learned", "router:learned"]
+    assert steps["router:learned"].kwargs["spec"].silence_gate().dead_camera is True
+    assert steps["compose:learned"].kwargs["spec"] is steps["router:learned"].kwargs["spec"]
 
 
 def _statuses(out: Path) -> dict[str, str]:
@@ -320,12 +310,13 @@ def test_interrupted_training_step_resumes_from_its_own_state_only(split_data, t
 
     import torch
 
-    from consensus_cli.experiments.pipeline import DATA, _train, _train_cfg
+    from consensus_cli.experiments.pipeline import DATA, _train, train_config
+    from consensus_cli.experiments.recipe import TrainSpec
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.training.train_expert import train_expert
 
-    kw = dict(name="x", modality="features:features_a", steps=20, K=1, size="tiny", batch_size=16, lr=1e-3,
-              fusion="none", views="modality", seed=0)
+    kw = dict(spec=TrainSpec(name="x", modality="features:features_a", steps=20, K=1, size="tiny", batch_size=16,
+                             lr=1e-3))
 
     def run_folder(name):
         out = tmp_path / name
@@ -338,7 +329,7 @@ def test_interrupted_training_step_resumes_from_its_own_state_only(split_data, t
     for name, key, resumed in (("cut", "k", True), ("stale", "other", False)):
         out = run_folder(name)
         path = out / "experts" / "x.st"
-        cfg = dataclasses.replace(_train_cfg(20, 16, 1e-3, 0), stop_after=10)  # interrupted after 10 of 20 steps
+        cfg = dataclasses.replace(train_config(kw["spec"]), stop_after=10)  # interrupted after 10 of 20 steps
         train_expert(out / DATA, "features:features_a", path, size="tiny", num_subpolicies=1, train_cfg=cfg,
                      show_progress=False)
         (out / "experts" / "x.st.state.key").write_text("k")
@@ -358,13 +349,14 @@ def test_interrupted_joint_training_step_resumes(split_data, tmp_path, one_threa
     import torch
 
     from consensus_cli.diffusion import SamplerConfig
-    from consensus_cli.experiments.pipeline import DATA, _joint, _train_cfg
+    from consensus_cli.experiments.pipeline import DATA, _joint, train_config
+    from consensus_cli.experiments.recipe import PolicySpec
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.training.train_composed import train_joint
 
     mods = ["features:features_a", "features:features_b"]
-    kw = dict(name="j", modalities=mods, router="learned", variant="modality", expert_loss_weight=1.0, size="tiny",
-              K=1, steps=20, batch_size=16, lr=1e-3, seed=0, sampler="ddim", sampler_steps=4)
+    kw = dict(spec=PolicySpec(name="j", kind="joint", modalities=mods, size="tiny", K=1, steps=20, batch_size=16,
+                              lr=1e-3), sampler=dict(kind="ddim", steps=4))
     outs = {}
     for name in ("full", "cut"):
         out = outs[name] = tmp_path / name
@@ -373,7 +365,7 @@ def test_interrupted_joint_training_step_resumes(split_data, tmp_path, one_threa
     assert _joint(outs["full"], **kw, resume_key="k")["resumed"] is False
     d = outs["cut"] / "policies" / "j"
     train_joint(outs["cut"] / DATA, mods, d, size="tiny", num_subpolicies=1, sampler=SamplerConfig("ddim", 4),
-                train_cfg=dataclasses.replace(_train_cfg(20, 16, 1e-3, 0), stop_after=10), show_progress=False)
+                train_cfg=dataclasses.replace(train_config(kw["spec"]), stop_after=10), show_progress=False)
     (d / "train.state.key").write_text("k")
     assert _joint(outs["cut"], **kw, resume_key="k")["resumed"] is True
     assert not (d / "train.state").exists() and not (d / "train.state.key").exists()

@@ -40,8 +40,8 @@ def test_replicas_train_with_the_next_seeds_and_bind_their_own_experts():
     # the first replicate's trainings come first, so a cut-short run has one whole set of results
     ids = [s.id for s in build_steps(r) if s.kind == "train"]
     assert ids.index("train:state") < ids.index("train:rgb-r1")
-    kw = next(s for s in build_steps(r) if s.id == "train:tactile-r1").kwargs
-    assert kw["seed"] == 1 and kw["name"] == "tactile-r1"
+    spec = next(s for s in build_steps(r) if s.id == "train:tactile-r1").kwargs["spec"]
+    assert spec.seed == 1 and spec.name == "tactile-r1"
 
 
 def test_the_original_steps_are_unchanged_so_a_run_folder_stays_up_to_date():

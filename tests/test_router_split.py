@@ -80,7 +80,7 @@ def test_collect_refuses_an_impossible_router_fraction_before_collecting(tmp_pat
     assert not (tmp_path / "d.h5").exists()
 
 
-def test_recipes_without_a_router_split_keep_their_collect_section():
+def test_the_router_split_is_part_of_the_collect_section():
     import tomllib
     from pathlib import Path
 
@@ -89,10 +89,10 @@ def test_recipes_without_a_router_split_keep_their_collect_section():
 
     doc = tomllib.loads((Path(__file__).resolve().parent.parent / "recipes" / "mini.toml").read_text())
     collect = next(s for s in build_steps(parse_recipe(doc)) if s.id == "collect")
-    assert "router_fraction" not in collect.section  # old run folders stay up to date
+    assert collect.section["router_fraction"] == 0.0
     doc["collect"]["router_fraction"] = 0.25
     collect = next(s for s in build_steps(parse_recipe(doc)) if s.id == "collect")
-    assert collect.section["router_fraction"] == 0.25 and collect.kwargs["router_fraction"] == 0.25
+    assert collect.section["router_fraction"] == 0.25 and collect.kwargs["spec"].router_fraction == 0.25
 
 
 def test_a_fusion_baseline_trains_on_every_training_demo(tmp_path):

@@ -38,7 +38,7 @@ def ok(*args):
 def tiny(tmp_path_factory):
     """Untrained tiny rgb and tactile experts with the simulator's shapes, composed 0.5 / 0.5 with the gate,
     and the same experts composed 0.3 / 0.7 (another policy)."""
-    from consensus_cli.experiments.bench import build_default_policies
+    from consensus_cli.evaluation.bench import build_default_policies
     from consensus_cli.policy.composed import SilenceGate
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.policy.manifest import write_manifest
@@ -179,7 +179,7 @@ def test_cuda_chunks_equal_cpu_within_tolerance_and_rollouts_run(tiny, one_threa
     GPU draw their sampler noise from CUDA generators (ComposedPolicy.new_episode puts an episode's generator on
     the policy's device), which give other numbers than the CPU's for the same seed: a CUDA rollout is checked
     to run (serial and lockstep alike, bitwise) and to write the same kind of file, not to match the CPU's."""
-    from consensus_cli.experiments.bench import zero_history
+    from consensus_cli.evaluation.bench import zero_history
     from consensus_cli.policy.composed import load_policy
 
     cpu, gpu = load_policy(tiny / "policy.json", "cpu"), load_policy(tiny / "policy.json", "cuda")

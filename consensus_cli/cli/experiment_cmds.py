@@ -129,7 +129,7 @@ def bench_cmd(
     from rich.table import Table
 
     from consensus_cli.devices import resolve_device
-    from consensus_cli.experiments.bench import run_bench
+    from consensus_cli.evaluation.bench import run_bench
     from consensus_cli.fileio import read_json, write_json_atomic
 
     if policy_arg is not None and policy_old is not None and policy_arg != policy_old:

@@ -1,1 +1,1 @@
-"""Evaluation: rollouts of policies in simulation and their metrics."""
+"""Evaluation: rollouts of policies in simulation, their metrics, and `consensus bench` (bench.py)."""

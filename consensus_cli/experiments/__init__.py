@@ -1,5 +1,4 @@
-"""Experiment pipeline: TOML recipes, their end-to-end execution with a resumable ledger, the report,
-and the composition benchmark.
+"""Experiment pipeline: TOML recipes, their end-to-end execution with a resumable ledger, and the report.
 
     from consensus_cli.experiments import load_recipe, run_recipe
     outcomes = run_recipe(load_recipe("recipes/quickstart.toml"), "runs/quickstart")
@@ -20,10 +19,4 @@ def write_report(*args, **kwargs):
     return _write(*args, **kwargs)
 
 
-def run_bench(*args, **kwargs):
-    from consensus_cli.experiments.bench import run_bench as _bench
-
-    return _bench(*args, **kwargs)
-
-
-__all__ = ["Recipe", "load_recipe", "parse_recipe", "run_bench", "run_recipe", "write_report"]
+__all__ = ["Recipe", "load_recipe", "parse_recipe", "run_recipe", "write_report"]

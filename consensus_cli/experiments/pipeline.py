@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from consensus_cli.errors import ConsensusError
-from consensus_cli.experiments.recipe import PolicySpec, Recipe, section_hash
+from consensus_cli.experiments.recipe import CollectSpec, ImportanceSpec, PolicySpec, Recipe, TrainSpec, section_hash
 from consensus_cli.fileio import sha256_file, write_json_atomic, write_text_atomic
 
 LEDGER = "steps.json"
@@ -73,46 +73,44 @@ class StepOutcome:
     note: str = ""
 
 
-# --- the steps, as pure functions of (run folder, arguments) ------------------------------------
-def _collect(out: Path, *, task: str, episodes: int, seed: int, workers: int, env: dict, valid_fraction: float,
-             perturb: list[str] | None = None, perturb_fraction: float = 0.25, router_fraction: float = 0.0) -> dict:
+# --- the steps, as pure functions of (run folder, the recipe section they run) ---------------------------
+def _collect(out: Path, *, task: str, spec: CollectSpec) -> dict:
     from consensus_cli.data.dataset import write_dataset
     from consensus_cli.sim.collect import collect_demos
 
-    res = collect_demos(task, episodes, seed, workers=workers, env_kwargs=env, perturbations=perturb,
-                        perturb_fraction=perturb_fraction)
-    write_dataset(out / DATA, res.episodes, task=task, env_args=res.env_args, valid_fraction=valid_fraction, seed=seed,
-                  router_fraction=router_fraction)
+    res = collect_demos(task, spec.episodes, spec.seed, workers=spec.workers, env_kwargs=spec.env,
+                        perturbations=list(spec.perturb), perturb_fraction=spec.perturb_fraction)
+    write_dataset(out / DATA, res.episodes, task=task, env_args=res.env_args, valid_fraction=spec.valid_fraction,
+                  seed=spec.seed, router_fraction=spec.router_fraction)
     info = {"demos": len(res.episodes), "failed_seeds": len(res.failed), "seeds": [res.tried[0], res.tried[-1]]}
-    if perturb:
+    if spec.perturb:
         info["recovery_demos"] = res.env_args["recovery_perturbations"]["kept_perturbed"]
     return info
 
 
-def _train_cfg(steps: int, batch_size: int, lr: float, seed: int, noise_draws: int = 1, device: str = "auto"):
+def train_config(spec: TrainSpec | PolicySpec, device: str = "auto"):
+    """The library's TrainConfig of a [[train]] entry or a router / joint [[policy]] entry."""
     from consensus_cli.training.trainer import TrainConfig
 
-    return TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, noise_draws=noise_draws)
+    return TrainConfig(steps=spec.steps, batch_size=spec.batch_size, lr=spec.lr, seed=spec.seed, device=device,
+                       noise_draws=spec.noise_draws)
 
 
-def _train(out: Path, *, name: str, modality: str, steps: int, K: int, size: str, batch_size: int, lr: float,
-           fusion: str, views: str, seed: int, state_fields: list[str] | None = None, noise_draws: int = 1,
-           camera_dropout: float = 0.0, tactile_noise: float = 0.0, show_progress: bool = False,
-           resume_key: str = "", device: str = "auto", match_params: list[str] | None = None,
-           match_specs: list[dict] | None = None) -> dict:
+def _train(out: Path, *, spec: TrainSpec, device: str = "auto", match_specs: list[dict] | None = None,
+           resume_key: str = "", show_progress: bool = False) -> dict:
     from consensus_cli.training.train_expert import expert_parameters, train_expert
 
     parameters = None  # a matched baseline: the parameters of the named entries, counted from the data's shapes
     if match_specs:
         parameters = sum(expert_parameters(out / DATA, m["modality"], m["size"], m["K"], m["views"], m["fusion"],
                                            m["state_fields"]) for m in match_specs)
-    path = out / "experts" / f"{name}.st"
-    state = training_state(out, "train", name)
+    state = training_state(out, "train", spec.name)
     resume = _resumable(state, resume_key)
-    _, res = train_expert(out / DATA, modality, path, size=size, num_subpolicies=K, views=views, fusion=fusion,
-                          state_fields=state_fields, train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws, device),
-                          camera_dropout=camera_dropout, tactile_noise=tactile_noise, show_progress=show_progress,
-                          resume=resume, parameters=parameters)
+    _, res = train_expert(out / DATA, spec.modality, out / "experts" / f"{spec.name}.st", size=spec.size,
+                          num_subpolicies=spec.K, views=spec.views, fusion=spec.fusion, state_fields=spec.state_fields,
+                          train_cfg=train_config(spec, device), camera_dropout=spec.camera_dropout,
+                          tactile_noise=spec.tactile_noise, show_progress=show_progress, resume=resume,
+                          parameters=parameters)
     _finished(state)
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss, "resumed": resume,
             **({} if parameters is None else {"matched_parameters": parameters})}
@@ -144,68 +142,54 @@ def _finished(state: Path) -> None:
     Path(str(state) + ".key").unlink(missing_ok=True)
 
 
-def _router(out: Path, *, name: str, experts: list[str], variant: str, steps: int, batch_size: int, lr: float,
-            seed: int, prior: str = "", prior_strength: float = 1.0, gate_silent: bool = False,
-            gate_threshold: float = 0.0, gate_closed_width: float = 0.0, gate_dead_camera: bool = False,
-            camera_dropout: float = 0.0, tactile_noise: float = 0.0, show_progress: bool = False,
-            device: str = "auto") -> dict:
-    from consensus_cli.policy.composed import SilenceGate
+def _router(out: Path, *, spec: PolicySpec, device: str = "auto", show_progress: bool = False) -> dict:
     from consensus_cli.policy.expert_file import load_expert
     from consensus_cli.training.train_composed import train_router
 
-    paths = [out / "experts" / f"{e}.st" for e in experts]
-    pf = load_expert(out / "experts" / f"{prior}.st") if prior else None
-    _, _, res = train_router(paths, out / DATA, out / "policies" / f"{name}.router.st", variant=variant,
-                             train_cfg=_train_cfg(steps, batch_size, lr, seed, device=device), show_progress=show_progress,
-                             prior=pf, prior_strength=prior_strength,
-                             gate=SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera),
-                             camera_dropout=camera_dropout, tactile_noise=tactile_noise)
+    prior = load_expert(out / "experts" / f"{spec.prior}.st") if spec.prior else None
+    _, _, res = train_router([out / "experts" / f"{e}.st" for e in spec.experts], out / DATA,
+                             out / "policies" / f"{spec.name}.router.st", variant=spec.variant,
+                             train_cfg=train_config(spec, device), show_progress=show_progress, prior=prior,
+                             prior_strength=spec.prior_strength, gate=spec.silence_gate(),
+                             camera_dropout=spec.camera_dropout, tactile_noise=spec.tactile_noise)
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss,
             "weights": res.history[-1].get("weights") if res.history else None,
             "weight_spread": res.extra.get("weight_spread")}
 
 
-def _joint(out: Path, *, name: str, modalities: list[str], router: str, variant: str, expert_loss_weight: float,
-           size: str, K: int, steps: int, batch_size: int, lr: float, seed: int, sampler: str, sampler_steps: int,
-           eta: float = 0.0, init: list[str] | None = None, noise_draws: int = 1,
-           state_fields: list[str] | None = None, gate_silent: bool = False, gate_threshold: float = 0.0,
-           gate_closed_width: float = 0.0, gate_dead_camera: bool = False, camera_dropout: float = 0.0,
-           tactile_noise: float = 0.0, show_progress: bool = False, resume_key: str = "",
-           device: str = "auto") -> dict:
+def _joint(out: Path, *, spec: PolicySpec, sampler: dict, device: str = "auto", resume_key: str = "",
+           show_progress: bool = False) -> dict:
     from consensus_cli.diffusion import SamplerConfig
-    from consensus_cli.policy.composed import SilenceGate
     from consensus_cli.training.train_composed import train_joint
 
-    d = out / "policies" / name
-    resume = _resumable(training_state(out, "joint", name), resume_key)
-    _, res = train_joint(out / DATA, modalities, d, router=router, variant=variant,
-                         expert_loss_weight=expert_loss_weight, size=size, num_subpolicies=K,
-                         train_cfg=_train_cfg(steps, batch_size, lr, seed, noise_draws, device),
-                         sampler=SamplerConfig(sampler, sampler_steps, eta), show_progress=show_progress,
-                         init=[out / f for f in init] if init else None, state_fields=state_fields,
-                         gate=SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera),
-                         camera_dropout=camera_dropout, tactile_noise=tactile_noise, resume=resume)
-    _finished(training_state(out, "joint", name))
+    state = training_state(out, "joint", spec.name)
+    resume = _resumable(state, resume_key)
+    _, res = train_joint(out / DATA, spec.modalities, out / "policies" / spec.name, router=spec.router,
+                         variant=spec.variant, expert_loss_weight=spec.expert_loss_weight, size=spec.size,
+                         num_subpolicies=spec.K, train_cfg=train_config(spec, device), sampler=SamplerConfig(**sampler),
+                         show_progress=show_progress, init=[out / "experts" / f"{e}.st" for e in spec.init] or None,
+                         state_fields=spec.state_fields, gate=spec.silence_gate(),
+                         camera_dropout=spec.camera_dropout, tactile_noise=spec.tactile_noise, resume=resume)
+    _finished(state)
     return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss, "resumed": resume}
 
 
-def _compose(out: Path, *, name: str, experts: list[str], weights: list[float] | None, router: str | None,
-             variant: str | None, sampler: str, sampler_steps: int, n_action_steps: int, eta: float = 0.0,
-             prior: str | None = None, prior_strength: float = 1.0, gate_silent: bool = False,
-             gate_threshold: float = 0.0, gate_closed_width: float = 0.0, gate_dead_camera: bool = False) -> dict:
+def _compose(out: Path, *, spec: PolicySpec, sampler: dict, n_action_steps: int) -> dict:
     from consensus_cli.diffusion import SamplerConfig
-    from consensus_cli.policy.composed import SilenceGate
     from consensus_cli.training.compose import compose
 
-    c = compose([out / p for p in experts], out / "policies" / f"{name}.json", weights=weights,
-                router=None if router is None else out / router, sampler=SamplerConfig(sampler, sampler_steps, eta),
-                n_action_steps=n_action_steps, prior=out / prior if prior else None, prior_strength=prior_strength,
-                gate=SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera))
-    if router is not None and None not in (variant, c.router_variant) and c.router_variant != variant:
-        raise ConsensusError(f"compose {name}: the router file {router} is a {c.router_variant} router, the recipe "
-                             f"says {variant}")
-    files = c.experts
-    return {"experts": [f.modality for f in files]}
+    files, router = _policy_files(spec)
+    weights = [1.0] if spec.kind == "expert" else (list(spec.weights) if spec.kind == "manual" else None)
+    if spec.kind == "joint" and router is None:
+        weights = [1.0 / len(files)] * len(files)
+    c = compose([out / f for f in files], out / "policies" / f"{spec.name}.json", weights=weights,
+                router=None if router is None else out / router, sampler=SamplerConfig(**sampler),
+                n_action_steps=n_action_steps, prior=out / "experts" / f"{spec.prior}.st" if spec.prior else None,
+                prior_strength=spec.prior_strength, gate=spec.silence_gate())
+    if router is not None and c.router_variant is not None and c.router_variant != spec.variant:
+        raise ConsensusError(f"compose {spec.name}: the router file {router} is a {c.router_variant} router, the "
+                             f"recipe says {spec.variant}")
+    return {"experts": [f.modality for f in c.experts]}
 
 
 def policy_parameters(policy) -> int:
@@ -227,29 +211,24 @@ def _rollouts(out: Path, *, name: str, result: str, task: str, episodes: int, se
     manifest = out / "policies" / f"{name}.json"
     dev = eval_device(device)  # the policy on the recipe's device; lockstep env workers stay on the CPU
     policy = load_policy(manifest, device=dev)
+    factory = functools.partial(load_policy, str(manifest), device=dev) if workers > 1 else None
     t0 = time.perf_counter()
-    if workers > 1:
-        summary, _ = run_rollouts(policy_factory=functools.partial(load_policy, str(manifest), device=dev), task=task,
-                                  episodes=episodes, seed=seed, perturbations=perturbations, workers=workers,
-                                  env_kwargs=env, train_seeds=policy.train_seeds)
-    else:
-        summary, _ = run_rollouts(policy, task=task, episodes=episodes, seed=seed, perturbations=perturbations,
-                                  workers=1, env_kwargs=env, train_seeds=policy.train_seeds)
-    d = summary.to_dict()
+    summary, _ = run_rollouts(None if factory else policy, policy_factory=factory, task=task, episodes=episodes,
+                              seed=seed, perturbations=perturbations, workers=workers, env_kwargs=env,
+                              train_seeds=policy.train_seeds)
     d = {"policy": name, "condition": condition or "unperturbed", "manifest": f"policies/{name}.json",
          "parameters": policy_parameters(policy), "experts": list(policy.modalities),
          "sampler": dict(dataclasses.asdict(policy.sampler)), "env_overrides": env,
-         "rollout_wall_s": round(time.perf_counter() - t0, 2), **d}
+         "rollout_wall_s": round(time.perf_counter() - t0, 2), **summary.to_dict()}
     write_json_atomic(out / result, d)
     return {"success_rate": d["success_rate"]}
 
 
-def _importance(out: Path, *, policy: str, task: str, device: str = "auto", **fields) -> dict:
-    from consensus_cli.evaluation.importance import ImportanceConfig, run_importance
+def _importance(out: Path, *, spec: ImportanceSpec, task: str, device: str = "auto") -> dict:
+    from consensus_cli.evaluation.importance import run_importance
 
-    cfg = ImportanceConfig(**fields)
-    summary = run_importance(out / "policies" / f"{policy}.json", task=task, cfg=cfg, out_dir=out / "importance",
-                             device=device)
+    summary = run_importance(out / "policies" / f"{spec.policy}.json", task=task, cfg=spec,
+                             out_dir=out / "importance", device=device)
     if not (out / "importance" / "importance.json").is_file():  # keep the summary the report reads
         write_json_atomic(out / "importance" / "importance.json", summary)
     return {"pre_contact": summary.get("pre_contact"), "post_contact": summary.get("post_contact")}
@@ -279,98 +258,58 @@ def _policy_files(p: PolicySpec) -> tuple[list[str], str | None]:
     return files, (f"policies/{p.name}/policy.router.st" if p.router == "learned" else None)
 
 
-# Options added after run folders existed, with their defaults: a section carries one only when it is set,
-# so those run folders stay up to date.
-LATER_OPTIONS = {"match_params": [], "state_fields": [], "noise_draws": 1, "gate_silent": False, "gate_threshold": 0.0,
-                 "gate_closed_width": 0.0, "gate_dead_camera": False, "camera_dropout": 0.0, "tactile_noise": 0.0}
-
-
-def _unless_default(sec: dict) -> dict:
-    return {k: v for k, v in sec.items() if k not in LATER_OPTIONS or v != LATER_OPTIONS[k]}
+MATCHED_FIELDS = ("modality", "size", "K", "views", "fusion", "state_fields")
 
 
 def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
-    steps: list[Step] = []
-    c = recipe.collect
-    section = {"task": recipe.task, **dataclasses.asdict(c), "workers": None}
-    if not c.perturb:  # without recovery demonstrations the key is what it was before they existed
-        for key in ("perturb", "perturb_fraction"):
-            del section[key]
-    if not c.router_fraction:  # likewise without a router split
-        del section["router_fraction"]
-    steps.append(Step("collect", "collect", section, [], [DATA],
-                      _collect, dict(task=recipe.task, episodes=c.episodes, seed=c.seed, workers=c.workers,
-                                     env=c.env, valid_fraction=c.valid_fraction, perturb=list(c.perturb),
-                                     perturb_fraction=c.perturb_fraction, router_fraction=c.router_fraction)))
+    """The recipe's steps in order. A step's section is the recipe entry it runs (the spec itself), so changing
+    any field of it reruns the step and every step that reads its outputs."""
+    dev = dict(device=recipe.device, show_progress=show_progress)  # where and how steps run, not what they compute
+    steps = [Step("collect", "collect", {"task": recipe.task, **dataclasses.asdict(recipe.collect), "workers": None},
+                  [], [DATA], _collect, dict(task=recipe.task, spec=recipe.collect))]
     for t in recipe.train:
-        sec = _unless_default(dataclasses.asdict(t))
-        matched = [dataclasses.asdict(recipe.trained(n)) for n in t.match_params]
-        if matched:  # the matched entries' networks are part of what this one trains
-            sec["match_specs"] = [{k: m[k] for k in ("modality", "size", "K", "views", "fusion", "state_fields")}
-                                  for m in matched]
+        sec = dataclasses.asdict(t)
+        if t.match_params:  # the matched entries' networks are part of what this one trains
+            sec["match_specs"] = [{k: getattr(recipe.trained(n), k) for k in MATCHED_FIELDS} for n in t.match_params]
         steps.append(Step(f"train:{t.name}", "train", sec, [DATA], [f"experts/{t.name}.st"], _train,
-                          dict(**dataclasses.asdict(t), show_progress=show_progress, device=recipe.device,
-                               match_specs=sec.get("match_specs"))))
+                          dict(spec=t, match_specs=sec.get("match_specs"), **dev)))
     ev = recipe.evaluate
-    sampler = dict(sampler=ev.sampler, sampler_steps=ev.sampler_steps)
-    if ev.sampler == "ddim" and ev.eta > 0:  # only when set, so run folders from before eta existed stay up to date
-        sampler["eta"] = ev.eta
+    sampler = dict(kind=ev.sampler, steps=ev.sampler_steps, eta=ev.eta)
     for p in recipe.policies:
         files, router = _policy_files(p)
+        spec = dataclasses.asdict(p)
+        init = [f"experts/{e}.st" for e in p.init] if p.kind == "joint" else []
+        prior = [f"experts/{p.prior}.st"] if p.prior else []
         if p.kind == "joint":
             outs = files + ([router] if router else []) + [f"policies/{p.name}/policy.json"]
-            sec = _unless_default({k: getattr(p, k) for k in (
-                "modalities", "router", "variant", "expert_loss_weight", "size", "K", "steps", "batch_size", "lr",
-                "seed", "noise_draws", "state_fields", "gate_silent", "gate_threshold", "gate_closed_width",
-                "gate_dead_camera", "camera_dropout", "tactile_noise")})  # gated: trained under the gate
-            init = [f"experts/{e}.st" for e in p.init]
-            if init:  # only when set, so older runs stay up to date
-                sec["init"] = init
-            steps.append(Step(f"joint:{p.name}", "joint", {**sec, **sampler}, [DATA] + init, outs, _joint,
-                              dict(name=p.name, **sec, **sampler, show_progress=show_progress, device=recipe.device)))
-        prior = {"prior": p.prior, "prior_strength": p.prior_strength} if p.prior else {}  # only when set, so
-        prior_file = [f"experts/{p.prior}.st"] if p.prior else []                       # older runs stay up to date
+            steps.append(Step(f"joint:{p.name}", "joint", {**spec, "sampler": sampler}, [DATA] + init, outs, _joint,
+                              dict(spec=p, sampler=sampler, **dev)))
         if p.kind == "router":
-            sec = _unless_default({k: getattr(p, k) for k in ("experts", "variant", "steps", "batch_size", "lr", "seed",
-                                                              "gate_silent", "gate_threshold", "gate_closed_width",
-                                                              "gate_dead_camera", "camera_dropout", "tactile_noise")})  # gated: trained under the gate
-            sec.update(prior)
-            steps.append(Step(f"router:{p.name}", "router", sec, [DATA] + files + prior_file, [router], _router,
-                              dict(name=p.name, **sec, show_progress=show_progress, device=recipe.device)))
-        weights = [1.0] if p.kind == "expert" else (list(p.weights) if p.kind == "manual" else None)
-        if p.kind == "joint" and router is None:
-            weights = [1.0 / len(files)] * len(files)
-        comp = dict(name=p.name, experts=files, weights=weights, router=router,
-                    variant=p.variant if router else None, **sampler, n_action_steps=ev.n_action_steps)
-        if p.prior:
-            comp.update(prior=prior_file[0], prior_strength=p.prior_strength)
-        if p.gate_silent:  # only when set, so older runs stay up to date
-            comp.update(gate_silent=True)
-        for opt in ("gate_threshold", "gate_closed_width", "gate_dead_camera"):
-            if getattr(p, opt):
-                comp[opt] = getattr(p, opt)
-        steps.append(Step(f"compose:{p.name}", "compose", comp, files + prior_file + ([router] if router else []),
-                          [f"policies/{p.name}.json"], _compose, comp))
+            steps.append(Step(f"router:{p.name}", "router", spec, [DATA] + files + prior, [router], _router,
+                              dict(spec=p, **dev)))
+        comp = {**spec, "sampler": sampler, "n_action_steps": ev.n_action_steps}
+        steps.append(Step(f"compose:{p.name}", "compose", comp, files + prior + ([router] if router else []),
+                          [f"policies/{p.name}.json"], _compose,
+                          dict(spec=p, sampler=sampler, n_action_steps=ev.n_action_steps)))
     ev_sec = {"task": recipe.task, "episodes": ev.episodes, "seed": ev.seed, "env": ev.env}
+    run = dict(task=recipe.task, workers=ev.workers, env=ev.env, device=recipe.device)
     for name in recipe.eval_policies():
         steps.append(Step(f"eval:{name}", "eval", ev_sec, [f"policies/{name}.json"], [f"results/{name}.json"],
-                          _rollouts, dict(name=name, result=f"results/{name}.json", task=recipe.task,
-                                          episodes=ev.episodes, seed=ev.seed, workers=ev.workers, env=ev.env,
-                                          perturbations=[], device=recipe.device)))
+                          _rollouts, dict(name=name, result=f"results/{name}.json", episodes=ev.episodes,
+                                          seed=ev.seed, perturbations=[], **run)))
     rob = recipe.robustness
     for name in recipe.robust_policies():
         for cond, specs in rob.conditions.items():
             res = f"results/robustness/{name}__{cond}.json"
-            sec = {"task": recipe.task, "episodes": rob.episodes, "seed": rob.seed, "env": ev.env, "perturb": specs}
+            sec = {**ev_sec, "episodes": rob.episodes, "seed": rob.seed, "perturb": specs}
             steps.append(Step(f"robust:{name}:{cond}", "robust", sec, [f"policies/{name}.json"], [res], _rollouts,
-                              dict(name=name, result=res, task=recipe.task, episodes=rob.episodes, seed=rob.seed,
-                                   workers=ev.workers, env=ev.env, perturbations=specs, condition=cond,
-                                   device=recipe.device)))
+                              dict(name=name, result=res, episodes=rob.episodes, seed=rob.seed, perturbations=specs,
+                                   condition=cond, **run)))
     if recipe.importance is not None:
         imp = recipe.importance
         steps.append(Step("importance", "importance", {"task": recipe.task, **dataclasses.asdict(imp)},
                           [f"policies/{imp.policy}.json"], ["importance/importance.json"], _importance,
-                          dict(task=recipe.task, **dataclasses.asdict(imp), device=recipe.device)))
+                          dict(spec=imp, task=recipe.task, device=recipe.device)))
     return steps
 
 

@@ -35,7 +35,7 @@ from typing import Callable, Sequence
 import torch
 
 from consensus_cli.errors import ConsensusError
-from consensus_cli.experiments.bench import NetSpec, build_expert, net_parameters, random_inputs, training_step_fn
+from consensus_cli.evaluation.bench import NetSpec, build_expert, net_parameters, random_inputs, training_step_fn
 from consensus_cli.experiments.pipeline import (DATA, PARALLEL_KINDS, STAGES, Ledger, Step, build_steps, report_step,
                                                 training_state)
 from consensus_cli.experiments.recipe import PolicySpec, Recipe, TrainSpec
@@ -92,11 +92,12 @@ def plan_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] =
             ps = PlannedStep(s.id, s.kind, "adopt", "a worker finished it after the runner stopped")
         else:
             ps = PlannedStep(s.id, s.kind, "run", why)
-            state = training_state(out, s.kind, s.kwargs["name"]) if s.kind in ("train", "joint") else None
+            spec = s.kwargs.get("spec")
+            state = training_state(out, s.kind, spec.name) if s.kind in ("train", "joint") else None
             done = saved_step(state, ledger.run_key(s)) if state is not None else None
             if done:
                 ps.state, ps.done_steps = "resume", done
-                ps.reason = f"{why}; continues from its saved state at step {done} of {s.kwargs['steps']}"
+                ps.reason = f"{why}; continues from its saved state at step {done} of {spec.steps}"
         if ps.state in ("run", "resume"):
             missing = [i for i in s.inputs if i not in rewritten and not (out / i).is_file()]
             if missing and s.kind != "report":  # the report marks missing results as not run
@@ -313,11 +314,11 @@ def step_seconds(cost: CostModel, recipe: Recipe, step: Step, done_steps: int, t
     kw = step.kwargs
     start = cost.startup() if parallel else 0.0
     if step.kind == "train":
-        t = recipe.trained(kw["name"])
+        t = kw["spec"]
         return start + _training(cost, [net_of_train(t, recipe)], t.batch_size, t.noise_draws,
                                  max(0, t.steps - done_steps), threads, frozen=False), False
     if step.kind in ("router", "joint"):
-        p = recipe.policy(kw["name"])
+        p = kw["spec"]
         return start + _training(cost, policy_nets(recipe, p), p.batch_size, p.noise_draws,
                                  max(0, p.steps - done_steps), threads, frozen=step.kind == "router"), False
     if step.kind in ("eval", "robust"):
@@ -331,11 +332,12 @@ def step_seconds(cost: CostModel, recipe: Recipe, step: Step, done_steps: int, t
         spawn = cost.startup() if workers > 1 else 0.0
         return spawn + chunk.warm + env.create_s + math.ceil(kw["episodes"] / workers) * episode, True
     if step.kind == "collect":
-        env = cost.env(kw["env"])
-        tries = kw["episodes"] / 0.9  # a few scripted seeds fail and are replaced
-        spawn = cost.startup() if kw["workers"] > 1 else 0.0
+        c = kw["spec"]
+        env = cost.env(c.env)
+        tries = c.episodes / 0.9  # a few scripted seeds fail and are replaced
+        spawn = cost.startup() if c.workers > 1 else 0.0
         episode = env.reset_s + env.max_steps * env.step_s
-        return spawn + env.create_s + math.ceil(tries / max(1, kw["workers"])) * episode, True
+        return spawn + env.create_s + math.ceil(tries / max(1, c.workers)) * episode, True
     if step.kind == "importance":
         imp = recipe.importance
         env = cost.env({})

@@ -61,7 +61,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from consensus_cli.errors import ConsensusError
 from consensus_cli.evaluation.importance import ImportanceConfig
@@ -136,7 +136,7 @@ class PolicySpec:
     noise_draws: int = 1  # kind joint: (noise, k) draws per window in each step
     state_fields: list[str] = field(default_factory=list)  # kind joint from scratch: robot-state fields read (empty: all)
 
-    def silence_gate(self, name=str):
+    def silence_gate(self, name: Callable[[str], str] = str):
         """The policy's silence gate (None without gate_silent), built and checked by the gate itself."""
         from consensus_cli.policy.gate import SilenceGate
 
