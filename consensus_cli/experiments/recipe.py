@@ -424,9 +424,6 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
            f"must be auto, cpu, cuda, cuda:N or mps, got {doc.get('device')!r}")
 
     collect = _build(CollectSpec, doc["collect"], "collect")
-    _check(collect.episodes >= 1, "collect.episodes", f"must be >= 1, got {collect.episodes}")
-    _check(collect.seed >= 0, "collect.seed", f"must be >= 0, got {collect.seed}")
-    _check(collect.workers >= 1, "collect.workers", f"must be >= 1, got {collect.workers}")
     _check(0.0 <= collect.valid_fraction < 1.0, "collect.valid_fraction", f"must be in [0, 1), got {collect.valid_fraction}")
     _check(0.0 <= collect.router_fraction < 1.0, "collect.router_fraction",
            f"must be in [0, 1), got {collect.router_fraction}")
@@ -450,14 +447,9 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
             except ConsensusError as e:
                 raise ConsensusError(f"{w}.modality: {e}") from None
         _check_modality_keys(t.modality, collect, f"{w}.modality")
-        _check(t.steps >= 1, f"{w}.steps", f"must be >= 1, got {t.steps}")
-        _check(t.K >= 1, f"{w}.K", f"must be >= 1, got {t.K}")
-        _check(t.batch_size >= 1, f"{w}.batch_size", f"must be >= 1, got {t.batch_size}")
-        _check(t.lr > 0, f"{w}.lr", f"must be > 0, got {t.lr}")
         _check(t.size in NETWORK_SIZES, f"{w}.size", f"must be one of {', '.join(NETWORK_SIZES)}, got {t.size!r}")
         _check(t.fusion in FUSIONS, f"{w}.fusion", f"must be one of {', '.join(FUSIONS)}, got {t.fusion!r}")
         _check(t.views in VIEWS, f"{w}.views", f"must be one of {', '.join(VIEWS)}, got {t.views!r}")
-        _check(t.noise_draws >= 1, f"{w}.noise_draws", f"must be >= 1, got {t.noise_draws}")
         _check(0.0 <= t.camera_dropout <= 1.0, f"{w}.camera_dropout", f"is a probability in [0, 1], got {t.camera_dropout}")
         _check(t.camera_dropout == 0 or "rgb" in split_modality_spec(t.modality)[0].split("+"), f"{w}.camera_dropout",
                f"drops cameras, but modality {t.modality!r} reads none")
@@ -517,7 +509,6 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
                    "adds noise to tactile pads, but none of the policy's experts reads them")
         _check(not p.init or p.kind == "joint", f"{w}.init", f"applies to joint policies, not {p.kind!r}")
         _check(p.noise_draws == 1 or p.kind == "joint", f"{w}.noise_draws", f"applies to joint policies, not {p.kind!r}")
-        _check(p.noise_draws >= 1, f"{w}.noise_draws", f"must be >= 1, got {p.noise_draws}")
         if p.state_fields:
             _check(p.kind == "joint" and not p.init, f"{w}.state_fields",
                    "applies to joint policies trained from scratch (with init, the fields come from the [[train]] entries)")
@@ -529,8 +520,6 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
                    f"must be non-negative and not all zero, got {p.weights}")
         if p.kind in ("router", "joint"):
             _check(p.steps >= 1, f"{w}.steps", f"must be >= 1 for a {p.kind} policy, got {p.steps}")
-            _check(p.batch_size >= 1, f"{w}.batch_size", f"must be >= 1, got {p.batch_size}")
-            _check(p.lr > 0, f"{w}.lr", f"must be > 0, got {p.lr}")
             _check(p.variant in ROUTER_VARIANTS, f"{w}.variant", f"must be one of {', '.join(ROUTER_VARIANTS)}, got {p.variant!r}")
         if p.kind == "joint":
             _check(len(p.modalities) >= 1, f"{w}.modalities", "must name at least one modality, e.g. [\"rgb\", \"tactile\"]")
@@ -542,7 +531,6 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
             _check(p.router in ("learned", "equal"), f"{w}.router", f"must be learned or equal, got {p.router!r}")
             _check(p.expert_loss_weight >= 0, f"{w}.expert_loss_weight", f"must be >= 0, got {p.expert_loss_weight}")
             _check(p.size in NETWORK_SIZES, f"{w}.size", f"must be one of {', '.join(NETWORK_SIZES)}, got {p.size!r}")
-            _check(p.K >= 1, f"{w}.K", f"must be >= 1, got {p.K}")
             if p.init:
                 _check(len(p.init) == len(p.modalities), f"{w}.init",
                        f"needs one [[train]] entry per modality ({len(p.modalities)}), got {len(p.init)}")
@@ -563,13 +551,10 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
                                      f"(replicates = {replicates} names {them}): rename it")
 
     ev = _build(EvalSpec, doc["evaluate"], "evaluate")
-    _check(ev.episodes >= 1, "evaluate.episodes", f"must be >= 1, got {ev.episodes}")
-    _check(ev.workers >= 1, "evaluate.workers", f"must be >= 1, got {ev.workers}")
     try:
         SamplerConfig(ev.sampler, ev.sampler_steps, ev.eta)
     except ValueError as e:
         raise ConsensusError(f"evaluate.sampler: {e}") from None
-    _check(ev.n_action_steps >= 1, "evaluate.n_action_steps", f"must be >= 1, got {ev.n_action_steps}")
     for pn in ev.policies:
         _check(pn in pnames, "evaluate.policies", f"names {pn!r}, which is no [[policy]] ({', '.join(sorted(pnames))})")
     _no_overlap(range(ev.seed, ev.seed + ev.episodes), collect, "evaluate.seed")
@@ -580,7 +565,6 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         evaluated = set(ev.policies) or pnames
         for pn in rob.policies:
             _check(pn in evaluated, "robustness.policies", f"names {pn!r}, which is not evaluated ({', '.join(sorted(evaluated))})")
-        _check(rob.episodes >= 0, "robustness.episodes", f"must be >= 0 (0: as many as [evaluate]), got {rob.episodes}")
         cnames: set[str] = set()
         for cname, specs in rob.conditions.items():
             w = f"robustness.conditions.{cname}"
