@@ -108,6 +108,9 @@ def compose_cmd(
     for option, value in (("--camera-dropout", camera_dropout), ("--tactile-noise", tactile_noise)):
         if value and router != "learned":
             raise ConsensusError(f"{option} is a router-training option: use it with --router learned")
+    from consensus_cli.data.augment import Augmentation
+
+    Augmentation.from_options(camera_dropout, tactile_noise, name=flag)
     gate = SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera, name=flag)
     c = compose(experts, out_path, weights=weights, router=router, data=data, variant=getattr(variant, "value", variant),
                 sampler=_sampler(sampler, sampler_steps, eta), n_action_steps=n_action_steps,
@@ -211,6 +214,9 @@ def train_cmd(
     from consensus_cli.training.train_composed import train_joint
 
     gate = SilenceGate.from_options(gate_silent, gate_threshold, gate_closed_width, gate_dead_camera, name=flag)
+    from consensus_cli.data.augment import Augmentation
+
+    Augmentation.from_options(camera_dropout, tactile_noise, name=flag)
     if steps is None and epochs is None:
         steps = 600
     from consensus_cli.training.trainer import TrainConfig  # torch: not at CLI start-up

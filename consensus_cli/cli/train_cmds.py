@@ -11,7 +11,7 @@ from typing import Optional
 
 import typer
 
-from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, Fusion, Precision, Size, Views, console, force_option,
+from consensus_cli.cli.common import (CONTEXT, flag, DEFAULT_DATA, Fusion, Precision, Size, Views, console, force_option,
                                       guarded, next_step, out, parse_csv)
 from consensus_cli.devices import DEVICE_HELP, PRECISION_HELP
 from consensus_cli.errors import ConsensusError
@@ -113,6 +113,9 @@ def train_expert_cmd(
     from consensus_cli.devices import check_device_options
 
     check_device_options(device, precision)  # the device first: a missing GPU is one line before any file is read
+    from consensus_cli.data.augment import Augmentation
+
+    Augmentation.from_options(camera_dropout, tactile_noise, name=flag)  # the levels, before any file is read
     out_path = out_path or Path(f"{modality.replace('+', '_')}.st")
     check_input(data, "--data", "dataset (.h5)")
     if action_stats is not None:

@@ -21,7 +21,9 @@ augmented run is as deterministic, and as resumable, as a plain one.
 
 from __future__ import annotations
 
-from typing import Sequence
+import math
+from dataclasses import dataclass
+from typing import Callable, Sequence
 
 import torch
 from torch import Tensor
@@ -29,8 +31,7 @@ from torch import Tensor
 from consensus_cli.data.keys import key_kind
 from consensus_cli.errors import ConsensusError
 
-__all__ = ["camera_keys", "tactile_keys", "check_camera_dropout", "check_tactile_noise", "drop_cameras",
-           "add_tactile_noise", "augmented_keys", "augment_training"]
+__all__ = ["Augmentation", "camera_keys", "tactile_keys", "drop_cameras", "add_tactile_noise"]
 
 
 def camera_keys(keys: Sequence[str]) -> list[str]:
@@ -41,15 +42,6 @@ def camera_keys(keys: Sequence[str]) -> list[str]:
 def tactile_keys(keys: Sequence[str]) -> list[str]:
     """The tactile pad keys among observation keys, in their order."""
     return [k for k in keys if key_kind(k) == "tactile"]
-
-
-def check_camera_dropout(p: float, cameras: Sequence[str], what: str = "--camera-dropout") -> None:
-    """One clear line when camera dropout cannot apply: p outside [0, 1], or fewer than two cameras to drop from."""
-    if not 0.0 <= p <= 1.0:
-        raise ConsensusError(f"{what} is a probability in [0, 1], got {p}")
-    if p > 0 and len(cameras) < 2:
-        raise ConsensusError(f"{what} drops one camera of several, but the expert reads {len(cameras)} "
-                             f"({', '.join(cameras) or 'none'}); leave it at 0 or train on a modality with two cameras")
 
 
 def _drawn(draw, B: int, rows: tuple[int, int, int] | None) -> Tensor:
@@ -92,15 +84,6 @@ def drop_cameras(obs: dict[str, Tensor], cameras: Sequence[str], p: float,
     return out, lost
 
 
-def check_tactile_noise(sigma: float, pads: Sequence[str], what: str = "--tactile-noise") -> None:
-    """One clear line when tactile noise cannot apply: sigma negative or not finite, or no pad to add it to."""
-    if not (sigma >= 0 and sigma < float("inf")):
-        raise ConsensusError(f"{what} is a noise level >= 0 (pressures are in [0, 1]), got {sigma}")
-    if sigma > 0 and not pads:
-        raise ConsensusError(f"{what} adds noise to tactile pads, but the expert reads none; leave it at 0 "
-                             f"or train a tactile modality")
-
-
 def add_tactile_noise(obs: dict[str, Tensor], pads: Sequence[str], sigma: float,
                       rows: tuple[int, int, int] | None = None) -> dict[str, Tensor]:
     """Gaussian noise on every tactile pad of a batch, its level drawn per window from U(0, sigma), clipped
@@ -122,20 +105,57 @@ def add_tactile_noise(obs: dict[str, Tensor], pads: Sequence[str], sigma: float,
     return out
 
 
-def augmented_keys(keys: Sequence[str], camera_dropout: float = 0.0,
-                   tactile_noise: float = 0.0) -> tuple[list[str], list[str]]:
-    """The (cameras, pads) among a trainer's observation keys, after one clear line if either augmentation
-    cannot apply to them (check_camera_dropout, check_tactile_noise)."""
-    cameras, pads = camera_keys(keys), tactile_keys(keys)
-    check_camera_dropout(camera_dropout, cameras)
-    check_tactile_noise(tactile_noise, pads)
-    return cameras, pads
+@dataclass(frozen=True)
+class Augmentation:
+    """The training-window augmentations of one training (extensions, both off by default): camera dropout
+    (the probability that a window loses one camera) and tactile noise (the highest noise level on a window's
+    pads). The one place they are checked: the library's trainers, the CLI and recipes all build it, and an
+    error names the option as ``name(key)`` (the CLI passes its flags' spelling, a recipe its field's place)."""
+
+    camera_dropout: float = 0.0
+    tactile_noise: float = 0.0
+
+    def __post_init__(self):
+        _check_levels(self.camera_dropout, self.tactile_noise, str)
+
+    @classmethod
+    def from_options(cls, camera_dropout: float = 0.0, tactile_noise: float = 0.0, *,
+                     name: Callable[[str], str] = str) -> "Augmentation":
+        _check_levels(camera_dropout, tactile_noise, name)
+        return cls(float(camera_dropout), float(tactile_noise))
+
+    def keys(self, keys: Sequence[str], name: Callable[[str], str] = str) -> tuple[list[str], list[str]]:
+        """The (cameras, pads) among a trainer's observation keys, after one clear line if an augmentation that
+        is on cannot apply to them (dropout with fewer than two cameras, noise with no pad)."""
+        cameras, pads = camera_keys(keys), tactile_keys(keys)
+        if self.camera_dropout > 0 and len(cameras) < 2:
+            raise ConsensusError(f"{name('camera_dropout')} drops one camera of several, but the expert reads "
+                                 f"{len(cameras)} ({', '.join(cameras) or 'none'}); leave it at 0 or train on a "
+                                 "modality with two cameras")
+        if self.tactile_noise > 0 and not pads:
+            raise ConsensusError(f"{name('tactile_noise')} adds noise to tactile pads, but the expert reads none; "
+                                 "leave it at 0 or train a tactile modality")
+        return cameras, pads
+
+    def apply(self, obs: dict[str, Tensor], cameras: Sequence[str], pads: Sequence[str],
+              rows: tuple[int, int, int] | None = None) -> dict[str, Tensor]:
+        """A training batch's observations with both augmentations applied: camera dropout, then tactile noise.
+        Every trainer (experts, routers, joint policies) augments through this one method, so the draws, and
+        their order in torch's RNG stream, are the same whichever trains. ``rows``: see _drawn."""
+        return add_tactile_noise(drop_cameras(obs, cameras, self.camera_dropout, rows)[0], pads, self.tactile_noise,
+                                 rows)
+
+    def options(self) -> dict:
+        """What provenance records: each augmentation only when it is on."""
+        return {k: v for k, v in (("camera_dropout", self.camera_dropout), ("tactile_noise", self.tactile_noise)) if v}
 
 
-def augment_training(obs: dict[str, Tensor], cameras: Sequence[str] = (), camera_dropout: float = 0.0,
-                     pads: Sequence[str] = (), tactile_noise: float = 0.0,
-                     rows: tuple[int, int, int] | None = None) -> dict[str, Tensor]:
-    """A training batch's observations with both augmentations applied: camera dropout, then tactile noise.
-    Every trainer (experts, routers, joint policies) augments through this one function, so the draws, and
-    their order in torch's RNG stream, are the same whichever trains. ``rows``: see _drawn."""
-    return add_tactile_noise(drop_cameras(obs, cameras, camera_dropout, rows)[0], pads, tactile_noise, rows)
+def _check_levels(camera_dropout, tactile_noise, name: Callable[[str], str]) -> None:
+    for key, value in (("camera_dropout", camera_dropout), ("tactile_noise", tactile_noise)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConsensusError(f"{name(key)} is a number, got {value!r}")
+    if not 0.0 <= camera_dropout <= 1.0:
+        raise ConsensusError(f"{name('camera_dropout')} is a probability in [0, 1], got {camera_dropout}")
+    if not (tactile_noise >= 0 and math.isfinite(tactile_noise)):
+        raise ConsensusError(f"{name('tactile_noise')} is a noise level >= 0 (pressures are in [0, 1]), got "
+                             f"{tactile_noise}")

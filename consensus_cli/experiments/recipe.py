@@ -88,8 +88,18 @@ class CollectSpec:
         return range(self.seed, self.seed + 2 * self.episodes + 10)
 
 
+class _Augmented:
+    """An entry with camera_dropout and tactile_noise fields (a [[train]] entry, a router / joint policy)."""
+
+    def augmentation(self, name: Callable[[str], str] = str):
+        """The entry's training-window augmentations, built and checked by the library's one validator."""
+        from consensus_cli.data.augment import Augmentation
+
+        return Augmentation.from_options(self.camera_dropout, self.tactile_noise, name=name)
+
+
 @dataclass
-class TrainSpec:
+class TrainSpec(_Augmented):
     name: str  # file stem: experts/<name>.st
     modality: str  # rgb, tactile, ... or rgb+tactile for the fusion baselines
     steps: int
@@ -108,7 +118,7 @@ class TrainSpec:
 
 
 @dataclass
-class PolicySpec:
+class PolicySpec(_Augmented):
     name: str
     kind: str  # expert | manual | router | joint
     expert: str = ""  # kind expert: the train entry to run alone
@@ -450,10 +460,9 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         _check(t.size in NETWORK_SIZES, f"{w}.size", f"must be one of {', '.join(NETWORK_SIZES)}, got {t.size!r}")
         _check(t.fusion in FUSIONS, f"{w}.fusion", f"must be one of {', '.join(FUSIONS)}, got {t.fusion!r}")
         _check(t.views in VIEWS, f"{w}.views", f"must be one of {', '.join(VIEWS)}, got {t.views!r}")
-        _check(0.0 <= t.camera_dropout <= 1.0, f"{w}.camera_dropout", f"is a probability in [0, 1], got {t.camera_dropout}")
+        t.augmentation(name=lambda key, w=w: f"{w}.{key}")  # the library's own check, naming the recipe's fields
         _check(t.camera_dropout == 0 or "rgb" in split_modality_spec(t.modality)[0].split("+"), f"{w}.camera_dropout",
                f"drops cameras, but modality {t.modality!r} reads none")
-        _check(0.0 <= t.tactile_noise < float("inf"), f"{w}.tactile_noise", f"is a noise level >= 0, got {t.tactile_noise}")
         _check(t.tactile_noise == 0 or "tactile" in split_modality_spec(t.modality)[0].split("+"), f"{w}.tactile_noise",
                f"adds noise to tactile pads, but modality {t.modality!r} reads none")
         _check_state_fields(t.state_fields, f"{w}.state_fields")
@@ -493,18 +502,17 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
             _check(p.kind in ("manual", "router", "joint"), f"{w}.gate_silent",
                    f"applies to manual, router and joint policies, not {p.kind!r}")
         p.silence_gate(name=lambda key, w=w: f"{w}.{key}")  # the gate's own check, naming the recipe's fields
+        p.augmentation(name=lambda key, w=w: f"{w}.{key}")
         expert_specs = p.modalities if p.kind == "joint" else [next((t.modality for t in train if t.name == e), "") for e in p.experts]
         reads = {m for spec in expert_specs for m in split_modality_spec(spec)[0].split("+")}  # the modalities its experts read
         _check(not p.gate_dead_camera or "rgb" in reads, f"{w}.gate_dead_camera",
                "gates camera experts, but none of the policy's experts reads RGB")
         if p.camera_dropout:
             _check(p.kind in ("router", "joint"), f"{w}.camera_dropout", f"applies to router and joint policies, not {p.kind!r}")
-            _check(0.0 <= p.camera_dropout <= 1.0, f"{w}.camera_dropout", f"is a probability in [0, 1], got {p.camera_dropout}")
             _check("rgb" in reads, f"{w}.camera_dropout",
                    "drops cameras, but none of the policy's experts reads RGB")
         if p.tactile_noise:
             _check(p.kind in ("router", "joint"), f"{w}.tactile_noise", f"applies to router and joint policies, not {p.kind!r}")
-            _check(0.0 <= p.tactile_noise < float("inf"), f"{w}.tactile_noise", f"is a noise level >= 0, got {p.tactile_noise}")
             _check("tactile" in reads, f"{w}.tactile_noise",
                    "adds noise to tactile pads, but none of the policy's experts reads them")
         _check(not p.init or p.kind == "joint", f"{w}.init", f"applies to joint policies, not {p.kind!r}")

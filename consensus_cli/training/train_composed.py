@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from rich.console import Console
 from torch import nn
 
-from consensus_cli.data.augment import augment_training, augmented_keys
+from consensus_cli.data.augment import Augmentation
 from consensus_cli.data.dataset import DemoDataset
 from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.diffusion import NoiseSchedule, SamplerConfig
@@ -141,7 +141,8 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
     check_prior(prior, prior_strength)
     check_compatible(list(experts) + ([prior] if prior is not None else []))
     keys = sorted({k for ef in experts for k in ef.expert.obs_keys if k != ROBOT_STATE_KEY})
-    cameras, pads = augmented_keys(keys, camera_dropout, tactile_noise)
+    aug = Augmentation.from_options(camera_dropout, tactile_noise)
+    cameras, pads = aug.keys(keys)
     cfg0 = experts[0].expert.cfg
     splits = load_splits(data, keys, ExpertConfig(modality=cfg0.modality, obs_keys=keys, horizon=cfg0.horizon,
                                                   n_obs_steps=cfg0.n_obs_steps, n_action_steps=cfg0.n_action_steps,
@@ -166,8 +167,7 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
         model.router = m.router
         for e in model.experts:
             e.eval()  # frozen experts: centre crops, no dropout of any kind
-        obs = augment_training(batch["obs"], cameras, camera_dropout, pads, tactile_noise,
-                               rows=window_rows(batch)) if m.training else batch["obs"]
+        obs = aug.apply(batch["obs"], cameras, pads, rows=window_rows(batch)) if m.training else batch["obs"]
         composed, _, w = model.losses(obs, batch["action"], gen, draws=tcfg.noise_draws, shard=batch.get("shard"))
         return composed, {"weights": [round(float(x), 4) for x in w]}
 
@@ -180,7 +180,7 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
                                   splits.valid or splits.train, seed=tcfg.seed)
     result.extra["weight_spread"] = spread
     extra = {} if prior is None else {"prior": prior.path.name, "prior_sha256": prior.sha256, "prior_strength": prior_strength}
-    extra.update(options_set(**gate_options(gate), camera_dropout=camera_dropout, tactile_noise=tactile_noise))
+    extra.update(options_set(**gate_options(gate), **aug.options()))
     if is_main_process():
         save_router(router_out, ema_holder.router, experts, training_provenance(splits, tcfg, result, weight_spread=spread, **extra))
     return ema_holder.router, result
@@ -239,7 +239,8 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     out_dir = Path(out_dir)
     with DemoDataset(data) as ds:
         keys_per = [select_obs_keys(m, ds.obs_keys, str(data)) for m in modalities]
-    cameras, pads = augmented_keys([k for ks in keys_per for k in ks], camera_dropout, tactile_noise)
+    aug = Augmentation.from_options(camera_dropout, tactile_noise)
+    cameras, pads = aug.keys([k for ks in keys_per for k in ks])
     names = [m if ":" not in m else "_".join(split_modality_spec(m)[1]) for m in modalities]  # file stems
     if len(set(names)) != len(names):
         raise ConsensusError(f"--modalities names a modality twice ({modalities}); give each expert its own keys, "
@@ -270,8 +271,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
                       gate=gate)
 
     def loss_fn(m, batch, gen):
-        obs = augment_training(batch["obs"], cameras, camera_dropout, pads, tactile_noise,
-                               rows=window_rows(batch)) if m.training else batch["obs"]
+        obs = aug.apply(batch["obs"], cameras, pads, rows=window_rows(batch)) if m.training else batch["obs"]
         composed, own, w = m.losses(obs, batch["action"], gen, draws=tcfg.noise_draws, shard=batch.get("shard"))
         total = composed + expert_loss_weight * sum(own)
         return total, {"composed": round(float(composed.detach()), 5), "weights": [round(float(x), 4) for x in w]}
@@ -287,8 +287,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     check_finite(ema_model, "the joint model", out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     extra = {"init": [{"path": ef.path.name, "sha256": ef.sha256} for ef in starts]} if starts else {}
-    extra.update(options_set(noise_draws=tcfg.noise_draws, **gate_options(gate),
-                             camera_dropout=camera_dropout, tactile_noise=tactile_noise))
+    extra.update(options_set(noise_draws=tcfg.noise_draws, **gate_options(gate), **aug.options()))
     prov = training_provenance(splits, tcfg, result, joint=True, expert_loss_weight=expert_loss_weight, router=router,
                                **extra)
     files = []

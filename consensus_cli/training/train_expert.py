@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from rich.console import Console
 
-from consensus_cli.data.augment import augment_training, augmented_keys
+from consensus_cli.data.augment import Augmentation
 from consensus_cli.data.dataset import DemoDataset
 from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.data.sampler import WindowSampler
@@ -121,12 +121,11 @@ def options_set(**options) -> dict:
     return {k: v for k, v in options.items() if v != OPTION_DEFAULTS[k]}
 
 
-def expert_loss(model: ModalityExpert, batch: dict, gen, draws: int = 1, camera_dropout: float = 0.0,
-                cameras: Sequence[str] = (), tactile_noise: float = 0.0, pads: Sequence[str] = ()):
+def expert_loss(model: ModalityExpert, batch: dict, gen, draws: int = 1, aug: Augmentation = Augmentation(),
+                cameras: Sequence[str] = (), pads: Sequence[str] = ()):
     obs, shard = batch["obs"], batch.get("shard")
     if model.training:
-        obs = augment_training(obs, cameras, camera_dropout, pads, tactile_noise,
-                               rows=None if shard is None else shard.window_rows)
+        obs = aug.apply(obs, cameras, pads, rows=None if shard is None else shard.window_rows)
     if shard is None:
         total, per = model.loss(obs, batch["action"], gen, draws=draws)
     else:
@@ -243,7 +242,8 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
         raise ConsensusError(f"--fusion {fusion} fuses several modalities: join them with '+', e.g. rgb+tactile")
     with DemoDataset(data) as ds:
         keys = select_obs_keys(modality, ds.obs_keys, str(data), obs_keys)
-    cameras, pads = augmented_keys(keys, camera_dropout, tactile_noise)
+    aug = Augmentation.from_options(camera_dropout, tactile_noise)
+    cameras, pads = aug.keys(keys)
     if cfg is None:
         cfg = expert_config(modality, keys, size, num_subpolicies, views, fusion, state_fields)
     else:
@@ -259,14 +259,13 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
         cfg = match_parameters(cfg, splits.obs_shapes, stats, int(parameters))
         splits.provenance["matched_parameters"] = int(parameters)
     expert = seeded_init(train_cfg.seed, lambda: ModalityExpert(cfg, splits.obs_shapes, stats, schedule or NoiseSchedule()))
-    loss_fn = functools.partial(expert_loss, draws=train_cfg.noise_draws, camera_dropout=camera_dropout, cameras=cameras,
-                                tactile_noise=tactile_noise, pads=pads)
+    loss_fn = functools.partial(expert_loss, draws=train_cfg.noise_draws, aug=aug, cameras=cameras, pads=pads)
     trainer = Trainer(expert, loss_fn, splits.train, splits.valid, train_cfg, label=f"expert {modality}",
                       console=console, show_progress=show_progress)
     state_path = Path(str(out) + ".state")
     log_dir, curve = log_paths(out)  # <out>.tb/ and <out>.loss.png
     ema_expert, result = trainer.fit(state_path=state_path, resume=resume, log_dir=log_dir, curve_path=curve)
-    extra = options_set(noise_draws=train_cfg.noise_draws, camera_dropout=camera_dropout, tactile_noise=tactile_noise)
+    extra = options_set(noise_draws=train_cfg.noise_draws, **aug.options())
     provenance = training_provenance(splits, train_cfg, result, **extra,
                                      epochs=round(result.steps * train_cfg.batch_size / max(1, len(splits.train)), 2))
     if is_main_process():  # under torchrun, rank 0 alone writes
