@@ -357,7 +357,7 @@ class Trainer:
         total = cfg.total_steps(len(self.train))
         warmup = max(1, min(cfg.warmup_steps, total // 10))
         # random crops and augmentation draw from torch's RNG: every rank draws them for the whole global batch
-        # (augment_training's rows, drawing_rows) from the same stream, as one process does, and keeps its rows
+        # (Augmentation.apply's rows, drawing_rows) from the same stream, as one process does, and keeps its rows
         torch.manual_seed(cfg.seed)
         rng = np.random.default_rng(cfg.seed)  # the same on every rank: every rank draws the same global batch
         gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed + 1)  # noise draws, made for the global batch
