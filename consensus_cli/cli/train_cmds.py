@@ -11,8 +11,8 @@ from typing import Optional
 
 import typer
 
-from consensus_cli.cli.common import (CONTEXT, flag, DEFAULT_DATA, Fusion, Precision, Size, Views, console, force_option,
-                                      guarded, next_step, out, parse_csv)
+from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, Fusion, Precision, Size, Views, console, flag,
+                                      force_option, guarded, next_step, out, parse_csv)
 from consensus_cli.devices import DEVICE_HELP, PRECISION_HELP
 from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import check_input, check_output

@@ -21,13 +21,13 @@ counts each group's wall time once.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import statistics
 import subprocess
 import sys
 import time
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
