@@ -378,65 +378,23 @@ def test_interrupted_joint_training_step_resumes(split_data, tmp_path, one_threa
 
 
 
-def test_finished_worker_steps_survive_a_runner_that_stopped_before_recording_them(tmp_path, one_thread):
-    """Trainings in worker processes leave a receipt; a step whose receipt matches its section, inputs and
-    outputs is adopted, not trained again, when the runner died before writing it to the ledger. A receipt
-    from another section, or outputs changed since, is not trusted. Joint trainings and routers share a pool."""
-    from consensus_cli.experiments.pipeline import _in_process, build_steps, receipt_path, run_recipe
+def test_parallel_trainings_are_recorded_and_grouped(tmp_path, one_thread):
+    """Trainings in worker processes are each recorded as they finish; joint trainings and routers, which read
+    only the data and the experts, share a pool, and the report counts a group's wall time once."""
+    from consensus_cli.experiments.pipeline import run_recipe
     from consensus_cli.experiments.recipe import load_recipe
 
     path = tmp_path / "r.toml"
     path.write_text(MINI.read_text().replace("workers = 1", "workers = 2"))  # trainings in worker processes
     recipe, out = load_recipe(path), tmp_path / "run"
     quiet = dict(log=lambda msg: None)
-    # two trainings in two worker processes: both recorded, no receipt left behind
+    ledger_path = out / "steps.json"
     got = {o.id: o.status for o in run_recipe(recipe, out, only=["collect", "train"], **quiet)}
     assert {k for k, v in got.items() if v == "ran"} == {"collect", "train:rgb", "train:tactile", "train:state"}
-    assert not list((out / "receipts").glob("*.json"))
-
-    # a worker finishes train:tactile but the runner never records it
-    step = next(s for s in build_steps(recipe) if s.id == "train:tactile")
-    ledger_path = out / "steps.json"
-    ledger = json.loads(ledger_path.read_text())
-
-    def lose_record_and_retrain(run_key: str):
-        del ledger["steps"]["train:tactile"]
-        ledger_path.write_text(json.dumps(ledger))
-        _in_process(step.action, str(out), step.kwargs, 1,
-                    {"step": step.id, "run_key": run_key, "outputs": step.outputs})
-        return json.loads(ledger_path.read_text()), (out / "experts" / "tactile.st").stat().st_mtime_ns
-
-    from consensus_cli.experiments.pipeline import Ledger
-
-    key = Ledger(out, recipe).run_key(step)
-    _, mtime = lose_record_and_retrain(key)
-    assert receipt_path(out, step.id).is_file()
-    got = {o.id: o.status for o in run_recipe(recipe, out, only=["train"], **quiet)}
-    assert got["train:tactile"] == "adopted" and got["train:state"] == "skipped"
-    assert (out / "experts" / "tactile.st").stat().st_mtime_ns == mtime, "adopted, not trained again"
-    entry = json.loads(ledger_path.read_text())["steps"]["train:tactile"]
-    assert entry["adopted"] is True and entry["info"]["steps"] == 20 and not receipt_path(out, step.id).exists()
+    entries = json.loads(ledger_path.read_text())["steps"]
+    assert entries["train:rgb"]["group"] == entries["train:tactile"]["group"] == entries["train:state"]["group"]
+    assert entries["train:tactile"]["info"]["steps"] == 20
     assert {o.id: o.status for o in run_recipe(recipe, out, only=["train"], **quiet)}["train:tactile"] == "skipped"
-    from consensus_cli.experiments.report import write_report
-
-    wall = write_report(recipe, out).read_text()  # its time ran beside others: listed, not summed as serial
-    assert "| train:tactile | " in wall and "(adopted from a worker's receipt; not in the total)" in wall
-    assert "**total** (wall, without the 1 adopted step(s))" in wall
-
-    # a receipt another section left is not trusted: the step trains again
-    ledger = json.loads(ledger_path.read_text())
-    lose_record_and_retrain(key.replace('"section": "', '"section": "0'))
-    got = {o.id: o.status for o in run_recipe(recipe, out, only=["train"], **quiet)}
-    assert got["train:tactile"] == "ran" and not receipt_path(out, step.id).exists()
-
-    # nor is one whose outputs changed after it was written
-    ledger = json.loads(ledger_path.read_text())
-    lose_record_and_retrain(key)
-    r = json.loads(receipt_path(out, step.id).read_text())
-    r["outputs"] = {k: "0" * 64 for k in r["outputs"]}
-    receipt_path(out, step.id).write_text(json.dumps(r))
-    got = {o.id: o.status for o in run_recipe(recipe, out, only=["train"], **quiet)}
-    assert got["train:tactile"] == "ran"
 
     # joint trainings and routers read only the experts: one pool runs them together
     got = {o.id: o.status for o in run_recipe(recipe, out, only=["joint", "router"], **quiet)}

@@ -157,7 +157,7 @@ def test_success_plot_takes_a_policy_that_never_succeeded(tmp_path):
 
     assert wilson_interval(0, 50)[0] == 0.0 and wilson_interval(50, 50)[1] == 1.0
     cis = [wilson_interval(0, 50), wilson_interval(50, 50), (6.9e-18, 0.07)]  # the last as an older file has it
-    _bar_plot(tmp_path / "s.png", ["none", "all", "old"], [0.0, 1.0, 0.0], cis, "success")
+    _bar_plot(tmp_path / "s.png", ["none", "all", "old"], {"success": [0.0, 1.0, 0.0]}, "success", ranges=cis)
     assert (tmp_path / "s.png").read_bytes()[:4] == b"\x89PNG"
 
 

@@ -59,9 +59,7 @@ def run_cmd(
     out.print(table)
     ran = sum(o.status == "ran" for o in outcomes)
     skipped = sum(o.status == "skipped" for o in outcomes)
-    adopted = sum(o.status == "adopted" for o in outcomes)
-    adopted_note = f", {adopted} adopted (finished by a worker, recorded from its receipt)" if adopted else ""
-    out.print(f"{ran} steps ran, {skipped} skipped (up to date){adopted_note}, in {wall:.1f} s; "
+    out.print(f"{ran} steps ran, {skipped} skipped (up to date), in {wall:.1f} s; "
               f"report: {out_dir / 'report.md'}")
     next_step(f"open {out_dir / 'report.md'}   |   consensus run {recipe} --out {out_dir} --only eval --force")
 
@@ -86,8 +84,8 @@ def _print_plan(r, recipe: Path, out_dir: Path, only: list[str], force: bool, es
             row.append(format_seconds(ps.seconds, ps.upper_bound))
         table.add_row(*row)
     out.print(table)
-    counts = {k: sum(ps.state == k for ps in planned) for k in ("run", "resume", "adopt", "up to date", "blocked")}
-    line = (f"{counts['run']} steps to run, {counts['resume']} to resume, {counts['adopt']} to adopt, "
+    counts = {k: sum(ps.state == k for ps in planned) for k in ("run", "resume", "up to date", "blocked")}
+    line = (f"{counts['run']} steps to run, {counts['resume']} to resume, "
             f"{counts['up to date']} up to date")
     if counts["blocked"]:
         line += f", {counts['blocked']} blocked (an input that no selected step writes: drop --only or include that step)"

@@ -1,31 +1,12 @@
 """Execute a recipe end to end: collect -> train experts and baselines -> routers / joint training ->
 compose manifests -> evaluate -> robustness -> importance -> report.
 
-Every step writes its outputs under the run folder. ``steps.json`` is the ledger: per step, the hash
-of its recipe section, the SHA-256 of every input and output, and its measured wall time. A step is
-skipped when its entry matches (same section, same inputs, outputs present and unchanged); otherwise
-it runs, its outputs change, and every step that reads them runs in turn. The ledger is rewritten
-after each step, so an interrupted run resumes where it stopped. A training step interrupted part way
-continues from its last saved state (``experts/<name>.st.state``, ``policies/<name>/train.state``, written
-every fifth of the run), when the ``.key`` file beside it shows it was left by the same section and inputs.
-Trainings run in worker processes also leave a receipt (``receipts/<step>.json``: the run key, the output
-hashes, the time and the step's info) the moment they finish. Should the runner stop before it records
-them (killed, or a worker kept running queued steps while the runner was stopped), the next run adopts each
-step whose receipt matches its section, inputs and present outputs instead of training it again.
-
-Layout of the run folder:
-
-    data/demos.h5                     collect
-    experts/<train>.st                train:<train>
-    policies/<policy>.router.st       router:<policy>
-    policies/<policy>/                joint:<policy>   (its experts, router and own manifest)
-    policies/<policy>.json            compose:<policy> (the manifest every evaluation loads)
-    results/<policy>.json             eval:<policy>
-    results/robustness/<policy>__<condition>.json     robust:<policy>:<condition>
-    importance/importance.{json,csv,png}             importance
-    receipts/<step>.json              what a worker finished, until the ledger records it
-    report.md, plots/*.png            report
-"""
+Every step writes its outputs under the run folder (its layout: docs/recipes.md). ``steps.json`` is the
+ledger: per step, the hash of its recipe section, the SHA-256 of every input and output, and its wall time.
+A step is skipped when its entry matches; otherwise it runs, and every step that reads its outputs runs in
+turn. The ledger is rewritten after each step, so an interrupted run resumes where it stopped; a training
+interrupted part way continues from its last saved state when the ``.key`` file beside it shows the same
+section and inputs left it."""
 
 from __future__ import annotations
 
@@ -68,7 +49,7 @@ class Step:
 @dataclass
 class StepOutcome:
     id: str
-    status: str  # ran | skipped | adopted | unavailable | not-selected
+    status: str  # ran | skipped | unavailable | not-selected
     seconds: float
     note: str = ""
 
@@ -388,30 +369,6 @@ class Ledger:
             "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"), "info": _jsonable(info or {}),
         }
 
-    def receipt_for(self, step: Step) -> dict | None:
-        """The worker's receipt of ``step`` when it was left by this very step (same section and inputs) and
-        its outputs are present and unchanged since, else None."""
-        path = receipt_path(self.out, step.id)
-        try:
-            r = json.loads(path.read_text())
-        except (OSError, ValueError):
-            return None
-        if r.get("run_key") != self.run_key(step):
-            return None
-        outs = self.hashes(step.outputs)
-        if not all(outs.values()) or r.get("outputs") != outs:
-            return None
-        return r
-
-    def adopt(self, step: Step) -> dict | None:
-        """Record ``step`` from its worker's receipt (see receipt_for); returns the receipt, or None."""
-        r = self.receipt_for(step)
-        if r is None:
-            return None
-        self.record(step, float(r.get("seconds", 0.0)), r.get("info"))
-        self.data["steps"][step.id]["adopted"] = True
-        return r
-
     def save(self) -> None:
         write_json_atomic(self.path, self.data)
 
@@ -424,25 +381,14 @@ def _jsonable(x):
         return json.loads(json.dumps(x, default=str))
 
 
-def receipt_path(out: Path, step_id: str) -> Path:
-    return out / "receipts" / (step_id.replace(":", "__") + ".json")
-
-
-def _in_process(action: Callable, out: str, kwargs: dict, threads: int, receipt: dict):
-    """Worker entry point for parallel trainings: few threads each, so processes share the cores. On success
-    it leaves the step's receipt, so the finished work survives a runner that stops before recording it."""
+def _in_process(action: Callable, out: str, kwargs: dict, threads: int):
+    """Worker entry point for parallel trainings: few threads each, so processes share the cores."""
     import torch
 
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
     info = action(Path(out), **kwargs)
-    seconds = time.perf_counter() - t0
-    outputs = {rel: sha256_file(Path(out) / rel) if (Path(out) / rel).is_file() else None
-               for rel in receipt["outputs"]}
-    path = receipt_path(Path(out), receipt["step"])
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(path, {**receipt, "outputs": outputs, "seconds": round(seconds, 3), "info": _jsonable(info or {})})
-    return info, seconds
+    return info, time.perf_counter() - t0
 
 
 # --- the runner ---------------------------------------------------------------------------------
@@ -495,7 +441,6 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
         ledger.record(step, seconds, info)
         ledger.data["last_run"][step.id] = "ran"
         ledger.save()
-        receipt_path(out, step.id).unlink(missing_ok=True)
         outcomes.append(StepOutcome(step.id, "ran", seconds))
         log(f"done  {step.id} in {seconds:.1f} s")
 
@@ -509,14 +454,6 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
             outcomes.append(StepOutcome(step.id, "skipped", 0.0, f"up to date (took {e['seconds']:.1f} s)"))
             ledger.data["last_run"][step.id] = "skipped"
             log(f"skip  {step.id} (up to date; took {e['seconds']:.1f} s when it ran)")
-            return False
-        if not force and step.kind in PARALLEL_KINDS and (r := ledger.adopt(step)) is not None:
-            ledger.data["last_run"][step.id] = "adopted"
-            ledger.save()
-            receipt_path(out, step.id).unlink(missing_ok=True)
-            outcomes.append(StepOutcome(step.id, "adopted", 0.0, f"finished earlier in {r['seconds']:.1f} s"))
-            log(f"adopt {step.id} (a worker finished it in {r['seconds']:.1f} s, but the run stopped before "
-                "recording it)")
             return False
         return True
 
@@ -535,9 +472,7 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
             t_group = time.perf_counter()
             with cf.ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"),
                                         initializer=worker_initializer()) as pool:
-                futs = {pool.submit(_in_process, s.action, str(out), kwargs_of(s), threads,
-                                    {"step": s.id, "run_key": ledger.run_key(s), "outputs": s.outputs}): s
-                        for s in todo}
+                futs = {pool.submit(_in_process, s.action, str(out), kwargs_of(s), threads): s for s in todo}
                 for f in cf.as_completed(futs):
                     info, secs = f.result()
                     finish(futs[f], secs, info)

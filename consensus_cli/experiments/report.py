@@ -76,53 +76,37 @@ def _success(r: dict) -> str:
     return f"{r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] ({k}/{n})"
 
 
-def _bar_plot(path: Path, labels: list[str], rates: list[float], cis: list[tuple[float, float]], title: str,
-              ylabel: str = "success rate (95% CI)") -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(max(4.0, 1.1 * len(labels) + 1.5), 3.4), dpi=110)
-    x = range(len(labels))
-    # clipped at 0: at 0 or n successes a Wilson bound can sit a rounding error past the rate
-    err = [[max(0.0, r - lo) for r, (lo, _) in zip(rates, cis)], [max(0.0, hi - r) for r, (_, hi) in zip(rates, cis)]]
-    ax.bar(x, rates, yerr=err, capsize=4, color="#4c72b0", edgecolor="black", linewidth=0.5)
-    for i, r in enumerate(rates):
-        ax.text(i, r + 0.02, f"{r:.2f}", ha="center", va="bottom", fontsize=8)
-    ax.set_xticks(list(x))
-    ax.set_xticklabels(labels, rotation=20, ha="right", fontsize=8)
-    ax.set_ylim(0, 1.08)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
-
-
-def _grouped_plot(path: Path, policies: list[str], conditions: list[str], rate) -> None:
+def _bar_plot(path: Path, groups: list[str], series: dict[str, list], title: str, ylabel: str = "success rate",
+              ranges: list[tuple[float, float]] | None = None) -> None:
+    """Bars of success per group (a method, or a robustness condition), one bar per series in each group;
+    ``ranges``: error bars of a single series (a Wilson interval, or the range over training seeds)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    fig, ax = plt.subplots(figsize=(max(4.5, 1.3 * len(conditions) + 2), 3.4), dpi=110)
-    width = 0.8 / max(1, len(policies))
-    x = np.arange(len(conditions))
-    for i, p in enumerate(policies):
-        vals = [rate(p, c) for c in conditions]
-        ax.bar(x + (i - (len(policies) - 1) / 2) * width, [v if v is not None else 0 for v in vals], width, label=p,
-               edgecolor="black", linewidth=0.4)
+    fig, ax = plt.subplots(figsize=(max(4.0, (1.1 + 0.2 * len(series)) * len(groups) + 1.5), 3.4), dpi=110)
+    width, x = 0.8 / len(series), np.arange(len(groups))
+    for i, (label, vals) in enumerate(series.items()):
+        vals = [0.0 if v is None else v for v in vals]
+        err = None
+        if ranges is not None:  # clipped at 0: at 0 or n successes a Wilson bound can sit a rounding error past the rate
+            err = [[max(0.0, v - lo) for v, (lo, _) in zip(vals, ranges)], [max(0.0, hi - v) for v, (_, hi) in zip(vals, ranges)]]
+        ax.bar(x + (i - (len(series) - 1) / 2) * width, vals, width, yerr=err, capsize=4 if err else 0,
+               label=label, edgecolor="black", linewidth=0.5, **({"color": "#4c72b0"} if len(series) == 1 else {}))
+        if len(series) == 1:
+            for j, v in enumerate(vals):
+                ax.text(j, v + 0.02, f"{v:.2f}", ha="center", va="bottom", fontsize=8)
     ax.set_xticks(x)
-    ax.set_xticklabels(conditions, rotation=20, ha="right", fontsize=8)
-    ax.set_ylim(0, 1.05)
-    ax.set_ylabel("success rate")
-    ax.legend(fontsize=7)
-    ax.set_title("robustness", fontsize=9)
+    ax.set_xticklabels(groups, rotation=20, ha="right", fontsize=8)
+    ax.set_ylim(0, 1.08)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
+    if len(series) > 1:
+        ax.legend(fontsize=7)
     fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
     plt.close(fig)
@@ -219,9 +203,8 @@ def evaluate_target(t: TargetSpec, out: Path, recipe: Recipe | None = None) -> d
         wt = wall_time(_load(out, "steps.json") or {})
         v = wt["total_s"] / 60
         src = ["steps.json"]
-        if wt["not_run"] or wt["adopted"]:
-            why = (f"{len(wt['not_run'])} step(s) not run ({', '.join(wt['not_run'][:3])}{', ...' if len(wt['not_run']) > 3 else ''})"
-                   if wt["not_run"] else f"{wt['adopted']} step(s) adopted, their time unknown")
+        if wt["not_run"]:
+            why = f"{len(wt['not_run'])} step(s) not run ({', '.join(wt['not_run'][:3])}{', ...' if len(wt['not_run']) > 3 else ''})"
             return {"value": None, "met": None, "detail": f"{why}: {v:.1f} min so far", "sources": src}
         return {"value": v, "met": v <= t.at_most + 1e-9, "sources": src,
                 "detail": f"every step's wall time, parallel groups once: {wt['total_s']:.0f} s = {v:.1f} min"}
@@ -320,11 +303,10 @@ def _subtasks(r: dict) -> str:
 def wall_time(ledger: dict) -> dict:
     """The recipe's measured wall time from its ledger (steps.json, which lists the recipe's steps as
     ``step_ids``): steps that ran in parallel count once, as their group's wall time. {'total_s', 'rows': [(step
-    id, ledger entry or None, note)], 'not_run': ids without an entry, 'adopted': how many steps' times are
-    unknown (adopted from a worker's receipt)}."""
+    id, ledger entry or None, note)], 'not_run': ids without an entry}."""
     if "step_ids" not in ledger:  # the recipe never ran here
-        return {"total_s": 0.0, "rows": [], "not_run": ["every step (steps.json records no run)"], "adopted": 0}
-    total, groups, adopted, rows, not_run = 0.0, {}, 0, [], []
+        return {"total_s": 0.0, "rows": [], "not_run": ["every step (steps.json records no run)"]}
+    total, groups, rows, not_run = 0.0, {}, [], []
     for sid in ledger["step_ids"]:
         e = ledger.get("steps", {}).get(sid)
         note = ""
@@ -333,13 +315,10 @@ def wall_time(ledger: dict) -> dict:
         elif e.get("group"):  # ran in parallel with others: count the group's wall time once
             groups[e["group"]] = float(e["group_wall_s"])
             note = f" (in parallel: {e['group']}, {e['group_wall_s']:.1f} s for the group)"
-        elif e.get("adopted"):  # a worker's time beside others, its group unknown: not summed as if serial
-            adopted += 1
-            note = " (adopted from a worker's receipt; not in the total)"
         else:
             total += float(e.get("seconds") or 0.0)
         rows.append((sid, e, note))
-    return {"total_s": total + sum(groups.values()), "rows": rows, "not_run": not_run, "adopted": adopted}
+    return {"total_s": total + sum(groups.values()), "rows": rows, "not_run": not_run}
 
 
 def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
@@ -393,7 +372,7 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
             ylabel = "success rate (mean; bars: range over seeds)"
         else:
             title, ylabel = f"{recipe.task}: success per method ({ev.episodes} episodes)", "success rate (95% CI)"
-        _bar_plot(out / "plots" / "success.png", labels, rates, cis, title, ylabel)
+        _bar_plot(out / "plots" / "success.png", labels, {"success": rates}, title, ylabel, ranges=cis)
         lines += ["![success per method](plots/success.png)", ""]
 
     # robustness
@@ -436,7 +415,8 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
         if recipe.replicates > 1:
             lines += _robust_summary(recipe, pols, list(rob.conditions), rates_rc, deltas_rc)
             pols, rates_rc = _mean_rates(recipe, pols, conds, rates_rc)
-        _grouped_plot(out / "plots" / "robustness.png", pols, conds, lambda p, c: rates_rc.get((p, c)))
+        _bar_plot(out / "plots" / "robustness.png", conds, {p: [rates_rc.get((p, c)) for c in conds] for p in pols},
+                  "robustness")
         lines += ["", "![robustness](plots/robustness.png)", ""]
 
     # importance
@@ -504,8 +484,7 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
     for sid, e, note in wt["rows"]:
         lines.append(f"| {sid} | not run | |" if e is None else f"| {sid} | {e.get('seconds', 0):.1f}{note} | {e.get('finished_at', '')} |")
     total = wt["total_s"]
-    without = f", without the {wt['adopted']} adopted step(s)" if wt["adopted"] else ""
-    lines += [f"| **total** (wall{without}) | **{total:.1f}** ({total / 60:.1f} min) | |", "",
+    lines += [f"| **total** (wall) | **{total:.1f}** ({total / 60:.1f} min) | |", "",
               f"_Generated {time.strftime('%Y-%m-%d %H:%M:%S')}._", ""]
     path = out / "report.md"
     write_text_atomic(path, "\n".join(lines))
