@@ -21,8 +21,11 @@ This module sits below every layer: it imports nothing of the toolkit but the er
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
+import types
+import typing
 import warnings
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
@@ -30,7 +33,7 @@ from typing import Any, Callable, Mapping
 from consensus_cli.errors import ConsensusError
 
 __all__ = ["Anything", "Bool", "Const", "Float", "Int", "List", "Map", "Nullable", "Obj", "SchemaError", "Spec", "Str",
-           "Tagged", "UnknownFieldWarning", "validate", "SHA256", "MAX_PATH_LEN"]
+           "Tagged", "UnknownFieldWarning", "validate", "spec_of_type", "build_dataclass", "SHA256", "MAX_PATH_LEN"]
 
 MAX_PATH_LEN = 4096  # a file path a file may name
 _SHORT = 40
@@ -302,3 +305,29 @@ def validate(value: Any, spec: Spec, *, source: str = "", fix: str = "", root: s
         where = e.path or "the top level"
         sep = " " if not e.problem.startswith(":") else ""
         raise ConsensusError(f"{prefix}{where}{sep}{e.problem}" + (f"; {fix}" if fix else "")) from None
+
+
+# --- typed tables: a dataclass's fields as a schema ---------------------------------------------------
+def spec_of_type(tp) -> Spec:
+    """The checker of a field's type hint (TOML has no null, so ``X | None`` is an X when given)."""
+    origin = typing.get_origin(tp)
+    if origin is types.UnionType:
+        (inner,) = [a for a in typing.get_args(tp) if a is not type(None)]
+        return spec_of_type(inner)
+    if origin is list:
+        return List(spec_of_type(typing.get_args(tp)[0]), max_len=1024)
+    return {int: Int(), float: Float(), str: Str(max_len=MAX_PATH_LEN), bool: Bool(),
+            dict: Map(Anything(), desc="a table")}[tp]
+
+
+def build_dataclass(cls, table: Any, where: str, bounds: Mapping[str, Spec] | None = None, skip: tuple = ()):
+    """``cls(**table)`` once the table holds its fields alone, each of its type (or within its spec in
+    ``bounds``), the required ones present; unknown keys refused (a typo in a config would silently run
+    something else). ``skip``: fields a table never sets."""
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in skip}
+    spec = Obj({n: (bounds or {}).get(n) or spec_of_type(hints[n]) for n in fields},
+               required=tuple(n for n, f in fields.items()
+                              if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING),
+               unknown="refuse", desc="a table")
+    return cls(**validate(table, spec, root=where))

@@ -133,7 +133,22 @@ def test_fusion_baselines_are_ordinary_expert_files(tiny_data, tmp_path, fusion)
         gate = policy.experts[0].subpolicies[0].last_gate
         assert gate.shape == (1, 2) and abs(float(gate.sum()) - 1) < 1e-5
     one_line_error(run("train-expert", "--modality", "features+tactile", "--data", tiny_data, "--out", out, "--force"),
-                   "--fusion concat or --fusion moe")
+                   "--fusion must be concat or moe exactly when the modality joins several with '+'")
+
+
+def test_train_expert_checks_its_options_with_their_flags_before_reading_data(tmp_path):
+    """One check of an expert training's options (training/train_expert.ExpertOptions) for the CLI and recipes:
+    here it names the flags, before any file is read (the dataset does not exist)."""
+    missing = tmp_path / "none.h5"
+    for args, msg in [(("--modality", "tactile", "--camera-dropout", "0.2"), "--camera-dropout drops cameras, but "
+                        "modality 'tactile' reads none"),
+                      (("--modality", "rgb", "--tactile-noise", "0.1"), "--tactile-noise adds noise to tactile pads"),
+                      (("--modality", "rgb", "-K", "0"), "--subpolicies must be >= 1"),
+                      (("--modality", "sonar",), "--modality: unknown modality 'sonar'"),
+                      (("--modality", "rgb", "--state-fields", "width"), "--state-fields: unknown robot-state fields"),
+                      (("--modality", "rgb", "--steps", "0"), "--steps must be an integer >= 1, got 0")]:
+        one_line_error(run("train-expert", *args, "--data", missing, "--out", tmp_path / "x.st"), msg)
+    assert not (tmp_path / "x.st").exists()
 
 
 def test_existing_outputs_are_refused_without_force(tiny_expert, tiny_data, tmp_path):

@@ -149,8 +149,10 @@ def test_noise_draws_train_and_are_recorded(split_data, tmp_path):
     train_expert(split_data, "features", path, size="tiny", obs_keys=["features_a"], num_subpolicies=1,
                  train_cfg=TrainConfig(steps=5, batch_size=8, seed=0, noise_draws=3), show_progress=False)
     assert load_expert(path).provenance["noise_draws"] == 3
-    with pytest.raises(ConsensusError, match="--noise-draws must be an integer >= 1, got 0"):
-        TrainConfig(steps=5, noise_draws=0).check()
+    with pytest.raises(ConsensusError, match="^noise_draws must be an integer >= 1, got 0"):
+        TrainConfig(steps=5, noise_draws=0).check()  # the library names its field; the CLI passes its flags
+    with pytest.raises(ConsensusError, match="^--noise-draws must be an integer >= 1, got 0"):
+        TrainConfig(steps=5, noise_draws=0).check(name=lambda key: "--" + key.replace("_", "-"))
 
 
 def test_camera_dropout_blacks_out_one_camera_per_window():
@@ -189,7 +191,7 @@ def test_camera_dropout_trains_is_recorded_and_refuses_what_cannot_apply(two_cam
     assert "camera_dropout" not in load_expert(plain).provenance
     assert not all(torch.equal(x, y) for x, y in zip(ea.expert.state_dict().values(),
                                                      load_expert(plain).expert.state_dict().values()))
-    with pytest.raises(ConsensusError, match="reads 0"):
+    with pytest.raises(ConsensusError, match="camera_dropout drops cameras, but modality 'tactile' reads none"):
         train_expert(data, "tactile", tmp_path / "t.st", size="tiny", train_cfg=cfg(), camera_dropout=0.2,
                      show_progress=False)
     with pytest.raises(ConsensusError, match=r"probability in \[0, 1\]"):

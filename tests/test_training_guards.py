@@ -111,7 +111,7 @@ def test_a_loss_that_turns_nan_stops_the_training_with_one_line_and_keeps_the_ol
         return (loss * float("nan") if len(calls) >= 8 else loss), logs
 
     monkeypatch.setattr(te, "expert_loss", turning_nan)
-    with pytest.raises(ConsensusError, match=r"training diverged at step \d+ of 40 \(loss nan\): lower --lr"):
+    with pytest.raises(ConsensusError, match=r"training diverged at step \d+ of 40 \(loss nan\): lower the learning rate"):
         train_expert(data, "features", out, size="tiny", num_subpolicies=1,
                      train_cfg=TrainConfig(steps=40, batch_size=4, lr=1e-3, seed=0), show_progress=False)
     assert out.read_bytes() == before, "a diverged run leaves the existing expert as it was"

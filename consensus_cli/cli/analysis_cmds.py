@@ -8,8 +8,8 @@ from typing import Optional
 
 import typer
 
-from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, TASK_NAMES, Sampler, Split, Task, force_option, guarded,
-                                      next_step, out)
+from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, TASK_NAMES, Sampler, Split, Task, flag, force_option,
+                                      guarded, next_step, out)
 from consensus_cli.devices import DEVICE_HELP
 from consensus_cli.fileio import check_input, check_output
 
@@ -61,7 +61,7 @@ def importance_cmd(
     device = str(eval_device(device))  # a missing GPU is one line before any file is read
     cfg = ImportanceConfig(noise_sigma=noise_sigma, episodes=episodes, seed=seed, draws=draws, ema_alpha=ema_alpha,
                            stride=stride, max_steps=max_steps)
-    cfg.check()
+    cfg.check(name=flag)
     from consensus_cli.policy.health import health_from_options
 
     health = health_from_options(health_check, health_frozen_steps)

@@ -104,10 +104,7 @@ def compose_cmd(
 
         # the device first: a missing GPU is one line before any file is read
         tcfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, precision=precision)
-        tcfg.check()
-    for option, value in (("--camera-dropout", camera_dropout), ("--tactile-noise", tactile_noise)):
-        if value and router != "learned":
-            raise ConsensusError(f"{option} is a router-training option: use it with --router learned")
+        tcfg.check(name=flag)
     from consensus_cli.data.augment import Augmentation
 
     Augmentation.from_options(camera_dropout, tactile_noise, name=flag)
@@ -117,7 +114,7 @@ def compose_cmd(
                 action_stats=action_stats, prior=prior, prior_strength=prior_strength, gate=gate, train_cfg=tcfg,
                 camera_dropout=camera_dropout, tactile_noise=tactile_noise,
                 router_windows=getattr(router_windows, "value", router_windows), console=console,
-                show_progress=not quiet)
+                show_progress=not quiet, name=flag)
     for note in c.notes:
         out.print(f"[yellow]note:[/yellow] {note}")
     if c.weights_normalized:
@@ -223,6 +220,7 @@ def train_cmd(
 
     tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
                        precision=precision, noise_draws=noise_draws)
+    tcfg.check(name=flag)
     with resumable_exit(), distributed.session():
         manifest, result = train_joint(data, parse_csv(modalities), out_dir, router=router, variant=variant,
                                        expert_loss_weight=expert_loss_weight, size=size, num_subpolicies=subpolicies,
@@ -230,7 +228,8 @@ def train_cmd(
                                        console=console, show_progress=not quiet,
                                        init=parse_csv(init) if init is not None else None,
                                        state_fields=parse_csv(state_fields) or None, gate=gate,
-                                       camera_dropout=camera_dropout, tactile_noise=tactile_noise, resume=resume)
+                                       camera_dropout=camera_dropout, tactile_noise=tactile_noise, resume=resume,
+                                       name=flag)
         world = distributed.current_world()
     if not world.is_main:
         return  # rank 0 wrote the files and reports them

@@ -107,26 +107,23 @@ def train_expert_cmd(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
     force: bool = force_option("the expert file"),
 ):
-    from consensus_cli.training import distributed
-    from consensus_cli.training.train_expert import train_expert
-
     from consensus_cli.devices import check_device_options
+    from consensus_cli.training import distributed
+    from consensus_cli.training.train_expert import ExpertOptions, train_expert
 
     check_device_options(device, precision)  # the device first: a missing GPU is one line before any file is read
-    from consensus_cli.data.augment import Augmentation
+    ExpertOptions(modality, subpolicies, size, views, fusion, tuple(parse_csv(state_fields)), camera_dropout,
+                  tactile_noise).check(name=lambda key: "--subpolicies" if key == "K" else flag(key))  # before any file
+    from consensus_cli.training.trainer import TrainConfig  # torch: not at CLI start-up
 
-    Augmentation.from_options(camera_dropout, tactile_noise, name=flag)  # the levels, before any file is read
+    tcfg = TrainConfig(steps=600 if steps is None and epochs is None else steps, epochs=epochs, batch_size=batch_size,
+                       lr=lr, seed=seed, device=device, precision=precision, noise_draws=noise_draws)
+    tcfg.check(name=flag)
     out_path = out_path or Path(f"{modality.replace('+', '_')}.st")
     check_input(data, "--data", "dataset (.h5)")
     if action_stats is not None:
         check_input(action_stats, "--action-stats", "dataset or expert file")
     check_output(out_path, force or resume, "--out", what="expert file (.st)", replace_hint="--force (or --resume)")
-    if steps is None and epochs is None:
-        steps = 600
-    from consensus_cli.training.trainer import TrainConfig  # torch: not at CLI start-up
-
-    tcfg = TrainConfig(steps=steps, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
-                       precision=precision, noise_draws=noise_draws)
     parameters = None if match_params is None else parse_match_params(match_params)
     with resumable_exit(), distributed.session():
         expert, result = train_expert(data, modality, out_path, size=size, num_subpolicies=subpolicies, views=views,

@@ -27,7 +27,7 @@ import io
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -50,15 +50,17 @@ class ImportanceConfig:
     stride: int = 1  # evaluate every `stride` control steps
     max_steps: int = 0  # 0: whole episodes; else stop each episode after this many control steps
 
-    def check(self) -> None:
+    def check(self, name: Callable[[str], str] = str) -> None:
+        """Each field in its range; errors spell the field as ``name`` does (the CLI: its flag)."""
         if not self.noise_sigma > 0:
-            raise ConsensusError(f"--noise-sigma must be > 0, got {self.noise_sigma}")
+            raise ConsensusError(f"{name('noise_sigma')} must be > 0, got {self.noise_sigma}")
         if not 0 < self.ema_alpha <= 1:
-            raise ConsensusError(f"--ema-alpha must be in (0, 1], got {self.ema_alpha}")
-        if self.episodes < 1 or self.draws < 1 or self.stride < 1:
-            raise ConsensusError("--episodes, --draws and --stride must be >= 1")
+            raise ConsensusError(f"{name('ema_alpha')} must be in (0, 1], got {self.ema_alpha}")
+        for key in ("episodes", "draws", "stride"):
+            if getattr(self, key) < 1:
+                raise ConsensusError(f"{name(key)} must be >= 1, got {getattr(self, key)}")
         if self.max_steps < 0:
-            raise ConsensusError(f"--max-steps must be >= 0 (0: whole episodes), got {self.max_steps}")
+            raise ConsensusError(f"{name('max_steps')} must be >= 0 (0: whole episodes), got {self.max_steps}")
 
 
 def perturbed_modalities(policy: ComposedPolicy) -> list[str]:

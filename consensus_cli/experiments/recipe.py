@@ -1,50 +1,10 @@
 """Experiment recipes: one TOML file names the task, the demonstrations, the experts and baselines to
-train, how to compose them into named policies, and how to evaluate them.
+train, how to compose them into named policies, how to evaluate them, and the claims to check.
 
-    name = "occluded_marker"
-    task = "occluded-marker"
-    workers = 2                       # parallel processes for independent trainings
-    replicates = 3                    # optional: every training and evaluation repeated with 3 training seeds
-    device = "auto"                   # optional: where networks train and evaluate (auto, cpu, cuda, cuda:N, mps)
-
-    [collect]       episodes, seed, workers, valid_fraction, router_fraction, env = {...},
-                    perturb = ["snatch"], perturb_fraction (recovery demonstrations, an extension)
-    [[train]]       name, modality, K, size, steps, batch_size, lr, fusion, views, seed, state_fields,
-                    noise_draws, camera_dropout, tactile_noise, match_params = ["rgb", "tactile"] (widths
-                    scaled to those entries' parameters together: a parameter-matched baseline)
-    [[policy]]      name, kind = "expert" | "manual" | "router" | "joint", ... (joint: noise_draws, state_fields;
-                    router, joint: camera_dropout, tactile_noise)
-    [evaluate]      episodes, seed, workers, sampler, sampler_steps, eta, n_action_steps, policies, env
-    [robustness]    policies, episodes, seed, [robustness.conditions] name = ["spec", ...]
-    [importance]    policy, noise_sigma, episodes, seed, draws, ema_alpha, stride, max_steps
-    [[target]]      claim, kind = "success" | "importance" | "weight" | "wall-time", value, over, at_least,
-                    at_most
-
-A target states one of the paper's claims so the report can say, from the measured numbers, whether it
-holds. ``kind = "success"``: ``value`` and ``over`` are ``policy`` or ``policy@condition`` (a robustness
-condition), and the claim is success(value) - success(over) >= at_least (``over`` empty: success(value)
->= at_least); a condition is compared with the unperturbed run on the same seeds. ``kind =
-"importance"``: ``value`` and ``over`` are ``modality@pre`` or ``modality@post`` (before / after first
-contact), and the claim is importance(value) / importance(over) >= at_least. ``kind = "weight"``: ``value`` is
-``modality@pre`` or ``modality@post``, and the claim is that the importance policy's mean consensus weight on
-that modality in that phase is >= at_least (no ``over``). ``kind = "wall-time"``: the
-recipe's measured wall time (every step's, parallel groups counted once, as the report's table sums them)
-is at most ``at_most`` minutes; it has no ``value``, ``over`` or ``at_least``.
-
-``replicates = N`` repeats the experiment over N training seeds on the same demonstrations and evaluation
-seeds: every [[train]] entry and every [[policy]] gets N - 1 replicas named ``<name>-r1`` ... (trained with
-seed + 1, ...; a replica policy binds the replica experts), each evaluated and run under the robustness
-conditions like the original; the importance analysis stays on the original policy. The report gives
-each method's success per training seed and its mean, and success targets compare the means.
-
-``device`` (default "auto": a GPU where there is one, else the CPU) is where every training, rollout and the
-importance analysis run their networks; the envs stay on the CPU. It says where steps run, not what they
-compute, so it is no part of a step's key: changing it leaves up-to-date steps up to date (``--force`` reruns).
-A device this machine lacks is one line when a step that needs it starts.
-
-Every key is checked: an unknown key, a missing section or an impossible value raises a
-ConsensusError that names the field (e.g. ``train[1].steps``).
-"""
+The format, section by section, is in docs/recipes.md. Each section becomes a typed spec here, checked
+when the file is read: an unknown key, a missing section or an impossible value raises a ConsensusError
+that names the field (e.g. ``train[1].steps``). ``replicates = N`` adds the replicas ``<name>-r1`` ... of
+every [[train]] and [[policy]] entry (seed + 1, ...)."""
 
 from __future__ import annotations
 
@@ -57,17 +17,18 @@ try:
     import tomllib  # novermin (tomli below on 3.10)
 except ModuleNotFoundError:  # Python 3.10: the same parser, packaged as tomli
     import tomli as tomllib
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 from consensus_cli.errors import ConsensusError
 from consensus_cli.evaluation.importance import ImportanceConfig
-from consensus_cli.schema import Anything, Bool, Float, Int, List, Map, Obj, Spec, Str, validate
+from consensus_cli.schema import Anything, Float, Int, List, Map, Spec, Str, build_dataclass, spec_of_type, validate
 
 POLICY_KINDS = ("expert", "manual", "router", "joint")
+APPLIES_TO = {  # [[policy]] options that only some kinds take
+    "prior": ("manual", "router"), "gate_silent": ("manual", "router", "joint"), "camera_dropout": ("router", "joint"),
+    "tactile_noise": ("router", "joint"), "init": ("joint",), "noise_draws": ("joint",), "state_fields": ("joint",)}
 ROUTER_VARIANTS = ("modality", "subpolicy", "timestep")
 
 
@@ -116,6 +77,13 @@ class TrainSpec(_Augmented):
     tactile_noise: float = 0.0  # highest level of the Gaussian noise on a training window's tactile pads (extension)
     match_params: list[str] = field(default_factory=list)  # [[train]] names: widths scaled to their parameters' sum
 
+    def options(self):
+        """The library's options of this training (network and augmentation), which check themselves."""
+        from consensus_cli.training.train_expert import ExpertOptions
+
+        return ExpertOptions(self.modality, self.K, self.size, self.views, self.fusion, tuple(self.state_fields),
+                             self.camera_dropout, self.tactile_noise)
+
 
 @dataclass
 class PolicySpec(_Augmented):
@@ -152,6 +120,10 @@ class PolicySpec(_Augmented):
 
         return SilenceGate.from_options(self.gate_silent, self.gate_threshold, self.gate_closed_width,
                                         self.gate_dead_camera, name=name)
+
+
+_DEFAULTS = {f.name: f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
+             for f in dataclasses.fields(PolicySpec)}
 
 
 @dataclass
@@ -324,41 +296,13 @@ def _bounds() -> dict[type, dict[str, Spec]]:
     }
 
 
-def _spec_of(tp) -> Spec:
-    """The checker of a field's type hint (TOML has no null, so `X | None` is an X when given)."""
-    origin = typing.get_origin(tp)
-    if origin is types.UnionType:
-        (inner,) = [a for a in typing.get_args(tp) if a is not type(None)]
-        return _spec_of(inner)
-    if origin is list:
-        return List(_spec_of(typing.get_args(tp)[0]), max_len=1024)
-    return {int: Int(), float: Float(), str: Str(max_len=4096), bool: Bool(), dict: Map(Anything(), desc=_TABLE)}[tp]
-
-
 def _coerce(value, tp, where: str):
-    return validate(value, _spec_of(tp), root=where)
-
-
-_SCHEMAS: dict[type, Obj] = {}
-
-
-def _schema(cls) -> Obj:
-    """The dataclass's table: its fields, their types and bounds, required ones; unknown keys refused (a typo
-    in a recipe would silently run another experiment)."""
-    if cls not in _SCHEMAS:
-        hints = typing.get_type_hints(cls)
-        fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in ("path", "raw")}
-        bounds = _bounds().get(cls, {})
-        _SCHEMAS[cls] = Obj({n: bounds.get(n) or _spec_of(hints[n]) for n in fields},
-                            required=tuple(n for n, f in fields.items() if f.default is dataclasses.MISSING
-                                           and f.default_factory is dataclasses.MISSING),
-                            unknown="refuse", desc=_TABLE)
-    return _SCHEMAS[cls]
+    return validate(value, spec_of_type(tp), root=where)
 
 
 def _build(cls, table, where: str):
     """Build dataclass `cls` from a TOML table, refusing unknown keys, missing required ones and values out of bounds."""
-    return cls(**validate(table, _schema(cls), root=where))
+    return build_dataclass(cls, table, where, _bounds().get(cls, {}), skip=("path", "raw"))
 
 
 def _check(cond: bool, where: str, msg: str) -> None:
@@ -371,15 +315,6 @@ def _check_name(name: str, seen: set[str], where: str) -> None:
     _check(name.replace("_", "").replace("-", "").isalnum(), where, f"must be letters, digits, '_' or '-', got {name!r}")
     _check(name not in seen, where, f"'{name}' is used twice")
     seen.add(name)
-
-
-def _check_state_fields(fields: list[str], where: str) -> None:
-    from consensus_cli.policy.config import ExpertConfig
-
-    try:
-        ExpertConfig(state_fields=tuple(fields))  # the expert's own check of the field names
-    except ConsensusError as e:
-        raise ConsensusError(f"{where}: {e}") from None
 
 
 def _check_modality_keys(spec: str, collect: CollectSpec, where: str) -> None:
@@ -405,11 +340,9 @@ def _check_modality_keys(spec: str, collect: CollectSpec, where: str) -> None:
 def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     """Validate a parsed TOML document and return the typed recipe."""
     from consensus_cli.diffusion import SamplerConfig
-    from consensus_cli.policy.config import FUSIONS, NETWORK_SIZES, VIEWS
-    from consensus_cli.policy.modalities import get_modality
     from consensus_cli.sim import canonical_task
     from consensus_cli.sim.perturbations import parse_perturbations
-    from consensus_cli.training.train_expert import split_modality_spec
+    from consensus_cli.training.train_expert import ExpertOptions, split_modality_spec
 
     top_allowed = {"name", "task", "description", "workers", "replicates", "device", "collect", "train", "policy", "evaluate",
                    "robustness", "importance", "target"}
@@ -451,29 +384,12 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     for i, t in enumerate(train):
         w = f"train[{i}]"
         _check_name(t.name, seen, f"{w}.name")
-        for m in split_modality_spec(t.modality)[0].split("+"):
-            try:
-                get_modality(m)
-            except ConsensusError as e:
-                raise ConsensusError(f"{w}.modality: {e}") from None
+        t.options().check(name=lambda key, w=w: f"{w}.{key}")  # the library's own check, naming the recipe's fields
         _check_modality_keys(t.modality, collect, f"{w}.modality")
-        _check(t.size in NETWORK_SIZES, f"{w}.size", f"must be one of {', '.join(NETWORK_SIZES)}, got {t.size!r}")
-        _check(t.fusion in FUSIONS, f"{w}.fusion", f"must be one of {', '.join(FUSIONS)}, got {t.fusion!r}")
-        _check(t.views in VIEWS, f"{w}.views", f"must be one of {', '.join(VIEWS)}, got {t.views!r}")
-        t.augmentation(name=lambda key, w=w: f"{w}.{key}")  # the library's own check, naming the recipe's fields
-        _check(t.camera_dropout == 0 or "rgb" in split_modality_spec(t.modality)[0].split("+"), f"{w}.camera_dropout",
-               f"drops cameras, but modality {t.modality!r} reads none")
-        _check(t.tactile_noise == 0 or "tactile" in split_modality_spec(t.modality)[0].split("+"), f"{w}.tactile_noise",
-               f"adds noise to tactile pads, but modality {t.modality!r} reads none")
-        _check_state_fields(t.state_fields, f"{w}.state_fields")
         names = [u.name for u in train]
         for n in t.match_params:
             _check(n in names and n != t.name, f"{w}.match_params",
                    f"names [[train]] entries other than this one, got {n!r} (entries: {', '.join(names)})")
-        joined = "+" in t.modality
-        _check(joined == (t.fusion != "none"), f"{w}.fusion",
-               "must be concat or moe exactly when modality joins several with '+'" +
-               f" (modality {t.modality!r}, fusion {t.fusion!r})")
 
     if not isinstance(doc["policy"], list) or not doc["policy"]:
         raise ConsensusError("policy: give at least one [[policy]] entry")
@@ -492,35 +408,24 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
                 _check(next(t for t in train if t.name == e).fusion == "none", f"{w}.experts",
                        f"names the fusion baseline {e!r}: compose modality experts only")
             _check(len(set(p.experts)) == len(p.experts), f"{w}.experts", "names an expert twice")
+        for fld, kinds in APPLIES_TO.items():  # options of some kinds only, set on another
+            _check(getattr(p, fld) == _DEFAULTS[fld] or p.kind in kinds, f"{w}.{fld}",
+                   f"applies to {' and '.join(', '.join(kinds).rsplit(', ', 1))} policies, not {p.kind!r}")
+        _check(not (p.state_fields and p.init), f"{w}.state_fields",
+               "applies to joint policies trained from scratch (with init, the fields come from the [[train]] entries)")
         if p.prior:
-            _check(p.kind in ("manual", "router"), f"{w}.prior", f"applies to manual and router policies, not {p.kind!r}")
             _check(p.prior in seen, f"{w}.prior", f"must name a [[train]] entry ({', '.join(sorted(seen))}), got {p.prior!r}")
             _check(next(t for t in train if t.name == p.prior).modality == "state", f"{w}.prior",
                    f"names {p.prior!r}, which is not a state expert (modality = \"state\")")
             _check(0.0 <= p.prior_strength <= 1.0, f"{w}.prior_strength", f"must be in [0, 1], got {p.prior_strength}")
-        if p.gate_silent:
-            _check(p.kind in ("manual", "router", "joint"), f"{w}.gate_silent",
-                   f"applies to manual, router and joint policies, not {p.kind!r}")
         p.silence_gate(name=lambda key, w=w: f"{w}.{key}")  # the gate's own check, naming the recipe's fields
         p.augmentation(name=lambda key, w=w: f"{w}.{key}")
         expert_specs = p.modalities if p.kind == "joint" else [next((t.modality for t in train if t.name == e), "") for e in p.experts]
         reads = {m for spec in expert_specs for m in split_modality_spec(spec)[0].split("+")}  # the modalities its experts read
-        _check(not p.gate_dead_camera or "rgb" in reads, f"{w}.gate_dead_camera",
-               "gates camera experts, but none of the policy's experts reads RGB")
-        if p.camera_dropout:
-            _check(p.kind in ("router", "joint"), f"{w}.camera_dropout", f"applies to router and joint policies, not {p.kind!r}")
-            _check("rgb" in reads, f"{w}.camera_dropout",
-                   "drops cameras, but none of the policy's experts reads RGB")
-        if p.tactile_noise:
-            _check(p.kind in ("router", "joint"), f"{w}.tactile_noise", f"applies to router and joint policies, not {p.kind!r}")
-            _check("tactile" in reads, f"{w}.tactile_noise",
-                   "adds noise to tactile pads, but none of the policy's experts reads them")
-        _check(not p.init or p.kind == "joint", f"{w}.init", f"applies to joint policies, not {p.kind!r}")
-        _check(p.noise_draws == 1 or p.kind == "joint", f"{w}.noise_draws", f"applies to joint policies, not {p.kind!r}")
-        if p.state_fields:
-            _check(p.kind == "joint" and not p.init, f"{w}.state_fields",
-                   "applies to joint policies trained from scratch (with init, the fields come from the [[train]] entries)")
-            _check_state_fields(p.state_fields, f"{w}.state_fields")
+        for fld, modality, what in (("gate_dead_camera", "rgb", "gates camera experts"), ("camera_dropout", "rgb", "drops cameras"),
+                                    ("tactile_noise", "tactile", "adds noise to tactile pads")):
+            _check(not getattr(p, fld) or modality in reads, f"{w}.{fld}",
+                   f"{what}, but none of the policy's experts reads {'RGB' if modality == 'rgb' else 'them'}")
         if p.kind == "manual":
             _check(len(p.weights) == len(p.experts), f"{w}.weights",
                    f"needs one weight per expert ({len(p.experts)}), got {len(p.weights)}")
@@ -531,14 +436,11 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
             _check(p.variant in ROUTER_VARIANTS, f"{w}.variant", f"must be one of {', '.join(ROUTER_VARIANTS)}, got {p.variant!r}")
         if p.kind == "joint":
             _check(len(p.modalities) >= 1, f"{w}.modalities", "must name at least one modality, e.g. [\"rgb\", \"tactile\"]")
-            for m in p.modalities:
-                try:
-                    get_modality(split_modality_spec(m)[0])
-                except ConsensusError as e:
-                    raise ConsensusError(f"{w}.modalities: {e}") from None
+            for m in p.modalities:  # each modality's network, as train_expert checks it
+                ExpertOptions(m, p.K, p.size, state_fields=tuple(p.state_fields)).check(
+                    name=lambda key, w=w: f"{w}.{'modalities' if key == 'modality' else key}")
             _check(p.router in ("learned", "equal"), f"{w}.router", f"must be learned or equal, got {p.router!r}")
             _check(p.expert_loss_weight >= 0, f"{w}.expert_loss_weight", f"must be >= 0, got {p.expert_loss_weight}")
-            _check(p.size in NETWORK_SIZES, f"{w}.size", f"must be one of {', '.join(NETWORK_SIZES)}, got {p.size!r}")
             if p.init:
                 _check(len(p.init) == len(p.modalities), f"{w}.init",
                        f"needs one [[train]] entry per modality ({len(p.modalities)}), got {len(p.init)}")
@@ -596,10 +498,7 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         imp = _build(ImportanceSpec, doc["importance"], "importance")
         _check(bool(imp.policy), "importance.policy", "is missing: name the [[policy]] to analyse")
         _check(imp.policy in pnames, "importance.policy", f"names {imp.policy!r}, which is no [[policy]] ({', '.join(sorted(pnames))})")
-        try:
-            ImportanceConfig.check(imp)
-        except ConsensusError as e:  # the CLI's option names -> the recipe's field names
-            raise ConsensusError("importance: " + str(e).replace("--", "").replace("-", "_")) from None
+        ImportanceConfig.check(imp, name=lambda key: f"importance.{key}")
         _no_overlap(range(imp.seed, imp.seed + imp.episodes), collect, "importance.seed")
 
     recipe = Recipe(name=name, task=task, collect=collect, train=train, policies=policies, evaluate=ev,

@@ -75,7 +75,7 @@ class ExpertConfig:
         if self.num_subpolicies < 1:
             raise ConsensusError(f"an expert needs K >= 1 sub-policies, got {self.num_subpolicies}")
         if "+" in self.modality and self.fusion == "none":
-            raise ConsensusError(f"modality '{self.modality}' joins several modalities: pass --fusion concat or --fusion moe")
+            raise ConsensusError(f"modality '{self.modality}' joins several modalities: set fusion to concat or moe")
         for name in ("down_dims", "image_widths", "tactile_widths", "point_hidden", "feature_hidden", "state_fields"):
             setattr(self, name, tuple(getattr(self, name)))
         bad = [f for f in self.state_fields if f not in ROBOT_STATE_LAYOUT]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 from consensus_cli.errors import ConsensusError
 
@@ -46,7 +46,7 @@ def compose(experts: Sequence[str | os.PathLike], out: str | os.PathLike, *,
             n_action_steps: int = 8, action_stats: str | os.PathLike | None = None,
             prior: str | os.PathLike | None = None, prior_strength: float = 1.0, gate=None, train_cfg=None,
             camera_dropout: float = 0.0, tactile_noise: float = 0.0, router_windows: str = "router", console=None,
-            show_progress: bool = False) -> ComposeResult:
+            show_progress: bool = False, name: Callable[[str], str] = str) -> ComposeResult:
     """Write the manifest ``out`` composing ``experts`` (expert files).
 
     Give exactly one of ``weights`` (one per expert, or ``"equal"`` / ``"0.5,0.5"``) and ``router``:
@@ -55,7 +55,8 @@ def compose(experts: Sequence[str | os.PathLike], out: str | os.PathLike, *,
     :class:`~consensus_cli.diffusion.SamplerConfig` (default DDIM, 16 steps); ``action_stats`` a dataset or
     expert whose action normalization all experts share; ``prior``/``gate``: the extensions of
     docs/extensions.md. ``router_windows``: "router" fits a learned router on the demos the dataset holds out
-    from the experts (collect --router-fraction) where it has them, "all" on every training demo.
+    from the experts (collect --router-fraction) where it has them, "all" on every training demo. ``name``
+    spells an option in errors as the caller does (the CLI: its flag).
     """
     from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.policy.composed import check_prior
@@ -68,9 +69,9 @@ def compose(experts: Sequence[str | os.PathLike], out: str | os.PathLike, *,
         raise ConsensusError("give exactly one of weights (e.g. 0.5,0.5 or equal) and a router (learned or a file)")
     learned = isinstance(router, str) and router == "learned"
     if not learned:
-        for name, value in (("camera_dropout", camera_dropout), ("tactile_noise", tactile_noise)):
+        for key, value in (("camera_dropout", camera_dropout), ("tactile_noise", tactile_noise)):
             if value:
-                raise ConsensusError(f"{name} is a router-training option: use it with router learned")
+                raise ConsensusError(f"{name(key)} is a router-training option: use it with {name('router')} learned")
     if learned and data is None:
         raise ConsensusError("a learned router needs the demonstrations to fit on (data)")
     sampler = sampler or SamplerConfig("ddim", 16)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -135,7 +135,7 @@ def fit_router(experts: Sequence[ExpertFile], data: str | os.PathLike, router_ou
                windows: str = "router") -> tuple[Router, TrainResult]:
     """`train_router` on experts already loaded."""
     if windows not in ROUTER_WINDOWS:
-        raise ConsensusError(f"--router-windows must be 'router' or 'all', got {windows!r}")
+        raise ConsensusError(f"router windows must be 'router' or 'all', got {windows!r}")
     tcfg = train_cfg or TrainConfig(steps=300)
     tcfg.check()
     check_prior(prior, prior_strength)
@@ -214,7 +214,8 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
                 console: Console | None = None, show_progress: bool = True,
                 init: Sequence[str | os.PathLike] | None = None,
                 state_fields: Sequence[str] | None = None, gate: SilenceGate | None = None,
-                camera_dropout: float = 0.0, tactile_noise: float = 0.0, resume: bool = False) -> tuple[Path, TrainResult]:
+                camera_dropout: float = 0.0, tactile_noise: float = 0.0, resume: bool = False,
+                name: Callable[[str], str] = str) -> tuple[Path, TrainResult]:
     """Train all experts and the router end to end; write one .st per expert, the router and the manifest.
 
     ``init``: one expert file per modality, in the same order, to start from instead of a random
@@ -224,18 +225,18 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     (empty: all), as ``train-expert --state-fields``. ``gate``: train under the silence gate and
     write it into the manifest (an extension, see policy/composed.py). ``camera_dropout``: training windows
     lose one camera at that rate; ``tactile_noise``: their pads get noise up to that level (both
-    data/augment.py). ``resume``: continue from the state
-    saved in ``out_dir/train.state`` by an interrupted run of the same training."""
+    data/augment.py). ``resume``: continue from the state saved in ``out_dir/train.state`` by an interrupted
+    run of the same training. ``name`` spells an option in errors as the caller does (the CLI: its flag)."""
     tcfg = train_cfg or TrainConfig()
     tcfg.check()  # the device first: a missing GPU is one line before any data is read
     if router not in ("learned", "equal"):
-        raise ConsensusError(f"--router must be 'learned' or 'equal' for joint training, got '{router}'")
-    check_number(expert_loss_weight, "--expert-loss-weight", low=0)
+        raise ConsensusError(f"{name('router')} must be 'learned' or 'equal' for joint training, got '{router}'")
+    check_number(expert_loss_weight, name("expert_loss_weight"), low=0)
     if not modalities:
-        raise ConsensusError("--modalities is empty: name at least one, e.g. rgb,tactile")
+        raise ConsensusError(f"{name('modalities')} is empty: name at least one, e.g. rgb,tactile")
     if init is not None and state_fields:
-        raise ConsensusError("--state-fields cannot be combined with --init: the robot-state fields come from the "
-                             "--init files (train them with train-expert --state-fields)")
+        raise ConsensusError(f"{name('state_fields')} cannot be combined with {name('init')}: the robot-state fields "
+                             "come from the init experts (train them with the fields they should read)")
     out_dir = Path(out_dir)
     with DemoDataset(data) as ds:
         keys_per = [select_obs_keys(m, ds.obs_keys, str(data)) for m in modalities]
@@ -243,9 +244,9 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     cameras, pads = aug.keys([k for ks in keys_per for k in ks])
     names = [m if ":" not in m else "_".join(split_modality_spec(m)[1]) for m in modalities]  # file stems
     if len(set(names)) != len(names):
-        raise ConsensusError(f"--modalities names a modality twice ({modalities}); give each expert its own keys, "
+        raise ConsensusError(f"{name('modalities')} names a modality twice ({modalities}); give each expert its own keys, "
                              "e.g. features:features_a,features:features_b")
-    starts = load_init_experts(init, modalities, keys_per, tcfg.device) if init is not None else []
+    starts = load_init_experts(init, modalities, keys_per, tcfg.device, name) if init is not None else []
     cfgs = ([ef.expert.cfg for ef in starts] if starts else
             [ExpertConfig.with_size(size, modality=split_modality_spec(m)[0], obs_keys=ks,
                                     num_subpolicies=num_subpolicies, views=views,
@@ -255,7 +256,7 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
     splits = load_splits(data, sorted({k for ks in keys_per for k in ks}), read_cfg, windows="all")  # trained together
     if starts:
         if read_cfg.action_dim != cfgs[0].action_dim:
-            raise ConsensusError(f"the dataset '{data}' has {read_cfg.action_dim}-d actions, but the --init experts "
+            raise ConsensusError(f"the dataset '{data}' has {read_cfg.action_dim}-d actions, but the init experts "
                                  f"predict {cfgs[0].action_dim}-d ones: start from experts trained on this task")
         experts = [ef.expert.train().requires_grad_(True) for ef in starts]
     else:
@@ -307,21 +308,21 @@ def train_joint(data: str | os.PathLike, modalities: Sequence[str], out_dir: str
 
 
 def load_init_experts(paths: Sequence[str | os.PathLike], modalities: Sequence[str], keys_per: Sequence[Sequence[str]],
-                      device: str = "cpu") -> list[ExpertFile]:
+                      device: str = "cpu", name: Callable[[str], str] = str) -> list[ExpertFile]:
     """The expert files joint training starts from: one per modality, each of that modality and reading
     exactly the keys the dataset gives that modality, all sharing schedule, chunk shape and action normalization."""
     if len(paths) != len(modalities):
-        raise ConsensusError(f"--init names {len(paths)} expert files for {len(modalities)} modalities "
+        raise ConsensusError(f"{name('init')} names {len(paths)} expert files for {len(modalities)} modalities "
                              f"({', '.join(modalities)}): give one file per modality, in the same order")
     files = [load_expert(p, device) for p in paths]
     for ef, m, keys in zip(files, modalities, keys_per):
         want = split_modality_spec(m)[0]
         if ef.modality != want:
-            raise ConsensusError(f"--init file '{ef.path}' is a {ef.modality} expert, but its place in --modalities "
-                                 f"is {m}: list the files in the order of --modalities")
+            raise ConsensusError(f"{name('init')} file '{ef.path}' is a {ef.modality} expert, but its place in "
+                                 f"{name('modalities')} is {m}: list the files in the order of the modalities")
         own = sorted(k for k in ef.expert.obs_keys if k != ROBOT_STATE_KEY)
         if own != sorted(keys):
-            raise ConsensusError(f"--init file '{ef.path}' reads {own}, but the dataset gives "
+            raise ConsensusError(f"{name('init')} file '{ef.path}' reads {own}, but the dataset gives "
                                  f"{m} the keys {sorted(keys)}: start from an expert trained on this kind of data")
     check_compatible(files)
     return files

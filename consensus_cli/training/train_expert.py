@@ -6,7 +6,7 @@ import functools
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -54,7 +54,7 @@ def select_obs_keys(modality: str, available: Sequence[str], data_name: str, obs
     if obs_keys:
         bad = [k for k in obs_keys if k not in keys]
         if bad:
-            raise ConsensusError(f"--obs-keys {bad} are not '{modality}' keys of the dataset (those are {keys})")
+            raise ConsensusError(f"obs keys {bad} are not '{modality}' keys of the dataset (those are {keys})")
         keys = [k for k in keys if k in obs_keys]
     if ROBOT_STATE_KEY not in available:
         raise ConsensusError(f"dataset '{data_name}' has no '{ROBOT_STATE_KEY}' observation, which every expert reads")
@@ -143,6 +143,51 @@ def sharded_expert_loss(model: ModalityExpert, obs: dict, actions: torch.Tensor,
     return per.sum(), per.detach()
 
 
+@dataclass(frozen=True)
+class ExpertOptions:
+    """The options of an expert training that shape its network and its training windows, checked in one place
+    for the command line, recipes and direct callers. ``check(name)`` spells each field as the caller does
+    (the CLI: its flag; a recipe: ``train[1].size``)."""
+
+    modality: str  # rgb, tactile, ..., rgb+tactile with a fusion, or rgb:rgb_left (some of its keys)
+    K: int = 2
+    size: str = "small"
+    views: str = "modality"
+    fusion: str = "none"
+    state_fields: tuple[str, ...] = ()
+    camera_dropout: float = 0.0
+    tactile_noise: float = 0.0
+
+    def check(self, name: Callable[[str], str] = str) -> "ExpertOptions":
+        from consensus_cli.policy.config import FUSIONS, NETWORK_SIZES, VIEWS
+
+        def need(ok: bool, key: str, msg: str) -> None:
+            if not ok:
+                raise ConsensusError(f"{name(key)} {msg}")
+
+        mods = split_modality_spec(self.modality)[0].split("+")
+        for m in mods:
+            try:
+                get_modality(m)
+            except ConsensusError as e:
+                raise ConsensusError(f"{name('modality')}: {e}") from None
+        need(self.size in NETWORK_SIZES, "size", f"must be one of {', '.join(NETWORK_SIZES)}, got {self.size!r}")
+        need(self.fusion in FUSIONS, "fusion", f"must be one of {', '.join(FUSIONS)}, got {self.fusion!r}")
+        need(self.views in VIEWS, "views", f"must be one of {', '.join(VIEWS)}, got {self.views!r}")
+        need(self.K >= 1, "K", f"must be >= 1 (sub-policies), got {self.K}")
+        need((len(mods) > 1) == (self.fusion != "none"), "fusion", "must be concat or moe exactly when the modality "
+             f"joins several with '+' (modality {self.modality!r}, fusion {self.fusion!r})")
+        try:
+            ExpertConfig(state_fields=tuple(self.state_fields))  # the expert's own check of the field names
+        except ConsensusError as e:
+            raise ConsensusError(f"{name('state_fields')}: {e}") from None
+        Augmentation.from_options(self.camera_dropout, self.tactile_noise, name=name)
+        need(not self.camera_dropout or "rgb" in mods, "camera_dropout", f"drops cameras, but modality {self.modality!r} reads none")
+        need(not self.tactile_noise or "tactile" in mods, "tactile_noise",
+             f"adds noise to tactile pads, but modality {self.modality!r} reads none")
+        return self
+
+
 def expert_config(modality: str, keys: Sequence[str], size: str = "small", num_subpolicies: int = 2,
                   views: str = "modality", fusion: str = "none", state_fields: Sequence[str] | None = None) -> ExpertConfig:
     """The network train_expert builds for these options (a fusion baseline is one policy unless K is given)."""
@@ -189,7 +234,7 @@ def match_parameters(cfg: ExpertConfig, obs_shapes: dict, stats: dict, target: i
     """The width-scaled ``cfg`` whose expert has the parameter count closest to ``target`` (a bisection on the
     width factor; parameters grow about as its square), refused in one line when none is within 10%."""
     if target < 1:
-        raise ConsensusError(f"--match-params: the target must be >= 1 parameters, got {target}")
+        raise ConsensusError(f"match params: the target must be >= 1 parameters, got {target}")
     count = lambda f: count_expert_parameters(scale_widths(cfg, f), obs_shapes, stats)
     lo, hi = 1 / 64, 64.0
     best = (abs(count(1.0) - target), 1.0)
@@ -205,8 +250,8 @@ def match_parameters(cfg: ExpertConfig, obs_shapes: dict, stats: dict, target: i
     factor = best[1]
     n = count(factor)
     if abs(n - target) > MATCH_TOLERANCE * target:
-        raise ConsensusError(f"--match-params: no width scaling of this {cfg.modality} network comes within "
-                             f"{MATCH_TOLERANCE:.0%} of {target:,} parameters (closest {n:,}); choose another --size")
+        raise ConsensusError(f"match params: no width scaling of this {cfg.modality} network comes within "
+                             f"{MATCH_TOLERANCE:.0%} of {target:,} parameters (closest {n:,}); choose another size")
     return scale_widths(cfg, factor)
 
 
@@ -236,10 +281,8 @@ def train_expert(data: str | os.PathLike, modality: str, out: str | os.PathLike,
     """
     train_cfg = train_cfg or TrainConfig()
     train_cfg.check()  # the device first: a missing GPU is one line before any data is read
-    if fusion == "none" and "+" in modality:
-        raise ConsensusError(f"modality '{modality}' joins several modalities: pass --fusion concat or --fusion moe")
-    if fusion != "none" and len(modality.split("+")) < 2:
-        raise ConsensusError(f"--fusion {fusion} fuses several modalities: join them with '+', e.g. rgb+tactile")
+    ExpertOptions(modality, num_subpolicies, size, views, fusion, tuple(state_fields or ()), camera_dropout,
+                  tactile_noise).check()
     with DemoDataset(data) as ds:
         keys = select_obs_keys(modality, ds.obs_keys, str(data), obs_keys)
     aug = Augmentation.from_options(camera_dropout, tactile_noise)

@@ -91,38 +91,39 @@ class TrainConfig:
     def total_steps(self, n_samples: int) -> int:
         if self.steps is not None:
             if self.steps < 1:
-                raise ConsensusError(f"--steps must be >= 1, got {self.steps}")
+                raise ConsensusError(f"steps must be >= 1, got {self.steps}")
             return self.steps
         epochs = 10 if self.epochs is None else self.epochs
         if epochs < 1:
-            raise ConsensusError(f"--epochs must be >= 1, got {epochs}")
+            raise ConsensusError(f"epochs must be >= 1, got {epochs}")
         return epochs * math.ceil(n_samples / self.batch_size)
 
-    def check(self) -> None:
-        """Every number a finite value in its range (one line naming the option otherwise), then the device."""
+    def check(self, name: Callable[[str], str] = str) -> None:
+        """Every number a finite value in its range (one line naming the option, as ``name`` spells it: the CLI
+        passes its flags), then the device."""
         if self.steps is not None:
-            check_number(self.steps, "--steps", low=1, integer=True)
+            check_number(self.steps, name("steps"), low=1, integer=True)
         if self.epochs is not None:
-            check_number(self.epochs, "--epochs", low=1, integer=True)
-        check_number(self.batch_size, "--batch-size", low=1, integer=True)
-        check_number(self.lr, "--lr", low=0, high=1, low_open=True, hint="e.g. 3e-4")
-        check_number(self.seed, "--seed", low=0, high=MAX_SEED, integer=True)
-        check_number(self.noise_draws, "--noise-draws", low=1, integer=True)
-        check_number(self.weight_decay, "weight_decay", low=0)
+            check_number(self.epochs, name("epochs"), low=1, integer=True)
+        check_number(self.batch_size, name("batch_size"), low=1, integer=True)
+        check_number(self.lr, name("lr"), low=0, high=1, low_open=True, hint="e.g. 3e-4")
+        check_number(self.seed, name("seed"), low=0, high=MAX_SEED, integer=True)
+        check_number(self.noise_draws, name("noise_draws"), low=1, integer=True)
+        check_number(self.weight_decay, name("weight_decay"), low=0)
         if not isinstance(self.betas, (tuple, list)) or len(self.betas) != 2:
-            raise ConsensusError(f"betas must be two numbers in [0, 1), got {self.betas!r}")
+            raise ConsensusError(f"{name('betas')} must be two numbers in [0, 1), got {self.betas!r}")
         for b in self.betas:
-            check_number(b, "betas", low=0, high=1, high_open=True)
-        check_number(self.warmup_steps, "warmup_steps", low=0, integer=True)
-        check_number(self.ema_power, "ema_power", low=0, low_open=True)
-        check_number(self.ema_max_decay, "ema_max_decay", low=0, high=1)
-        check_number(self.val_every, "val_every", low=0, integer=True)
-        check_number(self.val_max_samples, "val_max_samples", low=1, integer=True)
-        check_number(self.grad_clip, "grad_clip", low=0)
+            check_number(b, name("betas"), low=0, high=1, high_open=True)
+        check_number(self.warmup_steps, name("warmup_steps"), low=0, integer=True)
+        check_number(self.ema_power, name("ema_power"), low=0, low_open=True)
+        check_number(self.ema_max_decay, name("ema_max_decay"), low=0, high=1)
+        check_number(self.val_every, name("val_every"), low=0, integer=True)
+        check_number(self.val_max_samples, name("val_max_samples"), low=1, integer=True)
+        check_number(self.grad_clip, name("grad_clip"), low=0)
         if self.stop_after is not None:
-            check_number(self.stop_after, "stop_after", low=1, integer=True)
+            check_number(self.stop_after, name("stop_after"), low=1, integer=True)
         if self.loader_workers is not None and self.loader_workers < 0:
-            raise ConsensusError(f"loader_workers must be >= 0, got {self.loader_workers}")
+            raise ConsensusError(f"{name('loader_workers')} must be >= 0, got {self.loader_workers}")
         self.device = ddp.rank_device(self.device)  # 'auto' -> 'cpu' or 'cuda:0' (under torchrun: cuda:LOCAL_RANK)
         resolve_precision(self.precision, self.device)
 
@@ -263,7 +264,7 @@ def check_finite(model: nn.Module, what: str, path) -> None:
     bad = nonfinite_tensors(model.state_dict().items())
     if bad:
         raise ConsensusError(f"{what} has NaN or inf in {len(bad)} weight tensors (e.g. {bad[0]}): training "
-                             f"diverged; nothing was written to '{path}'; lower --lr or check the data")
+                             f"diverged; nothing was written to '{path}'; lower the learning rate (lr) or check the data")
 
 
 class TrainingInterrupted(KeyboardInterrupt):
@@ -370,9 +371,9 @@ class Trainer:
         if resume:
             start, history = self._restore(state_path, opt, sched, ema, rng, gen, scaler, world)
             if start >= total:
-                raise ConsensusError(f"the saved run already did {start} steps (>= {total}); ask for more --steps to resume")
+                raise ConsensusError(f"the saved run already did {start} steps (>= {total}); ask for more steps to resume")
         if world.distributed and min(cfg.batch_size, len(self.train)) < world.size:
-            raise ConsensusError(f"--batch-size {cfg.batch_size} is the global batch, split over {world.size} processes: "
+            raise ConsensusError(f"batch size {cfg.batch_size} is the global batch, split over {world.size} processes: "
                                  f"give at least one window per process")
         net = None
         if world.distributed:
@@ -471,7 +472,7 @@ class Trainer:
         kept = ("" if state_path is None else
                 f"; the last good training state (step {self._saved}) stays in '{state_path}'" if self._saved
                 else "; nothing was saved")
-        return ConsensusError(f"training diverged at step {step + 1} of {total} ({what}): lower --lr (it is "
+        return ConsensusError(f"training diverged at step {step + 1} of {total} ({what}): lower the learning rate (lr, it is "
                               f"{self.cfg.lr:g}) or check the data{kept}")
 
     def _batches(self, start: int, end: int, draw: Callable[[], np.ndarray], rng: np.random.Generator, world: ddp.World):
@@ -578,7 +579,7 @@ class Trainer:
     def _restore(self, path, opt, sched, ema, rng, gen, scaler=None, world=None):
         world = world or ddp.World()
         if path is None or not Path(path).exists():
-            raise ConsensusError(f"--resume: no saved training state at '{path}'; train without --resume first")
+            raise ConsensusError(f"resume: no saved training state at '{path}'; start the training without resume first")
         tensors, meta = load_tensors(path, TRAIN_STATE_KIND, "training state")
         model_sd = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
         ema_sd = {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}
@@ -586,7 +587,7 @@ class Trainer:
             self.model.load_state_dict(model_sd)
             ema.model.load_state_dict(ema_sd)
         except RuntimeError:
-            raise ConsensusError(f"--resume: the state in '{path}' is for a different model; train from scratch") from None
+            raise ConsensusError(f"resume: the state in '{path}' is for a different model; train from scratch") from None
         _load_optimizer_state(opt, self.params, tensors)
         sched.load_state_dict(meta["sched"])
         for group, lr in zip(opt.param_groups, sched.get_last_lr()):
