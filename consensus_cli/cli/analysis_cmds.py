@@ -1,5 +1,6 @@
 """`importance`: perturbation importance of each modality along rollouts; `offline-eval`: action error
-against the demonstrations; `compare`: rollout results over training seeds, and two methods' difference."""
+against the demonstrations; `phase-loss`: the experts' losses and the router's weights by phase; `compare`:
+rollout results over training seeds, and two methods' difference."""
 
 from __future__ import annotations
 
@@ -8,9 +9,10 @@ from typing import Optional
 
 import typer
 
-from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, TASK_NAMES, Sampler, Split, Task, flag, force_option,
-                                      guarded, next_step, out)
+from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, TASK_NAMES, RouterSplit, Sampler, Split, Task, flag,
+                                      force_option, guarded, next_step, out)
 from consensus_cli.devices import DEVICE_HELP
+from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import check_input, check_output
 
 
@@ -21,6 +23,9 @@ def register(app: typer.Typer) -> None:
                 context_settings=CONTEXT)(guarded(modality_probe_cmd))
     app.command("offline-eval", help="Action error of a policy's sampled chunks against held-out demonstrations (no simulator).",
                 context_settings=CONTEXT)(guarded(offline_eval_cmd))
+    app.command("phase-loss", help="Each expert's noise-prediction loss, the composed loss and the router's weights, "
+                "before and after first touch, on held-out demonstrations: what a loss-fitted router sees.",
+                context_settings=CONTEXT)(guarded(phase_loss_cmd))
     app.command("compare", help="Success over training seeds, and the paired difference of two methods, with bootstrap intervals.",
                 context_settings=CONTEXT)(guarded(compare_cmd))
 
@@ -145,6 +150,52 @@ def offline_eval_cmd(
     next_step(f"consensus rollout {policy}")
 
 
+def phase_loss_cmd(
+    policy: Path = typer.Argument(Path("policy.json"), help="Manifest (.json) composing two or more experts."),
+    data: Path = typer.Option(DEFAULT_DATA, help="Dataset whose windows to score."),
+    split: RouterSplit = typer.Option("valid", help="Split to score: train_router holds the demos a learned router fits on."),
+    draws: int = typer.Option(4, help="Noise draws per window (seeded)."),
+    seed: int = typer.Option(0, help="Seed of the noise draws."),
+    out_path: Optional[Path] = typer.Option(None, "--out", "-o", help="Write the numbers as JSON."),
+    force: bool = force_option("the --out JSON"),
+):
+    from rich.table import Table
+
+    from consensus_cli.evaluation.phase_loss import PHASES, phase_losses
+    from consensus_cli.fileio import write_json_atomic
+
+    check_input(policy, "policy", "manifest (.json)")
+    check_input(data, "--data", "dataset (.h5)")
+    if out_path is not None:
+        check_output(out_path, force, "--out", what="JSON")
+    r = phase_losses(policy, data, split=split, draws=draws, seed=seed)
+    names = list(r[PHASES[0]].get("loss") or r[PHASES[1]].get("loss") or {})
+    table = Table(title=f"{policy}: {r['windows']} {split} windows of {data}, {draws} noise draws each")
+    for col in ["", *PHASES]:
+        table.add_column(col.replace("_", " "), justify="left" if not col else "right")
+    fmt = lambda v: "-" if v is None else f"{v:.4f}"  # noqa: E731
+    rows = ([("windows", lambda e: str(e["windows"]))]
+            + [(f"loss of {m}", lambda e, m=m: fmt(e.get("loss", {}).get(m))) for m in names]
+            + [(f"  {part} part, {m}", lambda e, m=m, part=part: fmt(e.get("loss_by_action_part", {}).get(part, {}).get(m)))
+               for part in ("ee_pos", "ee_rot6d", "gripper") for m in names]
+            + [("composed loss, the policy's weights", lambda e: fmt(e.get("loss_composed"))),
+               ("composed loss, equal weights", lambda e: fmt(e.get("loss_equal")))]
+            + [(f"weight on {m}", lambda e, m=m: fmt(e.get("weights", {}).get(m))) for m in names]
+            + [(f"{m} has the lower own loss (share)", lambda e, m=m: fmt(e.get("lowest_own_loss_share", {}).get(m)))
+               for m in names]
+            + ([(f"loss-optimal weight on {names[0]}", lambda e: fmt((e.get("loss_optimal_weight") or {}).get(names[0])))]
+               if len(names) == 2 else []))
+    for label, cell in rows:
+        table.add_row(label, *(cell(r[p]) for p in PHASES))
+    out.print(table)
+    out.print(f"phases: before / from each episode's first touch ({r['episodes_touched']} of {r['episodes']} "
+              "episodes touch); the composition as fitted, without gate or prior")
+    if out_path is not None:
+        write_json_atomic(out_path, r)
+        out.print(f"wrote {out_path}")
+    next_step(f"consensus importance {policy}")
+
+
 def modality_probe_cmd(
     data: Path = typer.Argument(DEFAULT_DATA, help="Dataset with train and valid splits."),
     lookahead: int = typer.Option(8, help="Predict the gripper command this many steps ahead."),
@@ -189,7 +240,6 @@ def compare_cmd(
     against every B file). 95% intervals: a bootstrap over the training seeds and the evaluation seeds."""
     from rich.table import Table
 
-    from consensus_cli.errors import ConsensusError
     from consensus_cli.evaluation.compare import compare_results
     from consensus_cli.fileio import write_json_atomic
 

@@ -26,6 +26,7 @@ Views = Literal["modality", "init"]  # policy.config.VIEWS
 Fusion = Literal["none", "concat", "moe"]  # policy.config.FUSIONS
 Variant = Literal["modality", "subpolicy", "timestep"]  # policy.router.ROUTER_VARIANTS
 Split = Literal["valid", "train"]
+RouterSplit = Literal["valid", "train_router", "train"]  # train_router: the demos a dataset holds out for routers
 JointRouter = Literal["learned", "equal"]
 RouterWindows = Literal["router", "all"]  # training.train_composed.ROUTER_WINDOWS
 Storage = Literal["fp16", "fp32"]  # policy.pack.STORAGES
