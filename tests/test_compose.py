@@ -153,8 +153,10 @@ def test_mismatched_experts_are_refused(trained_split_experts, tmp_path, split_d
         check_compatible([load_expert(pa), load_expert(other)])
     shifted = load_expert(pa)
     shifted.expert.normalizers["actions"].max.add_(0.5)
-    with pytest.raises(ConsensusError, match="action normalization differs.*--action-stats"):
+    with pytest.raises(ConsensusError, match="action normalization differs.*give action_stats"):
         check_compatible([load_expert(pa), shifted])
+    with pytest.raises(ConsensusError, match="action normalization differs.*give --action-stats"):  # the CLI's spelling
+        check_compatible([load_expert(pa), shifted], name=lambda key: "--" + key.replace("_", "-"))
 
 
 def _gaussian_prior(mu: float, s: float) -> ExpertFile:

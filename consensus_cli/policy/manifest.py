@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -109,19 +109,21 @@ def check_n_action_steps(n_action_steps, experts: Sequence[ExpertFile], where: s
                              f"n_obs_steps {ref.n_obs_steps}) execute 1 to {hi} actions per chunk")
 
 
-def check_compose_options(n_experts: int, sampler: SamplerConfig | None = None) -> None:
-    """What compose can refuse before it reads a file: the number of experts and the sampler's bounds."""
+def check_compose_options(n_experts: int, sampler: SamplerConfig | None = None, name: Callable[[str], str] = str) -> None:
+    """What compose can refuse before it reads a file: the number of experts and the sampler's bounds (errors
+    spell an option as ``name`` does: the CLI passes its flags)."""
     if n_experts > MAX_EXPERTS:
         raise ConsensusError(f"{n_experts} experts given: a composition holds at most {MAX_EXPERTS}")
     if sampler is not None and not 1 <= sampler.steps <= MAX_DIFFUSION_STEPS:
-        raise ConsensusError(f"--sampler-steps {sampler.steps} is out of range: give 1 to {MAX_DIFFUSION_STEPS}")
+        raise ConsensusError(f"{name('sampler_steps')} {sampler.steps} is out of range: give 1 to {MAX_DIFFUSION_STEPS}")
 
 
 def _rel(path: Path, base: Path) -> str:
     return os.path.relpath(Path(path).resolve(), base.resolve())
 
 
-def check_compatible(experts: Sequence[ExpertFile], action_stats: dict | None = None) -> list[str]:
+def check_compatible(experts: Sequence[ExpertFile], action_stats: dict | None = None,
+                     name: Callable[[str], str] = str) -> list[str]:
     """Refuse experts that cannot share one denoising chain; returns notes for the user."""
     ref = experts[0]
     notes = []
@@ -144,17 +146,17 @@ def check_compatible(experts: Sequence[ExpertFile], action_stats: dict | None = 
             if dev > STATS_TOL:
                 raise ConsensusError(
                     f"cannot compose: action normalization differs between '{ref.path}' and '{ef.path}' "
-                    f"(up to {dev:.1%} of the range); pass --action-stats demos.h5 to share one, or train both on the same data")
+                    f"(up to {dev:.1%} of the range); give {name('action_stats')} (a dataset) to share one, or train both on the same data")
     else:
         smin, smax = torch.as_tensor(action_stats["min"]), torch.as_tensor(action_stats["max"])
         scale = (smax - smin).clamp_min(1e-6)
         for ef in experts:
             n = ef.expert.normalizers["actions"]
             if n.min.shape != smin.shape:
-                raise ConsensusError(f"--action-stats has {smin.numel()} action dims, '{ef.path}' has {n.min.numel()}")
+                raise ConsensusError(f"{name('action_stats')} has {smin.numel()} action dims, '{ef.path}' has {n.min.numel()}")
             dev = float(torch.max(torch.maximum((n.min - smin).abs(), (n.max - smax).abs()) / scale))
             if dev > SHARED_STATS_MAX_DEVIATION:
-                raise ConsensusError(f"'{ef.path}' was trained with action stats {dev:.0%} of the range away from --action-stats; "
+                raise ConsensusError(f"'{ef.path}' was trained with action stats {dev:.0%} of the range away from {name('action_stats')}; "
                                      "retrain it with `consensus train-expert --action-stats` on the shared file")
             if dev > STATS_TOL:
                 notes.append(f"{ef.path.name}: own action stats differ from the shared ones by up to {dev:.1%} of the range")
@@ -174,13 +176,13 @@ def normalize_weights(values: Sequence[float], n: int) -> tuple[list[float], boo
     return (w / w.sum()).tolist(), changed
 
 
-def parse_weights(text: str, n: int) -> list[float]:
+def parse_weights(text: str, n: int, name: Callable[[str], str] = str) -> list[float]:
     if text.strip().lower() == "equal":
         return [1.0 / n] * n
     try:
         return [float(t) for t in text.split(",")]
     except ValueError:
-        raise ConsensusError(f"--weights '{text}' is not a comma-separated list of numbers (e.g. 0.5,0.5) or 'equal'") from None
+        raise ConsensusError(f"{name('weights')} '{text}' is not a comma-separated list of numbers (e.g. 0.5,0.5) or 'equal'") from None
 
 
 def write_manifest(path: str | os.PathLike, experts: Sequence[ExpertFile], *, weights: Sequence[float] | None = None,

@@ -75,7 +75,7 @@ def compose(experts: Sequence[str | os.PathLike], out: str | os.PathLike, *,
     if learned and data is None:
         raise ConsensusError("a learned router needs the demonstrations to fit on (data)")
     sampler = sampler or SamplerConfig("ddim", 16)
-    check_compose_options(len(experts), sampler)
+    check_compose_options(len(experts), sampler, name)
     stats = None
     if action_stats is not None:
         from consensus_cli.training.train_expert import read_action_stats
@@ -86,13 +86,13 @@ def compose(experts: Sequence[str | os.PathLike], out: str | os.PathLike, *,
     check_n_action_steps(n_action_steps, files)  # the range the experts allow, before any router training
     prior_file = None if prior is None else load_expert(prior)
     check_prior(prior_file, prior_strength)
-    notes = check_compatible(files + ([prior_file] if prior_file else []), stats)
+    notes = check_compatible(files + ([prior_file] if prior_file else []), stats, name)
     if prior_file is not None and len(files) < 2:
         notes.append("with one expert the prior has no effect (c = strength x (N - 1) = 0)")
     kw = dict(sampler=sampler, n_action_steps=n_action_steps, action_stats=stats, prior=prior_file,
               prior_strength=prior_strength, gate=gate)
     if weights is not None:
-        values = parse_weights(weights, len(files)) if isinstance(weights, str) else [float(v) for v in weights]
+        values = parse_weights(weights, len(files), name) if isinstance(weights, str) else [float(v) for v in weights]
         values, changed = normalize_weights(values, len(files))
         write_manifest(out, files, weights=values, **kw)
         return ComposeResult(out, files, weights=values, weights_normalized=changed, notes=notes)
