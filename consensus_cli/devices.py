@@ -6,9 +6,9 @@ objects, with one clear line for what the machine cannot do.
     resolve_precision("bf16", device) -> a Precision whose autocast() runs the forward pass in bfloat16
 
 Mixed precision is for GPUs only. On the CPU, fp16 is refused (no fp16 arithmetic units; autocast on the CPU
-would only be slower and less exact), and so is bf16: this toolkit's CPUs have no bf16 matrix units
-(AMX / AVX512-BF16), where bf16 autocast runs slower than fp32 for these small convolutions and gives up the
-byte-for-byte reproducible CPU training that fp32 gives. On Apple's mps only fp32 is offered for now: autocast
+would only be slower and less exact), and so is bf16: on the project's 2-core EPYC (AVX512-BF16, no AMX)
+a bf16-autocast training step measured 1.00x (rgb expert) and 1.16x (tactile) the speed of fp32, too little
+to give up the byte-for-byte reproducible CPU training that fp32 gives. On Apple's mps only fp32 is offered for now: autocast
 and grad scaling there are newer in torch and untested here.
 
 torch is imported inside the functions, so that the CLI can import this module without paying for torch.
