@@ -46,8 +46,11 @@ def test_ctrl_c_saves_the_state_names_the_resume_command_and_exits_130(data, tmp
     out = tmp_path / "feat.st"
     args = ["train-expert", "-m", "features", "--data", str(data), "-o", str(out), "--size", "tiny", "-K", "1",
             "--steps", "100000", "--batch-size", "4", "--quiet"]
+    # Ctrl-C as at a terminal even when the suite itself runs as a background job, whose children inherit an
+    # ignored SIGINT (and the trainer, by design, then ignores it too)
     proc = subprocess.Popen([sys.executable, "-m", "consensus_cli", *args], env=ENV, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 120
         tb = Path(str(out) + ".tb")
