@@ -66,7 +66,7 @@ def test_estimate_times_each_step_and_schedules_the_stages(tmp_path, workers):
     recipe = dataclasses.replace(load_recipe(MINI), workers=workers)
     planned, steps = plan_recipe(recipe, tmp_path / "run")
     lines: list[str] = []
-    total = estimate_plan(recipe, planned, steps, tmp_path / "run", timed_steps=1, log=lines.append)
+    total = estimate_plan(recipe, planned, steps, timed_steps=1, log=lines.append)
     by = {p.id: p for p in planned}
     for name in ("train:rgb", "train:tactile", "train:state", "router:learned", "joint:tuned"):
         assert by[name].seconds > 0 and not by[name].upper_bound, name

@@ -72,7 +72,7 @@ def _print_plan(r, recipe: Path, out_dir: Path, only: list[str], force: bool, es
     planned, steps = plan_recipe(r, out_dir, only=only, force=force)
     total = None
     if estimate:
-        total = estimate_plan(r, planned, steps, out_dir, log=lambda msg: console.print(msg, highlight=False))
+        total = estimate_plan(r, planned, steps, log=lambda msg: console.print(msg, highlight=False))
     table = Table(title=f"plan of {r.name}: {out_dir}")
     for col in ("step", "state", "why"):
         table.add_column(col)

@@ -80,14 +80,15 @@ def phase_losses(policy_path: str | os.PathLike, data: str | os.PathLike, *, spl
         eps_ij = [torch.stack([sp(a_k, k, c.repeat(draws, 1)) for sp, c in zip(e.subpolicies, cs)])
                   for e, cs in zip(experts, conds)]  # [(K_i, draws*B, H, A)]
         eps_i = [x.mean(0) for x in eps_ij]
-        mse = lambda x: ((x - noise) ** 2).mean(dim=(-1, -2)).view(draws, B).mean(0)  # noqa: E731 (per window)
+        def mse(x, part=slice(None)):  # per window, over the horizon and the action numbers in `part`
+            return ((x - noise)[..., part] ** 2).mean(dim=(-1, -2)).view(draws, B).mean(0)
+
         w_rep = [wi.repeat(draws, 1) for wi in w]
         composed = sum((wi.T[:, :, None, None] * x).sum(0) for wi, x in zip(w_rep, eps_ij))
         equal = sum(eps_i) / len(eps_i)
         per_rows["own"].append(torch.stack([mse(x) for x in eps_i], -1))
         for part, (lo, hi) in ACTION_LAYOUT.items():  # the same loss on one part of the action alone
-            per_rows[f"part:{part}"].append(torch.stack(
-                [((x - noise)[..., lo:hi] ** 2).mean(dim=(-1, -2)).view(draws, B).mean(0) for x in eps_i], -1))
+            per_rows[f"part:{part}"].append(torch.stack([mse(x, slice(lo, hi)) for x in eps_i], -1))
         per_rows["composed"].append(mse(composed))
         per_rows["equal"].append(mse(equal))
         per_rows["weights"].append(torch.stack([wi.sum(-1) for wi in w], -1))

@@ -274,7 +274,7 @@ def _makespan(durations: Sequence[float], workers: int) -> float:
     return max(free)
 
 
-def estimate_plan(recipe: Recipe, planned: list[PlannedStep], steps: list[Step], out: str | os.PathLike, *,
+def estimate_plan(recipe: Recipe, planned: list[PlannedStep], steps: list[Step], *,
                   log: Callable[[str], None] = lambda m: None, timed_steps: int = 3) -> float:
     """Fill in each step's estimate; returns the estimated wall time of the whole run in seconds."""
     cores = os.cpu_count() or 1

@@ -49,18 +49,8 @@ class CollectSpec:
         return range(self.seed, self.seed + 2 * self.episodes + 10)
 
 
-class _Augmented:
-    """An entry with camera_dropout and tactile_noise fields (a [[train]] entry, a router / joint policy)."""
-
-    def augmentation(self, name: Callable[[str], str] = str):
-        """The entry's training-window augmentations, built and checked by the library's one validator."""
-        from consensus_cli.data.augment import Augmentation
-
-        return Augmentation.from_options(self.camera_dropout, self.tactile_noise, name=name)
-
-
 @dataclass
-class TrainSpec(_Augmented):
+class TrainSpec:
     name: str  # file stem: experts/<name>.st
     modality: str  # rgb, tactile, ... or rgb+tactile for the fusion baselines
     steps: int
@@ -86,7 +76,7 @@ class TrainSpec(_Augmented):
 
 
 @dataclass
-class PolicySpec(_Augmented):
+class PolicySpec:
     name: str
     kind: str  # expert | manual | router | joint
     expert: str = ""  # kind expert: the train entry to run alone
@@ -113,6 +103,12 @@ class PolicySpec(_Augmented):
     K: int = 2
     noise_draws: int = 1  # kind joint: (noise, k) draws per window in each step
     state_fields: list[str] = field(default_factory=list)  # kind joint from scratch: robot-state fields read (empty: all)
+
+    def augmentation(self, name: Callable[[str], str] = str):
+        """A router's or joint training's window augmentations, built and checked by the library's validator."""
+        from consensus_cli.data.augment import Augmentation
+
+        return Augmentation.from_options(self.camera_dropout, self.tactile_noise, name=name)
 
     def silence_gate(self, name: Callable[[str], str] = str):
         """The policy's silence gate (None without gate_silent), built and checked by the gate itself."""
