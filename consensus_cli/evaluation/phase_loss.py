@@ -76,7 +76,7 @@ def phase_losses(policy_path: str | os.PathLike, data: str | os.PathLike, *, spl
         conds = [e.conditions(e.normalize_obs(tens)) for e in experts]
         emb = [ModalityExpert.embedding(c) for c in conds]
         k_router = k[:B] if policy.router is not None and policy.router.per_step else None
-        w = policy._subpolicy_weights(emb, keep, k_router, B)  # [(B, K_i)]: the weights the policy samples with
+        w = policy.subpolicy_weights(emb, keep, k_router, B)  # [(B, K_i)]
         eps_ij = [torch.stack([sp(a_k, k, c.repeat(draws, 1)) for sp, c in zip(e.subpolicies, cs)])
                   for e, cs in zip(experts, conds)]  # [(K_i, draws*B, H, A)]
         eps_i = [x.mean(0) for x in eps_ij]

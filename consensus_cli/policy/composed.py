@@ -177,8 +177,11 @@ class ComposedPolicy:
         return [all(k in obs_keys for k in e.obs_keys) and not (set(e.cfg.modalities) & self.failed)
                 for e in self.experts]
 
-    def _subpolicy_weights(self, embeddings: list[Tensor | None], keep: list[bool], k: Tensor | None, B: int,
+    def subpolicy_weights(self, embeddings: list[Tensor | None], keep: list[bool], k: Tensor | None, B: int,
                            silent: Tensor | None = None, faults: np.ndarray | None = None):
+        """The consensus weights the policy samples with, [(B, K_i)] per expert: the manual weights
+        renormalized over the usable experts (``keep``), or the router's for these expert embeddings (at
+        denoising step ``k`` for a per-step router); then the health check's drop and the silence gate."""
         if self.router is None:
             w = [wi.to(self.device).expand(B, -1) for wi in manual_subpolicy_weights(self.weights, self.experts)]
             w = renormalize(w, keep)
@@ -268,10 +271,10 @@ class ComposedPolicy:
             conds.append(e.conditions(nobs))
         embeddings = [None if c is None else ModalityExpert.embedding(c) for c in conds]
         timestep_router = self.router is not None and self.router.per_step
-        fixed = None if timestep_router else self._subpolicy_weights(embeddings, keep, None, B, faults=faults)
+        fixed = None if timestep_router else self.subpolicy_weights(embeddings, keep, None, B, faults=faults)
         silent = None
         if self.gate is not None:  # the gate, fixed per chunk: silent experts, where an expert with weight is left
-            ref = fixed if fixed is not None else self._subpolicy_weights(
+            ref = fixed if fixed is not None else self.subpolicy_weights(
                 embeddings, keep, torch.zeros(B, dtype=torch.long, device=self.device), B, faults=faults)
             quiet = self.gate.silent(self.experts, gate_obs, keep).to(self.device)
             gated, silent = gate_weights(ref, quiet)
@@ -286,7 +289,7 @@ class ComposedPolicy:
         prior_cond = self.prior.conditions(self.prior.normalize_obs(tens)) if bool(torch.any(c_prior > 0)) else None
 
         w_of = (lambda k: fixed) if fixed is not None else (
-            lambda k: self._subpolicy_weights(embeddings, keep, k, B, silent, faults))
+            lambda k: self.subpolicy_weights(embeddings, keep, k, B, silent, faults))
         members = [(("expert", i, j), sp, c[j]) for i, (e, c) in enumerate(zip(self.experts, conds)) if c is not None
                    for j, sp in enumerate(e.subpolicies)]
         if prior_cond is not None:
