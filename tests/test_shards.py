@@ -3,6 +3,7 @@ the shards into the very bytes one unsharded run writes, and refuses shards that
 on the evaluation commands (one line where the device is missing; a CUDA run where there is a GPU)."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -61,16 +62,42 @@ def test_shard_split_is_contiguous_and_covers_every_seed():
         shard_seeds(0, 3, Shard(0, 4))
     assert parse_shard("2/4") == Shard(2, 4) and parse_shard(None) is None
     for bad in ("4/4", "1/0", "a/b", "1", "-1/4"):
-        with pytest.raises(ConsensusError, match="--shard"):
+        with pytest.raises(ConsensusError, match="^shard "):  # the library names its parameter, not a flag
             parse_shard(bad)
+        with pytest.raises(ConsensusError, match="^--shard "):  # the CLI passes its flags' spelling
+            parse_shard(bad, name=lambda key: "--" + key)
+    with pytest.raises(ConsensusError, match="^shard 0/4: 3 episodes leave shard 0 none"):
+        shard_seeds(0, 3, Shard(0, 4))
+    with pytest.raises(ConsensusError, match=re.escape("path ro_{shard}.json has {shard} in it but no shard was given")):
+        shard_out("ro_{shard}.json", None)
+
+
+def test_shard_errors_name_the_flags_on_the_cli(tmp_path, monkeypatch):
+    """The library names its parameters (above); the commands pass their flags, so their lines name those."""
+    for k in ("RANK", "WORLD_SIZE", "SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_COUNT", "SLURM_PROCID", "SLURM_NTASKS"):
+        monkeypatch.delenv(k, raising=False)
+    out = tmp_path / "r.json"
+    one_line_error(run("rollout", "scripted", "--shard", "a/b", "--out", out), "--shard 'a/b': write I/N, shard I "
+                   "(0-based) of N, e.g. --shard 0/4, or --shard auto")
+    one_line_error(run("rollout", "scripted", "--shard", "auto", "--out", out), "; pass --shard I/N")
+    one_line_error(run("rollout", "scripted", "--out", tmp_path / "r_{shard}.json"),
+                   f"--out {tmp_path}/r_{{shard}}.json has {{shard}} in it but no --shard was given")
+    one_line_error(run("rollout", "scripted", "-n", 2, "--shard", "0/3", "--out", out),
+                   "--shard 0/3: 2 episodes leave shard 0 none; use at most 2 shards")
+    (tmp_path / "p.json").write_text("{}")  # the shard is refused before the policy is read
+    one_line_error(run("importance", tmp_path / "p.json", "-n", 2, "--shard", "0/3", "--out", tmp_path / "imp"),
+                   "--shard 0/3: 2 episodes leave shard 0 none; use at most 2 shards")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.json"]
 
 
 def test_shard_auto_reads_the_launcher(monkeypatch, tmp_path):
     for k in ("RANK", "WORLD_SIZE", "SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_COUNT", "SLURM_ARRAY_TASK_MIN",
               "SLURM_PROCID", "SLURM_NTASKS"):
         monkeypatch.delenv(k, raising=False)
-    with pytest.raises(ConsensusError, match="pass --shard I/N"):
+    with pytest.raises(ConsensusError, match="^shard auto: .*; pass shard I/N$"):
         parse_shard("auto")
+    with pytest.raises(ConsensusError, match="^--shard auto: .*; pass --shard I/N$"):
+        parse_shard("auto", name=lambda key: "--" + key)
     monkeypatch.setenv("SLURM_ARRAY_TASK_ID", "5")
     monkeypatch.setenv("SLURM_ARRAY_TASK_MIN", "4")
     monkeypatch.setenv("SLURM_ARRAY_TASK_COUNT", "3")

@@ -116,6 +116,20 @@ def test_seed_overlap_and_wilson():
         check_seed_overlap(range(0, 10), [5, 6])
     with pytest.raises(ConsensusError, match="overlap"):
         check_seed_overlap([3], range(0, 80))
+    with pytest.raises(ConsensusError, match=r"pick seed above 79 \(or below 0"):  # the parameter, from Python
+        check_seed_overlap([3], range(0, 80))
+    with pytest.raises(ConsensusError, match=r"pick --seed above 79 \(or below 0"):  # the CLI's flag
+        check_seed_overlap([3], range(0, 80), name=lambda key: "--" + key)
+
+
+def test_rollout_errors_name_the_parameters():
+    """run_rollouts called from Python names its parameters (the rollout command checks them first, by flag)."""
+    for kw, msg in (({"episodes": 0}, "episodes must be >= 1, got 0"), ({"workers": 0}, "workers must be >= 1, got 0")):
+        with pytest.raises(ConsensusError) as e:
+            run_rollouts(ScriptedExpert(), task="occluded-marker", **{"episodes": 1, "seed": 0, **kw})
+        assert str(e.value) == msg
+    r = CliRunner().invoke(_app(), ["rollout", "scripted", "-n", "0", "--out", "unused.json"])
+    assert r.exit_code != 0 and "error: --episodes must be >= 1, got 0" in r.output, r.output
     lo, hi = wilson_interval(5, 10)
     assert 0.2 < lo < 0.5 < hi < 0.8
     assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == pytest.approx(1.0)

@@ -73,8 +73,9 @@ def importance_cmd(
     from consensus_cli.procs import cap_workers
 
     cap_workers(workers, episodes, quiet=True)  # 0 or less: one line now; the runner caps (and says so)
-    the_shard = parse_shard(shard)
-    out_dir = shard_out(out_dir, the_shard, auto=str(shard).strip().lower() == "auto")
+    the_shard = parse_shard(shard, name=flag)
+    out_dir = shard_out(out_dir, the_shard, auto=str(shard).strip().lower() == "auto",
+                        name=lambda key: "--out" if key == "path" else flag(key))
     check_input(policy, "policy", "manifest (.json) or expert file (.st)")
     check_output(out_dir, force, "--out", what="importance folder", folder=True,
                  exists_ok=not (out_dir / "importance.json").exists())
@@ -86,7 +87,7 @@ def importance_cmd(
             prog.update(bar, advance=advance, total=total)
 
         summary = run_importance(policy, task=task, cfg=cfg, out_dir=out_dir, workers=workers, device=device,
-                                 shard=the_shard, health=health, chunk_progress=chunk)
+                                 shard=the_shard, health=health, chunk_progress=chunk, name=flag)
     fmt = lambda d: ", ".join(f"{k} {v:.4f}" if v is not None else f"{k} -" for k, v in d.items())
     out.print(f"wrote {out_dir}/importance.csv, importance.png, importance.json"
               + ("" if the_shard is None else f" (shard {the_shard}: episodes {lo}..{hi - 1} of {episodes})"))

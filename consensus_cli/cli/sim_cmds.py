@@ -8,7 +8,7 @@ from typing import List, Optional
 
 import typer
 
-from consensus_cli.cli.common import CONTEXT, DEFAULT_DATA, TASK_NAMES, Task, force_option, guarded, next_step
+from consensus_cli.cli.common import CONTEXT, DEFAULT_DATA, TASK_NAMES, Task, flag, force_option, guarded, next_step
 from consensus_cli.devices import DEVICE_HELP
 from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import check_input, check_output
@@ -49,9 +49,9 @@ def collect(
 
     name = canonical_task(task)
     check_output(out, force, "--out", what="dataset (.h5)")
-    for flag, value in (("--valid-fraction", valid_fraction), ("--router-fraction", router_fraction)):
+    for opt, value in (("--valid-fraction", valid_fraction), ("--router-fraction", router_fraction)):
         if not 0.0 <= value < 1.0:  # before the collection, not after it
-            raise ConsensusError(f"{flag} must be in [0, 1), got {value}")
+            raise ConsensusError(f"{opt} must be in [0, 1), got {value}")
     workers = cap_workers(workers, episodes, what="episodes to collect")  # before the progress bar
     console = Console(stderr=True)
     with Progress(TextColumn("collect"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[note]}"),
@@ -153,8 +153,9 @@ def rollout(
     health = health_from_options(health_check, health_frozen_steps)
     if health is not None and policy == "scripted":
         raise ConsensusError("--health-check watches a composed policy's experts; the scripted expert has none: drop it")
-    the_shard = parse_shard(shard)
-    out = shard_out(out, the_shard, auto=str(shard).strip().lower() == "auto")
+    the_shard = parse_shard(shard, name=flag)
+    out = shard_out(out, the_shard, auto=str(shard).strip().lower() == "auto",
+                    name=lambda key: "--out" if key == "path" else flag(key))
     check_output(out, force, "--out", what="results JSON")
     if video is not None:
         check_output(video, force, "--video", what="video (.mp4)")
@@ -168,7 +169,7 @@ def rollout(
     if the_shard is not None and any(pz.kind == "reposition" for pz in perts):
         raise ConsensusError("-p reposition couples consecutive episodes, so a shard cannot reproduce its part of "
                              "the unsharded run: run it without --shard")
-    run_seed, run_episodes = (seed, episodes) if the_shard is None else shard_seeds(seed, episodes, the_shard)
+    run_seed, run_episodes = (seed, episodes) if the_shard is None else shard_seeds(seed, episodes, the_shard, name=flag)
     dev = eval_device(device)  # a missing GPU is one line before any file is read
     if policy == "scripted":
         from consensus_cli.sim import canonical_task, scripted_expert
@@ -187,7 +188,7 @@ def rollout(
     use_task = task or pol_task
     if not use_task:
         raise ConsensusError(f"the policy does not say which task it was trained on: pass --task (one of {TASK_NAMES})")
-    check_seed_overlap(range(seed, seed + episodes), train_seeds)  # the whole run's seeds: every shard refuses alike
+    check_seed_overlap(range(seed, seed + episodes), train_seeds, name=flag)  # the whole run's seeds: every shard refuses alike
     env_kwargs = {} if time_limit is None else {"time_limit_s": float(time_limit)}
     console = Console(stderr=True)
     with Progress(TextColumn("rollout"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[note]}"),

@@ -126,7 +126,7 @@ class _Episode:
 
 def run_importance(policy_path: str | os.PathLike, *, task: str | None = None, cfg: ImportanceConfig | None = None,
                    out_dir: str | os.PathLike = "imp", progress=None, workers: int = 1, device="cpu",
-                   shard=None, health=None, chunk_progress=None) -> dict:
+                   shard=None, health=None, chunk_progress=None, name: Callable[[str], str] = str) -> dict:
     """Roll the policy out and record per-step, per-modality importance; writes CSV, PNG and JSON.
 
     ``workers > 1``: that many envs in lockstep worker processes (the same rows as ``workers=1``); the envs
@@ -137,33 +137,34 @@ def run_importance(policy_path: str | os.PathLike, *, task: str | None = None, c
     finds faulty are dropped from the actions' chunks and from the importance rows alike, and the summary
     lists the fault events. ``chunk_progress(advance=0, total=None)``: called first with ``total`` (the
     episodes x the most importance evaluations one can have), then once per evaluation (one batched chunk
-    call), and with an episode's unused rest when it ends."""
+    call), and with an episode's unused rest when it ends. An error names a parameter or ``cfg`` field as
+    ``name(key)`` does (the CLI passes its flags' spelling)."""
     from consensus_cli.evaluation.lockstep import EnvWorkers, LocalEnvs, act_padded, policy_threads
     from consensus_cli.evaluation.episode import fault_events
     from consensus_cli.evaluation.rollout import check_policy_keys, check_seed_overlap
     from consensus_cli.sim import canonical_task
 
     cfg = cfg or ImportanceConfig()
-    cfg.check()
+    cfg.check(name=name)
     if workers < 1:
-        raise ConsensusError(f"--workers must be >= 1, got {workers}")
+        raise ConsensusError(f"{name('workers')} must be >= 1, got {workers}")
     from consensus_cli.evaluation.shards import eval_device
 
     dev = eval_device(device)
     lo, hi = (0, cfg.episodes) if shard is None else shard.block(cfg.episodes)
     if hi <= lo:
-        raise ConsensusError(f"--shard {shard}: {cfg.episodes} episodes leave shard {shard.index} none; "
+        raise ConsensusError(f"{name('shard')} {shard}: {cfg.episodes} episodes leave shard {shard.index} none; "
                              f"use at most {cfg.episodes} shards")
     policy = load_policy(policy_path, device=dev)
     policy.health = health
     task = canonical_task(task or policy.task or "")
-    check_seed_overlap(range(cfg.seed, cfg.seed + cfg.episodes), policy.train_seeds)
+    check_seed_overlap(range(cfg.seed, cfg.seed + cfg.episodes), policy.train_seeds, name=name)
     mods = perturbed_modalities(policy)
     if not mods:
         raise ConsensusError(f"policy '{policy_path}' reads no modality besides robot state: nothing to perturb")
     from consensus_cli.procs import cap_workers
 
-    n = cap_workers(workers, hi - lo, per_cpu=2)  # lockstep envs, as rollout's
+    n = cap_workers(workers, hi - lo, flag=name("workers"), per_cpu=2)  # lockstep envs, as rollout's
     pending = list(range(lo, hi))
     rows: list[dict] = []
     n_obs = policy.n_obs_steps
@@ -367,8 +368,8 @@ def read_importance_rows(path: Path) -> tuple[list[str], list[dict]]:
                 rows.append({k: (int(v) if k in _INT_COLUMNS else (v == "True") if k in _BOOL_COLUMNS else float(v))
                              for k, v in r.items()})
     except FileNotFoundError:
-        raise ConsensusError(f"merge: {path} does not exist: an importance shard is the --out folder with "
-                             "importance.csv and importance.json") from None
+        raise ConsensusError(f"merge: {path} does not exist: an importance shard is the folder that "
+                             "`consensus importance --shard I/N --out` wrote, with importance.csv and importance.json") from None
     except (ValueError, TypeError, OSError) as e:
         raise ConsensusError(f"merge: {path} cannot be read as importance rows ({e})") from None
     return cols, rows

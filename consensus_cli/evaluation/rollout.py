@@ -68,8 +68,9 @@ def _as_seed_set(train_seeds) -> set[int] | None:
     return None
 
 
-def check_seed_overlap(eval_seeds: Iterable[int], train_seeds) -> None:
-    """Raise ConsensusError when evaluation seeds overlap the data's collection seeds (if known)."""
+def check_seed_overlap(eval_seeds: Iterable[int], train_seeds, name: Callable[[str], str] = str) -> None:
+    """Raise ConsensusError when evaluation seeds overlap the data's collection seeds (if known); the message
+    names the first seed as ``name("seed")`` does (the CLI: its flag)."""
     known = _as_seed_set(train_seeds)
     if not known:
         return
@@ -78,7 +79,7 @@ def check_seed_overlap(eval_seeds: Iterable[int], train_seeds) -> None:
         lo, hi = min(known), max(known)
         raise ConsensusError(
             f"evaluation seeds overlap the training data's collection seeds ({len(both)} shared, e.g. {both[:5]}; "
-            f"data seeds span {lo}..{hi}): pick --seed above {hi} (or below {lo} - the number of episodes)"
+            f"data seeds span {lo}..{hi}): pick {name('seed')} above {hi} (or below {lo} - the number of episodes)"
         )
 
 
@@ -257,9 +258,9 @@ def run_rollouts(
     if policy is None and policy_factory is None:
         raise ConsensusError("run_rollouts needs a policy (or a policy_factory)")
     if episodes < 1:
-        raise ConsensusError(f"--episodes must be >= 1, got {episodes}")
+        raise ConsensusError(f"episodes must be >= 1, got {episodes}")
     if workers < 1:
-        raise ConsensusError(f"--workers must be >= 1, got {workers}")
+        raise ConsensusError(f"workers must be >= 1, got {workers}")
     if engine not in ("auto", "pool"):
         raise ConsensusError(f"engine must be 'auto' or 'pool', got {engine!r}")
     task = canonical_task(task)

@@ -30,7 +30,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 from consensus_cli.errors import ConsensusError
 
@@ -55,8 +55,9 @@ class Shard:
         return self.index * episodes // self.count, (self.index + 1) * episodes // self.count
 
 
-def _from_env() -> Shard:
+def _from_env(name: Callable[[str], str]) -> Shard:
     env = os.environ
+    where = f"{name('shard')} auto"
     for idx, cnt, minus in (("RANK", "WORLD_SIZE", None), ("SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_COUNT",
                                                                "SLURM_ARRAY_TASK_MIN"),
                             ("SLURM_PROCID", "SLURM_NTASKS", None)):
@@ -64,10 +65,10 @@ def _from_env() -> Shard:
             try:
                 i, n = int(env[idx]) - (int(env.get(minus, 0)) if minus else 0), int(env[cnt])
             except ValueError:
-                raise ConsensusError(f"--shard auto: {idx}={env[idx]!r} / {cnt}={env[cnt]!r} are not integers") from None
-            return _checked(i, n, f"--shard auto ({idx}/{cnt})")
-    raise ConsensusError("--shard auto: no launcher told this process its place (RANK/WORLD_SIZE as torchrun sets, "
-                         "SLURM_ARRAY_TASK_ID/SLURM_ARRAY_TASK_COUNT or SLURM_PROCID/SLURM_NTASKS); pass --shard I/N")
+                raise ConsensusError(f"{where}: {idx}={env[idx]!r} / {cnt}={env[cnt]!r} are not integers") from None
+            return _checked(i, n, f"{where} ({idx}/{cnt})")
+    raise ConsensusError(f"{where}: no launcher told this process its place (RANK/WORLD_SIZE as torchrun sets, "
+                         f"SLURM_ARRAY_TASK_ID/SLURM_ARRAY_TASK_COUNT or SLURM_PROCID/SLURM_NTASKS); pass {name('shard')} I/N")
 
 
 def _checked(i: int, n: int, what: str) -> Shard:
@@ -77,39 +78,44 @@ def _checked(i: int, n: int, what: str) -> Shard:
     return Shard(i, n)
 
 
-def parse_shard(text: str | None, flag: str = "--shard") -> Shard | None:
-    """None (no sharding), or the Shard that 'I/N' (0-based I) or 'auto' names."""
+def parse_shard(text: str | None, name: Callable[[str], str] = str) -> Shard | None:
+    """None (no sharding), or the Shard that 'I/N' (0-based I) or 'auto' names; an error names the value as
+    ``name("shard")`` does (the CLI: its flag)."""
     if text is None or not str(text).strip():
         return None
     t = str(text).strip().lower()
     if t == "auto":
-        return _from_env()
+        return _from_env(name)
+    flag = name("shard")
     parts = t.split("/")
     if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
         raise ConsensusError(f"{flag} {text!r}: write I/N, shard I (0-based) of N, e.g. {flag} 0/4, or {flag} auto")
     return _checked(int(parts[0]), int(parts[1]), f"{flag} {text}")
 
 
-def shard_out(path: Path, shard: Shard | None, auto: bool = False, flag: str = "--out") -> Path:
-    """`path` with ``{shard}`` replaced by the shard's tag; under --shard auto with N > 1 the path must have it."""
+def shard_out(path: Path, shard: Shard | None, auto: bool = False, name: Callable[[str], str] = str) -> Path:
+    """`path` with ``{shard}`` replaced by the shard's tag; under --shard auto with N > 1 the path must have it.
+    An error names `path` and `shard` as ``name`` does (the CLI maps them to --out and --shard)."""
     text = str(path)
+    flag = name("path")
     if shard is None:
         if "{shard}" in text:
-            raise ConsensusError(f"{flag} {text} has {{shard}} in it but no --shard was given")
+            raise ConsensusError(f"{flag} {text} has {{shard}} in it but no {name('shard')} was given")
         return path
     if "{shard}" in text:
         return Path(text.replace("{shard}", shard.tag))
     if auto and shard.count > 1:
-        raise ConsensusError(f"--shard auto: every rank would write {flag} {text}; put {{shard}} in it, e.g. "
+        raise ConsensusError(f"{name('shard')} auto: every rank would write {flag} {text}; put {{shard}} in it, e.g. "
                              f"{flag} {Path(text).stem}_{{shard}}{Path(text).suffix}")
     return path
 
 
-def shard_seeds(seed: int, episodes: int, shard: Shard) -> tuple[int, int]:
-    """(first seed, episodes) of this shard's block of seed .. seed+episodes-1; refuses an empty block."""
+def shard_seeds(seed: int, episodes: int, shard: Shard, name: Callable[[str], str] = str) -> tuple[int, int]:
+    """(first seed, episodes) of this shard's block of seed .. seed+episodes-1; refuses an empty block (naming
+    the shard as ``name("shard")`` does)."""
     lo, hi = shard.block(episodes)
     if hi <= lo:
-        raise ConsensusError(f"--shard {shard}: {episodes} episodes leave shard {shard.index} none; "
+        raise ConsensusError(f"{name('shard')} {shard}: {episodes} episodes leave shard {shard.index} none; "
                              f"use at most {episodes} shards")
     return seed + lo, hi - lo
 
