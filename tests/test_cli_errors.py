@@ -219,3 +219,40 @@ def test_unusable_inputs_say_what_is_wrong(tiny_expert, tiny_data, tmp_path, mon
     monkeypatch.setattr(fileio.os, "access", lambda p, mode: False if str(p) == str(tiny_expert) else real(p, mode))
     one_line_error(run("rollout", tiny_expert, "-o", tmp_path / "r.json"), "is not readable by this user")
     assert not (tmp_path / "x.st").exists() and not (tmp_path / "run").exists() and not (tmp_path / "r.json").exists()
+
+
+def test_library_errors_name_the_parameter_and_the_commands_their_flags(tmp_path):
+    """A check that the library makes names the Python parameter (or field) when called from Python; the command
+    that calls it passes its flags' spelling (cli.common.flag), so its line names the flag."""
+    from consensus_cli.errors import ConsensusError
+    from consensus_cli.evaluation.modality_probe import ProbeConfig
+    from consensus_cli.evaluation.offline import offline_action_error
+    from consensus_cli.sim.collect import collect_demos
+    from consensus_cli.sim.render import render_task_frame
+
+    some = tmp_path / "some.file"  # the checks come before any file is read
+    some.write_text("{}")
+    for call, msg in [
+        (lambda: collect_demos("occluded-marker", 0), "episodes must be >= 1, got 0"),
+        (lambda: collect_demos("occluded-marker", 1, seed=-1), "seed must be >= 0, got -1"),
+        (lambda: collect_demos("occluded-marker", 1, workers=0), "workers must be >= 1 (1 runs everything in this "
+                                                                   "process), got 0"),
+        (lambda: collect_demos("occluded-marker", 1, perturbations=["reposition"]), "perturbations reposition carries"),
+        (lambda: render_task_frame("occluded-marker", 0, tmp_path / "f.png", steps=-1), "steps must be >= 0, got -1"),
+        (lambda: offline_action_error(some, some, windows=0), "windows must be >= 1, got 0"),
+        (lambda: ProbeConfig(lookahead=0).check(), "lookahead, steps and hidden must be >= 1, got 0, 400, 64"),
+    ]:
+        with pytest.raises(ConsensusError) as e:
+            call()
+        assert str(e.value).startswith(msg), (str(e.value), msg)
+    out = tmp_path / "out"
+    for args, msg in [
+        (("collect", "-n", 0, "-o", out), "--episodes must be >= 1, got 0"),
+        (("collect", "-n", 1, "--seed", -1, "-o", out), "--seed must be >= 0, got -1"),
+        (("collect", "-n", 1, "-p", "reposition", "-o", out), "--perturb reposition carries"),
+        (("render", "--steps", -1, "-o", out), "--steps must be >= 0, got -1"),
+        (("offline-eval", some, "--data", some, "--windows", 0), "--windows must be >= 1, got 0"),
+        (("modality-probe", some, "--lookahead", 0), "--lookahead, --steps and --hidden must be >= 1, got 0, 400, 64"),
+    ]:
+        one_line_error(run(*args), msg)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["some.file"]

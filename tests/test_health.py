@@ -123,7 +123,7 @@ def test_faulty_robot_state_is_every_expert_and_the_fail_safe_holds():
     assert hold[9] == last[9]  # and the last gripper command
     with pytest.raises(ConsensusError, match="never finite"):
         _run([_obs(0, state=bad)]).hold_action(None)
-    with pytest.raises(ConsensusError, match="frozen-steps"):
+    with pytest.raises(ConsensusError, match="^health check frozen_steps must be a whole number >= 2"):
         HealthCheck(frozen_steps=1)
     # an expert of manual weight 0 never composes: the others faulty is the fail-safe
     nan_cam = np.full((4, 5, 3), np.nan, np.float32)
@@ -324,3 +324,21 @@ def test_cli_health_check_and_its_errors(tiny_policy, tmp_path):
     one_line_error(runner.invoke(app, ["rollout", str(tiny_policy), "--health-frozen-steps", "5"]), "--health-check")
     one_line_error(runner.invoke(app, ["rollout", str(tiny_policy), "--health-check", "--health-frozen-steps", "1"]),
                    "--health-frozen-steps")
+
+
+def test_health_options_name_the_parameter_in_python_and_the_flag_on_the_cli(tmp_path):
+    from consensus_cli.policy.health import health_from_options
+
+    for args, msg in (((False, 5), "frozen_steps sets the health check's frozen rule: add health_check, or drop it"),
+                      ((True, 1), "frozen_steps must be a whole number >= 2 (observation steps), got 1")):
+        with pytest.raises(ConsensusError) as e:
+            health_from_options(*args)
+        assert str(e.value) == msg
+    runner = CliRunner()
+    for cmd in (["rollout", "scripted"], ["importance", str(tmp_path / "p.json")]):
+        one_line_error(runner.invoke(app, [*cmd, "--health-frozen-steps", "5", "--out", str(tmp_path / "o")]),
+                       "--health-frozen-steps sets the health check's frozen rule: add --health-check, or drop it")
+        one_line_error(runner.invoke(app, [*cmd, "--health-check", "--health-frozen-steps", "1", "--out",
+                                           str(tmp_path / "o")]),
+                       "--health-frozen-steps must be a whole number >= 2 (observation steps), got 1")
+    assert not list(tmp_path.iterdir())

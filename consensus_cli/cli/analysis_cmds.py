@@ -69,7 +69,8 @@ def importance_cmd(
     cfg.check(name=flag)
     from consensus_cli.policy.health import health_from_options
 
-    health = health_from_options(health_check, health_frozen_steps)
+    health = health_from_options(health_check, health_frozen_steps,
+                                 name=lambda key: "--health-frozen-steps" if key == "frozen_steps" else flag(key))
     from consensus_cli.procs import cap_workers
 
     cap_workers(workers, episodes, quiet=True)  # 0 or less: one line now; the runner caps (and says so)
@@ -127,7 +128,7 @@ def offline_eval_cmd(
     if out_path is not None:
         check_output(out_path, force, "--out", what="JSON")
     smp = _sampler(sampler, sampler_steps, eta) if sampler is not None else None
-    r = offline_action_error(policy, data, split=split, windows=windows, seed=seed, sampler=smp, device=dev)
+    r = offline_action_error(policy, data, split=split, windows=windows, seed=seed, sampler=smp, device=dev, name=flag)
     pe = r["position_error_m"]
     s = r["sampler"]
     out.print(f"{policy} on {r['windows']} {split} windows of {data} ({s['kind']} {s['steps']}"
@@ -215,7 +216,8 @@ def modality_probe_cmd(
     if out_path is not None:
         check_output(out_path, force, "--out", what="JSON")
 
-    r = modality_probe(data, ProbeConfig(lookahead=lookahead, steps=steps, hidden=hidden, seed=seed))
+    cfg = ProbeConfig(lookahead=lookahead, steps=steps, hidden=hidden, seed=seed).check(name=flag)
+    r = modality_probe(data, cfg)
     fmt = lambda v: "-" if v is None else f"{v:.2f}"
     table = Table(title=f"next gripper command (+{lookahead} steps), balanced accuracy on {r['valid_frames']} valid frames")
     for col in ("inputs", f"grasp decisions ({r['decision_windows']})", "other", "all"):

@@ -64,7 +64,8 @@ def collect(
             prog.update(bar, completed=min(stats["ok"], episodes), note=f"seed {s}, {stats['fail']} failed")
 
         res = collect_demos(name, episodes, seed, workers=workers, progress=tick, perturbations=perturb,
-                            perturb_fraction=perturb_fraction)
+                            perturb_fraction=perturb_fraction,
+                            name=lambda key: "--perturb" if key == "perturbations" else flag(key))
     write_dataset(out, res.episodes, task=name, env_args=res.env_args, valid_fraction=valid_fraction, seed=seed,
                   router_fraction=router_fraction)
     steps = sum(len(e) for e in res.episodes)
@@ -93,7 +94,7 @@ def render(
 
     check_output(out, force, "--out", what="PNG")
 
-    frame = render_task_frame(task, seed, out, steps=steps)
+    frame = render_task_frame(task, seed, out, steps=steps, name=flag)
     typer.echo(f"wrote {out} ({frame.shape[1]}x{frame.shape[0]})")
 
 
@@ -150,7 +151,8 @@ def rollout(
     perts = parse_perturbations(perturb)  # fail fast on a bad spec, before loading anything
     from consensus_cli.policy.health import health_from_options
 
-    health = health_from_options(health_check, health_frozen_steps)
+    health = health_from_options(health_check, health_frozen_steps,
+                                 name=lambda key: "--health-frozen-steps" if key == "frozen_steps" else flag(key))
     if health is not None and policy == "scripted":
         raise ConsensusError("--health-check watches a composed policy's experts; the scripted expert has none: drop it")
     the_shard = parse_shard(shard, name=flag)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import asdict, dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -42,6 +43,13 @@ class ProbeConfig:
     lr: float = 3e-3
     weight_decay: float = 1e-3
     seed: int = 0
+
+    def check(self, name: Callable[[str], str] = str) -> "ProbeConfig":
+        """Each size >= 1; an error names the fields as ``name`` does (the CLI: its flags)."""
+        if self.lookahead < 1 or self.steps < 1 or self.hidden < 1:
+            raise ConsensusError(f"{name('lookahead')}, {name('steps')} and {name('hidden')} must be >= 1, got "
+                                 f"{self.lookahead}, {self.steps}, {self.hidden}")
+        return self
 
 
 def _features(ep: Episode, key: str) -> np.ndarray:
@@ -103,9 +111,7 @@ def _fit_predict(xtr, ytr, xva, cfg: ProbeConfig) -> np.ndarray:
 
 
 def modality_probe(data: str | os.PathLike, cfg: ProbeConfig | None = None) -> dict:
-    cfg = cfg or ProbeConfig()
-    if cfg.lookahead < 1 or cfg.steps < 1 or cfg.hidden < 1:
-        raise ConsensusError(f"--lookahead, --steps and --hidden must be >= 1, got {cfg.lookahead}, {cfg.steps}, {cfg.hidden}")
+    cfg = (cfg or ProbeConfig()).check()
     with DemoDataset(data) as ds:
         try:
             ok = bool(ds.split("train")) and bool(ds.split("valid"))

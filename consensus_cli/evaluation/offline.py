@@ -46,19 +46,22 @@ from consensus_cli.sim.robot import matrices_from_rot6d
 
 def offline_action_error(policy_path: str | os.PathLike, data: str | os.PathLike, *, split: str = "valid",
                          windows: int = 64, seed: int = 0, sampler: SamplerConfig | None = None,
-                         batch_size: int = 64, decisions: bool = True, device="cpu") -> dict:
-    """``device``: where the policy samples (auto, cpu, cuda[:N], mps); its sampler noise is drawn there."""
+                         batch_size: int = 64, decisions: bool = True, device="cpu",
+                         name: Callable[[str], str] = str) -> dict:
+    """``device``: where the policy samples (auto, cpu, cuda[:N], mps); its sampler noise is drawn there. An
+    error names a parameter as ``name(key)`` does (the CLI passes its flags' spelling)."""
     from consensus_cli.devices import resolve_device
 
-    if windows < 1 or batch_size < 1:
-        raise ConsensusError(f"--windows and --batch-size must be >= 1, got {windows} and {batch_size}")
+    for key, value in (("windows", windows), ("batch_size", batch_size)):
+        if value < 1:
+            raise ConsensusError(f"{name(key)} must be >= 1, got {value}")
     policy = load_policy(policy_path, device=resolve_device(device))
     if sampler is not None:
         policy.sampler = sampler
     with DemoDataset(data) as ds:
         names = ds.split(split)
         if not names:
-            raise ConsensusError(f"dataset '{data}' has no episodes in split '{split}': use --split train or valid")
+            raise ConsensusError(f"dataset '{data}' has no episodes in split '{split}': use {name('split')} train or valid")
         missing = [k for k in policy.obs_keys if k not in ds.obs_shapes]
         if missing:
             raise ConsensusError(f"dataset '{data}' lacks observations {missing} that the policy reads")

@@ -41,7 +41,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import asdict, dataclass, field
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -53,6 +53,11 @@ FAIL_SAFE = "fail-safe"
 _EE = ROBOT_STATE_LAYOUT["ee_pos"]
 _WIDTH = ROBOT_STATE_LAYOUT["gripper_width"][0]
 PAD_PARTNER = {"tactile_left": "tactile_right", "tactile_right": "tactile_left"}
+
+
+def _check_steps(value, what: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 2:
+        raise ConsensusError(f"{what} must be a whole number >= 2 (observation steps), got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -67,10 +72,7 @@ class HealthCheck:
 
     def __post_init__(self):
         for name in ("frozen_steps", "dead_pad_steps"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 2:
-                raise ConsensusError(f"--health-{name.replace('_', '-')} must be a whole number >= 2 (observation "
-                                     f"steps), got {v!r}")
+            _check_steps(getattr(self, name), f"health check {name}")
         for name in ("min_motion_m", "min_width_change_m", "open_width_m"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
@@ -251,10 +253,15 @@ def summarize_faults(per_episode: Sequence[list[dict] | None]) -> dict | None:
             "faults": dict(sorted(counts.items()))}
 
 
-def health_from_options(health_check: bool, frozen_steps: int | None = None) -> HealthCheck | None:
-    """The command line's ``--health-check [--health-frozen-steps N]``, checked; None without the check."""
+def health_from_options(health_check: bool, frozen_steps: int | None = None,
+                        name: Callable[[str], str] = str) -> HealthCheck | None:
+    """The command line's ``--health-check [--health-frozen-steps N]``, checked; None without the check. An
+    error names the options as ``name`` does ``health_check`` and ``frozen_steps`` (the CLI: its flags)."""
     if frozen_steps is not None and not health_check:
-        raise ConsensusError("--health-frozen-steps sets the health check's frozen rule: add --health-check, or drop it")
+        raise ConsensusError(f"{name('frozen_steps')} sets the health check's frozen rule: add "
+                             f"{name('health_check')}, or drop it")
     if not health_check:
         return None
+    if frozen_steps is not None:
+        _check_steps(frozen_steps, name("frozen_steps"))
     return HealthCheck() if frozen_steps is None else HealthCheck(frozen_steps=frozen_steps)

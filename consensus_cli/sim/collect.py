@@ -54,20 +54,22 @@ def _run(seed: int) -> dict:
     return out
 
 
-def check_collect_perturbations(perturbations, fraction: float, fraction_name: str = "--perturb-fraction") -> list[str]:
+def check_collect_perturbations(perturbations, fraction: float, fraction_name: str | None = None,
+                                name: Callable[[str], str] = str) -> list[str]:
     """The recovery-demonstration specs, validated (parsed like rollout's ``-p``); returns them as given.
-    ``fraction_name`` names the fraction in the message (a recipe calls it ``perturb_fraction``)."""
+    An error names them as ``name`` does ``perturbations`` and ``perturb_fraction`` (collect_demos' parameters;
+    the CLI passes its flags), or the fraction as ``fraction_name`` where that is given."""
     from consensus_cli.sim.perturbations import parse_perturbations
 
     specs = [str(s) for s in (perturbations or ())]
     if not specs:
         return []
     if not 0.0 < fraction <= 1.0:
-        raise ConsensusError(f"{fraction_name} must be in (0, 1], got {fraction}")
+        raise ConsensusError(f"{fraction_name or name('perturb_fraction')} must be in (0, 1], got {fraction}")
     for pz in parse_perturbations(specs):
         if pz.kind == "reposition":
-            raise ConsensusError("--perturb reposition carries the robot from one episode into the next, but "
-                                 "collection runs every seed on its own: use snatch, occlude-camera or a noise")
+            raise ConsensusError(f"{name('perturbations')} reposition carries the robot from one episode into the "
+                                 "next, but collection runs every seed on its own: use snatch, occlude-camera or a noise")
     return specs
 
 
@@ -81,21 +83,22 @@ class CollectResult:
 
 def collect_demos(task: str, episodes: int, seed: int = 0, *, workers: int = 1, env_kwargs: dict | None = None,
                   progress: Callable[[int, bool], None] | None = None, perturbations=None,
-                  perturb_fraction: float = 0.25) -> CollectResult:
+                  perturb_fraction: float = 0.25, name: Callable[[str], str] = str) -> CollectResult:
     """Run the scripted expert until `episodes` successful demonstrations exist; with ``perturbations``,
-    ``perturb_fraction`` of the seeds run under them (recovery demonstrations)."""
+    ``perturb_fraction`` of the seeds run under them (recovery demonstrations). An error (and the note that
+    caps `workers`) names a parameter as ``name(key)`` does (the CLI passes its flags' spelling)."""
     from consensus_cli.data.dataset import Episode
     from consensus_cli.sim import canonical_task, make_env
 
     if episodes < 1:
-        raise ConsensusError(f"--episodes must be >= 1, got {episodes}")
+        raise ConsensusError(f"{name('episodes')} must be >= 1, got {episodes}")
     from consensus_cli.procs import cap_workers, worker_initializer
 
-    workers = cap_workers(workers, episodes, what="episodes to collect")
+    workers = cap_workers(workers, episodes, flag=name("workers"), what="episodes to collect")
     if seed < 0:
-        raise ConsensusError(f"--seed must be >= 0, got {seed}")
+        raise ConsensusError(f"{name('seed')} must be >= 0, got {seed}")
     task = canonical_task(task)
-    specs = check_collect_perturbations(perturbations, perturb_fraction)
+    specs = check_collect_perturbations(perturbations, perturb_fraction, name=name)
     env_kwargs = dict(env_kwargs or {})
     env = make_env(task, **env_kwargs)
     max_tries = 2 * episodes + 10

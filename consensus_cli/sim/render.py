@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Callable
+
 import cv2
 import numpy as np
 
@@ -43,13 +45,15 @@ def composite_frame(env, obs: dict) -> np.ndarray:
     return np.concatenate([third, cam_col, tact_col], axis=1)
 
 
-def render_task_frame(task: str, seed: int, out, steps: int = 0, env_kwargs: dict | None = None) -> np.ndarray:
-    """Reset `task` at `seed`, run the scripted expert `steps` steps, write the composite PNG atomically."""
+def render_task_frame(task: str, seed: int, out, steps: int = 0, env_kwargs: dict | None = None,
+                      name: Callable[[str], str] = str) -> np.ndarray:
+    """Reset `task` at `seed`, run the scripted expert `steps` steps, write the composite PNG atomically. An
+    error names a parameter as ``name(key)`` does (the CLI passes its flags' spelling)."""
     from consensus_cli.errors import ConsensusError
     from consensus_cli.sim import make_env, scripted_expert
 
     if steps < 0:
-        raise ConsensusError(f"--steps must be >= 0, got {steps}")
+        raise ConsensusError(f"{name('steps')} must be >= 0, got {steps}")
     env = make_env(task, **(env_kwargs or {}))
     try:
         obs, _ = env.reset(seed=seed)
