@@ -126,7 +126,18 @@ def test_export_cli_and_its_one_line_errors(ours, tmp_path):
     assert res.exit_code == 2 and "'vector'" in res.output and "'image'" in res.output  # a choice: usage error
     assert not (tmp_path / "x").exists()
     one_line_error(runner.invoke(app, ["export", "lerobot", str(ours), "--out", str(tmp_path / "y"), "--fps", "7.5"]),
-                   "whole-number fps")
+                   "LeRobot needs a whole-number fps, the data runs at 7.5 Hz: pass --fps")
+    one_line_error(runner.invoke(app, ["export", "lerobot", str(ours), "--out", str(tmp_path / "y"), "--fps", "0"]),
+                   "--fps must be > 0, got 0.0")
+    one_line_error(runner.invoke(app, ["export", "lerobot", str(ours), "--out", str(tmp_path / "lr")]),
+                   f"--out '{tmp_path / 'lr'}' already exists and is not an empty folder")
+    # from Python the same checks name the parameters
+    for kw, msg in (({"fps": 0}, "fps must be > 0, got 0"), ({"fps": 7.5}, "pass fps"),
+                    ({"tactile": "foo"}, "tactile 'foo': choose vector"),
+                    ({}, f"out '{tmp_path / 'lr'}' already exists and is not an empty folder")):
+        with pytest.raises(ConsensusError) as e:
+            export_lerobot(ours, tmp_path / ("lr" if not kw else "z"), **kw)
+        assert msg in str(e.value) and "--" not in str(e.value), str(e.value)
     assert not (tmp_path / "x").exists() and not list(tmp_path.glob(".tmp-*"))
 
 
@@ -257,6 +268,25 @@ def test_zarr_zip_store_reads_like_the_folder(tmp_path):
 def test_map_specs_refused_with_a_reason(spec, message):
     with pytest.raises(ConsensusError, match=message):
         parse_map(spec)
+
+
+def test_map_errors_name_the_maps_parameter_in_python_and_the_map_flag_on_the_cli(tmp_path):
+    from consensus_cli.data.interop.zarr_replay import import_zarr
+
+    src = tmp_path / "r.zarr"
+    _replay_buffer(src)
+    for maps, msg in ((["state"], "maps 'state': write SRC=OUR"),
+                      (["state=robot_state", "keypoint=robot_state"],
+                       "maps 'state=robot_state' and maps 'keypoint=robot_state' both write 'robot_state': keep one"),
+                      (["nope=robot_state"], "maps 'nope=robot_state': "),
+                      ([], "pass maps SRC=robot_state (e.g. maps observation.state=robot_state;")):
+        with pytest.raises(ConsensusError) as e:
+            import_zarr(src, tmp_path / "o.h5", maps)
+        assert msg in str(e.value) and "--map" not in str(e.value), str(e.value)
+        res = runner.invoke(app, ["import", "zarr", str(src), "--out", str(tmp_path / "o.h5"),
+                                  *[a for m in maps for a in ("--map", m)]])
+        one_line_error(res, msg.replace("maps ", "--map "))
+    assert not (tmp_path / "o.h5").exists()
 
 
 def test_map_spec_parses_joins_and_reshapes():

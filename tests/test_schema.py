@@ -120,8 +120,13 @@ def test_compose_refuses_n_action_steps_outside_the_experts_range(files):
     out = files["dir"] / "far.json"
     for n in ("1000", "0"):
         one_line_error(run("compose", files["a"], files["b"], "--weights", "equal", "--n-action-steps", n,
-                           "--out", out), "execute 1 to 15 actions per chunk")
+                           "--out", out), f"--n-action-steps {n} is out of range: the experts")
         assert not out.exists()
+    from consensus_cli.errors import ConsensusError
+    from consensus_cli.training.compose import compose
+
+    with pytest.raises(ConsensusError, match="^n_action_steps 1000 is out of range: the experts"):  # from Python
+        compose([files["a"], files["b"]], out, weights="equal", n_action_steps=1000)
     one_line_error(run("compose", files["a"], files["b"], "--weights", "equal", "--sampler-steps", "100000",
                        "--out", out), "--sampler-steps 100000 is out of range")
     one_line_error(run("compose", *[files["a"]] * 17, "--weights", "equal", "--out", out), "at most 16")

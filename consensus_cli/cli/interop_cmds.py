@@ -11,7 +11,7 @@ from typing import List, Optional
 
 import typer
 
-from consensus_cli.cli.common import DEFAULT_DATA, force_option, guarded, next_step, out
+from consensus_cli.cli.common import DEFAULT_DATA, flag, force_option, guarded, next_step, out
 from consensus_cli.fileio import check_input, check_output
 
 MAP_HELP = ("SRC=OUR: source key -> our key (actions, rewards, dones, robot_state, rgb_<camera>, tactile_<pad>, "
@@ -51,7 +51,8 @@ def _import(kind: str, fn_name: str, src: Path, dst: Path, maps, task, valid_fra
     import importlib
 
     mod = importlib.import_module(f"consensus_cli.data.interop.{kind}")
-    summary = getattr(mod, fn_name)(src, dst, maps, task=task, valid_fraction=valid_fraction, seed=seed)
+    summary = getattr(mod, fn_name)(src, dst, maps, task=task, valid_fraction=valid_fraction, seed=seed,
+                                    name=lambda key: "--map" if key == "maps" else flag(key))
     _report({"lerobot": "LeRobot dataset", "zarr_replay": "replay buffer", "robomimic": "robomimic file"}[kind],
             src, dst, summary)
 
@@ -127,7 +128,8 @@ def export_lerobot_cmd(
     from consensus_cli.data.interop.lerobot import export_lerobot
 
     check_input(data, "DATA", "dataset (.h5)")
-    s = export_lerobot(data, dst, fps=fps, tactile=getattr(tactile, "value", tactile), lossless=lossless, robot_type=robot_type)
+    s = export_lerobot(data, dst, fps=fps, tactile=getattr(tactile, "value", tactile), lossless=lossless, robot_type=robot_type,
+                       name=flag)
     videos = f", videos {', '.join(s['videos'])} ({s['codec']})" if s["videos"] else ""
     out.print(f"wrote {dst}: LeRobotDataset v3, {s['episodes']} episodes, {s['frames']} frames at {s['fps']} fps"
               f"{videos}", soft_wrap=True)

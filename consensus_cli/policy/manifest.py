@@ -100,12 +100,13 @@ def check_manifest(path: str | os.PathLike, m, fix: str = FIX) -> dict:
     return validate(m, MANIFEST_SCHEMA, source=f"manifest '{path}'", fix=fix)
 
 
-def check_n_action_steps(n_action_steps, experts: Sequence[ExpertFile], where: str = "--n-action-steps") -> None:
-    """Actions executed per chunk: 1 .. horizon - n_obs_steps + 1 of the experts (the composed policy's range)."""
+def check_n_action_steps(n_action_steps, experts: Sequence[ExpertFile], name: Callable[[str], str] = str) -> None:
+    """Actions executed per chunk: 1 .. horizon - n_obs_steps + 1 of the experts (the composed policy's range);
+    an error names the option as ``name("n_action_steps")`` does (the CLI: its flag)."""
     ref = experts[0].expert.cfg
     hi = ref.horizon - ref.n_obs_steps + 1
     if isinstance(n_action_steps, bool) or not isinstance(n_action_steps, int) or not 1 <= n_action_steps <= hi:
-        raise ConsensusError(f"{where} {n_action_steps!r} is out of range: the experts (horizon {ref.horizon}, "
+        raise ConsensusError(f"{name('n_action_steps')} {n_action_steps!r} is out of range: the experts (horizon {ref.horizon}, "
                              f"n_obs_steps {ref.n_obs_steps}) execute 1 to {hi} actions per chunk")
 
 

@@ -83,7 +83,7 @@ def compose(experts: Sequence[str | os.PathLike], out: str | os.PathLike, *,
         s = read_action_stats(action_stats)
         stats = {"source": Path(action_stats).name, "min": s["min"].tolist(), "max": s["max"].tolist()}
     files = [load_expert(p) for p in experts]
-    check_n_action_steps(n_action_steps, files)  # the range the experts allow, before any router training
+    check_n_action_steps(n_action_steps, files, name)  # the range the experts allow, before any router training
     prior_file = None if prior is None else load_expert(prior)
     check_prior(prior_file, prior_strength)
     notes = check_compatible(files + ([prior_file] if prior_file else []), stats, name)

@@ -29,7 +29,7 @@ import re
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -177,31 +177,35 @@ class _Files:
             self.chunk, self.file = self.chunk + 1, 0
 
 
-def _new_dir_beside(out: Path) -> Path:
+def _new_dir_beside(out: Path, name: Callable[[str], str] = str) -> Path:
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise ConsensusError(f"--out '{out}' already exists and is not an empty folder: give a new folder or remove it")
+        raise ConsensusError(f"{name('out')} '{out}' already exists and is not an empty folder: give a new folder or "
+                             "remove it")
     out.parent.mkdir(parents=True, exist_ok=True)
     return Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}.", dir=out.parent))
 
 
 def export_lerobot(data: str | os.PathLike, out: str | os.PathLike, *, fps: float | None = None,
                    tactile: str = "vector", lossless: bool = False, robot_type: str | None = None,
-                   data_file_mb: float = DATA_FILE_MB, video_file_mb: float = VIDEO_FILE_MB) -> dict:
-    """Write our dataset as a LeRobotDataset v3 folder (built beside ``out``, renamed onto it when complete)."""
+                   data_file_mb: float = DATA_FILE_MB, video_file_mb: float = VIDEO_FILE_MB,
+                   name: Callable[[str], str] = str) -> dict:
+    """Write our dataset as a LeRobotDataset v3 folder (built beside ``out``, renamed onto it when complete).
+    An error names a parameter as ``name(key)`` does (the CLI passes its flags' spelling)."""
     from consensus_cli.data.interop.video import Mp4Writer
 
     pa, pq = _pa(), _pq()
     if tactile not in TACTILE_MODES:
-        raise ConsensusError(f"--tactile '{tactile}': choose vector (float pads in the parquet, exact) or image (a video)")
+        raise ConsensusError(f"{name('tactile')} '{tactile}': choose vector (float pads in the parquet, exact) or "
+                             "image (a video)")
     out = Path(out)
     with DemoDataset(data) as ds:
         if fps is None:
             hz = ds.env_args.get("control_hz") if isinstance(ds.env_args, dict) else None
             fps = float(hz) if isinstance(hz, (int, float)) and hz > 0 else 10.0
         if fps <= 0:
-            raise ConsensusError(f"--fps must be > 0, got {fps}")
+            raise ConsensusError(f"{name('fps')} must be > 0, got {fps}")
         if abs(fps - round(fps)) > 1e-6:
-            raise ConsensusError(f"LeRobot needs a whole-number fps, the data runs at {fps:g} Hz: pass --fps")
+            raise ConsensusError(f"LeRobot needs a whole-number fps, the data runs at {fps:g} Hz: pass {name('fps')}")
         fps = int(round(fps))
         keys = ds.obs_keys
         is_video = {k: key_kind(k) == "rgb" or (key_kind(k) == "tactile" and tactile == "image") for k in keys}
@@ -218,7 +222,7 @@ def export_lerobot(data: str | os.PathLike, out: str | os.PathLike, *, fps: floa
         features["next.done"] = {"dtype": "bool", "shape": [1], "names": None}
         features.update(INDEX_FEATURES)
         valid = set(ds.split("valid"))
-        tmp = _new_dir_beside(out)
+        tmp = _new_dir_beside(out, name)
         try:
             result = _write_lerobot(ds, tmp, features, is_video, valid, fps, tactile, lossless, robot_type,
                                     data_file_mb, video_file_mb, pa, pq, Mp4Writer)
@@ -396,8 +400,10 @@ def _decode_images(col, name: str, where: str) -> np.ndarray:
 
 
 def import_lerobot(src: str | os.PathLike, out: str | os.PathLike, maps: Sequence[str] | None = None, *,
-                   task: str | None = None, valid_fraction: float = 0.1, seed: int = 0) -> dict:
-    """Convert a LeRobotDataset v3 folder; returns a summary (episodes, frames, maps applied, keys left out)."""
+                   task: str | None = None, valid_fraction: float = 0.1, seed: int = 0,
+                   name: Callable[[str], str] = str) -> dict:
+    """Convert a LeRobotDataset v3 folder; returns a summary (episodes, frames, maps applied, keys left out).
+    An error about a map names the specs as ``name("maps")`` does (the CLI: --map)."""
     from consensus_cli.data.interop.video import read_mp4
 
     pq = _pq()
@@ -415,7 +421,8 @@ def import_lerobot(src: str | os.PathLike, out: str | os.PathLike, maps: Sequenc
         raise ConsensusError(f"'{src / 'meta' / 'info.json'}' lacks features or a positive fps")
     sources = {k: ft for k, ft in features.items() if k not in INDEX_FEATURES and isinstance(ft, dict)}
     ours = info.get("consensus") if isinstance(info.get("consensus"), dict) else {}
-    resolved, left_out = resolve_maps(parse_maps(maps), list(sources), lambda k: default_target(k, sources[k]), str(src))
+    resolved, left_out = resolve_maps(parse_maps(maps, name), list(sources), lambda k: default_target(k, sources[k]),
+                                      str(src), name=name)
     needed = sorted({s for m in resolved for s in m.sources})
     # the episodes' metadata
     ep_files = sorted((src / "meta" / "episodes").glob("*/*.parquet"))

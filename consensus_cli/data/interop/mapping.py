@@ -58,9 +58,10 @@ def check_target(target: str, where: str) -> None:
         raise ConsensusError(f"{where}: '{target}' is not a key this package reads: map to {TARGETS_HELP}")
 
 
-def parse_map(spec: str) -> KeyMap:
-    """One ``--map`` value -> KeyMap, or a ConsensusError saying what is wrong with it."""
-    where = f"--map '{spec}'"
+def parse_map(spec: str, name: Callable[[str], str] = str) -> KeyMap:
+    """One ``--map`` value (an entry of an importer's ``maps``) -> KeyMap, or a ConsensusError saying what is
+    wrong with it; the error names the spec as ``name("maps")`` does (the CLI: --map)."""
+    where = f"{name('maps')} '{spec}'"
     if spec.count("=") != 1:
         raise ConsensusError(f"{where}: write SRC=OUR (e.g. obs/agentview_image=rgb_front, or a+b=robot_state "
                              "to join low-dim keys)")
@@ -83,31 +84,35 @@ def parse_map(spec: str) -> KeyMap:
     return KeyMap(sources, target, shape)
 
 
-def parse_maps(specs: Sequence[str] | None) -> list[KeyMap]:
-    maps = [parse_map(s) for s in specs or ()]
+def parse_maps(specs: Sequence[str] | None, name: Callable[[str], str] = str) -> list[KeyMap]:
+    maps = [parse_map(s, name) for s in specs or ()]
     seen: dict[str, str] = {}
     for m in maps:
         if m.target in seen:
-            raise ConsensusError(f"--map '{seen[m.target]}' and --map '{m.spec}' both write '{m.target}': keep one")
+            raise ConsensusError(f"{name('maps')} '{seen[m.target]}' and {name('maps')} '{m.spec}' both write "
+                                 f"'{m.target}': keep one")
         seen[m.target] = m.spec
     return maps
 
 
 def resolve_maps(explicit: Sequence[KeyMap], available: Sequence[str], default_target: Callable[[str], str | None],
-                 source: str, normalize: Callable[[str], str] = lambda k: k) -> tuple[list[KeyMap], list[str]]:
+                 source: str, normalize: Callable[[str], str] = lambda k: k,
+                 name: Callable[[str], str] = str) -> tuple[list[KeyMap], list[str]]:
     """The maps to apply: the explicit ones, then the format's default for each source key no explicit map
     names, unless an explicit map already writes its target.
 
     ``normalize`` turns a user's spelling of a source key into the reader's (e.g. 'img' -> 'data/img').
+    An error names the maps as ``name("maps")`` does (the importers' parameter; the CLI: --map).
     Returns (maps, source keys left out).
     """
+    flag = name("maps")
     avail = set(available)
     maps = []
     for m in explicit:
         srcs = tuple(normalize(s) for s in m.sources)
         missing = [s for s, n in zip(m.sources, srcs) if n not in avail]
         if missing:
-            raise ConsensusError(f"--map '{m.spec}': '{source}' has no key {', '.join(repr(s) for s in missing)} "
+            raise ConsensusError(f"{flag} '{m.spec}': '{source}' has no key {', '.join(repr(s) for s in missing)} "
                                  f"(it has: {', '.join(sorted(available))})")
         maps.append(KeyMap(srcs, m.target, m.shape))
     taken = {m.target: m for m in maps}
@@ -124,11 +129,11 @@ def resolve_maps(explicit: Sequence[KeyMap], available: Sequence[str], default_t
         by_target.setdefault(m.target, []).append("+".join(m.sources))
     for t, srcs in by_target.items():
         if len(srcs) > 1:
-            raise ConsensusError(f"'{source}': keys {srcs} would all become '{t}': pick one with --map SRC={t}")
+            raise ConsensusError(f"'{source}': keys {srcs} would all become '{t}': pick one with {flag} SRC={t}")
     for need, example in (("actions", "action"), (ROBOT_STATE_KEY, "observation.state")):
         if need not in taken:
-            raise ConsensusError(f"'{source}': no key becomes '{need}', which training needs: pass --map SRC={need} "
-                                 f"(e.g. --map {example}={need}; join low-dim keys with '+'); it has: "
+            raise ConsensusError(f"'{source}': no key becomes '{need}', which training needs: pass {flag} SRC={need} "
+                                 f"(e.g. {flag} {example}={need}; join low-dim keys with '+'); it has: "
                                  f"{', '.join(sorted(available))}")
     used = {s for m in maps for s in m.sources}
     return maps, sorted(avail - used)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 
 from consensus_cli.data.dataset import sorted_demo_names
@@ -38,8 +38,10 @@ def default_target(key: str) -> str | None:
 
 
 def import_robomimic(src: str | os.PathLike, out: str | os.PathLike, maps: Sequence[str] | None = None, *,
-                     task: str | None = None, valid_fraction: float = 0.1, seed: int = 0) -> dict:
-    """Convert a robomimic HDF5 file; returns a summary (episodes, frames, maps applied, keys left out)."""
+                     task: str | None = None, valid_fraction: float = 0.1, seed: int = 0,
+                     name: Callable[[str], str] = str) -> dict:
+    """Convert a robomimic HDF5 file; returns a summary (episodes, frames, maps applied, keys left out).
+    An error about a map names the specs as ``name("maps")`` does (the CLI: --map)."""
     import h5py
 
     src = Path(src)
@@ -58,7 +60,7 @@ def import_robomimic(src: str | os.PathLike, out: str | os.PathLike, maps: Seque
         first = f["data"][names[0]]
         keys = [k for k in TOP_KEYS if k in first] + [f"obs/{k}" for k in (first["obs"].keys() if "obs" in first else [])]
         normalize = lambda k: k if k in keys else (f"obs/{k}" if f"obs/{k}" in keys else k)
-        resolved, left_out = resolve_maps(parse_maps(maps), keys, default_target, str(src), normalize)
+        resolved, left_out = resolve_maps(parse_maps(maps, name), keys, default_target, str(src), normalize, name=name)
         needed = sorted({s for m in resolved for s in m.sources})
         episodes = []
         for n in names:

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -63,8 +63,10 @@ def open_replay_buffer(src: Path):
 
 
 def import_zarr(src: str | os.PathLike, out: str | os.PathLike, maps: Sequence[str] | None = None, *,
-                task: str | None = None, valid_fraction: float = 0.1, seed: int = 0) -> dict:
-    """Convert a replay buffer; returns a summary (episodes, frames, maps applied, keys left out)."""
+                task: str | None = None, valid_fraction: float = 0.1, seed: int = 0,
+                name: Callable[[str], str] = str) -> dict:
+    """Convert a replay buffer; returns a summary (episodes, frames, maps applied, keys left out).
+    An error about a map names the specs as ``name("maps")`` does (the CLI: --map)."""
     src = Path(src)
     root, store = open_replay_buffer(src)
     try:
@@ -81,7 +83,7 @@ def import_zarr(src: str | os.PathLike, out: str | os.PathLike, maps: Sequence[s
             raise ConsensusError(f"'{src}': meta/episode_ends must increase from > 0 up to the {total} steps of data/, "
                                  f"got {ends[:8].tolist()}{'...' if ends.size > 8 else ''}")
         normalize = lambda k: k if k in n else f"data/{k}"
-        resolved, left_out = resolve_maps(parse_maps(maps), keys, default_target, str(src), normalize)
+        resolved, left_out = resolve_maps(parse_maps(maps, name), keys, default_target, str(src), normalize, name=name)
         needed = sorted({s for m in resolved for s in m.sources})
         short = [k for k in needed if n[k] < ends[-1]]
         if short:
