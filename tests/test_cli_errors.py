@@ -224,6 +224,7 @@ def test_unusable_inputs_say_what_is_wrong(tiny_expert, tiny_data, tmp_path, mon
 def test_library_errors_name_the_parameter_and_the_commands_their_flags(tmp_path):
     """A check that the library makes names the Python parameter (or field) when called from Python; the command
     that calls it passes its flags' spelling (cli.common.flag), so its line names the flag."""
+    from consensus_cli.data.dataset import DemoDataset
     from consensus_cli.errors import ConsensusError
     from consensus_cli.evaluation.modality_probe import ProbeConfig
     from consensus_cli.evaluation.offline import offline_action_error
@@ -241,6 +242,8 @@ def test_library_errors_name_the_parameter_and_the_commands_their_flags(tmp_path
         (lambda: render_task_frame("occluded-marker", 0, tmp_path / "f.png", steps=-1), "steps must be >= 0, got -1"),
         (lambda: offline_action_error(some, some, windows=0), "windows must be >= 1, got 0"),
         (lambda: ProbeConfig(lookahead=0).check(), "lookahead, steps and hidden must be >= 1, got 0, 400, 64"),
+        (lambda: DemoDataset(tmp_path / "none.h5"), f"dataset '{tmp_path / 'none.h5'}' does not exist: collect one with "
+                                                    "`consensus collect`, or give an existing dataset's path"),
     ]:
         with pytest.raises(ConsensusError) as e:
             call()

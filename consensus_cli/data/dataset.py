@@ -213,7 +213,7 @@ class DemoDataset:
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
         if not self.path.is_file():
-            raise ConsensusError(f"dataset '{self.path}' does not exist: collect one with `consensus collect` or pass --data")
+            raise ConsensusError(f"dataset '{self.path}' does not exist: collect one with `consensus collect`, or give an existing dataset's path")
         try:
             self._f = h5py.File(self.path, "r")
         except OSError as e:
