@@ -194,15 +194,16 @@ def training_step_fn(expert, obs: dict, act: torch.Tensor, noise_draws: int) -> 
 
 
 def time_training(modalities=("rgb", "tactile"), size: str = "small", batch_size: int = 32, steps: int = 3,
-                  K: int = 2, seed: int = 0, device="cpu") -> dict[str, dict]:
+                  K: int = 2, seed: int = 0, device="cpu", name: Callable[[str], str] = str) -> dict[str, dict]:
     """Samples/s of expert training steps per modality (one warm-up step, then `steps` timed ones), each the
-    trainer's step: loss, backward, gradient clipping, AdamW."""
+    trainer's step: loss, backward, gradient clipping, AdamW. An error names a parameter as ``name(key)`` does
+    (run_bench passes its own parameters' names, the CLI its flags)."""
     known = _train_shapes()
     unknown = [m for m in modalities if m not in known]
     if unknown:
-        raise ConsensusError(f"--train-modalities: {unknown} not benchmarked; choose from {sorted(known)}")
+        raise ConsensusError(f"{name('modalities')}: {unknown} not benchmarked; choose from {sorted(known)}")
     if steps < 1 or batch_size < 1:
-        raise ConsensusError(f"--train-steps and --train-batch-size must be >= 1, got {steps} and {batch_size}")
+        raise ConsensusError(f"{name('steps')} and {name('batch_size')} must be >= 1, got {steps} and {batch_size}")
     out = {}
     for m in modalities:
         shapes = known[m]
@@ -232,26 +233,27 @@ def run_bench(task: str = "occluded_marker", policy: str | os.PathLike | None = 
               seed: int = 0, train_modalities=("rgb", "tactile"), train_size: str = "small",
               train_batch_size: int = 32, train_steps: int = 3, size: str = "small", threads: int | None = None,
               ddpm_repeats: int = 1, rollout_episodes: int = 0, rollout_workers: int = 2,
-              baseline: dict | None = None, device="cpu") -> dict:
+              baseline: dict | None = None, device="cpu", name: Callable[[str], str] = str) -> dict:
     """Everything in the module docstring, as one dict. ``threads``: torch threads for the real-time factor
     (default: one per core); ``train_steps = 0`` / ``rollout_episodes = 0`` / ``ddpm_repeats = 0`` skip those
     parts; ``baseline``: an earlier run's result, whose chunk latencies this run's are divided by; ``device``:
-    where the chunks, the rollouts' policy and the training steps run (auto, cpu, cuda[:N], mps; envs on the CPU)."""
+    where the chunks, the rollouts' policy and the training steps run (auto, cpu, cuda[:N], mps; envs on the CPU).
+    An error names a parameter as ``name(key)`` does (the CLI passes its flags' spelling)."""
     from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.networks import count_parameters
     from consensus_cli.policy.composed import load_policy
     from consensus_cli.sim import benchmark_env, canonical_task, task_configs
 
     if (policy is None) != (single is None):
-        raise ConsensusError("give both --policy (a manifest) and --single (an expert file), or neither to bench "
-                             "randomly initialised default experts")
-    for name, v, lo in (("--repeats", repeats, 1), ("--env-steps", env_steps, 1), ("--ddpm-repeats", ddpm_repeats, 0),
-                        ("--rollout-episodes", rollout_episodes, 0), ("--rollout-workers", rollout_workers, 1)):
+        raise ConsensusError(f"give both {name('policy')} (a manifest) and {name('single')} (an expert file), or "
+                             "neither to bench randomly initialised default experts")
+    for key, v, lo in (("repeats", repeats, 1), ("env_steps", env_steps, 1), ("ddpm_repeats", ddpm_repeats, 0),
+                       ("rollout_episodes", rollout_episodes, 0), ("rollout_workers", rollout_workers, 1)):
         if v < lo:
-            raise ConsensusError(f"{name} must be >= {lo}, got {v}")
+            raise ConsensusError(f"{name(key)} must be >= {lo}, got {v}")
     threads = threads or os.cpu_count() or 1
     if threads < 1:
-        raise ConsensusError(f"--threads must be >= 1, got {threads}")
+        raise ConsensusError(f"{name('threads')} must be >= 1, got {threads}")
     from consensus_cli.devices import resolve_device
 
     dev = resolve_device(device)
@@ -292,7 +294,7 @@ def run_bench(task: str = "occluded_marker", policy: str | os.PathLike | None = 
             result["rollout"] = ro
     if train_steps > 0 and train_modalities:
         result["training"] = time_training(train_modalities, train_size, train_batch_size, train_steps, seed=seed,
-                                           device=dev)
+                                           device=dev, name=lambda key: name("train_" + key))
     med = {n: statistics.median(v) for n, v in times.items()}
     sampler_of = {"composed_ddpm": ddpm}
     chunks = {}
@@ -323,11 +325,11 @@ def run_bench(task: str = "occluded_marker", policy: str | os.PathLike | None = 
         "peak_rss_mb": round(peak_rss_mb(), 1),
     })
     if baseline is not None:
-        result["vs_baseline"] = compare_to_baseline(result, baseline)
+        result["vs_baseline"] = compare_to_baseline(result, baseline, name)
     return result
 
 
-def compare_to_baseline(result: dict, baseline: dict) -> dict:
+def compare_to_baseline(result: dict, baseline: dict, name: Callable[[str], str] = str) -> dict:
     """Baseline chunk latency / this run's, per variant both have (above 1: faster now), and the env speed-up."""
     try:
         old = {n: float(c["median_s_per_chunk"]) for n, c in baseline.get("chunks", {}).items()}
@@ -335,6 +337,6 @@ def compare_to_baseline(result: dict, baseline: dict) -> dict:
         if "env" in baseline:
             out["env_steps_per_s_ratio"] = round(result["env"]["steps_per_s"] / float(baseline["env"]["steps_per_s"]), 3)
     except (TypeError, ValueError, KeyError, AttributeError, ZeroDivisionError) as e:
-        raise ConsensusError(f"the --baseline file is not a `consensus bench --out` result ({e!r}); "
+        raise ConsensusError(f"the {name('baseline')} file is not a `consensus bench --out` result ({e!r}); "
                              "give a file that an earlier bench run wrote") from None
     return out
