@@ -196,7 +196,7 @@ def shard_of(obj: dict, name: str, kind: str) -> dict:
     if not isinstance(s, dict) or any(k not in s for k in need):
         article = "an" if kind[0] in "aeiou" else "a"
         raise ConsensusError(f"merge: {name} is not {article} {kind} shard (no 'shard' record): merge the files that "
-                             f"`--shard I/N` runs wrote")
+                             f"`consensus {kind} --shard I/N` runs wrote")
     if s["scheme"] != SCHEME:
         raise ConsensusError(f"merge: {name} was split by {s['scheme']!r}, this version merges {SCHEME!r} shards")
     return s
