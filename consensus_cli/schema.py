@@ -101,12 +101,12 @@ class Const(Spec):
         return value
 
 
-def _bounds(value, path, lo, hi, lo_open=False):
+def _bounds(value, path, lo, hi, lo_open=False, hi_open=False):
     if lo is not None and (value <= lo if lo_open else value < lo):
         raise SchemaError(path, f"must be {'>' if lo_open else '>='} {lo:g}, got {value:g}" if isinstance(lo, float)
                           else f"must be {'>' if lo_open else '>='} {lo}, got {value}")
-    if hi is not None and value > hi:
-        raise SchemaError(path, f"must be <= {hi}, got {value}")
+    if hi is not None and (value >= hi if hi_open else value > hi):
+        raise SchemaError(path, f"must be {'<' if hi_open else '<='} {hi}, got {value}")
 
 
 @dataclass
@@ -124,11 +124,12 @@ class Int(Spec):
 
 @dataclass
 class Float(Spec):
-    """A finite number (an integer is taken as a float) in [lo, hi] (lo excluded with lo_open)."""
+    """A finite number (an integer is taken as a float) in [lo, hi] (lo excluded with lo_open, hi with hi_open)."""
 
     lo: float | None = None
     hi: float | None = None
     lo_open: bool = False
+    hi_open: bool = False
     desc = "a number"
 
     def check(self, value, path, warn):
@@ -137,7 +138,7 @@ class Float(Spec):
         value = float(value)
         if not math.isfinite(value):
             raise SchemaError(path, f"must be a finite number, got {value}")
-        _bounds(value, path, None if self.lo is None else float(self.lo), self.hi, self.lo_open)
+        _bounds(value, path, None if self.lo is None else float(self.lo), self.hi, self.lo_open, self.hi_open)
         return value
 
 

@@ -4,19 +4,8 @@
     outcomes = run_recipe(load_recipe("recipes/quickstart.toml"), "runs/quickstart")
 """
 
+from consensus_cli.experiments.pipeline import run_recipe
 from consensus_cli.experiments.recipe import Recipe, load_recipe, parse_recipe
-
-
-def run_recipe(*args, **kwargs):
-    from consensus_cli.experiments.pipeline import run_recipe as _run
-
-    return _run(*args, **kwargs)
-
-
-def write_report(*args, **kwargs):
-    from consensus_cli.experiments.report import write_report as _write
-
-    return _write(*args, **kwargs)
-
+from consensus_cli.experiments.report import write_report
 
 __all__ = ["Recipe", "load_recipe", "parse_recipe", "run_recipe", "write_report"]

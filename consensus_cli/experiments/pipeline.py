@@ -1,12 +1,7 @@
-"""Execute a recipe end to end: collect -> train experts and baselines -> routers / joint training ->
-compose manifests -> evaluate -> robustness -> importance -> report.
+"""Run a recipe end to end: collect -> train experts and baselines -> routers / joint training -> compose
+manifests -> evaluate -> robustness -> importance -> report, resuming from the ledger ``steps.json``.
 
-Every step writes its outputs under the run folder (its layout: docs/recipes.md). ``steps.json`` is the
-ledger: per step, the hash of its recipe section, the SHA-256 of every input and output, and its wall time.
-A step is skipped when its entry matches; otherwise it runs, and every step that reads its outputs runs in
-turn. The ledger is rewritten after each step, so an interrupted run resumes where it stopped; a training
-interrupted part way continues from its last saved state when the ``.key`` file beside it shows the same
-section and inputs left it."""
+The run folder's layout, the ledger and when a step is skipped or a training resumes: docs/recipes.md."""
 
 from __future__ import annotations
 
@@ -49,12 +44,11 @@ class Step:
 @dataclass
 class StepOutcome:
     id: str
-    status: str  # ran | skipped | unavailable | not-selected
+    status: str  # ran | skipped | not-selected
     seconds: float
-    note: str = ""
 
 
-# --- the steps, as pure functions of (run folder, the recipe section they run) ---------------------------
+# --- the steps, as functions of (run folder, the recipe entry they run) ---------------------------------
 def _collect(out: Path, *, task: str, spec: CollectSpec) -> dict:
     from consensus_cli.data.dataset import write_dataset
     from consensus_cli.sim.collect import collect_demos
@@ -77,6 +71,41 @@ def train_config(spec: TrainSpec | PolicySpec, device: str = "auto"):
                        noise_draws=spec.noise_draws)
 
 
+def training_state(out: Path, kind: str, name: str) -> Path:
+    """Where a training step of ``kind`` (train, joint) saves the state it resumes from."""
+    if kind == "train":
+        return out / "experts" / f"{name}.st.state"  # train_expert's own: the expert file's name + .state
+    return out / "policies" / name / "train.state"
+
+
+def state_is_mine(state: Path, resume_key: str) -> bool:
+    """Whether the saved training state was left by this very step: its key file holds the step's run key."""
+    key_file = Path(f"{state}.key")
+    return bool(resume_key) and state.is_file() and key_file.is_file() and key_file.read_text() == resume_key
+
+
+def _resumable(state: Path, resume_key: str) -> bool:
+    """Whether a training resumes from ``state``; if not, the stale state goes and the key is written for the
+    run about to start."""
+    if state_is_mine(state, resume_key):
+        return True
+    state.unlink(missing_ok=True)
+    if resume_key:
+        state.parent.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(Path(f"{state}.key"), resume_key)
+    return False
+
+
+def _finished(state: Path) -> None:
+    """The training is complete: no resume state to keep."""
+    state.unlink(missing_ok=True)
+    Path(f"{state}.key").unlink(missing_ok=True)
+
+
+def _losses(res) -> dict:
+    return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss}
+
+
 def _train(out: Path, *, spec: TrainSpec, device: str = "auto", match_specs: list[dict] | None = None,
            resume_key: str = "", show_progress: bool = False) -> dict:
     from consensus_cli.training.train_expert import expert_parameters, train_expert
@@ -93,34 +122,7 @@ def _train(out: Path, *, spec: TrainSpec, device: str = "auto", match_specs: lis
                           tactile_noise=spec.tactile_noise, show_progress=show_progress, resume=resume,
                           parameters=parameters)
     _finished(state)
-    return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss, "resumed": resume,
-            **({} if parameters is None else {"matched_parameters": parameters})}
-
-
-def training_state(out: Path, kind: str, name: str) -> Path:
-    """Where a training step of ``kind`` (train, joint) saves the state it resumes from."""
-    if kind == "train":
-        return out / "experts" / f"{name}.st.state"  # train_expert's own: the expert file's name + .state
-    return out / "policies" / name / "train.state"
-
-
-def _resumable(state: Path, resume_key: str) -> bool:
-    """Whether a training resumes from ``state``: only when a key file shows this very step (same section and
-    inputs) left it. Otherwise the stale state goes and the key is written for the run about to start."""
-    key_file = Path(str(state) + ".key")
-    if resume_key and state.is_file() and key_file.is_file() and key_file.read_text() == resume_key:
-        return True
-    state.unlink(missing_ok=True)
-    if resume_key:
-        state.parent.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(key_file, resume_key)
-    return False
-
-
-def _finished(state: Path) -> None:
-    """The training is complete: no resume state to keep."""
-    state.unlink(missing_ok=True)
-    Path(str(state) + ".key").unlink(missing_ok=True)
+    return {**_losses(res), "resumed": resume, **({} if parameters is None else {"matched_parameters": parameters})}
 
 
 def _router(out: Path, *, spec: PolicySpec, device: str = "auto", show_progress: bool = False) -> dict:
@@ -133,8 +135,7 @@ def _router(out: Path, *, spec: PolicySpec, device: str = "auto", show_progress:
                              train_cfg=train_config(spec, device), show_progress=show_progress, prior=prior,
                              prior_strength=spec.prior_strength, gate=spec.silence_gate(),
                              camera_dropout=spec.camera_dropout, tactile_noise=spec.tactile_noise)
-    return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss,
-            "weights": res.history[-1].get("weights") if res.history else None,
+    return {**_losses(res), "weights": res.history[-1].get("weights") if res.history else None,
             "weight_spread": res.extra.get("weight_spread")}
 
 
@@ -152,7 +153,7 @@ def _joint(out: Path, *, spec: PolicySpec, sampler: dict, device: str = "auto", 
                          state_fields=spec.state_fields, gate=spec.silence_gate(),
                          camera_dropout=spec.camera_dropout, tactile_noise=spec.tactile_noise, resume=resume)
     _finished(state)
-    return {"steps": res.steps, "train_loss": res.train_loss, "val_loss": res.val_loss, "resumed": resume}
+    return {**_losses(res), "resumed": resume}
 
 
 def _compose(out: Path, *, spec: PolicySpec, sampler: dict, n_action_steps: int) -> dict:
@@ -173,20 +174,11 @@ def _compose(out: Path, *, spec: PolicySpec, sampler: dict, n_action_steps: int)
     return {"experts": [f.modality for f in c.experts]}
 
 
-def policy_parameters(policy) -> int:
-    """Parameters of a composed policy: every expert plus the router, if any."""
-    from consensus_cli.networks import count_parameters
-
-    n = sum(count_parameters(e) for e in policy.experts)
-    if getattr(policy, "router", None) is not None:
-        n += count_parameters(policy.router)
-    return int(n)
-
-
 def _rollouts(out: Path, *, name: str, result: str, task: str, episodes: int, seed: int, workers: int, env: dict,
               perturbations: list[str], condition: str | None = None, device: str = "auto") -> dict:
     from consensus_cli.evaluation.rollout import run_rollouts
     from consensus_cli.evaluation.shards import eval_device
+    from consensus_cli.networks import count_parameters
     from consensus_cli.policy.composed import load_policy
 
     manifest = out / "policies" / f"{name}.json"
@@ -197,8 +189,9 @@ def _rollouts(out: Path, *, name: str, result: str, task: str, episodes: int, se
     summary, _ = run_rollouts(None if factory else policy, policy_factory=factory, task=task, episodes=episodes,
                               seed=seed, perturbations=perturbations, workers=workers, env_kwargs=env,
                               train_seeds=policy.train_seeds)
+    nets = list(policy.experts) + ([policy.router] if getattr(policy, "router", None) is not None else [])
     d = {"policy": name, "condition": condition or "unperturbed", "manifest": f"policies/{name}.json",
-         "parameters": policy_parameters(policy), "experts": list(policy.modalities),
+         "parameters": int(sum(count_parameters(n) for n in nets)), "experts": list(policy.modalities),
          "sampler": dict(dataclasses.asdict(policy.sampler)), "env_overrides": env,
          "rollout_wall_s": round(time.perf_counter() - t0, 2), **summary.to_dict()}
     write_json_atomic(out / result, d)
@@ -210,8 +203,6 @@ def _importance(out: Path, *, spec: ImportanceSpec, task: str, device: str = "au
 
     summary = run_importance(out / "policies" / f"{spec.policy}.json", task=task, cfg=spec,
                              out_dir=out / "importance", device=device)
-    if not (out / "importance" / "importance.json").is_file():  # keep the summary the report reads
-        write_json_atomic(out / "importance" / "importance.json", summary)
     return {"pre_contact": summary.get("pre_contact"), "post_contact": summary.get("post_contact")}
 
 
@@ -226,12 +217,9 @@ def _report(out: Path, *, recipe_path: str) -> dict:
 # --- building the step graph ----------------------------------------------------------------------
 def _policy_files(p: PolicySpec) -> tuple[list[str], str | None]:
     """(expert files, router file or None) a policy's manifest binds, relative to the run folder."""
-    if p.kind == "expert":
-        return [f"experts/{p.expert}.st"], None
-    if p.kind == "manual":
-        return [f"experts/{e}.st" for e in p.experts], None
-    if p.kind == "router":
-        return [f"experts/{e}.st" for e in p.experts], f"policies/{p.name}.router.st"
+    if p.kind != "joint":
+        experts = [p.expert] if p.kind == "expert" else p.experts
+        return [f"experts/{e}.st" for e in experts], f"policies/{p.name}.router.st" if p.kind == "router" else None
     from consensus_cli.training.train_expert import split_modality_spec
 
     stems = [m if ":" not in m else "_".join(split_modality_spec(m)[1]) for m in p.modalities]
@@ -258,34 +246,34 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
     sampler = dict(kind=ev.sampler, steps=ev.sampler_steps, eta=ev.eta)
     for p in recipe.policies:
         files, router = _policy_files(p)
-        spec = dataclasses.asdict(p)
-        init = [f"experts/{e}.st" for e in p.init] if p.kind == "joint" else []
+        spec, routers = dataclasses.asdict(p), [router] if router else []
         prior = [f"experts/{p.prior}.st"] if p.prior else []
         if p.kind == "joint":
-            outs = files + ([router] if router else []) + [f"policies/{p.name}/policy.json"]
-            steps.append(Step(f"joint:{p.name}", "joint", {**spec, "sampler": sampler}, [DATA] + init, outs, _joint,
-                              dict(spec=p, sampler=sampler, **dev)))
+            steps.append(Step(f"joint:{p.name}", "joint", {**spec, "sampler": sampler},
+                              [DATA] + [f"experts/{e}.st" for e in p.init], files + routers + [f"policies/{p.name}/policy.json"],
+                              _joint, dict(spec=p, sampler=sampler, **dev)))
         if p.kind == "router":
-            steps.append(Step(f"router:{p.name}", "router", spec, [DATA] + files + prior, [router], _router,
+            steps.append(Step(f"router:{p.name}", "router", spec, [DATA] + files + prior, routers, _router,
                               dict(spec=p, **dev)))
-        comp = {**spec, "sampler": sampler, "n_action_steps": ev.n_action_steps}
-        steps.append(Step(f"compose:{p.name}", "compose", comp, files + prior + ([router] if router else []),
-                          [f"policies/{p.name}.json"], _compose,
+        steps.append(Step(f"compose:{p.name}", "compose", {**spec, "sampler": sampler, "n_action_steps": ev.n_action_steps},
+                          files + prior + routers, [f"policies/{p.name}.json"], _compose,
                           dict(spec=p, sampler=sampler, n_action_steps=ev.n_action_steps)))
     ev_sec = {"task": recipe.task, "episodes": ev.episodes, "seed": ev.seed, "env": ev.env}
     run = dict(task=recipe.task, workers=ev.workers, env=ev.env, device=recipe.device)
+
+    def rollouts(sid: str, name: str, sec: dict, cond: str | None = None, specs: Sequence[str] = ()) -> None:
+        res = f"results/{name}.json" if cond is None else f"results/robustness/{name}__{cond}.json"
+        kw = dict(name=name, result=res, episodes=sec["episodes"], seed=sec["seed"], perturbations=list(specs), **run)
+        steps.append(Step(sid, sid.split(":")[0], sec, [f"policies/{name}.json"], [res], _rollouts,
+                          {**kw, **({} if cond is None else {"condition": cond})}))
+
     for name in recipe.eval_policies():
-        steps.append(Step(f"eval:{name}", "eval", ev_sec, [f"policies/{name}.json"], [f"results/{name}.json"],
-                          _rollouts, dict(name=name, result=f"results/{name}.json", episodes=ev.episodes,
-                                          seed=ev.seed, perturbations=[], **run)))
+        rollouts(f"eval:{name}", name, ev_sec)
     rob = recipe.robustness
     for name in recipe.robust_policies():
         for cond, specs in rob.conditions.items():
-            res = f"results/robustness/{name}__{cond}.json"
             sec = {**ev_sec, "episodes": rob.episodes, "seed": rob.seed, "perturb": specs}
-            steps.append(Step(f"robust:{name}:{cond}", "robust", sec, [f"policies/{name}.json"], [res], _rollouts,
-                              dict(name=name, result=res, episodes=rob.episodes, seed=rob.seed, perturbations=specs,
-                                   condition=cond, **run)))
+            rollouts(f"robust:{name}:{cond}", name, sec, cond, specs)
     if recipe.importance is not None:
         imp = recipe.importance
         steps.append(Step("importance", "importance", {"task": recipe.task, **dataclasses.asdict(imp)},
@@ -294,7 +282,7 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
     return steps
 
 
-def report_step(recipe: Recipe, ledger: dict, steps: Sequence[Step]) -> Step:
+def report_step(recipe: Recipe, ledger: "Ledger", steps: Sequence[Step]) -> Step:
     """The report reads every result and the measured step times, so both are part of its section."""
     from consensus_cli.experiments.report import report_inputs
 
@@ -305,35 +293,32 @@ def report_step(recipe: Recipe, ledger: dict, steps: Sequence[Step]) -> Step:
 
 # --- the ledger -------------------------------------------------------------------------------------
 class Ledger:
+    """steps.json: per step, its section's hash, its inputs' and outputs' SHA-256, its wall time."""
+
     def __init__(self, out: Path, recipe: Recipe):
-        self.path = out / LEDGER
-        self.out = out
-        data = {}
-        if self.path.is_file():
-            try:
-                data = json.loads(self.path.read_text())
-            except ValueError:
-                data = {}
+        self.path, self.out = out / LEDGER, out
+        try:
+            data = json.loads(self.path.read_text()) if self.path.is_file() else {}
+        except ValueError:
+            data = {}
         if data.get("version") != LEDGER_VERSION:
             data = {}
         self.data = {"version": LEDGER_VERSION, "recipe": recipe.name, "recipe_path": recipe.path,
                      "steps": data.get("steps", {}), "files": data.get("files", {}), "last_run": {}}
 
-    def file_hash(self, rel: str) -> str | None:
-        """SHA-256 of a run-folder file, cached by (size, mtime) so big files are hashed once."""
-        p = self.out / rel
-        if not p.is_file():
-            return None
-        st = p.stat()
-        cached = self.data["files"].get(rel)
-        if cached and cached["size"] == st.st_size and cached["mtime_ns"] == st.st_mtime_ns:
-            return cached["sha256"]
-        h = sha256_file(p)
-        self.data["files"][rel] = {"sha256": h, "size": st.st_size, "mtime_ns": st.st_mtime_ns}
-        return h
-
     def hashes(self, rels: Sequence[str]) -> dict[str, str | None]:
-        return {r: self.file_hash(r) for r in rels}
+        """SHA-256 of run-folder files (None: missing), cached by (size, mtime) so big files are hashed once."""
+        out = {}
+        for rel in rels:
+            p, cached = self.out / rel, self.data["files"].get(rel)
+            if not p.is_file():
+                out[rel] = None
+                continue
+            st = p.stat()
+            if not (cached and cached["size"] == st.st_size and cached["mtime_ns"] == st.st_mtime_ns):
+                cached = self.data["files"][rel] = {"sha256": sha256_file(p), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+            out[rel] = cached["sha256"]
+        return out
 
     def why_stale(self, step: Step) -> str | None:
         """Why ``step`` must run (never ran, its recipe section or an input changed, an output is missing or
@@ -351,12 +336,7 @@ class Ledger:
         missing = [r for r, h in outs.items() if h is None]
         if missing:
             return f"output {missing[0]} is missing"
-        if e.get("outputs") != outs:
-            return "an output changed since it ran"
-        return None
-
-    def up_to_date(self, step: Step) -> bool:
-        return self.why_stale(step) is None
+        return None if e.get("outputs") == outs else "an output changed since it ran"
 
     def run_key(self, step: Step) -> str:
         """What the step's outputs will be up to date with: its section and its inputs' hashes."""
@@ -366,19 +346,13 @@ class Ledger:
         self.data["steps"][step.id] = {
             "section": section_hash(step.section), "inputs": self.hashes(step.inputs),
             "outputs": self.hashes(step.outputs), "seconds": round(seconds, 3),
-            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"), "info": _jsonable(info or {}),
+            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"), "info": json.loads(json.dumps(info or {}, default=str)),
         }
+        self.data["last_run"][step.id] = "ran"
+        self.save()
 
     def save(self) -> None:
         write_json_atomic(self.path, self.data)
-
-
-def _jsonable(x):
-    try:
-        json.dumps(x)
-        return x
-    except TypeError:
-        return json.loads(json.dumps(x, default=str))
 
 
 def _in_process(action: Callable, out: str, kwargs: dict, threads: int):
@@ -405,6 +379,11 @@ def check_only(steps: Sequence[Step], only: Sequence[str]) -> None:
                                  f"{', '.join(s.id for s in steps)}, report (or a kind: {', '.join(KIND_ORDER)})")
 
 
+def parallel_workers(recipe: Recipe, stage: Sequence[str], n_steps: int) -> int:
+    """How many processes run the ``n_steps`` steps of a stage side by side (1: in the runner, one by one)."""
+    return min(recipe.workers, n_steps) if set(stage) <= set(PARALLEL_KINDS) and n_steps >= 2 else 1
+
+
 def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = (), force: bool = False,
                log: Callable[[str], None] = print, show_progress: bool = False) -> list[StepOutcome]:
     """Run (or resume) a recipe into `out`; returns what each step did."""
@@ -417,77 +396,58 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
     outcomes: list[StepOutcome] = []
     t_all = time.perf_counter()
 
-    def kwargs_of(step: Step) -> dict:
-        return {**step.kwargs, "resume_key": ledger.run_key(step)} if step.kind in ("train", "joint") else step.kwargs
-
-    def run_one(step: Step) -> None:
-        missing = [i for i in step.inputs if not (out / i).is_file()]
-        if missing and step.kind != "report":  # the report marks missing results as not run
-            raise ConsensusError(f"step {step.id} needs {', '.join(missing)} in {out}, which an earlier step writes: "
-                                 "run the recipe without --only (or include that step)")
-        log(f"run   {step.id} ...")
-        t0 = time.perf_counter()
-        try:
-            info = step.action(out, **kwargs_of(step))
-        except ImportError as e:
-            if step.kind != "importance":
-                raise
-            log(f"skip  {step.id}: {e} (the importance analysis is not installed yet)")
-            outcomes.append(StepOutcome(step.id, "unavailable", 0.0, str(e)))
-            return
-        finish(step, time.perf_counter() - t0, info)
+    def pending(step: Step) -> bool:
+        if not _selected(step, only):
+            status = "not-selected"
+        elif force or ledger.why_stale(step):
+            missing = [i for i in step.inputs if not (out / i).is_file()]
+            if missing and step.kind != "report":  # the report marks missing results as not run
+                raise ConsensusError(f"step {step.id} needs {', '.join(missing)} in {out}, which an earlier step "
+                                     "writes: run the recipe without --only (or include that step)")
+            return True
+        else:
+            status = "skipped"
+            log(f"skip  {step.id} (up to date; took {ledger.data['steps'][step.id]['seconds']:.1f} s when it ran)")
+        outcomes.append(StepOutcome(step.id, status, 0.0))
+        ledger.data["last_run"][step.id] = status
+        return False
 
     def finish(step: Step, seconds: float, info) -> None:
         ledger.record(step, seconds, info)
-        ledger.data["last_run"][step.id] = "ran"
-        ledger.save()
         outcomes.append(StepOutcome(step.id, "ran", seconds))
         log(f"done  {step.id} in {seconds:.1f} s")
 
-    def pending(step: Step) -> bool:
-        if not _selected(step, only):
-            outcomes.append(StepOutcome(step.id, "not-selected", 0.0))
-            ledger.data["last_run"][step.id] = "not-selected"
-            return False
-        if not force and ledger.up_to_date(step):
-            e = ledger.data["steps"][step.id]
-            outcomes.append(StepOutcome(step.id, "skipped", 0.0, f"up to date (took {e['seconds']:.1f} s)"))
-            ledger.data["last_run"][step.id] = "skipped"
-            log(f"skip  {step.id} (up to date; took {e['seconds']:.1f} s when it ran)")
-            return False
-        return True
+    def kwargs_of(step: Step) -> dict:
+        return {**step.kwargs, "resume_key": ledger.run_key(step)} if step.kind in ("train", "joint") else step.kwargs
 
-    for stage in STAGES:
-        todo = sorted((s for s in steps if s.kind in stage and pending(s)), key=lambda s: stage.index(s.kind))
-        if set(stage) <= set(PARALLEL_KINDS) and recipe.workers >= 2 and len(todo) >= 2:
-            from consensus_cli.procs import cap_workers, worker_initializer
+    for stage in STAGES + (("report",),):
+        todo = [report_step(recipe, ledger, steps)] if stage == ("report",) else [s for s in steps if s.kind in stage]
+        todo = sorted((s for s in todo if pending(s)), key=lambda s: stage.index(s.kind))
+        n = parallel_workers(recipe, stage, len(todo))
+        if n == 1:
+            for s in todo:
+                log(f"run   {s.id} ...")
+                t0 = time.perf_counter()
+                info = s.action(out, **kwargs_of(s))
+                finish(s, time.perf_counter() - t0, info)
+            continue
+        from consensus_cli.procs import cap_workers, worker_initializer
 
-            n = cap_workers(recipe.workers, len(todo), flag="the recipe's workers", what="trainings in this stage")
-            threads = max(1, (os.cpu_count() or 1) // n)
-            for s in todo:
-                missing = [i for i in s.inputs if not (out / i).is_file()]
-                if missing:
-                    raise ConsensusError(f"step {s.id} needs {', '.join(missing)} in {out}: run the recipe without --only")
-            log(f"run   {', '.join(s.id for s in todo)} in {n} processes ...")
-            t_group = time.perf_counter()
-            with cf.ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"),
-                                        initializer=worker_initializer()) as pool:
-                futs = {pool.submit(_in_process, s.action, str(out), kwargs_of(s), threads): s for s in todo}
-                for f in cf.as_completed(futs):
-                    info, secs = f.result()
-                    finish(futs[f], secs, info)
-            # the steps overlapped: the report counts the group's wall time once, not the sum of its steps
-            group = {"group": f"{'+'.join(stage)} x{len(todo)} @ {time.strftime('%H:%M:%S')}",
-                     "group_wall_s": round(time.perf_counter() - t_group, 3)}
-            for s in todo:
-                ledger.data["steps"][s.id].update(group)
-            ledger.save()
-        else:
-            for s in todo:
-                run_one(s)
-    rep = report_step(recipe, ledger, steps)
-    if pending(rep):
-        run_one(rep)
+        n = cap_workers(n, len(todo), flag="the recipe's workers", what="trainings in this stage")
+        log(f"run   {', '.join(s.id for s in todo)} in {n} processes ...")
+        t_group = time.perf_counter()
+        with cf.ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=worker_initializer()) as pool:
+            futs = {pool.submit(_in_process, s.action, str(out), kwargs_of(s), max(1, (os.cpu_count() or 1) // n)): s
+                    for s in todo}
+            for f in cf.as_completed(futs):
+                info, seconds = f.result()
+                finish(futs[f], seconds, info)
+        # the steps overlapped: the report counts the group's wall time once, not the sum of its steps
+        group = {"group": f"{'+'.join(stage)} x{len(todo)} @ {time.strftime('%H:%M:%S')}",
+                 "group_wall_s": round(time.perf_counter() - t_group, 3)}
+        for s in todo:
+            ledger.data["steps"][s.id].update(group)
+        ledger.save()
     ledger.data["last_invocation_s"] = round(time.perf_counter() - t_all, 2)
     ledger.save()
     return outcomes

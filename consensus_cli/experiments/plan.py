@@ -1,18 +1,12 @@
-"""`consensus run --plan`: what a run would do, and with ``--estimate`` how long it would take on this
-machine, before any of it starts.
+"""`consensus run --plan`: what a run would do with each step, and why; with ``--estimate``, how long it would
+take on this machine. The plan reads the run folder as `run` does (the ledger, the saved training states) and
+writes nothing.
 
-The plan reads the run folder as `run` does (the ledger, the saved training states) and writes nothing.
-Each step is up to date, resumed from a saved state, or run, with the reason (never ran, recipe section
-changed, an input changed, an output missing or changed, or an earlier step of this run rewrites its input).
-
-Estimates are measured here, not looked up: a few optimizer steps of every distinct training configuration
-(random weights and observations of the simulator's shapes, with the threads a worker of its stage gets),
-env steps of the task with its scripted expert, and the denoising passes of each policy's experts at batch 1.
-A training is its steps times the measured seconds per step plus its validations; routers cost the forward
-passes of their frozen experts; rollouts, collection and importance are upper bounds, every episode to the
-time limit (policies that succeed end sooner). Trainings side by side share caches and the memory bus, and
-other work on the machine slows every timing: the estimate says so. Parallel stages are scheduled as the
-runner schedules them (workers take the steps in order), so the total counts each group's wall time once.
+The estimate is measured here: a few optimizer steps of each distinct network (random weights and inputs of the
+task's shapes, with the threads a worker of its stage gets), the task's env steps, and each policy's chunk at
+batch 1. A training is its steps at the measured rate plus its validations; a router costs the forward passes of
+its frozen experts; rollouts, collection and importance are upper bounds (every episode to the time limit).
+Parallel stages are scheduled as the runner schedules them, so a group's wall time counts once.
 """
 
 from __future__ import annotations
@@ -30,7 +24,8 @@ import torch
 
 from consensus_cli.errors import ConsensusError
 from consensus_cli.evaluation.bench import NetSpec, build_expert, net_parameters, random_inputs, training_step_fn
-from consensus_cli.experiments.pipeline import PARALLEL_KINDS, STAGES, Ledger, Step, build_steps, report_step, training_state
+from consensus_cli.experiments.pipeline import (STAGES, Ledger, Step, _selected, build_steps, check_only,
+                                                parallel_workers, report_step, state_is_mine, training_state)
 from consensus_cli.experiments.recipe import PolicySpec, Recipe, TrainSpec
 
 
@@ -46,12 +41,10 @@ class PlannedStep:
 
 
 def saved_step(state: Path, run_key: str) -> int | None:
-    """The step a training would resume from: the saved state's step when its key file shows it was left by
-    this very step (what the runner checks before resuming), else None."""
+    """The step a training would resume from (the runner resumes only from a state this very step left)."""
     from consensus_cli.policy.checkpoint import TRAIN_STATE_KIND, read_meta
 
-    key_file = Path(str(state) + ".key")
-    if not (state.is_file() and key_file.is_file() and key_file.read_text() == run_key):
+    if not state_is_mine(state, run_key):
         return None
     try:
         return int(read_meta(state, TRAIN_STATE_KIND, "training state").get("step", 0))
@@ -62,8 +55,6 @@ def saved_step(state: Path, run_key: str) -> int | None:
 def plan_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = (),
                 force: bool = False) -> tuple[list[PlannedStep], list[Step]]:
     """What `consensus run` would do with each step now, and why; reads the run folder, writes nothing."""
-    from consensus_cli.experiments.pipeline import _selected, check_only
-
     out = Path(out)
     steps = build_steps(recipe)
     check_only(steps, only)
@@ -73,19 +64,18 @@ def plan_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] =
     for s in steps + [report_step(recipe, ledger, steps)]:
         stale_input = next((i for i in s.inputs if i in rewritten), None)
         why = ledger.why_stale(s)
+        ps = PlannedStep(s.id, s.kind, "run", why or "")
         if not _selected(s, only):
-            ps = PlannedStep(s.id, s.kind, "not selected")
+            ps.state, ps.reason = "not selected", ""
         elif force:
-            ps = PlannedStep(s.id, s.kind, "run", "--force")
+            ps.reason = "--force"
         elif stale_input is not None:  # its inputs change: no saved state can match them
-            ps = PlannedStep(s.id, s.kind, "run", why if why == "never ran" else f"an earlier step rewrites {stale_input}")
+            ps.reason = why if why == "never ran" else f"an earlier step rewrites {stale_input}"
         elif why is None:
-            ps = PlannedStep(s.id, s.kind, "up to date")
-        else:
-            ps = PlannedStep(s.id, s.kind, "run", why)
-            spec = s.kwargs.get("spec")
-            state = training_state(out, s.kind, spec.name) if s.kind in ("train", "joint") else None
-            done = saved_step(state, ledger.run_key(s)) if state is not None else None
+            ps.state = "up to date"
+        elif s.kind in ("train", "joint"):
+            spec = s.kwargs["spec"]
+            done = saved_step(training_state(out, s.kind, spec.name), ledger.run_key(s))
             if done:
                 ps.state, ps.done_steps = "resume", done
                 ps.reason = f"{why}; continues from its saved state at step {done} of {spec.steps}"
@@ -98,7 +88,7 @@ def plan_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] =
     return planned, steps
 
 
-# --- cost model ---------------------------------------------------------------------------------------
+# --- the cost model ---------------------------------------------------------------------------------
 def _sim_shapes(recipe: Recipe) -> dict[str, tuple]:
     """{observation key: per-step shape} as the recipe's task records them."""
     from consensus_cli.sim.registry import task_configs
@@ -107,12 +97,10 @@ def _sim_shapes(recipe: Recipe) -> dict[str, tuple]:
 
 
 def net_of_train(t: TrainSpec, recipe: Recipe) -> NetSpec:
-    """What a [[train]] entry's network costs depend on; a matched baseline (match_params) with its widths
-    scaled to the named entries' parameters, as train_expert scales them."""
+    """A [[train]] entry's network; a matched baseline (match_params) scaled as train_expert scales it."""
     net = NetSpec(t.modality, t.K, t.size, t.fusion, t.views, tuple(t.state_fields))
     if t.match_params:
-        shapes = _sim_shapes(recipe)
-        where = f"the {recipe.task} simulator"
+        shapes, where = _sim_shapes(recipe), f"the {recipe.task} simulator"
         target = sum(net_parameters(net_of_train(recipe.trained(n), recipe), shapes, where) for n in t.match_params)
         net = dataclasses.replace(net, parameters=target)
     return net
@@ -120,17 +108,15 @@ def net_of_train(t: TrainSpec, recipe: Recipe) -> NetSpec:
 
 def policy_nets(recipe: Recipe, p: PolicySpec) -> list[NetSpec]:
     """The expert networks a policy runs at every denoising step."""
-    if p.kind == "expert":
-        return [net_of_train(recipe.trained(p.expert), recipe)]
-    names = p.experts + ([p.prior] if p.prior else []) if p.kind in ("manual", "router") else p.init
+    names = [p.expert] if p.kind == "expert" else p.init if p.kind == "joint" else p.experts + ([p.prior] if p.prior else [])
     if names:
         return [net_of_train(recipe.trained(e), recipe) for e in names]
     return [NetSpec(m, p.K, p.size, "none", "modality", tuple(p.state_fields)) for m in p.modalities]
 
 
 class CostModel:
-    """Measured seconds per call on this machine, each configuration timed once (median of ``timed_steps``
-    calls after a warm-up call)."""
+    """Measured seconds per call on this machine, each configuration timed once (median of ``timed_steps`` calls
+    after a warm-up call)."""
 
     def __init__(self, recipe: Recipe, timed_steps: int = 3, log: Callable[[str], None] = lambda m: None):
         self.recipe, self.timed_steps, self.log = recipe, int(timed_steps), log
@@ -138,15 +124,14 @@ class CostModel:
         self._experts: dict[NetSpec, torch.nn.Module] = {}
         self._cache: dict = {}
 
-    def _inputs(self, net: NetSpec, batch_size: int):
-        if net not in self._experts:
-            self._experts[net] = build_expert(net, self.shapes, f"the {self.recipe.task} simulator")
-        expert = self._experts[net]
-        return (expert, *random_inputs(expert, self.shapes, batch_size))
-
-    def _timed(self, key: tuple, threads: int, fn: Callable[[], None], what: str) -> float:
+    def _timed(self, what: str, key: tuple, net: NetSpec, batch_size: int, threads: int, make: Callable) -> float:
+        """Seconds of one call of ``make(expert, obs, act)``, an expert of ``net`` on random inputs."""
         if key not in self._cache:
             self.log(f"timing {what} ...")
+            if net not in self._experts:
+                self._experts[net] = build_expert(net, self.shapes, f"the {self.recipe.task} simulator")
+            expert = self._experts[net]
+            fn = make(expert, *random_inputs(expert, self.shapes, batch_size))
             before = torch.get_num_threads()
             torch.set_num_threads(max(1, threads))
             try:
@@ -162,55 +147,52 @@ class CostModel:
 
     def train_step(self, net: NetSpec, batch_size: int, noise_draws: int, threads: int) -> float:
         """One optimizer step (loss, backward, clipping, AdamW) of an expert training."""
-        expert, obs, act = self._inputs(net, batch_size)
-        return self._timed(("train", net, batch_size, noise_draws, threads), threads,
-                           training_step_fn(expert, obs, act, noise_draws),
-                           f"a training step of {net.modality} ({net.size}, K={net.K}, batch {batch_size}, "
-                           f"{noise_draws} draw(s), {threads} thread(s))")
+        return self._timed(f"a training step of {net.modality} ({net.size}, K={net.K}, batch {batch_size}, "
+                           f"{noise_draws} draw(s), {threads} thread(s))", ("train", net, batch_size, noise_draws, threads),
+                           net, batch_size, threads, lambda e, obs, act: training_step_fn(e, obs, act, noise_draws))
 
     def forward(self, net: NetSpec, batch_size: int, threads: int) -> float:
         """A no-gradient loss of a frozen expert (what a router step or a validation batch asks of it)."""
-        expert, obs, act = self._inputs(net, batch_size)
-        gen = torch.Generator().manual_seed(0)
+        def make(expert, obs, act):
+            gen = torch.Generator().manual_seed(0)
 
-        def fwd():
-            expert.eval()
-            with torch.no_grad():
+            @torch.no_grad()
+            def fwd():
+                expert.eval()
                 expert.loss(obs, act, gen)
+            return fwd
 
-        return self._timed(("forward", net, batch_size, threads), threads, fwd,
-                           f"a frozen {net.modality} expert's forward pass (batch {batch_size})")
+        return self._timed(f"a frozen {net.modality} expert's forward pass (batch {batch_size})",
+                           ("forward", net, batch_size, threads), net, batch_size, threads, make)
 
     def chunk(self, nets: Sequence[NetSpec], sampler_steps: int) -> float:
-        """One action chunk at batch 1 (one thread, as a rollout worker): every expert encodes its observation
-        once and runs its sub-policies at each denoising step."""
-        total = 0.0
-        for net in nets:
-            expert, obs, _ = self._inputs(net, 1)
+        """One action chunk at batch 1 (one thread, as a rollout worker): every expert encodes its observation once
+        and runs its sub-policies at each denoising step."""
+        def make(expert, obs, _):
             a = torch.zeros(1, expert.cfg.horizon, expert.cfg.action_dim)
             k = torch.zeros(1, dtype=torch.long)
 
-            def one(expert=expert, obs=obs, a=a, k=k):
+            @torch.no_grad()
+            def one():
                 expert.eval()
-                with torch.no_grad():
-                    conds = expert.conditions(expert.normalize_obs(obs))
-                    for _ in range(sampler_steps):
-                        expert.eps(a, k, conds)
+                conds = expert.conditions(expert.normalize_obs(obs))
+                for _ in range(sampler_steps):
+                    expert.eps(a, k, conds)
+            return one
 
-            total += self._timed(("chunk", net, sampler_steps), 1, one,
-                                 f"a {net.modality} expert's chunk ({sampler_steps} denoising steps)")
-        return total
+        return sum(self._timed(f"a {n.modality} expert's chunk ({sampler_steps} denoising steps)",
+                               ("chunk", n, sampler_steps), n, 1, 1, make) for n in nets)
 
     def episode_env_s(self, overrides: dict) -> tuple[float, int]:
-        """(seconds of an episode's env to the time limit with these overrides, its control steps); the
-        stepping itself is timed once, without them."""
+        """(seconds of an episode's env to the time limit with these overrides, its control steps); the stepping
+        itself is timed once, without them."""
         from consensus_cli.sim import make_env
         from consensus_cli.sim.bench import benchmark_env
 
-        if "env_bench" not in self._cache:
+        if "env" not in self._cache:
             self.log("timing env steps ...")
-            self._cache["env_bench"] = benchmark_env(steps=40, task=self.recipe.task)
-        b = self._cache["env_bench"]
+            self._cache["env"] = benchmark_env(steps=40, task=self.recipe.task)
+        b = self._cache["env"]
         env = make_env(self.recipe.task, **overrides)
         steps = int(env.max_steps)
         env.close()
@@ -220,40 +202,28 @@ class CostModel:
 VALIDATIONS = 6  # the trainer validates before the first step and after every fifth of the run
 
 
-def _training(cost: CostModel, nets: Sequence[NetSpec], batch_size: int, noise_draws: int, steps: int,
-              threads: int, frozen: bool) -> float:
-    """A training's seconds: its steps at the measured rate and its validations (at most val_max_samples
-    windows each). ``frozen``: the networks only run forward (a router over frozen experts)."""
-    from consensus_cli.training.trainer import TrainConfig
-
-    forward = sum(cost.forward(n, batch_size, threads) for n in nets)
-    step = forward if frozen else sum(cost.train_step(n, batch_size, noise_draws, threads) for n in nets)
-    return step * steps + VALIDATIONS * math.ceil(TrainConfig().val_max_samples / batch_size) * forward
-
-
 def step_seconds(cost: CostModel, recipe: Recipe, step: Step, done_steps: int, threads: int) -> tuple[float, bool]:
     """(estimated seconds, whether it is an upper bound) of one step."""
-    kw = step.kwargs
-    if step.kind == "train":
-        t = kw["spec"]
-        return _training(cost, [net_of_train(t, recipe)], t.batch_size, t.noise_draws,
-                         max(0, t.steps - done_steps), threads, frozen=False), False
-    if step.kind in ("router", "joint"):
-        p = kw["spec"]
-        return _training(cost, policy_nets(recipe, p), p.batch_size, p.noise_draws,
-                         max(0, p.steps - done_steps), threads, frozen=step.kind == "router"), False
-    ev = recipe.evaluate
+    from consensus_cli.training.trainer import TrainConfig
+
+    kw, ev = step.kwargs, recipe.evaluate
+    if step.kind in ("train", "router", "joint"):
+        spec = kw["spec"]
+        nets = [net_of_train(spec, recipe)] if step.kind == "train" else policy_nets(recipe, spec)
+        forward = sum(cost.forward(n, spec.batch_size, threads) for n in nets)
+        one = forward if step.kind == "router" else sum(cost.train_step(n, spec.batch_size, spec.noise_draws, threads)
+                                                        for n in nets)
+        validations = VALIDATIONS * math.ceil(TrainConfig().val_max_samples / spec.batch_size) * forward
+        return one * max(0, spec.steps - done_steps) + validations, False
     if step.kind in ("eval", "robust"):
         env_s, max_steps = cost.episode_env_s(kw["env"])
         chunk = cost.chunk(policy_nets(recipe, recipe.policy(kw["name"])), ev.sampler_steps)
-        episode = env_s + math.ceil(max_steps / ev.n_action_steps) * chunk
-        serial = any(str(s).split(":")[0] == "reposition" for s in kw["perturbations"])
+        serial = any(str(s).split(":")[0] == "reposition" for s in kw["perturbations"])  # carried across episodes
         workers = 1 if serial else max(1, min(kw["workers"], kw["episodes"]))
-        return math.ceil(kw["episodes"] / workers) * episode, True
+        return math.ceil(kw["episodes"] / workers) * (env_s + math.ceil(max_steps / ev.n_action_steps) * chunk), True
     if step.kind == "collect":
         c = kw["spec"]
-        env_s, _ = cost.episode_env_s(c.env)
-        return math.ceil(c.episodes / 0.9 / max(1, c.workers)) * env_s, True  # a few scripted seeds fail: replaced
+        return math.ceil(c.episodes / 0.9 / max(1, c.workers)) * cost.episode_env_s(c.env)[0], True  # a few seeds fail
     if step.kind == "importance":
         imp = recipe.importance
         env_s, max_steps = cost.episode_env_s({})
@@ -269,8 +239,7 @@ def _makespan(durations: Sequence[float], workers: int) -> float:
     """Wall time of jobs taken in order by the first free of `workers` workers."""
     free = [0.0] * max(1, workers)
     for d in durations:
-        i = free.index(min(free))
-        free[i] += d
+        free[free.index(min(free))] += d
     return max(free)
 
 
@@ -286,17 +255,16 @@ def estimate_plan(recipe: Recipe, planned: list[PlannedStep], steps: list[Step],
     by_id = {s.id: s for s in steps}
     total = 0.0
     for stage in STAGES:
-        todo = [(ps, by_id[ps.id]) for ps in planned if ps.kind in stage and ps.state in ("run", "resume")]
-        todo.sort(key=lambda x: stage.index(x[0].kind))  # the runner's order within a stage
-        parallel = set(stage) <= set(PARALLEL_KINDS) and recipe.workers >= 2 and len(todo) >= 2
-        n = min(recipe.workers, len(todo)) if parallel else 1
-        threads = max(1, cores // n) if parallel else torch.get_num_threads()
-        for ps, s in todo:
-            ps.seconds, ps.upper_bound = step_seconds(cost, recipe, s, ps.done_steps, threads)
+        todo = [ps for ps in planned if ps.kind in stage and ps.state in ("run", "resume")]
+        todo.sort(key=lambda ps: stage.index(ps.kind))  # the runner's order within a stage
+        n = parallel_workers(recipe, stage, len(todo))
+        threads = max(1, cores // n) if n > 1 else torch.get_num_threads()
+        for ps in todo:
+            ps.seconds, ps.upper_bound = step_seconds(cost, recipe, by_id[ps.id], ps.done_steps, threads)
         if n > 1:
             log(f"note: {len(todo)} {'/'.join(stage)} steps share {n} processes; timed one at a time, so side by "
                 "side (sharing caches and the memory bus) they can take longer than estimated")
-        total += _makespan([ps.seconds for ps, _ in todo], n)
+        total += _makespan([ps.seconds for ps in todo], n)
     for ps in planned:
         if ps.kind in ("compose", "report") and ps.state == "run":
             ps.seconds = 0.0

@@ -1,9 +1,6 @@
-"""`report.md` for a run folder: results, robustness and importance tables, plots, measured wall times.
-
-Everything in the report is read from the run folder (results/*.json, importance/importance.json,
-steps.json); every number links to the JSON it came from. Tables are built from whatever policies,
-conditions and modalities the recipe names, for any task.
-"""
+"""`report.md` for a run folder: results, robustness and importance tables, the targets, plots and the measured
+wall times, all read from the run folder (results/*.json, importance/importance.json, steps.json); every number
+links to the JSON it came from."""
 
 from __future__ import annotations
 
@@ -16,6 +13,8 @@ from consensus_cli.evaluation.compare import bootstrap_ci
 from consensus_cli.experiments.recipe import PolicySpec, Recipe, TargetSpec, replica_name
 from consensus_cli.fileio import atomic_path, write_text_atomic
 
+IMPORTANCE = "importance/importance.json"
+
 
 def result_path(policy: str, condition: str | None = None) -> str:
     return f"results/{policy}.json" if condition is None else f"results/robustness/{policy}__{condition}.json"
@@ -25,42 +24,52 @@ def report_inputs(recipe: Recipe) -> list[str]:
     files = [result_path(p) for p in recipe.eval_policies()]
     if recipe.robustness is not None:
         files += [result_path(p, c) for p in recipe.robust_policies() for c in recipe.robustness.conditions]
-    if recipe.importance is not None:
-        files.append("importance/importance.json")
-    return files
+    return files + ([IMPORTANCE] if recipe.importance is not None else [])
 
 
 def describe(p: PolicySpec, recipe: Recipe) -> str:
     """What a named policy is, in the paper's vocabulary."""
     def tr(name: str) -> str:
         t = recipe.trained(name)
-        if t.fusion != "none":
-            return f"{t.modality} {t.fusion} baseline"
-        return f"{t.modality} expert (K={t.K})"
+        return f"{t.modality} {t.fusion} baseline" if t.fusion != "none" else f"{t.modality} expert (K={t.K})"
 
-    prior = f", state prior divided out (strength {p.prior_strength:g})" if p.prior else ""
     gate = p.silence_gate()
-    prior += ", " + gate.describe() if gate is not None else ""
+    extra = (f", state prior divided out (strength {p.prior_strength:g})" if p.prior else "") + (
+        ", " + gate.describe() if gate is not None else "")
+    mods = " + ".join(recipe.trained(e).modality for e in p.experts)
     if p.kind == "expert":
         return tr(p.expert) + " alone"
     if p.kind == "manual":
-        tot = sum(p.weights)
-        return "fixed weights " + ", ".join(f"{recipe.trained(e).modality} {w / tot:.2g}" for e, w in zip(p.experts, p.weights)) + prior
+        return "fixed weights " + ", ".join(f"{recipe.trained(e).modality} {w / sum(p.weights):.2g}"
+                                            for e, w in zip(p.experts, p.weights)) + extra
     if p.kind == "router":
-        return f"learned router ({p.variant}) on frozen " + " + ".join(recipe.trained(e).modality for e in p.experts) + prior
+        return f"learned router ({p.variant}) on frozen {mods}{extra}"
     start = (", fine-tuned from the separately trained " + " + ".join(p.init) + " experts") if p.init else ""
     return (f"joint training of {' + '.join(p.modalities)} with "
             + (f"learned router ({p.variant})" if p.router == "learned" else "equal weights") + start)
 
 
 def _load(out: Path, rel: str) -> dict | None:
-    p = out / rel
-    if not p.is_file():
-        return None
     try:
-        return json.loads(p.read_text())
+        return json.loads((out / rel).read_text()) if (out / rel).is_file() else None
     except ValueError:
         return None
+
+
+def _row(*cells) -> str:
+    return "| " + " | ".join(str(c) for c in cells) + " |"
+
+
+def _head(*cols: str) -> list[str]:
+    return [_row(*cols), "|" + "---|" * len(cols)]
+
+
+def _num(x, fmt: str = ".3f") -> str:
+    return format(x, fmt) if isinstance(x, (int, float)) else "–"
+
+
+def _change(a, b) -> str:
+    return f"{b - a:+.3f}" if isinstance(a, (int, float)) and isinstance(b, (int, float)) else "–"
 
 
 def _fmt_params(n: int | None) -> str:
@@ -71,9 +80,16 @@ def _fmt_params(n: int | None) -> str:
 
 def _success(r: dict) -> str:
     lo, hi = r["success_ci95"]
-    n = r["episodes"]
-    k = round(r["success_rate"] * n)
-    return f"{r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] ({k}/{n})"
+    return f"{r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] ({round(r['success_rate'] * r['episodes'])}/{r['episodes']})"
+
+
+def _per_seed(r: dict) -> dict[int, bool]:
+    return {int(e["seed"]): bool(e["success"]) for e in r.get("per_episode", [])}
+
+
+def _outcomes(r: dict) -> list[float]:
+    """Each episode's success as 0/1 (a result without episodes: its rate, as one value), for the bootstrap."""
+    return [float(x) for x in _per_seed(r).values()] or [float(r["success_rate"])]
 
 
 def _bar_plot(path: Path, groups: list[str], series: dict[str, list], title: str, ylabel: str = "success rate",
@@ -86,6 +102,7 @@ def _bar_plot(path: Path, groups: list[str], series: dict[str, list], title: str
     import matplotlib.pyplot as plt
     import numpy as np
 
+    one = len(series) == 1
     fig, ax = plt.subplots(figsize=(max(4.0, (1.1 + 0.2 * len(series)) * len(groups) + 1.5), 3.4), dpi=110)
     width, x = 0.8 / len(series), np.arange(len(groups))
     for i, (label, vals) in enumerate(series.items()):
@@ -94,16 +111,15 @@ def _bar_plot(path: Path, groups: list[str], series: dict[str, list], title: str
         if ranges is not None:  # clipped at 0: at 0 or n successes a Wilson bound can sit a rounding error past the rate
             err = [[max(0.0, v - lo) for v, (lo, _) in zip(vals, ranges)], [max(0.0, hi - v) for v, (_, hi) in zip(vals, ranges)]]
         ax.bar(x + (i - (len(series) - 1) / 2) * width, vals, width, yerr=err, capsize=4 if err else 0,
-               label=label, edgecolor="black", linewidth=0.5, **({"color": "#4c72b0"} if len(series) == 1 else {}))
-        if len(series) == 1:
-            for j, v in enumerate(vals):
-                ax.text(j, v + 0.02, f"{v:.2f}", ha="center", va="bottom", fontsize=8)
+               label=label, edgecolor="black", linewidth=0.5, **({"color": "#4c72b0"} if one else {}))
+        for j, v in enumerate(vals if one else []):
+            ax.text(j, v + 0.02, f"{v:.2f}", ha="center", va="bottom", fontsize=8)
     ax.set_xticks(x)
     ax.set_xticklabels(groups, rotation=20, ha="right", fontsize=8)
     ax.set_ylim(0, 1.08)
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=9)
-    if len(series) > 1:
+    if not one:
         ax.legend(fontsize=7)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -112,87 +128,7 @@ def _bar_plot(path: Path, groups: list[str], series: dict[str, list], title: str
     plt.close(fig)
 
 
-def _grouped(recipe: Recipe, names: list[str]) -> list[str]:
-    """Policy names with each one's replicas right after it (the recipe runs them replicate by replicate)."""
-    return [x for n in recipe.originals(names) for x in recipe.replicas(n) if x in names]
-
-
-def _replicate_summary(recipe: Recipe, base: dict[str, dict]) -> dict:
-    """The results over training seeds: per method, each replicate's successes, their mean and range."""
-    n = recipe.replicates
-    lines = [f"### Over {n} training seeds", "",
-             f"Each method trained and evaluated {n} times, with training seeds seed, seed + 1, ... (the replicas "
-             f"`<name>-r1` ... of the table above) on the same demonstrations and evaluation seeds. Range: lowest "
-             "and highest success over the seeds; a difference between methods smaller than the range is a "
-             "difference between trainings as much as between methods. 95% interval of the mean: a bootstrap "
-             "over the training seeds and the evaluation seeds.", "",
-             "| method | success per training seed | mean [95% interval] | range | avg time (s), mean |",
-             "|---|---|---|---|---|"]
-    labels, means, ranges = [], [], []
-    for name in recipe.originals(recipe.eval_policies()):
-        runs = [base.get(x) for x in recipe.replicas(name)]
-        each = ", ".join("–" if r is None else f"{round(r['success_rate'] * r['episodes'])}/{r['episodes']}" for r in runs)
-        done = [r for r in runs if r is not None]
-        if len(done) < len(runs):
-            lines.append(f"| {name} | {each} | {len(done)} of {n} run | – | – |")
-            continue
-        v = [r["success_rate"] for r in done]
-        m = sum(v) / len(v)
-        labels.append(name)
-        means.append(m)
-        ranges.append((min(v), max(v)))
-        tm = sum(r["mean_completion_time_s"] for r in done) / len(done)
-        lo, hi = bootstrap_ci([_outcomes(r) for r in done])
-        lines.append(f"| {name} | {each} | {m:.2f} [{lo:.2f}, {hi:.2f}] | {min(v):.2f}-{max(v):.2f} | {tm:.1f} |")
-    return {"lines": lines + [""], "labels": labels, "means": means, "ranges": ranges}
-
-
-def _mean_rates(recipe: Recipe, pols: list[str], conds: list[str], rates: dict) -> tuple[list[str], dict]:
-    """(original policies, their mean success per condition over the replicates that ran it)."""
-    originals = recipe.originals(pols)
-    means = {}
-    for name in originals:
-        for c in conds:
-            v = [rates[(x, c)] for x in recipe.replicas(name) if (x, c) in rates]
-            if v:
-                means[(name, c)] = sum(v) / len(v)
-    return originals, means
-
-
-def _robust_summary(recipe: Recipe, pols: list[str], conds: list[str], rates: dict, deltas: dict) -> list[str]:
-    """Robustness over training seeds: per condition and policy, each replicate's success and the mean change."""
-    lines = ["", f"Over {recipe.replicates} training seeds (success per seed; mean change against the same replicas "
-             "unperturbed, on the seeds both ran):", "",
-             "| condition | policy | success per training seed | mean | mean change |", "|---|---|---|---|---|"]
-    for c in conds:
-        for name in recipe.originals(pols):
-            reps = recipe.replicas(name)
-            v = [rates.get((x, c)) for x in reps]
-            d = [deltas.get((x, c)) for x in reps]
-            each = ", ".join("–" if x is None else f"{x:.2f}" for x in v)
-            if any(x is None for x in v):
-                lines.append(f"| {c} | {name} | {each} | – | – |")
-                continue
-            ch = "–" if any(x is None for x in d) else f"{sum(d) / len(d):+.2f}"
-            lines.append(f"| {c} | {name} | {each} | {sum(v) / len(v):.2f} | {ch} |")
-    return lines
-
-
-def _per_seed(r: dict) -> dict[int, bool]:
-    return {int(e["seed"]): bool(e["success"]) for e in r.get("per_episode", [])}
-
-
-def _outcomes(r: dict) -> list[float]:
-    """Each episode's success as 0/1 (a result without episodes: its rate, as one value), for the bootstrap."""
-    return [float(x) for x in _per_seed(r).values()] or [float(r["success_rate"])]
-
-
-def _success_ref(out: Path, ref: str) -> tuple[str, dict | None]:
-    name, _, cond = ref.partition("@")
-    rel = result_path(name, cond or None)
-    return rel, _load(out, rel)
-
-
+# --- targets ---------------------------------------------------------------------------------------
 def evaluate_target(t: TargetSpec, out: Path, recipe: Recipe | None = None) -> dict:
     """{'value': measured number or None, 'met': bool or None, 'detail': how it was computed, 'sources': [...]}.
 
@@ -200,23 +136,20 @@ def evaluate_target(t: TargetSpec, out: Path, recipe: Recipe | None = None) -> d
     (``at_least <= 0``) against a policy that never succeeded on the shared seeds. A wall-time target is None
     until every step of the recipe (steps.json lists them) has run with a known time."""
     if t.kind == "wall-time":
-        wt = wall_time(_load(out, "steps.json") or {})
-        v = wt["total_s"] / 60
-        src = ["steps.json"]
-        if wt["not_run"]:
-            why = f"{len(wt['not_run'])} step(s) not run ({', '.join(wt['not_run'][:3])}{', ...' if len(wt['not_run']) > 3 else ''})"
+        wt, src = wall_time(_load(out, "steps.json") or {}), ["steps.json"]
+        v, nr = wt["total_s"] / 60, wt["not_run"]
+        if nr:
+            why = f"{len(nr)} step(s) not run ({', '.join(nr[:3])}{', ...' if len(nr) > 3 else ''})"
             return {"value": None, "met": None, "detail": f"{why}: {v:.1f} min so far", "sources": src}
         return {"value": v, "met": v <= t.at_most + 1e-9, "sources": src,
                 "detail": f"every step's wall time, parallel groups once: {wt['total_s']:.0f} s = {v:.1f} min"}
     if t.kind == "success":
-        n = recipe.replicates if recipe is not None else 1
-        if n == 1:
+        if recipe is None or recipe.replicates == 1:
             return _success_target(t, out, t.value, t.over)
         return _replicated_target(t, out, recipe)
-    rel = "importance/importance.json"
-    s = _load(out, rel)
+    s, src = _load(out, IMPORTANCE), [IMPORTANCE]
     if s is None:
-        return {"value": None, "met": None, "detail": "importance not run", "sources": [rel]}
+        return {"value": None, "met": None, "detail": "importance not run", "sources": src}
 
     def imp(ref: str, what: str = ""):
         m, _, phase = ref.partition("@")
@@ -225,33 +158,33 @@ def evaluate_target(t: TargetSpec, out: Path, recipe: Recipe | None = None) -> d
     if t.kind == "weight":
         v = imp(t.value, "weights_")
         if not isinstance(v, (int, float)):
-            return {"value": None, "met": None, "sources": [rel],
+            return {"value": None, "met": None, "sources": src,
                     "detail": f"no consensus weight of {t.value} (a one-expert policy, or no contact in the episodes?)"}
-        return {"value": v, "met": v >= t.at_least, "sources": [rel],
+        return {"value": v, "met": v >= t.at_least, "sources": src,
                 "detail": f"mean consensus weight of {t.value.replace('@', ' ')}-contact over the analysed steps: {v:.3f}"}
-
     a, b = imp(t.value), imp(t.over)
     if not isinstance(a, (int, float)) or not isinstance(b, (int, float)) or b <= 0:
-        return {"value": None, "met": None, "sources": [rel],
+        return {"value": None, "met": None, "sources": src,
                 "detail": f"importance {t.value} = {a}, {t.over} = {b}: no ratio (no contact in the analysed episodes?)"}
-    v = a / b
-    return {"value": v, "met": v >= t.at_least, "detail": f"importance {t.value} {a:.4f} / {t.over} {b:.4f} = {v:.2f}",
-            "sources": [rel]}
+    return {"value": a / b, "met": a / b >= t.at_least, "sources": src,
+            "detail": f"importance {t.value} {a:.4f} / {t.over} {b:.4f} = {a / b:.2f}"}
 
 
 def _success_target(t: TargetSpec, out: Path, value: str, over: str) -> dict:
     """A success target on one pair of references (policy or policy@condition)."""
-    rel_v, rv = _success_ref(out, value)
-    if rv is None:
-        return {"value": None, "met": None, "detail": f"{value} not run", "sources": [rel_v]}
+    def ref(x: str) -> tuple[str, dict | None]:
+        name, _, cond = x.partition("@")
+        return result_path(name, cond or None), _load(out, result_path(name, cond or None))
+
+    (rel_v, rv), (rel_o, ro) = ref(value), ref(over) if over else (None, None)
+    if rv is None or (over and ro is None):
+        return {"value": None, "met": None, "detail": f"{value if rv is None else over} not run",
+                "sources": [rel_v] if rv is None else [rel_v, rel_o]}
     if not over:
         v = float(rv["success_rate"])
         return {"value": v, "met": v >= t.at_least, "detail": f"success({value}) = {v:.2f} over {rv['episodes']} episodes",
                 "sources": [rel_v], "ci95": tuple(rv["success_ci95"]) if "success_ci95" in rv else None,
                 "outcomes": _outcomes(rv)}
-    rel_o, ro = _success_ref(out, over)
-    if ro is None:
-        return {"value": None, "met": None, "detail": f"{over} not run", "sources": [rel_v, rel_o]}
     sv, so = _per_seed(rv), _per_seed(ro)
     common = sorted(set(sv) & set(so))
     paired = [float(sv[k]) - float(so[k]) for k in common]
@@ -259,15 +192,13 @@ def _success_target(t: TargetSpec, out: Path, value: str, over: str) -> dict:
         a, b = (sum(d[k] for k in common) / len(common) for d in (sv, so))
         n = f"the {len(common)} seeds both ran"
     else:
-        a, b = float(rv["success_rate"]), float(ro["success_rate"])
-        n = "different seeds"
-    v = a - b
-    ci = {"outcomes": paired, "ci95": bootstrap_ci([paired]) if paired else None}
-    detail = f"success({value}) {a:.2f} - success({over}) {b:.2f} = {v:+.2f} on {n}"
+        a, b, n = float(rv["success_rate"]), float(ro["success_rate"]), "different seeds"
+    e = {"value": a - b, "sources": [rel_v, rel_o], "outcomes": paired, "ci95": bootstrap_ci([paired]) if paired else None,
+         "detail": f"success({value}) {a:.2f} - success({over}) {b:.2f} = {a - b:+.2f} on {n}"}
     if t.at_least <= 0 and b == 0:  # "loses at most X": a policy that never succeeds has nothing to lose
-        return {"value": v, "met": None, "untestable": True, "sources": [rel_v, rel_o], **ci,
-                "detail": f"{detail}; {over} succeeded on none of them, so there is nothing to lose"}
-    return {"value": v, "met": v >= t.at_least - 1e-9, "detail": detail, "sources": [rel_v, rel_o], **ci}
+        return {**e, "met": None, "untestable": True,
+                "detail": f"{e['detail']}; {over} succeeded on none of them, so there is nothing to lose"}
+    return {**e, "met": a - b >= t.at_least - 1e-9}
 
 
 def _replicated_target(t: TargetSpec, out: Path, recipe: Recipe) -> dict:
@@ -284,20 +215,14 @@ def _replicated_target(t: TargetSpec, out: Path, recipe: Recipe) -> dict:
                 "detail": f"{len(done)} of {len(per)} training seeds run: " + "; ".join(e["detail"] for e in per)}
     v = sum(done) / len(done)
     groups = [e.get("outcomes") or [] for e in per]
-    ci = {"ci95": bootstrap_ci(groups) if all(groups) else None}
-    each = ", ".join(f"{x:+.2f}" if t.over else f"{x:.2f}" for x in done)
-    detail = f"mean over {len(done)} training seeds ({each})"
-    lost = [str(r) for r, e in enumerate(per) if e.get("untestable")]
+    e = {"value": v, "sources": sources, "ci95": bootstrap_ci(groups) if all(groups) else None}
+    detail = f"mean over {len(done)} training seeds ({', '.join(f'{x:+.2f}' if t.over else f'{x:.2f}' for x in done)})"
+    lost = [str(r) for r, x in enumerate(per) if x.get("untestable")]
     if lost:
-        return {"value": v, "met": None, "untestable": True, "sources": sources, **ci,
+        return {**e, "met": None, "untestable": True,
                 "detail": f"{detail}; {t.over} succeeded on none of the shared seeds in replicate(s) {', '.join(lost)}, "
                           "so there is nothing to lose"}
-    return {"value": v, "met": v >= t.at_least - 1e-9, "detail": f"{detail}; the first: {per[0]['detail']}",
-            "sources": sources, **ci}
-
-def _subtasks(r: dict) -> str:
-    st = r.get("subtask_rates") or {}
-    return ", ".join(f"{k} {v:.2f}" for k, v in st.items()) or "–"
+    return {**e, "met": v >= t.at_least - 1e-9, "detail": f"{detail}; the first: {per[0]['detail']}"}
 
 
 def wall_time(ledger: dict) -> dict:
@@ -306,25 +231,183 @@ def wall_time(ledger: dict) -> dict:
     id, ledger entry or None, note)], 'not_run': ids without an entry}."""
     if "step_ids" not in ledger:  # the recipe never ran here
         return {"total_s": 0.0, "rows": [], "not_run": ["every step (steps.json records no run)"]}
-    total, groups, rows, not_run = 0.0, {}, [], []
+    total, groups, rows = 0.0, {}, []
     for sid in ledger["step_ids"]:
         e = ledger.get("steps", {}).get(sid)
         note = ""
-        if e is None:
-            not_run.append(sid)
-        elif e.get("group"):  # ran in parallel with others: count the group's wall time once
+        if e is not None and e.get("group"):  # ran in parallel with others: count the group's wall time once
             groups[e["group"]] = float(e["group_wall_s"])
             note = f" (in parallel: {e['group']}, {e['group_wall_s']:.1f} s for the group)"
-        else:
+        elif e is not None:
             total += float(e.get("seconds") or 0.0)
         rows.append((sid, e, note))
-    return {"total_s": total + sum(groups.values()), "rows": rows, "not_run": not_run}
+    return {"total_s": total + sum(groups.values()), "rows": rows, "not_run": [sid for sid, e, _ in rows if e is None]}
+
+
+# --- the report's sections -----------------------------------------------------------------------------
+def _grouped(recipe: Recipe, names: list[str]) -> list[str]:
+    """Policy names with each one's replicas right after it (the recipe runs them replicate by replicate)."""
+    return [x for n in recipe.originals(names) for x in recipe.replicas(n) if x in names]
+
+
+def _results(recipe: Recipe, out: Path, base: dict[str, dict]) -> list[str]:
+    """The results table (filling ``base`` with the results found), the summary over training seeds, the plot."""
+    ev, n = recipe.evaluate, recipe.replicates
+    lines = ["## Results", "", *_head("method", "what", "success (95% CI)", "avg time (s)", "parameters",
+                                     "training windows", "sub-tasks reached", "source")]
+    labels, rates, cis, limit = [], [], [], None
+    for name in _grouped(recipe, recipe.eval_policies()):
+        rel, what = result_path(name), describe(recipe.policy(name), recipe)
+        r = base[name] = _load(out, rel)
+        if r is None:
+            lines.append(_row(name, what, "not run", *["–"] * 5))
+            continue
+        limit = r.get("time_limit_s", limit)
+        labels, rates, cis = labels + [name], rates + [r["success_rate"]], cis + [tuple(r["success_ci95"])]
+        subtasks = ", ".join(f"{k} {v:.2f}" for k, v in (r.get("subtask_rates") or {}).items()) or "–"
+        lines.append(_row(name, what, _success(r), f"{r['mean_completion_time_s']:.1f}", _fmt_params(r.get("parameters")),
+                          _fmt_params(recipe.training_windows(name)), subtasks, f"[{rel}]({rel})"))
+    lines += ["", "Success: Wilson 95% interval. Avg time: mean completion time in simulated seconds, "
+              f"failures counted as the time limit ({limit if limit is not None else '?'} s). "
+              "Parameters: all experts plus the router. Training windows: steps x batch size of every training behind the "
+              "policy (its experts', its router's or joint training's). Sub-tasks: fraction of episodes that achieved each stage.", ""]
+    title, ylabel = f"{recipe.task}: success per method ({ev.episodes} episodes)", "success rate (95% CI)"
+    if n > 1:
+        lines += [f"### Over {n} training seeds", "",
+                  f"Each method trained and evaluated {n} times, with training seeds seed, seed + 1, ... (the replicas "
+                  f"`<name>-r1` ... of the table above) on the same demonstrations and evaluation seeds. Range: lowest "
+                  "and highest success over the seeds; a difference between methods smaller than the range is a "
+                  "difference between trainings as much as between methods. 95% interval of the mean: a bootstrap "
+                  "over the training seeds and the evaluation seeds.", "",
+                  *_head("method", "success per training seed", "mean [95% interval]", "range", "avg time (s), mean")]
+        labels, rates, cis = [], [], []
+        for name in recipe.originals(recipe.eval_policies()):
+            runs = [base.get(x) for x in recipe.replicas(name)]
+            each = ", ".join("–" if r is None else f"{round(r['success_rate'] * r['episodes'])}/{r['episodes']}" for r in runs)
+            done = [r for r in runs if r is not None]
+            if len(done) < len(runs):
+                lines.append(_row(name, each, f"{len(done)} of {n} run", "–", "–"))
+                continue
+            v = [r["success_rate"] for r in done]
+            labels, rates, cis = labels + [name], rates + [sum(v) / len(v)], cis + [(min(v), max(v))]
+            lo, hi = bootstrap_ci([_outcomes(r) for r in done])
+            lines.append(_row(name, each, f"{rates[-1]:.2f} [{lo:.2f}, {hi:.2f}]", f"{min(v):.2f}-{max(v):.2f}",
+                              f"{sum(r['mean_completion_time_s'] for r in done) / len(done):.1f}"))
+        lines.append("")
+        title = f"{recipe.task}: mean success over {n} training seeds ({ev.episodes} episodes each)"
+        ylabel = "success rate (mean; bars: range over seeds)"
+    if labels:
+        _bar_plot(out / "plots" / "success.png", labels, {"success": rates}, title, ylabel, ranges=cis)
+        lines += ["![success per method](plots/success.png)", ""]
+    return lines
+
+
+def _robustness(recipe: Recipe, out: Path, base: dict[str, dict]) -> list[str]:
+    """Each policy under each condition against itself unperturbed, over training seeds too, and the plot."""
+    rob, ev = recipe.robustness, recipe.evaluate
+    lines = ["## Robustness", "",
+             f"{rob.episodes} episodes per condition from seed {rob.seed}; delta against the same policy unperturbed"
+             + (" (same seeds)." if rob.seed == ev.seed and rob.episodes == ev.episodes else ", on the seeds both ran."),
+             "", *_head("condition", "perturbations", "policy", "success (95% CI)", "delta vs unperturbed", "source")]
+    rates: dict[tuple[str, str], float] = {}
+    deltas: dict[tuple[str, str], float] = {}  # against the same policy unperturbed, on the seeds both ran
+    pols, conds = _grouped(recipe, recipe.robust_policies()), list(rob.conditions)
+    for cond, specs in rob.conditions.items():
+        for name in pols:
+            rel = result_path(name, cond)
+            r, b, delta = _load(out, rel), base.get(name), "–"
+            if r is None:
+                lines.append(_row(cond, f"`{' '.join(specs)}`", name, "not run", "–", "–"))
+                continue
+            rates[(name, cond)] = r["success_rate"]
+            if b:  # on the seeds both ran, when they share any (a 10-episode condition vs the 50-episode run)
+                sr, sb = _per_seed(r), _per_seed(b)
+                common = sorted(set(sr) & set(sb))
+                if common:
+                    d = (sum(sr[k] for k in common) - sum(sb[k] for k in common)) / len(common)
+                    delta = f"{d:+.2f} ({sum(sb[k] for k in common)}/{len(common)} unperturbed on these seeds)"
+                else:
+                    d = r["success_rate"] - b["success_rate"]
+                    delta = f"{d:+.2f}"
+                deltas[(name, cond)] = d
+            lines.append(_row(cond, f"`{' '.join(specs)}`", name, _success(r), delta, f"[{rel}]({rel})"))
+    rates.update({(name, "unperturbed"): base[name]["success_rate"] for name in pols if base.get(name)})
+    if recipe.replicates > 1:
+        lines += ["", f"Over {recipe.replicates} training seeds (success per seed; mean change against the same "
+                  "replicas unperturbed, on the seeds both ran):", "",
+                  *_head("condition", "policy", "success per training seed", "mean", "mean change")]
+        for c in conds:
+            for name in recipe.originals(pols):
+                v = [rates.get((x, c)) for x in recipe.replicas(name)]
+                d = [deltas.get((x, c)) for x in recipe.replicas(name)]
+                each = ", ".join("–" if x is None else f"{x:.2f}" for x in v)
+                if any(x is None for x in v):
+                    lines.append(_row(c, name, each, "–", "–"))
+                    continue
+                ch = "–" if any(x is None for x in d) else f"{sum(d) / len(d):+.2f}"
+                lines.append(_row(c, name, each, f"{sum(v) / len(v):.2f}", ch))
+        means = {}  # each original's mean success per condition, over the replicates that ran it
+        for name in recipe.originals(pols):
+            for c in ["unperturbed"] + conds:
+                v = [rates[(x, c)] for x in recipe.replicas(name) if (x, c) in rates]
+                if v:
+                    means[(name, c)] = sum(v) / len(v)
+        pols, rates = recipe.originals(pols), means
+    _bar_plot(out / "plots" / "robustness.png", ["unperturbed"] + conds,
+              {p: [rates.get((p, c)) for c in ["unperturbed"] + conds] for p in pols}, "robustness")
+    return lines + ["", "![robustness](plots/robustness.png)", ""]
+
+
+def _importance(recipe: Recipe, out: Path) -> list[str]:
+    imp, s = recipe.importance, _load(out, IMPORTANCE)
+    lines = ["## Perturbation importance", ""]
+    if s is None:
+        return lines + ["Not available: the importance step has not produced importance/importance.json "
+                        "(see the run's log: the analysis module may not be installed yet).", ""]
+    csv = (out / "importance" / "importance.csv").is_file()
+    lines += [f"Policy `{imp.policy}`; Gaussian noise sigma {imp.noise_sigma} on one modality's normalized input at a "
+              f"time; normalized L2 change of the action, EMA alpha {imp.ema_alpha}; {imp.episodes} episodes from "
+              f"seed {imp.seed}, {imp.draws} draws. Source: [{IMPORTANCE}]({IMPORTANCE})"
+              + (", per step: [importance/importance.csv](importance/importance.csv)" if csv else "") + ".", "",
+              *_head("modality", "pre-contact", "post-contact", "change")]
+    for label, pre, post in (("", s.get("pre_contact") or {}, s.get("post_contact") or {}),
+                             ("consensus weight of ", s.get("weights_pre_contact") or {}, s.get("weights_post_contact") or {})):
+        if label and len(pre) <= 1 and len(post) <= 1:  # one expert: its weight is 1 throughout
+            continue
+        for m in dict.fromkeys(list(pre) + list(post)):
+            a, b = pre.get(m), post.get(m)
+            lines.append(_row(f"{label}{m}", _num(a), _num(b), _change(a, b)))
+    lines.append("")
+    if (out / "importance" / "importance.png").is_file():
+        lines += ["![perturbation importance](importance/importance.png)", ""]
+    return lines
+
+
+def _targets(recipe: Recipe, out: Path) -> list[str]:
+    lines = ["## Targets (the paper's claims, as measured here)", "",
+             "Measured: the point estimate, judged against the threshold, and a 95% interval: Wilson for the "
+             "success rate of one training; otherwise a bootstrap over the evaluation seeds (paired for a "
+             "difference: the same seeds) and, when the recipe has replicates, over the training seeds. An "
+             "interval that spans the threshold means these episodes cannot tell whether the claim holds.", "",
+             *_head("claim", "measured", "threshold", "met", "how", "source")]
+    for t in recipe.targets:
+        e = evaluate_target(t, out, recipe)
+        diff = t.kind == "success" and t.over
+        val = "–" if e["value"] is None else (f"{e['value']:+.2f}" if diff else
+                                              f"{e['value']:.1f} min" if t.kind == "wall-time" else f"{e['value']:.2f}")
+        if e.get("ci95") is not None and e["value"] is not None:
+            lo, hi = e["ci95"]
+            val += f" [{lo:+.2f}, {hi:+.2f}]" if t.over else f" [{lo:.2f}, {hi:.2f}]"
+        op = "<=" if t.kind == "wall-time" else "ratio >=" if t.kind == "importance" else "difference >=" if t.over else ">="
+        bound = f"{t.at_most:g} min" if t.kind == "wall-time" else f"{t.at_least:g}"
+        met = "untestable" if e.get("untestable") else {True: "yes", False: "**no**", None: "not run"}[e["met"]]
+        lines.append(_row(t.claim, val, f"{op} {bound}", met, e["detail"], ", ".join(f"[{x}]({x})" for x in e["sources"])))
+    return lines + [""]
 
 
 def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
     """Write report.md and plots/*.png into the run folder `out`; returns the report's path."""
     out = Path(out)
-    ledger = _load(out, "steps.json") or {"steps": {}}
     ev = recipe.evaluate
     lines = [f"# {recipe.name}: results on `{recipe.task}`", ""]
     if recipe.description:
@@ -332,159 +415,26 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
     lines += [f"Recipe `{os.path.basename(recipe.path)}`; {recipe.collect.episodes} demonstrations collected from seed "
               f"{recipe.collect.seed}; evaluation on {ev.episodes} episodes, seeds {ev.seed}..{ev.seed + ev.episodes - 1} "
               f"(never collection seeds); sampler {ev.sampler} with {ev.sampler_steps} steps"
-              + (f" (eta {ev.eta:g})" if ev.sampler == "ddim" else "") + ", "
-              f"{ev.n_action_steps} actions executed per chunk"
+              + (f" (eta {ev.eta:g})" if ev.sampler == "ddim" else "") + f", {ev.n_action_steps} actions executed per chunk"
               + (f"; evaluation env overrides {ev.env}" if ev.env else "") + ".", ""]
-
-    # results
-    lines += ["## Results", "",
-              "| method | what | success (95% CI) | avg time (s) | parameters | training windows | sub-tasks reached | source |",
-              "|---|---|---|---|---|---|---|---|"]
-    labels, rates, cis = [], [], []
     base: dict[str, dict] = {}
-    limit = None
-    for name in _grouped(recipe, recipe.eval_policies()):
-        rel = result_path(name)
-        r = _load(out, rel)
-        what = describe(recipe.policy(name), recipe)
-        if r is None:
-            lines.append(f"| {name} | {what} | not run | – | – | – | – | – |")
-            continue
-        base[name] = r
-        limit = r.get("time_limit_s", limit)
-        labels.append(name)
-        rates.append(r["success_rate"])
-        cis.append(tuple(r["success_ci95"]))
-        lines.append(f"| {name} | {what} | {_success(r)} | {r['mean_completion_time_s']:.1f} | "
-                     f"{_fmt_params(r.get('parameters'))} | {_fmt_params(recipe.training_windows(name))} | "
-                     f"{_subtasks(r)} | [{rel}]({rel}) |")
-    lines += ["", "Success: Wilson 95% interval. Avg time: mean completion time in simulated seconds, "
-              f"failures counted as the time limit ({limit if limit is not None else '?'} s). "
-              "Parameters: all experts plus the router. Training windows: steps x batch size of every training behind the "
-              "policy (its experts', its router's or joint training's). Sub-tasks: fraction of episodes that achieved each stage.", ""]
-    if recipe.replicates > 1:
-        summary = _replicate_summary(recipe, base)
-        lines += summary["lines"]
-        labels, rates, cis = summary["labels"], summary["means"], summary["ranges"]
-    if labels:
-        if recipe.replicates > 1:
-            title = f"{recipe.task}: mean success over {recipe.replicates} training seeds ({ev.episodes} episodes each)"
-            ylabel = "success rate (mean; bars: range over seeds)"
-        else:
-            title, ylabel = f"{recipe.task}: success per method ({ev.episodes} episodes)", "success rate (95% CI)"
-        _bar_plot(out / "plots" / "success.png", labels, {"success": rates}, title, ylabel, ranges=cis)
-        lines += ["![success per method](plots/success.png)", ""]
-
-    # robustness
-    rob = recipe.robustness
-    if rob is not None and rob.conditions:
-        lines += ["## Robustness", "",
-                  f"{rob.episodes} episodes per condition from seed {rob.seed}; delta against the same policy unperturbed"
-                  + (" (same seeds)." if rob.seed == ev.seed and rob.episodes == ev.episodes else
-                     ", on the seeds both ran."), "",
-                  "| condition | perturbations | policy | success (95% CI) | delta vs unperturbed | source |",
-                  "|---|---|---|---|---|---|"]
-        rates_rc: dict[tuple[str, str], float] = {}
-        deltas_rc: dict[tuple[str, str], float] = {}  # against the same policy unperturbed, on the seeds both ran
-        pols = _grouped(recipe, recipe.robust_policies())
-        for cond, specs in rob.conditions.items():
-            for name in pols:
-                rel = result_path(name, cond)
-                r = _load(out, rel)
-                if r is None:
-                    lines.append(f"| {cond} | `{' '.join(specs)}` | {name} | not run | – | – |")
-                    continue
-                rates_rc[(name, cond)] = r["success_rate"]
-                b = base.get(name)
-                delta = "–"
-                if b:  # on the seeds both ran, when they share any (a 10-episode condition vs the 50-episode run)
-                    sr, sb = _per_seed(r), _per_seed(b)
-                    common = sorted(set(sr) & set(sb))
-                    if common:
-                        d = (sum(sr[k] for k in common) - sum(sb[k] for k in common)) / len(common)
-                        delta = f"{d:+.2f} ({sum(sb[k] for k in common)}/{len(common)} unperturbed on these seeds)"
-                    else:
-                        d = r["success_rate"] - b["success_rate"]
-                        delta = f"{d:+.2f}"
-                    deltas_rc[(name, cond)] = d
-                lines.append(f"| {cond} | `{' '.join(specs)}` | {name} | {_success(r)} | {delta} | [{rel}]({rel}) |")
-        for name in pols:
-            if name in base:
-                rates_rc[(name, "unperturbed")] = base[name]["success_rate"]
-        conds = ["unperturbed"] + list(rob.conditions)
-        if recipe.replicates > 1:
-            lines += _robust_summary(recipe, pols, list(rob.conditions), rates_rc, deltas_rc)
-            pols, rates_rc = _mean_rates(recipe, pols, conds, rates_rc)
-        _bar_plot(out / "plots" / "robustness.png", conds, {p: [rates_rc.get((p, c)) for c in conds] for p in pols},
-                  "robustness")
-        lines += ["", "![robustness](plots/robustness.png)", ""]
-
-    # importance
-    imp = recipe.importance
-    if imp is not None:
-        lines += ["## Perturbation importance", ""]
-        s = _load(out, "importance/importance.json")
-        if s is None:
-            lines += ["Not available: the importance step has not produced importance/importance.json "
-                      "(see the run's log: the analysis module may not be installed yet).", ""]
-        else:
-            pre, post = s.get("pre_contact") or {}, s.get("post_contact") or {}
-            mods = list(dict.fromkeys(list(pre) + list(post)))
-            lines += [f"Policy `{imp.policy}`; Gaussian noise sigma {imp.noise_sigma} on one modality's normalized input at a "
-                      f"time; normalized L2 change of the action, EMA alpha {imp.ema_alpha}; {imp.episodes} episodes from "
-                      f"seed {imp.seed}, {imp.draws} draws. Source: [importance/importance.json](importance/importance.json)"
-                      + (", per step: [importance/importance.csv](importance/importance.csv)"
-                         if (out / "importance" / "importance.csv").is_file() else "") + ".", "",
-                      "| modality | pre-contact | post-contact | change |", "|---|---|---|---|"]
-            for m in mods:
-                a, b = pre.get(m), post.get(m)
-                ch = f"{b - a:+.3f}" if isinstance(a, (int, float)) and isinstance(b, (int, float)) else "–"
-                fa = f"{a:.3f}" if isinstance(a, (int, float)) else "–"
-                fb = f"{b:.3f}" if isinstance(b, (int, float)) else "–"
-                lines.append(f"| {m} | {fa} | {fb} | {ch} |")
-            wpre, wpost = s.get("weights_pre_contact") or {}, s.get("weights_post_contact") or {}
-            for m in dict.fromkeys(list(wpre) + list(wpost)) if len(wpre) > 1 or len(wpost) > 1 else ():
-                a, b = wpre.get(m), wpost.get(m)
-                f = lambda x: f"{x:.3f}" if isinstance(x, (int, float)) else "–"  # noqa: E731
-                ch = f"{b - a:+.3f}" if isinstance(a, (int, float)) and isinstance(b, (int, float)) else "–"
-                lines.append(f"| consensus weight of {m} | {f(a)} | {f(b)} | {ch} |")
-            lines.append("")
-            if (out / "importance" / "importance.png").is_file():
-                lines += ["![perturbation importance](importance/importance.png)", ""]
-
-    # the paper's claims
+    lines += _results(recipe, out, base)
+    base = {k: v for k, v in base.items() if v is not None}
+    if recipe.robustness is not None and recipe.robustness.conditions:
+        lines += _robustness(recipe, out, base)
+    if recipe.importance is not None:
+        lines += _importance(recipe, out)
     if recipe.targets:
-        lines += ["## Targets (the paper's claims, as measured here)", "",
-                  "Measured: the point estimate, judged against the threshold, and a 95% interval: Wilson for the "
-                  "success rate of one training; otherwise a bootstrap over the evaluation seeds (paired for a "
-                  "difference: the same seeds) and, when the recipe has replicates, over the training seeds. An "
-                  "interval that spans the threshold means these episodes cannot tell whether the claim holds.", "",
-                  "| claim | measured | threshold | met | how | source |", "|---|---|---|---|---|---|"]
-        for t in recipe.targets:
-            e = evaluate_target(t, out, recipe)
-            val = "–" if e["value"] is None else (f"{e['value']:+.2f}" if t.kind == "success" and t.over else
-                                                  f"{e['value']:.1f} min" if t.kind == "wall-time" else f"{e['value']:.2f}")
-            if e.get("ci95") is not None and e["value"] is not None:
-                lo, hi = e["ci95"]
-                val += f" [{lo:+.2f}, {hi:+.2f}]" if t.over else f" [{lo:.2f}, {hi:.2f}]"
-            op = ("<=" if t.kind == "wall-time" else "ratio >=" if t.kind == "importance" else "difference >=" if t.over else ">=")
-            bound = f"{t.at_most:g} min" if t.kind == "wall-time" else f"{t.at_least:g}"
-            met = "untestable" if e.get("untestable") else {True: "yes", False: "**no**", None: "not run"}[e["met"]]
-            src = ", ".join(f"[{x}]({x})" for x in e["sources"])
-            lines.append(f"| {t.claim} | {val} | {op} {bound} | {met} | {e['detail']} | {src} |")
-        lines.append("")
-
-    # wall time
+        lines += _targets(recipe, out)
     lines += ["## Wall time", "",
               f"Measured on this machine ({os.cpu_count()} CPU cores visible, OMP_NUM_THREADS="
               f"{os.environ.get('OMP_NUM_THREADS', 'unset')}, {recipe.workers} training process(es)); "
               "source: [steps.json](steps.json). The report step itself is not counted.", "",
-              "| step | wall time (s) | finished |", "|---|---|---|"]
-    wt = wall_time(ledger)
+              *_head("step", "wall time (s)", "finished")]
+    wt = wall_time(_load(out, "steps.json") or {"steps": {}})
     for sid, e, note in wt["rows"]:
-        lines.append(f"| {sid} | not run | |" if e is None else f"| {sid} | {e.get('seconds', 0):.1f}{note} | {e.get('finished_at', '')} |")
-    total = wt["total_s"]
-    lines += [f"| **total** (wall) | **{total:.1f}** ({total / 60:.1f} min) | |", "",
+        lines.append(f"| {sid} | not run | |" if e is None else _row(sid, f"{e.get('seconds', 0):.1f}{note}", e.get("finished_at", "")))
+    lines += [f"| **total** (wall) | **{wt['total_s']:.1f}** ({wt['total_s'] / 60:.1f} min) | |", "",
               f"_Generated {time.strftime('%Y-%m-%d %H:%M:%S')}._", ""]
     path = out / "report.md"
     write_text_atomic(path, "\n".join(lines))
