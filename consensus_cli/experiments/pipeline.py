@@ -6,6 +6,7 @@ The run folder's layout, the ledger and when a step is skipped or a training res
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import dataclasses
 import functools
 import json
@@ -84,20 +85,18 @@ def state_is_mine(state: Path, resume_key: str) -> bool:
     return bool(resume_key) and state.is_file() and key_file.is_file() and key_file.read_text() == resume_key
 
 
-def _resumable(state: Path, resume_key: str) -> bool:
-    """Whether a training resumes from ``state``; if not, the stale state goes and the key is written for the
-    run about to start."""
-    if state_is_mine(state, resume_key):
-        return True
-    state.unlink(missing_ok=True)
-    if resume_key:
-        state.parent.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(Path(f"{state}.key"), resume_key)
-    return False
-
-
-def _finished(state: Path) -> None:
-    """The training is complete: no resume state to keep."""
+@contextlib.contextmanager
+def _resuming(out: Path, kind: str, name: str, resume_key: str):
+    """Whether a training resumes from its saved state (only one this very step left; a stale state goes and the
+    key is written for the run about to start); once the training is complete, the state and key go."""
+    state = training_state(out, kind, name)
+    resume = state_is_mine(state, resume_key)
+    if not resume:
+        state.unlink(missing_ok=True)
+        if resume_key:
+            state.parent.mkdir(parents=True, exist_ok=True)
+            write_text_atomic(Path(f"{state}.key"), resume_key)
+    yield resume
     state.unlink(missing_ok=True)
     Path(f"{state}.key").unlink(missing_ok=True)
 
@@ -114,14 +113,12 @@ def _train(out: Path, *, spec: TrainSpec, device: str = "auto", match_specs: lis
     if match_specs:
         parameters = sum(expert_parameters(out / DATA, m["modality"], m["size"], m["K"], m["views"], m["fusion"],
                                            m["state_fields"]) for m in match_specs)
-    state = training_state(out, "train", spec.name)
-    resume = _resumable(state, resume_key)
-    _, res = train_expert(out / DATA, spec.modality, out / "experts" / f"{spec.name}.st", size=spec.size,
-                          num_subpolicies=spec.K, views=spec.views, fusion=spec.fusion, state_fields=spec.state_fields,
-                          train_cfg=train_config(spec, device), camera_dropout=spec.camera_dropout,
-                          tactile_noise=spec.tactile_noise, show_progress=show_progress, resume=resume,
-                          parameters=parameters)
-    _finished(state)
+    with _resuming(out, "train", spec.name, resume_key) as resume:
+        _, res = train_expert(out / DATA, spec.modality, out / "experts" / f"{spec.name}.st", size=spec.size,
+                              num_subpolicies=spec.K, views=spec.views, fusion=spec.fusion, state_fields=spec.state_fields,
+                              train_cfg=train_config(spec, device), camera_dropout=spec.camera_dropout,
+                              tactile_noise=spec.tactile_noise, show_progress=show_progress, resume=resume,
+                              parameters=parameters)
     return {**_losses(res), "resumed": resume, **({} if parameters is None else {"matched_parameters": parameters})}
 
 
@@ -144,15 +141,14 @@ def _joint(out: Path, *, spec: PolicySpec, sampler: dict, device: str = "auto", 
     from consensus_cli.diffusion import SamplerConfig
     from consensus_cli.training.train_composed import train_joint
 
-    state = training_state(out, "joint", spec.name)
-    resume = _resumable(state, resume_key)
-    _, res = train_joint(out / DATA, spec.modalities, out / "policies" / spec.name, router=spec.router,
-                         variant=spec.variant, expert_loss_weight=spec.expert_loss_weight, size=spec.size,
-                         num_subpolicies=spec.K, train_cfg=train_config(spec, device), sampler=SamplerConfig(**sampler),
-                         show_progress=show_progress, init=[out / "experts" / f"{e}.st" for e in spec.init] or None,
-                         state_fields=spec.state_fields, gate=spec.silence_gate(),
-                         camera_dropout=spec.camera_dropout, tactile_noise=spec.tactile_noise, resume=resume)
-    _finished(state)
+    with _resuming(out, "joint", spec.name, resume_key) as resume:
+        _, res = train_joint(out / DATA, spec.modalities, out / "policies" / spec.name, router=spec.router,
+                             variant=spec.variant, expert_loss_weight=spec.expert_loss_weight, size=spec.size,
+                             num_subpolicies=spec.K, train_cfg=train_config(spec, device),
+                             sampler=SamplerConfig(**sampler), show_progress=show_progress,
+                             init=[out / "experts" / f"{e}.st" for e in spec.init] or None,
+                             state_fields=spec.state_fields, gate=spec.silence_gate(),
+                             camera_dropout=spec.camera_dropout, tactile_noise=spec.tactile_noise, resume=resume)
     return {**_losses(res), "resumed": resume}
 
 

@@ -239,8 +239,6 @@ MAX_WORKERS = 256
 MAX_REPLICATES = 100
 MAX_BATCH = 65_536
 MAX_NOISE_DRAWS = 64
-TOP_KEYS = ("name", "task", "description", "workers", "replicates", "device", "collect", "train", "policy",
-            "evaluate", "robustness", "importance", "target")
 
 
 def _bounds(cls) -> dict:
@@ -339,19 +337,13 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     from consensus_cli.sim.perturbations import parse_perturbations
     from consensus_cli.training.train_expert import ExpertOptions, split_modality_spec
 
-    unknown = sorted(set(doc) - set(TOP_KEYS))
-    if unknown:
-        raise ConsensusError(f"{source}: unknown key '{unknown[0]}' (allowed: {', '.join(sorted(TOP_KEYS))})")
-    for sec in ("name", "task", "collect", "train", "policy", "evaluate"):
-        entries = sec in ("train", "policy")
-        if sec not in doc:
-            kind = "section" if sec in ("collect", "evaluate") else "array of tables" if entries else "key"
-            raise ConsensusError(f"{source}: missing {kind} '{sec}'" + (f" ([[{sec}]] entries)" if entries else ""))
-        if entries and (not isinstance(doc[sec], list) or not doc[sec]):
-            raise ConsensusError(f"{sec}: give at least one [[{sec}]] entry")
-    top = validate({k: v for k, v in doc.items() if k in TOP_KEYS[:6]}, Obj({
+    table, entries = Map(Anything(), desc="a table"), List(Anything(), min_len=1)
+    top = validate(doc, Obj({
         "name": Str(), "task": Str(), "description": Str(max_len=4096), "workers": Int(1, MAX_WORKERS),
-        "replicates": Int(1, MAX_REPLICATES), "device": Str()}))
+        "replicates": Int(1, MAX_REPLICATES), "device": Str(), "collect": table, "train": entries, "policy": entries,
+        "evaluate": table, "robustness": table, "importance": table, "target": List(Anything())},
+        required=("name", "task", "collect", "train", "policy", "evaluate"), desc="a table"),
+        fix="a recipe's sections: docs/recipes.md ([[train]], [[policy]] and [[target]] are arrays of tables)")
     name, replicates, device = top["name"], top.get("replicates", 1), top.get("device", "auto").strip().lower()
     task = _reraise("task", canonical_task, top["task"])
     _check(device in ("auto", "cpu", "cuda", "mps") or (device.startswith("cuda:") and device[5:].isdigit()), "device",
@@ -472,8 +464,6 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
 
 def _parse_targets(raw_targets, recipe: Recipe) -> list[TargetSpec]:
     """[[target]] entries, checked against the policies, conditions and analyses the recipe runs."""
-    if not isinstance(raw_targets, list):
-        raise ConsensusError("target: write each claim as a [[target]] entry")
     evaluated, robust = recipe.eval_policies(), recipe.robust_policies()
     conditions = sorted(recipe.robustness.conditions) if recipe.robustness is not None else []
     targets = []

@@ -362,8 +362,7 @@ def _importance(recipe: Recipe, out: Path) -> list[str]:
     imp, s = recipe.importance, _load(out, IMPORTANCE)
     lines = ["## Perturbation importance", ""]
     if s is None:
-        return lines + ["Not available: the importance step has not produced importance/importance.json "
-                        "(see the run's log: the analysis module may not be installed yet).", ""]
+        return lines + [f"Not run yet: the importance step has not written {IMPORTANCE}.", ""]
     csv = (out / "importance" / "importance.csv").is_file()
     lines += [f"Policy `{imp.policy}`; Gaussian noise sigma {imp.noise_sigma} on one modality's normalized input at a "
               f"time; normalized L2 change of the action, EMA alpha {imp.ema_alpha}; {imp.episodes} episodes from "
