@@ -1,12 +1,7 @@
-"""`consensus run --plan`: what a run would do with each step, and why; with ``--estimate``, how long it would
-take on this machine. The plan reads the run folder as `run` does (the ledger, the saved training states) and
-writes nothing.
-
-The estimate is measured here: a few optimizer steps of each distinct network (random weights and inputs of the
-task's shapes, with the threads a worker of its stage gets), the task's env steps, and each policy's chunk at
-batch 1. A training is its steps at the measured rate plus its validations; a router costs the forward passes of
-its frozen experts; rollouts, collection and importance are upper bounds (every episode to the time limit).
-Parallel stages are scheduled as the runner schedules them, so a group's wall time counts once.
+"""`consensus run --plan`: what a run would do with each step, and why, read from the run folder as `run` reads
+it (the ledger, the saved training states); nothing is written. ``--estimate`` adds each step's cost measured on
+this machine (docs/recipes.md): trainings at their networks' timed steps, rollouts, collection and importance as
+upper bounds (every episode to the time limit), parallel stages scheduled as the runner schedules them.
 """
 
 from __future__ import annotations

@@ -64,13 +64,6 @@ class TrainSpec:
     tactile_noise: float = 0.0
     match_params: list[str] = field(default_factory=list)  # [[train]] names: widths scaled to their parameters' sum
 
-    def options(self):
-        """The library's options of this training (network and augmentation), which check themselves."""
-        from consensus_cli.training.train_expert import ExpertOptions
-
-        return ExpertOptions(self.modality, self.K, self.size, self.views, self.fusion, tuple(self.state_fields),
-                             self.camera_dropout, self.tactile_noise)
-
 
 @dataclass
 class PolicySpec:
@@ -359,7 +352,9 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         w = f"train[{i}]"
         _check_name(t.name, set(by_name), f"{w}.name")
         by_name[t.name] = t
-        t.options().check(name=lambda key, w=w: f"{w}.{key}")  # the library's own check, naming the recipe's fields
+        options = ExpertOptions(t.modality, t.K, t.size, t.views, t.fusion, tuple(t.state_fields), t.camera_dropout,
+                                t.tactile_noise)
+        options.check(name=lambda key, w=w: f"{w}.{key}")  # the library's own check, naming the recipe's fields
         _check_modality_keys(t.modality, collect, f"{w}.modality")
         _check(all(n in names and n != t.name for n in t.match_params), f"{w}.match_params",
                f"names [[train]] entries other than this one, got {t.match_params} (entries: {', '.join(names)})")
