@@ -245,9 +245,10 @@ def build_steps(recipe: Recipe, *, show_progress: bool = False) -> list[Step]:
         spec, routers = dataclasses.asdict(p), [router] if router else []
         prior = [f"experts/{p.prior}.st"] if p.prior else []
         if p.kind == "joint":
-            steps.append(Step(f"joint:{p.name}", "joint", {**spec, "sampler": sampler},
-                              [DATA] + [f"experts/{e}.st" for e in p.init], files + routers + [f"policies/{p.name}/policy.json"],
-                              _joint, dict(spec=p, sampler=sampler, **dev)))
+            init = [f"experts/{e}.st" for e in p.init]
+            steps.append(Step(f"joint:{p.name}", "joint", {**spec, "sampler": sampler}, [DATA] + init,
+                              files + routers + [f"policies/{p.name}/policy.json"], _joint,
+                              dict(spec=p, sampler=sampler, **dev)))
         if p.kind == "router":
             steps.append(Step(f"router:{p.name}", "router", spec, [DATA] + files + prior, routers, _router,
                               dict(spec=p, **dev)))

@@ -241,8 +241,8 @@ def _bounds(cls) -> dict:
     from consensus_cli.policy.checkpoint import MAX_EXPERTS, ROUTER_VARIANTS
     from consensus_cli.policy.config import MAX_DIFFUSION_STEPS, MAX_HORIZON, MAX_SUBPOLICIES
 
-    table, seed, episodes, workers = Map(Anything(), desc="a table"), Int(0, MAX_SEED), Int(1, MAX_EPISODES), Int(1, MAX_WORKERS)
-    names = List(Str(), max_len=MAX_EXPERTS)
+    table, names = Map(Anything(), desc="a table"), List(Str(), max_len=MAX_EXPERTS)
+    seed, episodes, workers = Int(0, MAX_SEED), Int(1, MAX_EPISODES), Int(1, MAX_WORKERS)
     trained = {"steps": Int(1, MAX_STEPS), "batch_size": Int(1, MAX_BATCH), "K": Int(1, MAX_SUBPOLICIES),
                "noise_draws": Int(1, MAX_NOISE_DRAWS), "seed": seed, "lr": Float(0.0, lo_open=True)}
     return {
@@ -387,12 +387,14 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         Augmentation.from_options(p.camera_dropout, p.tactile_noise, name=named)
         specs = p.modalities if p.kind == "joint" else [by_name[e].modality for e in p.experts if e in by_name]
         reads = {m for spec in specs for m in split_modality_spec(spec)[0].split("+")}  # the modalities its experts read
-        for fld, modality, what in (("gate_dead_camera", "rgb", "gates camera experts"), ("camera_dropout", "rgb", "drops cameras"),
+        for fld, modality, what in (("gate_dead_camera", "rgb", "gates camera experts"),
+                                    ("camera_dropout", "rgb", "drops cameras"),
                                     ("tactile_noise", "tactile", "adds noise to tactile pads")):
             need(not getattr(p, fld) or modality in reads, fld,
                  f"{what}, but none of the policy's experts reads {'RGB' if modality == 'rgb' else 'them'}")
         if p.kind == "manual":
-            need(len(p.weights) == len(p.experts), "weights", f"needs one weight per expert ({len(p.experts)}), got {len(p.weights)}")
+            need(len(p.weights) == len(p.experts), "weights",
+                 f"needs one weight per expert ({len(p.experts)}), got {len(p.weights)}")
             need(all(x >= 0 for x in p.weights) and sum(p.weights) > 0, "weights",
                  f"must be non-negative and not all zero, got {p.weights}")
         if p.kind in ("router", "joint"):
@@ -470,7 +472,8 @@ def _parse_targets(raw_targets, recipe: Recipe) -> list[TargetSpec]:
         if tg.kind == "wall-time":
             for fld in ("value", "over", "at_least"):
                 need(getattr(tg, fld) in ("", None), fld, "is not used by a wall-time target: give at_most (minutes)")
-            need(tg.at_most is not None and tg.at_most > 0, "at_most", "is required for a wall-time target: the bound in minutes, > 0")
+            need(tg.at_most is not None and tg.at_most > 0, "at_most",
+                 "is required for a wall-time target: the bound in minutes, > 0")
             continue
         need(tg.at_most is None, "at_most", f"is for wall-time targets; a {tg.kind} target takes at_least")
         need(bool(tg.value), "value", "is missing: it is required")

@@ -270,7 +270,8 @@ def _results(recipe: Recipe, out: Path, base: dict[str, dict]) -> list[str]:
     lines += ["", "Success: Wilson 95% interval. Avg time: mean completion time in simulated seconds, "
               f"failures counted as the time limit ({limit if limit is not None else '?'} s). "
               "Parameters: all experts plus the router. Training windows: steps x batch size of every training behind the "
-              "policy (its experts', its router's or joint training's). Sub-tasks: fraction of episodes that achieved each stage.", ""]
+              "policy (its experts', its router's or joint training's). Sub-tasks: fraction of episodes that achieved "
+              "each stage.", ""]
     title, ylabel = f"{recipe.task}: success per method ({ev.episodes} episodes)", "success rate (95% CI)"
     if n > 1:
         lines += [f"### Over {n} training seeds", "",
@@ -283,7 +284,8 @@ def _results(recipe: Recipe, out: Path, base: dict[str, dict]) -> list[str]:
         labels, rates, cis = [], [], []
         for name in recipe.originals(recipe.eval_policies()):
             runs = [base.get(x) for x in recipe.replicas(name)]
-            each = ", ".join("–" if r is None else f"{round(r['success_rate'] * r['episodes'])}/{r['episodes']}" for r in runs)
+            each = ", ".join("–" if r is None else f"{round(r['success_rate'] * r['episodes'])}/{r['episodes']}"
+                             for r in runs)
             done = [r for r in runs if r is not None]
             if len(done) < len(runs):
                 lines.append(_row(name, each, f"{len(done)} of {n} run", "–", "–"))
@@ -432,7 +434,8 @@ def write_report(recipe: Recipe, out: str | os.PathLike) -> Path:
               *_head("step", "wall time (s)", "finished")]
     wt = wall_time(_load(out, "steps.json") or {"steps": {}})
     for sid, e, note in wt["rows"]:
-        lines.append(f"| {sid} | not run | |" if e is None else _row(sid, f"{e.get('seconds', 0):.1f}{note}", e.get("finished_at", "")))
+        lines.append(f"| {sid} | not run | |" if e is None
+                     else _row(sid, f"{e.get('seconds', 0):.1f}{note}", e.get("finished_at", "")))
     lines += [f"| **total** (wall) | **{wt['total_s']:.1f}** ({wt['total_s'] / 60:.1f} min) | |", "",
               f"_Generated {time.strftime('%Y-%m-%d %H:%M:%S')}._", ""]
     path = out / "report.md"
