@@ -16,7 +16,7 @@ except ModuleNotFoundError:  # Python 3.10: the same parser, packaged as tomli
     import tomli as tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from consensus_cli.errors import ConsensusError
 from consensus_cli.evaluation.importance import ImportanceConfig
@@ -36,7 +36,7 @@ class CollectSpec:
     seed: int = 0  # seeds seed, seed+1, ... are tried (at most 2*episodes+10 of them)
     workers: int = 1
     valid_fraction: float = 0.1
-    router_fraction: float = 0.0  # training demos held out from the experts for the learned routers
+    router_fraction: float = 0.0  # training demos held out from the experts for the learned routers (mask/train_router)
     env: dict = field(default_factory=dict)  # env config overrides
     perturb: list[str] = field(default_factory=list)  # recovery demonstrations (extension): rollout specs
     perturb_fraction: float = 0.25  # the fraction of seeds run under `perturb`
@@ -51,7 +51,7 @@ class TrainSpec:
     name: str  # file stem: experts/<name>.st
     modality: str  # rgb, tactile, ... or rgb+tactile for the fusion baselines
     steps: int
-    K: int = 2
+    K: int = 2  # sub-policies (the fusion baselines use one policy)
     size: str = "small"
     batch_size: int = 32
     lr: float = 3e-4
@@ -59,9 +59,9 @@ class TrainSpec:
     views: str = "modality"
     seed: int = 0
     state_fields: list[str] = field(default_factory=list)  # robot-state fields read (empty: all)
-    noise_draws: int = 1
-    camera_dropout: float = 0.0
-    tactile_noise: float = 0.0
+    noise_draws: int = 1  # (noise, k) draws per window in each step
+    camera_dropout: float = 0.0  # probability that a training window loses one camera (rgb modalities)
+    tactile_noise: float = 0.0  # highest level of the Gaussian noise on a training window's tactile pads (extension)
     match_params: list[str] = field(default_factory=list)  # [[train]] names: widths scaled to their parameters' sum
 
 
@@ -69,32 +69,32 @@ class TrainSpec:
 class PolicySpec:
     name: str
     kind: str  # expert | manual | router | joint
-    expert: str = ""  # expert: the train entry to run alone
-    experts: list[str] = field(default_factory=list)  # manual, router: train entries to compose
-    weights: list[float] = field(default_factory=list)  # manual
-    prior: str = ""  # manual, router: a state [[train]] entry, divided out of the product
+    expert: str = ""  # kind expert: the train entry to run alone
+    experts: list[str] = field(default_factory=list)  # kinds manual, router: train entries to compose
+    weights: list[float] = field(default_factory=list)  # kind manual
+    prior: str = ""  # kinds manual, router: a [[train]] entry with modality "state", divided out of the product
     prior_strength: float = 1.0
-    gate_silent: bool = False  # manual, router, joint: the silence gate (extension) and its settings
-    gate_threshold: float = 0.0
-    gate_closed_width: float = 0.0
-    gate_dead_camera: bool = False
-    camera_dropout: float = 0.0  # router, joint: augmentations of the training windows (extension)
-    tactile_noise: float = 0.0
+    gate_silent: bool = False  # kinds manual, router, joint: leave silent experts out of a chunk (extension)
+    gate_threshold: float = 0.0  # with gate_silent: silent = no own input above this magnitude (0: exactly zero)
+    gate_closed_width: float = 0.0  # with gate_silent: tactile stays in while the gripper is closed below this (m)
+    gate_dead_camera: bool = False  # with gate_silent: a camera expert sits out while any one of its cameras is black
+    camera_dropout: float = 0.0  # kinds router, joint: training windows lose one camera at this rate (extension)
+    tactile_noise: float = 0.0  # kinds router, joint: noise up to this level on training windows' pads (extension)
     variant: str = "modality"  # router variant (router, joint)
     steps: int = 0  # router / joint training steps
     batch_size: int = 32
     lr: float = 1e-3
     seed: int = 0
-    modalities: list[str] = field(default_factory=list)  # joint
-    init: list[str] = field(default_factory=list)  # joint: [[train]] entries to start from, one per modality
-    router: str = "learned"  # joint: learned | equal
+    modalities: list[str] = field(default_factory=list)  # kind joint
+    init: list[str] = field(default_factory=list)  # kind joint: [[train]] entries to start from, one per modality
+    router: str = "learned"  # kind joint: learned | equal
     expert_loss_weight: float = 1.0
     size: str = "small"
     K: int = 2
-    noise_draws: int = 1  # joint
-    state_fields: list[str] = field(default_factory=list)  # joint from scratch: robot-state fields read (empty: all)
+    noise_draws: int = 1  # kind joint: (noise, k) draws per window in each step
+    state_fields: list[str] = field(default_factory=list)  # kind joint from scratch: robot-state fields read (empty: all)
 
-    def silence_gate(self, name=str):
+    def silence_gate(self, name: Callable[[str], str] = str):
         """The policy's silence gate (None without gate_silent), built and checked by the gate itself."""
         from consensus_cli.policy.gate import SilenceGate
 
@@ -113,7 +113,7 @@ class EvalSpec:
     workers: int = 1
     sampler: str = "ddim"
     sampler_steps: int = 16
-    eta: float = 0.0
+    eta: float = 0.0  # ddim stochasticity (0 deterministic, 1 ancestral); see diffusion/samplers.py
     n_action_steps: int = 8
     policies: list[str] = field(default_factory=list)  # empty: every policy
     env: dict = field(default_factory=dict)  # env config overrides at evaluation (e.g. time_limit_s)
@@ -136,7 +136,7 @@ class ImportanceSpec(ImportanceConfig):
 
 @dataclass
 class TargetSpec:
-    claim: str
+    claim: str  # the paper's claim in words, e.g. "learned router above concatenation by >= 15 points"
     kind: str  # success | importance | weight | wall-time
     value: str = ""  # success: policy[@condition]; importance, weight: modality@pre|post; wall-time: none
     at_least: float | None = None  # success, importance, weight: the bound
@@ -157,7 +157,7 @@ class Recipe:
     targets: list[TargetSpec] = field(default_factory=list)
     description: str = ""
     workers: int = 1  # parallel processes for independent trainings
-    replicates: int = 1
+    replicates: int = 1  # training seeds: entries named <name>-r1 ... repeat each training and evaluation
     device: str = "auto"  # where networks train and evaluate: auto, cpu, cuda, cuda:N, mps
     path: str = ""
     raw: dict = field(default_factory=dict, repr=False)
