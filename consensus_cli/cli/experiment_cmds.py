@@ -9,7 +9,8 @@ from typing import Optional
 
 import typer
 
-from consensus_cli.cli.common import CONTEXT, TASK_NAMES, Size, Task, alias, console, force_option, guarded, next_step, out, parse_csv
+from consensus_cli.cli.common import (CONTEXT, TASK_NAMES, Size, Task, alias, console, flag, force_option, guarded, next_step, out,
+                                      parse_csv)
 from consensus_cli.devices import DEVICE_HELP
 from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import check_input, check_output
@@ -133,9 +134,9 @@ def bench_cmd(
     if policy_arg is not None and policy_old is not None and policy_arg != policy_old:
         raise ConsensusError(f"bench got two policies, {policy_arg} and --policy {policy_old}: give one (the argument)")
     policy = alias(policy_old, policy_arg)
-    for flag, path in (("policy", policy), ("--single", single), ("--baseline", baseline)):
+    for what, path in (("policy", policy), ("--single", single), ("--baseline", baseline)):
         if path is not None:
-            check_input(path, flag, "file")
+            check_input(path, what, "file")
     if out_path is not None:
         check_output(out_path, force, "--out", what="JSON")
     dev = resolve_device(device)  # a missing GPU is one line before anything is timed
@@ -144,7 +145,7 @@ def bench_cmd(
     res = run_bench(task, policy=policy, single=single, env_steps=env_steps, repeats=repeats, train_modalities=mods,
                     train_size=train_size, train_batch_size=train_batch_size, train_steps=train_steps, size=size,
                     threads=threads, ddpm_repeats=ddpm_repeats, rollout_episodes=rollout_episodes,
-                    rollout_workers=rollout_workers, baseline=base, device=dev)
+                    rollout_workers=rollout_workers, baseline=base, device=dev, name=flag)
     on = f", {res['device']}" if "device" in res else ""
     t = Table(title=f"bench on {res['task']} ({res['cpu_count']} cores{on}, torch {res['torch_version']})")
     t.add_column("metric")
