@@ -5,6 +5,7 @@ old spellings still accepted, shell completion, and a start-up that imports neit
 from __future__ import annotations
 
 import enum
+import os
 import subprocess
 import sys
 import typing
@@ -134,8 +135,10 @@ def test_task_aliases_and_old_spellings_still_parse(tmp_path):
 
 def test_shell_completion_is_offered():
     assert "--install-completion" in _help() and "--show-completion" in _help()
-    res = subprocess.run([sys.executable, "-m", "consensus_cli", "--show-completion", "bash"], capture_output=True,
-                         text=True, timeout=60)
+    # the bash script through Click's completion variable: `--show-completion` detects the shell from the
+    # process tree, which fails where the suite runs as a background job with no shell above it
+    env = {**os.environ, "_CONSENSUS_COMPLETE": "source_bash"}
+    res = subprocess.run([sys.executable, "-m", "consensus_cli"], capture_output=True, text=True, timeout=60, env=env)
     assert res.returncode == 0 and "complete" in res.stdout and "consensus" in res.stdout, res.stdout + res.stderr
 
 
