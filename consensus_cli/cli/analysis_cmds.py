@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, TASK_NAMES, RouterSplit, Sampler, Split, Task, flag,
+from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, TASK_NAMES, RouterSplit, Sampler, Split, Task, flag, flags,
                                       force_option, guarded, next_step, out)
 from consensus_cli.devices import DEVICE_HELP
 from consensus_cli.errors import ConsensusError
@@ -70,13 +70,13 @@ def importance_cmd(
     from consensus_cli.policy.health import health_from_options
 
     health = health_from_options(health_check, health_frozen_steps,
-                                 name=lambda key: "--health-frozen-steps" if key == "frozen_steps" else flag(key))
+                                 name=flags(frozen_steps="--health-frozen-steps"))
     from consensus_cli.procs import cap_workers
 
     cap_workers(workers, episodes, quiet=True)  # 0 or less: one line now; the runner caps (and says so)
     the_shard = parse_shard(shard, name=flag)
     out_dir = shard_out(out_dir, the_shard, auto=str(shard).strip().lower() == "auto",
-                        name=lambda key: "--out" if key == "path" else flag(key))
+                        name=flags(path="--out"))
     check_input(policy, "policy", "manifest (.json) or expert file (.st)")
     check_output(out_dir, force, "--out", what="importance folder", folder=True,
                  exists_ok=not (out_dir / "importance.json").exists())

@@ -70,6 +70,11 @@ def flag(key: str) -> str:
     return "--" + key.replace("_", "-")
 
 
+def flags(**renamed: str) -> Callable[[str], str]:
+    """``flag``, but with the options whose flag is not their key's spelling: ``flags(K="--subpolicies")``."""
+    return lambda key: renamed[key] if key in renamed else flag(key)
+
+
 def alias(old, new):
     """The value of an option whose old, hidden spelling (e.g. --out-dir for --out) was given, else the new one's."""
     return new if old is None else old

@@ -11,7 +11,7 @@ from typing import List, Optional
 
 import typer
 
-from consensus_cli.cli.common import DEFAULT_DATA, flag, force_option, guarded, next_step, out
+from consensus_cli.cli.common import DEFAULT_DATA, flag, flags, force_option, guarded, next_step, out
 from consensus_cli.fileio import check_input, check_output
 
 MAP_HELP = ("SRC=OUR: source key -> our key (actions, rewards, dones, robot_state, rgb_<camera>, tactile_<pad>, "
@@ -52,7 +52,7 @@ def _import(kind: str, fn_name: str, src: Path, dst: Path, maps, task, valid_fra
 
     mod = importlib.import_module(f"consensus_cli.data.interop.{kind}")
     summary = getattr(mod, fn_name)(src, dst, maps, task=task, valid_fraction=valid_fraction, seed=seed,
-                                    name=lambda key: "--map" if key == "maps" else flag(key))
+                                    name=flags(maps="--map"))
     _report({"lerobot": "LeRobot dataset", "zarr_replay": "replay buffer", "robomimic": "robomimic file"}[kind],
             src, dst, summary)
 

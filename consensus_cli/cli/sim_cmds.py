@@ -8,7 +8,7 @@ from typing import List, Optional
 
 import typer
 
-from consensus_cli.cli.common import CONTEXT, DEFAULT_DATA, TASK_NAMES, Task, flag, force_option, guarded, next_step
+from consensus_cli.cli.common import CONTEXT, DEFAULT_DATA, TASK_NAMES, Task, flag, flags, force_option, guarded, next_step
 from consensus_cli.devices import DEVICE_HELP
 from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import check_input, check_output
@@ -65,7 +65,7 @@ def collect(
 
         res = collect_demos(name, episodes, seed, workers=workers, progress=tick, perturbations=perturb,
                             perturb_fraction=perturb_fraction,
-                            name=lambda key: "--perturb" if key == "perturbations" else flag(key))
+                            name=flags(perturbations="--perturb"))
     write_dataset(out, res.episodes, task=name, env_args=res.env_args, valid_fraction=valid_fraction, seed=seed,
                   router_fraction=router_fraction)
     steps = sum(len(e) for e in res.episodes)
@@ -152,12 +152,12 @@ def rollout(
     from consensus_cli.policy.health import health_from_options
 
     health = health_from_options(health_check, health_frozen_steps,
-                                 name=lambda key: "--health-frozen-steps" if key == "frozen_steps" else flag(key))
+                                 name=flags(frozen_steps="--health-frozen-steps"))
     if health is not None and policy == "scripted":
         raise ConsensusError("--health-check watches a composed policy's experts; the scripted expert has none: drop it")
     the_shard = parse_shard(shard, name=flag)
     out = shard_out(out, the_shard, auto=str(shard).strip().lower() == "auto",
-                    name=lambda key: "--out" if key == "path" else flag(key))
+                    name=flags(path="--out"))
     check_output(out, force, "--out", what="results JSON")
     if video is not None:
         check_output(video, force, "--video", what="video (.mp4)")

@@ -11,7 +11,7 @@ from typing import Optional
 
 import typer
 
-from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, Fusion, Precision, Size, Views, console, flag,
+from consensus_cli.cli.common import (CONTEXT, DEFAULT_DATA, Fusion, Precision, Size, Views, console, flag, flags,
                                       force_option, guarded, next_step, out, parse_csv)
 from consensus_cli.devices import DEVICE_HELP, PRECISION_HELP
 from consensus_cli.errors import ConsensusError
@@ -113,7 +113,7 @@ def train_expert_cmd(
 
     check_device_options(device, precision)  # the device first: a missing GPU is one line before any file is read
     ExpertOptions(modality, subpolicies, size, views, fusion, tuple(parse_csv(state_fields)), camera_dropout,
-                  tactile_noise).check(name=lambda key: "--subpolicies" if key == "K" else flag(key))  # before any file
+                  tactile_noise).check(name=flags(K="--subpolicies"))  # before any file
     from consensus_cli.training.trainer import TrainConfig  # torch: not at CLI start-up
 
     tcfg = TrainConfig(steps=600 if steps is None and epochs is None else steps, epochs=epochs, batch_size=batch_size,
