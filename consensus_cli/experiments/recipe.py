@@ -344,7 +344,7 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
 
     collect = _build(CollectSpec, doc["collect"], "collect")
     _reraise("collect.perturb", check_collect_perturbations, collect.perturb, collect.perturb_fraction,
-             fraction_name="perturb_fraction")
+             name=lambda key: "perturb" if key == "perturbations" else key)
 
     train = [_build(TrainSpec, t, f"train[{i}]") for i, t in enumerate(doc["train"])]
     names, by_name = [t.name for t in train], {}

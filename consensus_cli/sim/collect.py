@@ -54,18 +54,17 @@ def _run(seed: int) -> dict:
     return out
 
 
-def check_collect_perturbations(perturbations, fraction: float, fraction_name: str | None = None,
-                                name: Callable[[str], str] = str) -> list[str]:
+def check_collect_perturbations(perturbations, fraction: float, name: Callable[[str], str] = str) -> list[str]:
     """The recovery-demonstration specs, validated (parsed like rollout's ``-p``); returns them as given.
     An error names them as ``name`` does ``perturbations`` and ``perturb_fraction`` (collect_demos' parameters;
-    the CLI passes its flags), or the fraction as ``fraction_name`` where that is given."""
+    the CLI passes its flags, a recipe its fields)."""
     from consensus_cli.sim.perturbations import parse_perturbations
 
     specs = [str(s) for s in (perturbations or ())]
     if not specs:
         return []
     if not 0.0 < fraction <= 1.0:
-        raise ConsensusError(f"{fraction_name or name('perturb_fraction')} must be in (0, 1], got {fraction}")
+        raise ConsensusError(f"{name('perturb_fraction')} must be in (0, 1], got {fraction}")
     for pz in parse_perturbations(specs):
         if pz.kind == "reposition":
             raise ConsensusError(f"{name('perturbations')} reposition carries the robot from one episode into the "
