@@ -1,5 +1,7 @@
 """Datasets: the robomimic layout round trip, stats, normalization and windowed sampling."""
 
+import hashlib
+
 import h5py
 import numpy as np
 import pytest
@@ -129,3 +131,27 @@ def test_synthetic_modalities_carry_their_latent():
     # split mode: the first half of the action is a function of z_a only
     a = np.concatenate([e.actions for e in eps])
     assert np.corrcoef(a[:, 0], za)[0, 1] > 0.9 and abs(np.corrcoef(a[:, 0], zb)[0, 1]) < 0.5
+
+
+def _rendered_like(T, rng):
+    """Frames with a rendered camera's shading (gradients, a lit disc moving about): long, varied matches."""
+    y, x = np.mgrid[0:96, 0:128]
+    frames = []
+    for cx, cy in zip(rng.uniform(20, 108, T), rng.uniform(20, 76, T)):
+        r = np.hypot(x - cx, y - cy)
+        frames.append(np.stack([(y * 1.3 + x * 0.4) % 256, 120 + 60 * np.cos(r / 9.0), np.clip(255 - 3 * r, 0, 255)], -1))
+    return np.stack(frames).astype(np.uint8)
+
+
+def test_the_same_episodes_give_the_same_file_bytes_every_time(tmp_path):
+    # LZF, once the images' filter, compresses through an uninitialized hash table: the same frames written
+    # twice in one process came out as different (valid) bytes, so same-seed collections differed by bytes
+    rng = np.random.default_rng(0)
+    eps = [_episode(60, rng) for _ in range(5)]
+    for ep in eps:
+        ep.obs["rgb_left"] = _rendered_like(len(ep), rng)
+    digests = []
+    for i in range(3):
+        write_dataset(tmp_path / f"d{i}.h5", eps, task="t", env_args={}, valid_fraction=0.2)
+        digests.append(hashlib.sha256((tmp_path / f"d{i}.h5").read_bytes()).hexdigest())
+    assert len(set(digests)) == 1, digests

@@ -9,7 +9,10 @@ hashes here and says why in its commit. History of the pin (2026-12-24):
   commit's only by the robomimic `env_args["type"]` added for issue 33;
 - then the view rule (a K = 1 expert reads the full-resolution pad, issue 31): tac.st has other weights (its
   encoder sees the 12x32 pad, not the 3x8 pooling), rgb.st the same tensors and one more config field
-  (view_rule), so the manifest's hashes changed too; demos.h5 unchanged.
+  (view_rule), so the manifest's hashes changed too; demos.h5 unchanged;
+- then images deflated instead of LZF-compressed (LZF's output varied from write to write, so same-seed
+  collections differed by bytes): demos.h5 has other bytes and the same contents; the experts the same
+  tensors, only the dataset's SHA-256 in their provenance changed, and so the manifest's hashes.
 
 Floating-point results depend on the torch build and the CPU's kernels, so the pin holds where it was taken
 (torch 2.13.0, CPU capability AVX512); elsewhere the test still asserts that two runs give the same bytes.
@@ -28,10 +31,10 @@ import torch
 
 PINNED_ON = ("2.13.0+cpu", "AVX512")
 PINNED = {
-    "demos.h5": "9492199532553863a6e79953ae332a3caefed5a9c52ab80559b65a51de2c393c",
-    "tac.st": "b0945d4166d8cce4210f5e953aba7aeb85a0a835a950b668c16887a3a348e69f",
-    "rgb.st": "4a4ec88105c5bec3a59354426f5acccfdaf7e0683f7d744e47dce46954395b21",
-    "policy.json": "9ebe4754adddc8392fa49460776f104e5d7100ea3d2999a9b2c24923a4de4787",
+    "demos.h5": "707a9810943cbfbc5856903d3b386a526a03a8b74d703d556e4e76899e9e5e0f",
+    "tac.st": "2b6a3d31e517e55459490a09f56f347864281026887c5845a556ba868e1dac4a",
+    "rgb.st": "8bf99e4842dae3c13d30fb00a7db1af688c1d4af3acf7ae54846bfd2ce492986",
+    "policy.json": "0025ebccd39ddfd7f2e38340e1701cb377350b020bad58c04ffc64d4f729516e",
 }
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 COMMANDS = [
