@@ -378,6 +378,33 @@ def test_interrupted_joint_training_step_resumes(split_data, tmp_path, one_threa
 
 
 
+def test_a_training_alone_gets_the_threads_it_gets_beside_others(tmp_path, monkeypatch):
+    """A CPU training's weights depend on its torch thread count, so the runner gives every training of a recipe
+    the same count (its cores shared by the recipe's workers), whether it runs beside others or alone (--only,
+    the last of a stage, a resumed one): measured, 1 and 2 threads trained the same expert to different weights."""
+    import torch
+
+    from consensus_cli.experiments import pipeline
+    from consensus_cli.experiments.recipe import load_recipe
+    from consensus_cli.procs import machine_cpus
+
+    seen = []
+    monkeypatch.setattr(pipeline, "_train", lambda out, **kw: seen.append(torch.get_num_threads()) or {})
+    path = tmp_path / "r.toml"
+    path.write_text(MINI.read_text().replace("workers = 1", "workers = 2"))
+    recipe, out = load_recipe(path), tmp_path / "run"
+    (out / "data").mkdir(parents=True)
+    (out / "data" / "demos.h5").write_bytes(b"placeholder")  # the step's input must exist; the stub reads nothing
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        pipeline.run_recipe(recipe, out, only=["train:tactile"], log=lambda m: None)
+        assert torch.get_num_threads() == 2  # the runner's own count is restored
+    finally:
+        torch.set_num_threads(before)
+    assert seen == [pipeline.training_threads(recipe)] == [max(1, machine_cpus() // 2)]
+
+
 def test_parallel_trainings_are_recorded_and_grouped(tmp_path, one_thread):
     """Trainings in worker processes are each recorded as they finish; joint trainings and routers, which read
     only the data and the experts, share a pool, and the report counts a group's wall time once."""

@@ -381,6 +381,28 @@ def parallel_workers(recipe: Recipe, stage: Sequence[str], n_steps: int) -> int:
     return min(recipe.workers, n_steps) if set(stage) <= set(PARALLEL_KINDS) and n_steps >= 2 else 1
 
 
+def training_threads(recipe: Recipe) -> int:
+    """The torch threads every training of the recipe runs with, alone or beside others: the cores shared by the
+    recipe's workers. Fixed per recipe because a CPU training's numbers depend on its thread count (kernels
+    split their sums by thread), so a training that runs alone (``--only``, the last one of a stage, one
+    resumed) gives the same weights as one that ran beside another."""
+    from consensus_cli.procs import machine_cpus
+
+    return max(1, machine_cpus() // max(1, recipe.workers))
+
+
+@contextlib.contextmanager
+def _threads(n: int):
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = (), force: bool = False,
                log: Callable[[str], None] = print, show_progress: bool = False) -> list[StepOutcome]:
     """Run (or resume) a recipe into `out`; returns what each step did."""
@@ -425,7 +447,8 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
             for s in todo:
                 log(f"run   {s.id} ...")
                 t0 = time.perf_counter()
-                info = s.action(out, **kwargs_of(s))
+                with _threads(training_threads(recipe)) if s.kind in PARALLEL_KINDS else contextlib.nullcontext():
+                    info = s.action(out, **kwargs_of(s))
                 finish(s, time.perf_counter() - t0, info)
             continue
         from consensus_cli.procs import cap_workers, worker_initializer
@@ -434,8 +457,7 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
         log(f"run   {', '.join(s.id for s in todo)} in {n} processes ...")
         t_group = time.perf_counter()
         with cf.ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=worker_initializer()) as pool:
-            futs = {pool.submit(_in_process, s.action, str(out), kwargs_of(s), max(1, (os.cpu_count() or 1) // n)): s
-                    for s in todo}
+            futs = {pool.submit(_in_process, s.action, str(out), kwargs_of(s), training_threads(recipe)): s for s in todo}
             for f in cf.as_completed(futs):
                 info, seconds = f.result()
                 finish(futs[f], seconds, info)

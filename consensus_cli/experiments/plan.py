@@ -19,8 +19,9 @@ import torch
 
 from consensus_cli.errors import ConsensusError
 from consensus_cli.evaluation.bench import NetSpec, build_expert, net_parameters, random_inputs, training_step_fn
-from consensus_cli.experiments.pipeline import (STAGES, Ledger, Step, _selected, build_steps, check_only,
-                                                parallel_workers, report_step, state_is_mine, training_state)
+from consensus_cli.experiments.pipeline import (PARALLEL_KINDS, STAGES, Ledger, Step, _selected, build_steps,
+                                                check_only, parallel_workers, report_step, state_is_mine,
+                                                training_state, training_threads)
 from consensus_cli.experiments.recipe import PolicySpec, Recipe, TrainSpec
 
 
@@ -253,7 +254,7 @@ def estimate_plan(recipe: Recipe, planned: list[PlannedStep], steps: list[Step],
         todo = [ps for ps in planned if ps.kind in stage and ps.state in ("run", "resume")]
         todo.sort(key=lambda ps: stage.index(ps.kind))  # the runner's order within a stage
         n = parallel_workers(recipe, stage, len(todo))
-        threads = max(1, cores // n) if n > 1 else torch.get_num_threads()
+        threads = training_threads(recipe) if set(stage) <= set(PARALLEL_KINDS) else torch.get_num_threads()
         for ps in todo:
             ps.seconds, ps.upper_bound = step_seconds(cost, recipe, by_id[ps.id], ps.done_steps, threads)
         if n > 1:
