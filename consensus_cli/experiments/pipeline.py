@@ -392,7 +392,8 @@ def training_threads(recipe: Recipe) -> int:
 
 
 @contextlib.contextmanager
-def _threads(n: int):
+def torch_threads(n: int):
+    """torch's intra-op thread count set to ``n`` for the block, then restored."""
     import torch
 
     before = torch.get_num_threads()
@@ -447,7 +448,7 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
             for s in todo:
                 log(f"run   {s.id} ...")
                 t0 = time.perf_counter()
-                with _threads(training_threads(recipe)) if s.kind in PARALLEL_KINDS else contextlib.nullcontext():
+                with torch_threads(training_threads(recipe)) if s.kind in PARALLEL_KINDS else contextlib.nullcontext():
                     info = s.action(out, **kwargs_of(s))
                 finish(s, time.perf_counter() - t0, info)
             continue

@@ -21,7 +21,7 @@ from consensus_cli.errors import ConsensusError
 from consensus_cli.evaluation.bench import NetSpec, build_expert, net_parameters, random_inputs, training_step_fn
 from consensus_cli.experiments.pipeline import (PARALLEL_KINDS, STAGES, Ledger, Step, _selected, build_steps,
                                                 check_only, parallel_workers, report_step, state_is_mine,
-                                                training_state, training_threads)
+                                                torch_threads, training_state, training_threads)
 from consensus_cli.experiments.recipe import PolicySpec, Recipe, TrainSpec
 
 
@@ -128,16 +128,12 @@ class CostModel:
                 self._experts[net] = build_expert(net, self.shapes, f"the {self.recipe.task} simulator")
             expert = self._experts[net]
             fn = make(expert, *random_inputs(expert, self.shapes, batch_size))
-            before = torch.get_num_threads()
-            torch.set_num_threads(max(1, threads))
-            try:
+            with torch_threads(max(1, threads)):
                 times = []
                 for _ in range(self.timed_steps + 1):
                     t0 = time.perf_counter()
                     fn()
                     times.append(time.perf_counter() - t0)
-            finally:
-                torch.set_num_threads(before)
             self._cache[key] = statistics.median(times[1:])  # the first call warms the allocator up
         return self._cache[key]
 
