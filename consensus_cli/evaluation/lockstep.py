@@ -63,14 +63,10 @@ def policy_threads(policy=None, n: int = POLICY_THREADS):
     if policy is not None and not supports_lockstep(policy):
         yield
         return
-    import torch
+    from consensus_cli.procs import torch_threads
 
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
+    with torch_threads(n):
         yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def act_padded(policy, states: Sequence, observations: Sequence[dict], batch: int = POLICY_BATCH) -> list[np.ndarray]:

@@ -20,6 +20,7 @@ from typing import Callable, Sequence
 from consensus_cli.errors import ConsensusError
 from consensus_cli.experiments.recipe import CollectSpec, ImportanceSpec, PolicySpec, Recipe, TrainSpec, section_hash
 from consensus_cli.fileio import sha256_file, write_json_atomic, write_text_atomic
+from consensus_cli.procs import cap_workers, machine_cpus, torch_threads, worker_initializer
 
 LEDGER = "steps.json"
 LEDGER_VERSION = 1
@@ -386,22 +387,7 @@ def training_threads(recipe: Recipe) -> int:
     recipe's workers. Fixed per recipe because a CPU training's numbers depend on its thread count (kernels
     split their sums by thread), so a training that runs alone (``--only``, the last one of a stage, one
     resumed) gives the same weights as one that ran beside another."""
-    from consensus_cli.procs import machine_cpus
-
     return max(1, machine_cpus() // max(1, recipe.workers))
-
-
-@contextlib.contextmanager
-def torch_threads(n: int):
-    """torch's intra-op thread count set to ``n`` for the block, then restored."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = (), force: bool = False,
@@ -445,6 +431,7 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
         todo = sorted((s for s in todo if pending(s)), key=lambda s: stage.index(s.kind))
         n = parallel_workers(recipe, stage, len(todo))
         if n == 1:
+
             for s in todo:
                 log(f"run   {s.id} ...")
                 t0 = time.perf_counter()
@@ -452,8 +439,6 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
                     info = s.action(out, **kwargs_of(s))
                 finish(s, time.perf_counter() - t0, info)
             continue
-        from consensus_cli.procs import cap_workers, worker_initializer
-
         n = cap_workers(n, len(todo), flag="the recipe's workers", what="trainings in this stage")
         log(f"run   {', '.join(s.id for s in todo)} in {n} processes ...")
         t_group = time.perf_counter()

@@ -21,8 +21,9 @@ from consensus_cli.errors import ConsensusError
 from consensus_cli.evaluation.bench import NetSpec, build_expert, net_parameters, random_inputs, training_step_fn
 from consensus_cli.experiments.pipeline import (PARALLEL_KINDS, STAGES, Ledger, Step, _selected, build_steps,
                                                 check_only, parallel_workers, report_step, state_is_mine,
-                                                torch_threads, training_state, training_threads)
+                                                training_state, training_threads)
 from consensus_cli.experiments.recipe import PolicySpec, Recipe, TrainSpec
+from consensus_cli.procs import torch_threads
 
 
 @dataclass
