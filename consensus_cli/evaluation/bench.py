@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from consensus_cli.errors import ConsensusError
+from consensus_cli.procs import torch_threads
 
 
 def zero_history(policy) -> dict[str, np.ndarray]:
@@ -258,7 +259,6 @@ def run_bench(task: str = "occluded_marker", policy: str | os.PathLike | None = 
 
     dev = resolve_device(device)
     task = canonical_task(task)
-    kept_threads = torch.get_num_threads()
     result: dict = {"task": task, "cpu_count": os.cpu_count(), "torch_version": torch.__version__}
     if dev.type != "cpu":  # only then, so CPU results keep their keys
         result["device"] = str(dev) + (f" ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else "")
@@ -275,16 +275,13 @@ def run_bench(task: str = "occluded_marker", policy: str | os.PathLike | None = 
                               f"{composed.sampler.steps}) instead of its default ({alone.sampler.kind} {alone.sampler.steps})")
             alone.sampler = composed.sampler
         ddpm = SamplerConfig("ddpm", composed.schedule.num_train_steps)
-        torch.set_num_threads(1)
-        try:
+        with torch_threads(1):
             times = time_chunks({"single": ChunkVariant(alone), "composed": ChunkVariant(composed),
                                  "composed_reference": ChunkVariant(composed, reference=True)}, repeats, seed)
             if ddpm_repeats:
                 times.update(time_chunks({"composed_ddpm": ChunkVariant(composed, sampler=ddpm)}, ddpm_repeats, seed))
-            torch.set_num_threads(threads)
+        with torch_threads(threads):
             rt = time_chunks({"composed": ChunkVariant(composed)}, repeats, seed)["composed"]
-        finally:
-            torch.set_num_threads(kept_threads)
         if rollout_episodes:
             from consensus_cli.evaluation.rollout import time_rollouts
 
