@@ -85,7 +85,7 @@ def plan_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] =
     return planned, steps
 
 
-# --- the cost model ---------------------------------------------------------------------------------
+# --- the cost model: each network's calls timed once on this machine, multiplied out ---------------------
 def _sim_shapes(recipe: Recipe) -> dict[str, tuple]:
     """{observation key: per-step shape} as the recipe's task records them."""
     from consensus_cli.sim.registry import task_configs
@@ -96,11 +96,11 @@ def _sim_shapes(recipe: Recipe) -> dict[str, tuple]:
 def net_of_train(t: TrainSpec, recipe: Recipe) -> NetSpec:
     """A [[train]] entry's network; a matched baseline (match_params) scaled as train_expert scales it."""
     net = NetSpec(t.modality, t.K, t.size, t.fusion, t.views, tuple(t.state_fields))
-    if t.match_params:
-        shapes, where = _sim_shapes(recipe), f"the {recipe.task} simulator"
-        target = sum(net_parameters(net_of_train(recipe.trained(n), recipe), shapes, where) for n in t.match_params)
-        net = dataclasses.replace(net, parameters=target)
-    return net
+    if not t.match_params:
+        return net
+    shapes, where = _sim_shapes(recipe), f"the {recipe.task} simulator"
+    target = sum(net_parameters(net_of_train(recipe.trained(n), recipe), shapes, where) for n in t.match_params)
+    return dataclasses.replace(net, parameters=target)
 
 
 def policy_nets(recipe: Recipe, p: PolicySpec) -> list[NetSpec]:
@@ -112,81 +112,52 @@ def policy_nets(recipe: Recipe, p: PolicySpec) -> list[NetSpec]:
 
 
 class CostModel:
-    """Measured seconds per call on this machine, each configuration timed once (median of ``timed_steps`` calls
-    after a warm-up call)."""
+    """Seconds per call on this machine: each (call, network, batch, threads) timed once, the median of
+    ``timed_steps`` calls after a warm-up call, on random inputs of the task's shapes."""
 
     def __init__(self, recipe: Recipe, timed_steps: int = 3, log: Callable[[str], None] = lambda m: None):
         self.recipe, self.timed_steps, self.log = recipe, int(timed_steps), log
-        self.shapes = _sim_shapes(recipe)
-        self._experts: dict[NetSpec, torch.nn.Module] = {}
-        self._cache: dict = {}
+        self.shapes, self._cache = _sim_shapes(recipe), {}
 
-    def _timed(self, what: str, key: tuple, net: NetSpec, batch_size: int, threads: int, make: Callable) -> float:
-        """Seconds of one call of ``make(expert, obs, act)``, an expert of ``net`` on random inputs."""
+    def seconds(self, call: str, net: NetSpec, batch_size: int = 1, noise_draws: int = 1, threads: int = 1,
+                denoising_steps: int = 1) -> float:
+        """``call``: train (an optimizer step), forward (a frozen expert's loss, as a router step or a validation
+        batch asks of it) or chunk (encode once, then ``denoising_steps`` noise predictions at batch 1)."""
+        key = (call, net, batch_size, noise_draws, threads, denoising_steps)
         if key not in self._cache:
-            self.log(f"timing {what} ...")
-            if net not in self._experts:
-                self._experts[net] = build_expert(net, self.shapes, f"the {self.recipe.task} simulator")
-            expert = self._experts[net]
-            fn = make(expert, *random_inputs(expert, self.shapes, batch_size))
+            self.log(f"timing a {call} call of {net.modality} ({net.size}, K={net.K}, batch {batch_size}) ...")
+            expert = build_expert(net, self.shapes, f"the {self.recipe.task} simulator")
+            obs, act = random_inputs(expert, self.shapes, batch_size)
+            gen = torch.Generator().manual_seed(0)
+            fn = training_step_fn(expert, obs, act, noise_draws) if call == "train" else None
+
+            @torch.no_grad()
+            def frozen():
+                expert.eval()
+                if call == "forward":
+                    return expert.loss(obs, act, gen)
+                conds, a = expert.conditions(expert.normalize_obs(obs)), torch.zeros_like(act)
+                for _ in range(denoising_steps):
+                    expert.eps(a, torch.zeros(batch_size, dtype=torch.long), conds)
+
             with torch_threads(max(1, threads)):
                 times = []
                 for _ in range(self.timed_steps + 1):
                     t0 = time.perf_counter()
-                    fn()
+                    (fn or frozen)()
                     times.append(time.perf_counter() - t0)
             self._cache[key] = statistics.median(times[1:])  # the first call warms the allocator up
         return self._cache[key]
 
-    def train_step(self, net: NetSpec, batch_size: int, noise_draws: int, threads: int) -> float:
-        """One optimizer step (loss, backward, clipping, AdamW) of an expert training."""
-        return self._timed(f"a training step of {net.modality} ({net.size}, K={net.K}, batch {batch_size}, "
-                           f"{noise_draws} draw(s), {threads} thread(s))", ("train", net, batch_size, noise_draws, threads),
-                           net, batch_size, threads, lambda e, obs, act: training_step_fn(e, obs, act, noise_draws))
-
-    def forward(self, net: NetSpec, batch_size: int, threads: int) -> float:
-        """A no-gradient loss of a frozen expert (what a router step or a validation batch asks of it)."""
-        def make(expert, obs, act):
-            gen = torch.Generator().manual_seed(0)
-
-            @torch.no_grad()
-            def fwd():
-                expert.eval()
-                expert.loss(obs, act, gen)
-            return fwd
-
-        return self._timed(f"a frozen {net.modality} expert's forward pass (batch {batch_size})",
-                           ("forward", net, batch_size, threads), net, batch_size, threads, make)
-
-    def chunk(self, nets: Sequence[NetSpec], sampler_steps: int) -> float:
-        """One action chunk at batch 1 (one thread, as a rollout worker): every expert encodes its observation once
-        and runs its sub-policies at each denoising step."""
-        def make(expert, obs, _):
-            a = torch.zeros(1, expert.cfg.horizon, expert.cfg.action_dim)
-            k = torch.zeros(1, dtype=torch.long)
-
-            @torch.no_grad()
-            def one():
-                expert.eval()
-                conds = expert.conditions(expert.normalize_obs(obs))
-                for _ in range(sampler_steps):
-                    expert.eps(a, k, conds)
-            return one
-
-        return sum(self._timed(f"a {n.modality} expert's chunk ({sampler_steps} denoising steps)",
-                               ("chunk", n, sampler_steps), n, 1, 1, make) for n in nets)
-
     def episode_env_s(self, overrides: dict) -> tuple[float, int]:
-        """(seconds of an episode's env to the time limit with these overrides, its control steps); the stepping
-        itself is timed once, without them."""
+        """(seconds of an episode's env to the time limit with these overrides, its control steps)."""
         from consensus_cli.sim import make_env
         from consensus_cli.sim.bench import benchmark_env
 
         if "env" not in self._cache:
             self.log("timing env steps ...")
             self._cache["env"] = benchmark_env(steps=40, task=self.recipe.task)
-        b = self._cache["env"]
-        env = make_env(self.recipe.task, **overrides)
+        b, env = self._cache["env"], make_env(self.recipe.task, **overrides)
         steps = int(env.max_steps)
         env.close()
         return (b["ms_per_reset"] + steps * b["ms_per_step"]) / 1000.0, steps
@@ -196,24 +167,25 @@ VALIDATIONS = 6  # the trainer validates before the first step and after every f
 
 
 def step_seconds(cost: CostModel, recipe: Recipe, step: Step, done_steps: int, threads: int) -> tuple[float, bool]:
-    """(estimated seconds, whether it is an upper bound) of one step."""
+    """(estimated seconds, whether it is an upper bound: rollouts with every episode to the time limit) of a step."""
     from consensus_cli.training.trainer import TrainConfig
 
     kw, ev = step.kwargs, recipe.evaluate
+    chunk = lambda name: sum(cost.seconds("chunk", n, denoising_steps=ev.sampler_steps)  # noqa: E731
+                             for n in policy_nets(recipe, recipe.policy(name)))
     if step.kind in ("train", "router", "joint"):
         spec = kw["spec"]
         nets = [net_of_train(spec, recipe)] if step.kind == "train" else policy_nets(recipe, spec)
-        forward = sum(cost.forward(n, spec.batch_size, threads) for n in nets)
-        one = forward if step.kind == "router" else sum(cost.train_step(n, spec.batch_size, spec.noise_draws, threads)
-                                                        for n in nets)
+        forward = sum(cost.seconds("forward", n, spec.batch_size, threads=threads) for n in nets)
+        one = forward if step.kind == "router" else sum(
+            cost.seconds("train", n, spec.batch_size, spec.noise_draws, threads) for n in nets)
         validations = VALIDATIONS * math.ceil(TrainConfig().val_max_samples / spec.batch_size) * forward
         return one * max(0, spec.steps - done_steps) + validations, False
     if step.kind in ("eval", "robust"):
         env_s, max_steps = cost.episode_env_s(kw["env"])
-        chunk = cost.chunk(policy_nets(recipe, recipe.policy(kw["name"])), ev.sampler_steps)
         serial = any(str(s).split(":")[0] == "reposition" for s in kw["perturbations"])  # carried across episodes
         workers = 1 if serial else max(1, min(kw["workers"], kw["episodes"]))
-        return math.ceil(kw["episodes"] / workers) * (env_s + math.ceil(max_steps / ev.n_action_steps) * chunk), True
+        return math.ceil(kw["episodes"] / workers) * (env_s + math.ceil(max_steps / ev.n_action_steps) * chunk(kw["name"])), True
     if step.kind == "collect":
         c = kw["spec"]
         return math.ceil(c.episodes / 0.9 / max(1, c.workers)) * cost.episode_env_s(c.env)[0], True  # a few seeds fail
@@ -221,9 +193,8 @@ def step_seconds(cost: CostModel, recipe: Recipe, step: Step, done_steps: int, t
         imp = recipe.importance
         env_s, max_steps = cost.episode_env_s({})
         steps = min(max_steps, imp.max_steps) if imp.max_steps else max_steps
-        nets = policy_nets(recipe, recipe.policy(imp.policy))
-        chunk = cost.chunk(nets, ev.sampler_steps)
-        per_step = chunk / ev.n_action_steps + (1 + len(nets) * imp.draws) * chunk / imp.stride
+        per_chunk, nets = chunk(imp.policy), len(policy_nets(recipe, recipe.policy(imp.policy)))
+        per_step = per_chunk / ev.n_action_steps + (1 + nets * imp.draws) * per_chunk / imp.stride
         return imp.episodes * (env_s * steps / max_steps + steps * per_step), True
     return 0.0, False  # compose, report: seconds at most
 
@@ -238,25 +209,18 @@ def _makespan(durations: Sequence[float], workers: int) -> float:
 
 def estimate_plan(recipe: Recipe, planned: list[PlannedStep], steps: list[Step], *,
                   log: Callable[[str], None] = lambda m: None, timed_steps: int = 3) -> float:
-    """Fill in each step's estimate; returns the estimated wall time of the whole run in seconds."""
-    cores = os.cpu_count() or 1
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
-    if load >= 0.5 * cores:
-        log(f"note: the machine is busy (load {load:.1f} on {cores} cores): the timings, and so the estimates, "
-            "come out slower than on an idle machine")
-    cost = CostModel(recipe, timed_steps=timed_steps, log=log)
-    by_id = {s.id: s for s in steps}
-    total = 0.0
+    """Fill in each step's estimate; returns the estimated wall time of the whole run in seconds. Steps are timed
+    one at a time, so side by side (sharing caches and the memory bus) they can take longer."""
+    cost, by_id, total = CostModel(recipe, timed_steps=timed_steps, log=log), {s.id: s for s in steps}, 0.0
     for stage in STAGES:
-        todo = [ps for ps in planned if ps.kind in stage and ps.state in ("run", "resume")]
-        todo.sort(key=lambda ps: stage.index(ps.kind))  # the runner's order within a stage
-        n = parallel_workers(recipe, stage, len(todo))
+        todo = sorted((ps for ps in planned if ps.kind in stage and ps.state in ("run", "resume")),
+                      key=lambda ps: stage.index(ps.kind))  # the runner's order within a stage
         threads = training_threads(recipe) if set(stage) <= set(PARALLEL_KINDS) else torch.get_num_threads()
         for ps in todo:
             ps.seconds, ps.upper_bound = step_seconds(cost, recipe, by_id[ps.id], ps.done_steps, threads)
+        n = parallel_workers(recipe, stage, len(todo))
         if n > 1:
-            log(f"note: {len(todo)} {'/'.join(stage)} steps share {n} processes; timed one at a time, so side by "
-                "side (sharing caches and the memory bus) they can take longer than estimated")
+            log(f"note: {len(todo)} {'/'.join(stage)} steps share {n} processes")
         total += _makespan([ps.seconds for ps in todo], n)
     for ps in planned:
         if ps.kind in ("compose", "report") and ps.state == "run":
