@@ -209,6 +209,9 @@ def test_manifest_with_a_state_prior_round_trips_and_checks_the_prior(trained_sp
     assert json.loads(m.read_text())["prior"]["strength"] == 0.5
     policy = load_policy(m)
     assert policy.prior is not None and policy.prior_strength == 0.5
+    from consensus_cli.networks import count_parameters
+    # the parameter count every results table states includes the prior's network
+    assert policy.parameters == sum(count_parameters(n) for n in policy.experts) + count_parameters(policy.prior)
     b = latent_batch(split_data, 4)
     res = policy.predict_chunk(b["obs"], generator=torch.Generator().manual_seed(0))
     assert res.info["prior_coefficient"] == 0.5 and np.isfinite(res.actions).all()

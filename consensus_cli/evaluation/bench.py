@@ -241,7 +241,6 @@ def run_bench(task: str = "occluded_marker", policy: str | os.PathLike | None = 
     where the chunks, the rollouts' policy and the training steps run (auto, cpu, cuda[:N], mps; envs on the CPU).
     An error names a parameter as ``name(key)`` does (the CLI passes its flags' spelling)."""
     from consensus_cli.diffusion import SamplerConfig
-    from consensus_cli.networks import count_parameters
     from consensus_cli.policy.composed import load_policy
     from consensus_cli.sim import benchmark_env, canonical_task, task_configs
 
@@ -299,8 +298,7 @@ def run_bench(task: str = "occluded_marker", policy: str | os.PathLike | None = 
         p = alone if n == "single" else composed
         smp = sampler_of.get(n, p.sampler)
         chunks[n] = {"experts": list(p.modalities), "subpolicies": sum(len(e.subpolicies) for e in p.experts),
-                     "parameters": int(sum(count_parameters(e) for e in p.experts)
-                                       + (count_parameters(p.router) if p.router is not None else 0)),
+                     "parameters": p.parameters,
                      "path": "reference" if n.endswith("_reference") else "stacked",
                      "sampler": f"{smp.kind} {smp.steps if smp.kind == 'ddim' else composed.schedule.num_train_steps}",
                      "median_s_per_chunk": round(med[n], 5), "min_s_per_chunk": round(min(t), 5),

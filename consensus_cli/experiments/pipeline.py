@@ -175,7 +175,6 @@ def _rollouts(out: Path, *, name: str, result: str, task: str, episodes: int, se
               perturbations: list[str], condition: str | None = None, device: str = "auto") -> dict:
     from consensus_cli.evaluation.rollout import run_rollouts
     from consensus_cli.evaluation.shards import eval_device
-    from consensus_cli.networks import count_parameters
     from consensus_cli.policy.composed import load_policy
 
     manifest = out / "policies" / f"{name}.json"
@@ -186,9 +185,8 @@ def _rollouts(out: Path, *, name: str, result: str, task: str, episodes: int, se
     summary, _ = run_rollouts(None if factory else policy, policy_factory=factory, task=task, episodes=episodes,
                               seed=seed, perturbations=perturbations, workers=workers, env_kwargs=env,
                               train_seeds=policy.train_seeds)
-    nets = list(policy.experts) + ([policy.router] if getattr(policy, "router", None) is not None else [])
     d = {"policy": name, "condition": condition or "unperturbed", "manifest": f"policies/{name}.json",
-         "parameters": int(sum(count_parameters(n) for n in nets)), "experts": list(policy.modalities),
+         "parameters": policy.parameters, "experts": list(policy.modalities),
          "sampler": dict(dataclasses.asdict(policy.sampler)), "env_overrides": env,
          "rollout_wall_s": round(time.perf_counter() - t0, 2), **summary.to_dict()}
     write_json_atomic(out / result, d)

@@ -130,6 +130,14 @@ class ComposedPolicy:
         self._stacks: dict[tuple, list] = {}  # stacked U-Nets per set of members in use (weights snapshotted)
         self.reset()
 
+    @property
+    def parameters(self) -> int:
+        """Every parameter the policy samples with: its experts', its prior's and its router's."""
+        from consensus_cli.networks import count_parameters
+
+        nets = self.experts + [n for n in (self.prior, self.router) if n is not None]
+        return int(sum(count_parameters(n) for n in nets))
+
     # --- construction -------------------------------------------------------------------------------
     @classmethod
     def from_expert_file(cls, path: str | os.PathLike, device: str = "cpu", **kw) -> "ComposedPolicy":
