@@ -429,7 +429,6 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
         todo = sorted((s for s in todo if pending(s)), key=lambda s: stage.index(s.kind))
         n = parallel_workers(recipe, stage, len(todo))
         if n == 1:
-
             for s in todo:
                 log(f"run   {s.id} ...")
                 t0 = time.perf_counter()

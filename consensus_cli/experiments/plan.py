@@ -117,7 +117,7 @@ class CostModel:
 
     def __init__(self, recipe: Recipe, timed_steps: int = 3, log: Callable[[str], None] = lambda m: None):
         self.recipe, self.timed_steps, self.log = recipe, int(timed_steps), log
-        self.shapes, self._cache = _sim_shapes(recipe), {}
+        self.shapes, self._cache, self._experts = _sim_shapes(recipe), {}, {}
 
     def seconds(self, call: str, net: NetSpec, batch_size: int = 1, noise_draws: int = 1, threads: int = 1,
                 denoising_steps: int = 1) -> float:
@@ -126,7 +126,9 @@ class CostModel:
         key = (call, net, batch_size, noise_draws, threads, denoising_steps)
         if key not in self._cache:
             self.log(f"timing a {call} call of {net.modality} ({net.size}, K={net.K}, batch {batch_size}) ...")
-            expert = build_expert(net, self.shapes, f"the {self.recipe.task} simulator")
+            if net not in self._experts:  # one network per configuration, whichever calls it is timed for
+                self._experts[net] = build_expert(net, self.shapes, f"the {self.recipe.task} simulator")
+            expert = self._experts[net]
             obs, act = random_inputs(expert, self.shapes, batch_size)
             gen = torch.Generator().manual_seed(0)
             fn = training_step_fn(expert, obs, act, noise_draws) if call == "train" else None
