@@ -202,7 +202,7 @@ def test_mini_recipe_end_to_end_resumes_and_reruns_only_dependents(tmp_path, one
     # change one policy's weights: that policy's manifest, its evaluations and the report re-run
     changed = tmp_path / "mini.toml"
     changed.write_text(MINI.read_text().replace("weights = [0.5, 0.5]", "weights = [0.7, 0.3]"))
-    from consensus_cli.experiments.plan import plan_recipe
+    from consensus_cli.experiments.pipeline import plan_recipe
 
     plan = {p.id: p for p in plan_recipe(load_recipe(changed), out)[0]}  # what --plan says beforehand
     assert plan["compose:equal"].reason == "its recipe section changed"

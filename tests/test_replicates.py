@@ -93,7 +93,7 @@ def test_targets_are_judged_on_the_mean_over_training_seeds(tmp_path):
     _result(res / "equal-r1.json", [False, False, False, False])  # now replicate 1 has nothing to lose
     _result(res / "robustness" / "equal-r1__occluded.json", [False, False])
     e = evaluate_target(occluded, tmp_path, r)
-    assert e["met"] is None and e["untestable"] and "none of the shared seeds in replicate(s) 1" in e["detail"]
+    assert e["met"] is None and e["untestable"] and "none of the shared seeds in training seed(s) 1" in e["detail"]
 
 
 def test_report_gives_each_method_per_seed_and_its_mean(tmp_path):

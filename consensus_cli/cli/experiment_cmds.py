@@ -30,8 +30,6 @@ def run_cmd(
     force: bool = typer.Option(False, "--force", help="Re-run the (selected) steps even when up to date."),
     progress: bool = typer.Option(False, "--progress", help="Show training progress bars (serial trainings only)."),
     plan: bool = typer.Option(False, "--plan", help="Say what each step would do and why; run nothing, write nothing."),
-    estimate: bool = typer.Option(False, "--estimate",
-                                  help="With --plan (implied): time each step's work on this machine first (about a minute)."),
 ):
     from consensus_cli.experiments.pipeline import run_recipe
     from consensus_cli.experiments.recipe import load_recipe, resolve_recipe
@@ -42,8 +40,8 @@ def run_cmd(
         resolve_recipe(recipe)  # a bundled recipe by name, or the names there are
     check_output(out_dir, True, "--out", what="run", folder=True)  # a run folder resumes: never refused
     r = load_recipe(recipe)
-    if plan or estimate:
-        _print_plan(r, recipe, out_dir, parse_csv(only), force, estimate)
+    if plan:
+        _print_plan(r, recipe, out_dir, parse_csv(only), force)
         return
     t0 = time.perf_counter()
     outcomes = run_recipe(r, out_dir, only=parse_csv(only), force=force,
@@ -65,37 +63,25 @@ def run_cmd(
     next_step(f"open {out_dir / 'report.md'}   |   consensus run {recipe} --out {out_dir} --only eval --force")
 
 
-def _print_plan(r, recipe: Path, out_dir: Path, only: list[str], force: bool, estimate: bool) -> None:
+def _print_plan(r, recipe: Path, out_dir: Path, only: list[str], force: bool) -> None:
     from rich.table import Table
 
-    from consensus_cli.experiments.plan import estimate_plan, format_seconds, plan_recipe
+    from consensus_cli.experiments.pipeline import plan_recipe
 
-    planned, steps = plan_recipe(r, out_dir, only=only, force=force)
-    total = None
-    if estimate:
-        total = estimate_plan(r, planned, steps, log=lambda msg: console.print(msg, highlight=False))
+    planned, _ = plan_recipe(r, out_dir, only=only, force=force)
     table = Table(title=f"plan of {r.name}: {out_dir}")
     for col in ("step", "state", "why"):
         table.add_column(col)
-    if estimate:
-        table.add_column("estimate", justify="right")
     for ps in planned:
-        row = [ps.id, ps.state, ps.reason]
-        if estimate:
-            row.append(format_seconds(ps.seconds, ps.upper_bound))
-        table.add_row(*row)
+        table.add_row(ps.id, ps.state, ps.reason)
     out.print(table)
     counts = {k: sum(ps.state == k for ps in planned) for k in ("run", "resume", "up to date", "blocked")}
     line = (f"{counts['run']} steps to run, {counts['resume']} to resume, "
             f"{counts['up to date']} up to date")
     if counts["blocked"]:
         line += f", {counts['blocked']} blocked (an input that no selected step writes: drop --only or include that step)"
-    if total is not None:
-        bound = (" ((limit): every episode counted to the time limit; policies that succeed end sooner)"
-                 if any(p.upper_bound and p.seconds for p in planned) else "")
-        line += f"; estimated wall time on this machine {format_seconds(total)}{bound}"
     out.print(line)
-    next_step(f"consensus run {recipe} --out {out_dir}" + ("" if estimate else f"   |   consensus run {recipe} --out {out_dir} --plan --estimate"))
+    next_step(f"consensus run {recipe} --out {out_dir}")
 
 
 def bench_cmd(

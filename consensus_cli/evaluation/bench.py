@@ -55,8 +55,8 @@ def build_default_policies(workdir: Path, size: str = "small", seed: int = 0, ga
     files = []
     for i, m in enumerate(("rgb", "tactile")):
         path = workdir / f"{m}.st"
-        save_expert(path, build_expert(NetSpec(m, 2, size, "none", "modality", ()), shapes[m], "the simulator",
-                                       seed=seed + i), {"task": "occluded_marker", "note": "bench: random init"})
+        save_expert(path, build_expert(m, 2, size, shapes[m], seed=seed + i),
+                    {"task": "occluded_marker", "note": "bench: random init"})
         files.append(load_expert(path))
     manifest = workdir / "policy.json"
     write_manifest(manifest, files, weights=[0.5, 0.5], gate=gate)
@@ -123,43 +123,15 @@ def random_batch(shapes: dict[str, tuple], cfg, batch_size: int, rng: np.random.
     return {"obs": {k: torch.from_numpy(v) for k, v in obs.items()}, "action": torch.from_numpy(act)}
 
 
-@dataclass(frozen=True)
-class NetSpec:
-    """What a training step's cost depends on (not the name, seed, learning rate or step count)."""
-
-    modality: str
-    K: int
-    size: str
-    fusion: str
-    views: str
-    state_fields: tuple[str, ...]
-    parameters: int = 0  # a parameter-matched baseline's target (match_params); 0: the size's own widths
-
-
-def net_config(net: NetSpec, shapes: dict[str, tuple], where: str):
-    """The ExpertConfig train_expert builds for this configuration (widths scaled to ``net.parameters``)."""
-    from consensus_cli.policy.config import ExpertConfig
-    from consensus_cli.training.train_expert import match_parameters, select_obs_keys
-
-    keys = select_obs_keys(net.modality, list(shapes), where)
-    cfg = ExpertConfig.with_size(net.size, modality=net.modality, obs_keys=keys, num_subpolicies=net.K,
-                                 views=net.views, fusion=net.fusion, state_fields=net.state_fields)
-    return match_parameters(cfg, shapes, None, net.parameters) if net.parameters else cfg
-
-
-def net_parameters(net: NetSpec, shapes: dict[str, tuple], where: str) -> int:
-    """Parameters of that expert, counted without memory (torch's meta device)."""
-    from consensus_cli.training.train_expert import count_expert_parameters
-
-    return count_expert_parameters(net_config(net, shapes, where), shapes, None)
-
-
-def build_expert(net: NetSpec, shapes: dict[str, tuple], where: str, seed: int = 0) -> torch.nn.Module:
-    """A randomly initialised expert of this configuration for observations of these shapes."""
+def build_expert(modality: str, K: int, size: str, shapes: dict[str, tuple], seed: int = 0) -> torch.nn.Module:
+    """A randomly initialised expert of the default views for observations of these shapes."""
     from consensus_cli.diffusion import NoiseSchedule
+    from consensus_cli.policy.config import ExpertConfig
     from consensus_cli.policy.expert import ModalityExpert
+    from consensus_cli.training.train_expert import select_obs_keys
 
-    cfg = net_config(net, shapes, where)
+    cfg = ExpertConfig.with_size(size, modality=modality, obs_keys=select_obs_keys(modality, list(shapes), "the simulator"),
+                                 num_subpolicies=K)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         return ModalityExpert(cfg, shapes, None, NoiseSchedule())
@@ -208,7 +180,7 @@ def time_training(modalities=("rgb", "tactile"), size: str = "small", batch_size
     out = {}
     for m in modalities:
         shapes = known[m]
-        expert = build_expert(NetSpec(m, K, size, "none", "modality", ()), shapes, "the simulator", seed=seed)
+        expert = build_expert(m, K, size, shapes, seed=seed)
         obs, act = random_inputs(expert, shapes, batch_size, seed=seed)
         expert, act = expert.to(device), act.to(device)
         obs = {k: v.to(device) for k, v in obs.items()}

@@ -1,5 +1,6 @@
 """Run a recipe end to end: collect -> train experts and baselines -> routers / joint training -> compose
-manifests -> evaluate -> robustness -> importance -> report, resuming from the ledger ``steps.json``.
+manifests -> evaluate -> robustness -> importance -> report, resuming from the ledger ``steps.json``;
+``plan_recipe`` says what a run would do with each step, and why, writing nothing.
 
 The run folder's layout, the ledger and when a step is skipped or a training resumes: docs/recipes.md."""
 
@@ -453,3 +454,62 @@ def run_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = 
     ledger.data["last_invocation_s"] = round(time.perf_counter() - t_all, 2)
     ledger.save()
     return outcomes
+
+
+# --- the plan: what run_recipe would do, and why (--plan) ---------------------------------------------
+@dataclass
+class PlannedStep:
+    id: str
+    kind: str
+    state: str  # up to date | resume | run | blocked (an input no step writes) | not selected
+    reason: str = ""
+    done_steps: int = 0  # resume: optimizer steps already done
+
+
+def saved_step(state: Path, run_key: str) -> int | None:
+    """The step a training would resume from (the runner resumes only from a state this very step left)."""
+    from consensus_cli.policy.checkpoint import TRAIN_STATE_KIND, read_meta
+
+    if not state_is_mine(state, run_key):
+        return None
+    try:
+        return int(read_meta(state, TRAIN_STATE_KIND, "training state").get("step", 0))
+    except (ConsensusError, TypeError, ValueError):
+        return None
+
+
+def plan_recipe(recipe: Recipe, out: str | os.PathLike, *, only: Sequence[str] = (),
+                force: bool = False) -> tuple[list[PlannedStep], list[Step]]:
+    """What `consensus run` would do with each step now, and why: read from the run folder as `run_recipe` reads
+    it (the ledger, the saved training states); nothing is written."""
+    out = Path(out)
+    steps = build_steps(recipe)
+    check_only(steps, only)
+    ledger = Ledger(out, recipe)
+    rewritten: set[str] = set()  # outputs that this run writes anew
+    planned: list[PlannedStep] = []
+    for s in steps + [report_step(recipe, ledger, steps)]:
+        stale_input = next((i for i in s.inputs if i in rewritten), None)
+        why = ledger.why_stale(s)
+        ps = PlannedStep(s.id, s.kind, "run", why or "")
+        if not _selected(s, only):
+            ps.state, ps.reason = "not selected", ""
+        elif force:
+            ps.reason = "--force"
+        elif stale_input is not None:  # its inputs change: no saved state can match them
+            ps.reason = why if why == "never ran" else f"an earlier step rewrites {stale_input}"
+        elif why is None:
+            ps.state = "up to date"
+        elif s.kind in ("train", "joint"):
+            spec = s.kwargs["spec"]
+            done = saved_step(training_state(out, s.kind, spec.name), ledger.run_key(s))
+            if done:
+                ps.state, ps.done_steps = "resume", done
+                ps.reason = f"{why}; continues from its saved state at step {done} of {spec.steps}"
+        if ps.state in ("run", "resume"):
+            missing = [i for i in s.inputs if i not in rewritten and not (out / i).is_file()]
+            if missing and s.kind != "report":  # the report marks missing results as not run
+                ps.state, ps.reason = "blocked", f"needs {missing[0]}, which no selected step writes: the run stops here"
+            rewritten.update(s.outputs)
+        planned.append(ps)
+    return planned, steps

@@ -144,9 +144,7 @@ def evaluate_target(t: TargetSpec, out: Path, recipe: Recipe | None = None) -> d
         return {"value": v, "met": v <= t.at_most + 1e-9, "sources": src,
                 "detail": f"every step's wall time, parallel groups once: {wt['total_s']:.0f} s = {v:.1f} min"}
     if t.kind == "success":
-        if recipe is None or recipe.replicates == 1:
-            return _success_target(t, out, t.value, t.over)
-        return _replicated_target(t, out, recipe)
+        return _success_target(t, out, recipe)
     s, src = _load(out, IMPORTANCE), [IMPORTANCE]
     if s is None:
         return {"value": None, "met": None, "detail": "importance not run", "sources": src}
@@ -170,59 +168,43 @@ def evaluate_target(t: TargetSpec, out: Path, recipe: Recipe | None = None) -> d
             "detail": f"importance {t.value} {a:.4f} / {t.over} {b:.4f} = {a / b:.2f}"}
 
 
-def _success_target(t: TargetSpec, out: Path, value: str, over: str) -> dict:
-    """A success target on one pair of references (policy or policy@condition)."""
-    def ref(x: str) -> tuple[str, dict | None]:
-        name, _, cond = x.partition("@")
-        return result_path(name, cond or None), _load(out, result_path(name, cond or None))
+def _success_target(t: TargetSpec, out: Path, recipe: Recipe | None) -> dict:
+    """A success target from the result files of every training seed, as `consensus compare` computes it: the
+    mean success, or the mean paired difference on the evaluation seeds both ran, with its bootstrap interval."""
+    from consensus_cli.evaluation.compare import compare_results, read_outcomes
 
-    (rel_v, rv), (rel_o, ro) = ref(value), ref(over) if over else (None, None)
-    if rv is None or (over and ro is None):
-        return {"value": None, "met": None, "detail": f"{value if rv is None else over} not run",
-                "sources": [rel_v] if rv is None else [rel_v, rel_o]}
-    if not over:
-        v = float(rv["success_rate"])
-        return {"value": v, "met": v >= t.at_least, "detail": f"success({value}) = {v:.2f} over {rv['episodes']} episodes",
-                "sources": [rel_v], "ci95": tuple(rv["success_ci95"]) if "success_ci95" in rv else None,
-                "outcomes": _outcomes(rv)}
-    sv, so = _per_seed(rv), _per_seed(ro)
-    common = sorted(set(sv) & set(so))
-    paired = [float(sv[k]) - float(so[k]) for k in common]
-    if common:  # compare on the same configurations (e.g. a 10-episode condition vs the 50-episode run)
-        a, b = (sum(d[k] for k in common) / len(common) for d in (sv, so))
-        n = f"the {len(common)} seeds both ran"
-    else:
-        a, b, n = float(rv["success_rate"]), float(ro["success_rate"]), "different seeds"
-    e = {"value": a - b, "sources": [rel_v, rel_o], "outcomes": paired, "ci95": bootstrap_ci([paired]) if paired else None,
-         "detail": f"success({value}) {a:.2f} - success({over}) {b:.2f} = {a - b:+.2f} on {n}"}
-    if t.at_least <= 0 and b == 0:  # "loses at most X": a policy that never succeeds has nothing to lose
+    def files(ref: str) -> list[str]:  # ref (policy[@condition])'s result file in each training seed
+        name, _, cond = ref.partition("@")
+        return [result_path(replica_name(name, r), cond or None) for r in range(recipe.replicates if recipe else 1)]
+
+    a, b = files(t.value), files(t.over) if t.over else []
+    done = [f for f in a if (out / f).is_file()]
+    if len(done) < len(a) or not all((out / f).is_file() for f in b):
+        first = next(f for f in a + b if not (out / f).is_file())
+        seeds = f"{len(done)} of {len(a)} training seeds run: " if len(a) > 1 and len(done) < len(a) else ""
+        return {"value": None, "met": None, "detail": f"{seeds}{first} not run", "sources": a + b}
+    res = compare_results([out / f for f in a], [out / f for f in b])
+    if not b:
+        m = res["a"]
+        each = ", ".join(f"{s / n:.2f}" for s, n in zip(m["successes"], m["episodes"]))
+        return {"value": m["mean"], "met": m["mean"] >= t.at_least - 1e-9, "ci95": m["ci95"], "sources": a,
+                "detail": f"success({t.value}) = {m['mean']:.2f} over {sum(m['episodes'])} episodes"
+                          + (f", mean over {len(a)} training seeds ({each})" if len(a) > 1 else "")}
+    d = res["difference"]
+    detail = (f"success({t.value}) - success({t.over}) = {d['mean']:+.2f} on the {sum(d['shared_episodes'])} "
+              "episodes both ran" + (f", mean over {len(a)} training seeds ("
+                                     + ", ".join(f"{x:+.2f}" for x in d["per_seed"]) + ")" if len(a) > 1 else ""))
+    e = {"value": d["mean"], "ci95": d["ci95"], "sources": a + b, "detail": detail}
+    lost = []  # "loses at most X": where the reference never succeeds on the shared seeds, it has nothing to lose
+    for r, (fa, fb) in enumerate(zip(a, b)):
+        oa, ob = read_outcomes(out / fa)[1], read_outcomes(out / fb)[1]
+        if not any(ob[k] for k in set(oa) & set(ob)):
+            lost.append(str(r))
+    if t.at_least <= 0 and lost:
+        where = f" in training seed(s) {', '.join(lost)}" if len(a) > 1 else ""
         return {**e, "met": None, "untestable": True,
-                "detail": f"{e['detail']}; {over} succeeded on none of them, so there is nothing to lose"}
-    return {**e, "met": a - b >= t.at_least - 1e-9}
-
-
-def _replicated_target(t: TargetSpec, out: Path, recipe: Recipe) -> dict:
-    """A success target over training seeds: each replicate's value as for one, and the claim judged on their mean."""
-    def ref(x: str, r: int) -> str:
-        name, at, cond = x.partition("@")
-        return replica_name(name, r) + at + cond if x else ""
-
-    per = [_success_target(t, out, ref(t.value, r), ref(t.over, r)) for r in range(recipe.replicates)]
-    sources = [x for e in per for x in e["sources"]]
-    done = [e["value"] for e in per if e["value"] is not None]
-    if len(done) < len(per):
-        return {"value": None, "met": None, "sources": sources,
-                "detail": f"{len(done)} of {len(per)} training seeds run: " + "; ".join(e["detail"] for e in per)}
-    v = sum(done) / len(done)
-    groups = [e.get("outcomes") or [] for e in per]
-    e = {"value": v, "sources": sources, "ci95": bootstrap_ci(groups) if all(groups) else None}
-    detail = f"mean over {len(done)} training seeds ({', '.join(f'{x:+.2f}' if t.over else f'{x:.2f}' for x in done)})"
-    lost = [str(r) for r, x in enumerate(per) if x.get("untestable")]
-    if lost:
-        return {**e, "met": None, "untestable": True,
-                "detail": f"{detail}; {t.over} succeeded on none of the shared seeds in replicate(s) {', '.join(lost)}, "
-                          "so there is nothing to lose"}
-    return {**e, "met": v >= t.at_least - 1e-9, "detail": f"{detail}; the first: {per[0]['detail']}"}
+                "detail": f"{detail}; {t.over} succeeded on none of the shared seeds{where}, so there is nothing to lose"}
+    return {**e, "met": d["mean"] >= t.at_least - 1e-9}
 
 
 def wall_time(ledger: dict) -> dict:
@@ -386,9 +368,9 @@ def _importance(recipe: Recipe, out: Path) -> list[str]:
 
 def _targets(recipe: Recipe, out: Path) -> list[str]:
     lines = ["## Targets (the paper's claims, as measured here)", "",
-             "Measured: the point estimate, judged against the threshold, and a 95% interval: Wilson for the "
-             "success rate of one training; otherwise a bootstrap over the evaluation seeds (paired for a "
-             "difference: the same seeds) and, when the recipe has replicates, over the training seeds. An "
+             "Measured: the point estimate, judged against the threshold, and a 95% interval as `consensus "
+             "compare` gives it: a bootstrap over the evaluation seeds (paired for a difference: the same seeds) "
+             "and, when the recipe has replicates, over the training seeds. An "
              "interval that spans the threshold means these episodes cannot tell whether the claim holds.", "",
              *_head("claim", "measured", "threshold", "met", "how", "source")]
     for t in recipe.targets:
