@@ -177,3 +177,10 @@ def test_a_difference_carries_a_paired_bootstrap_interval(tmp_path):
     # two training seeds with opposite results: the interval over seeds spans both
     lo2, hi2 = bootstrap_ci([[1.0] * 20, [0.0] * 20])
     assert lo2 == 0.0 and hi2 == 1.0
+
+
+def test_a_difference_of_runs_on_disjoint_seeds_is_not_judged(tmp_path):
+    _result(tmp_path / "results" / "a.json", {1000: True, 1001: True})
+    _result(tmp_path / "results" / "robustness" / "a__snatch.json", {2000: False, 2001: False})
+    e = evaluate_target(TargetSpec("snatch costs <= 15 points", "success", "a@snatch", -0.15, over="a"), tmp_path)
+    assert e["met"] is None and e["value"] is None and "share no evaluation seed" in e["detail"]

@@ -9,6 +9,7 @@ import os
 import time
 from pathlib import Path
 
+from consensus_cli.errors import ConsensusError
 from consensus_cli.evaluation.compare import bootstrap_ci
 from consensus_cli.experiments.recipe import PolicySpec, Recipe, TargetSpec, replica_name
 from consensus_cli.fileio import atomic_path, write_text_atomic
@@ -183,7 +184,10 @@ def _success_target(t: TargetSpec, out: Path, recipe: Recipe | None) -> dict:
         first = next(f for f in a + b if not (out / f).is_file())
         seeds = f"{len(done)} of {len(a)} training seeds run: " if len(a) > 1 and len(done) < len(a) else ""
         return {"value": None, "met": None, "detail": f"{seeds}{first} not run", "sources": a + b}
-    res = compare_results([out / f for f in a], [out / f for f in b])
+    try:
+        res = compare_results([out / f for f in a], [out / f for f in b])
+    except ConsensusError as e:  # e.g. runs on disjoint evaluation seeds: nothing to pair, so no verdict
+        return {"value": None, "met": None, "detail": str(e), "sources": a + b}
     if not b:
         m = res["a"]
         each = ", ".join(f"{s / n:.2f}" for s, n in zip(m["successes"], m["episodes"]))
