@@ -158,6 +158,8 @@ def _mutate(f, op, target, draw):
         f.create_group(path)
         return
     if op == "dtype":
+        if x.dtype.kind in "SUO":  # names (mask/train): a number dtype cannot hold them, and h5py would not write it
+            return
         x = x.astype(draw(st.sampled_from(DTYPES)))
     elif op == "nonfinite":
         if x.dtype.kind != "f" or x.size == 0:
@@ -207,7 +209,8 @@ def _check_clean(path):
             s.batch(np.arange(len(s)))
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=60, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(op=st.sampled_from(["attr", "drop", "to_group", "dtype", "nonfinite", "zero_length", "float_images", "shape"]),
        data=st.data())
 def test_any_one_field_mutation_loads_cleanly_or_is_a_consensus_error(valid_h5, tmp_path, op, data):

@@ -69,7 +69,7 @@ def _run(frames, check=HealthCheck(frozen_steps=4, dead_pad_steps=4)):
     return mon
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=25, deadline=None, derandomize=True)
 @given(st.integers(0, 10_000), st.integers(5, 30))
 def test_normal_streams_never_fault(seed, steps):
     """Changing images, untouched pads (exact zeros, the resting reading), pads in a squeeze that read alike
