@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from consensus_cli.errors import ConsensusError
-from consensus_cli.evaluation.compare import bootstrap_ci
+from consensus_cli.evaluation.compare import bootstrap_ci, compare_results, read_outcomes
 from consensus_cli.experiments.recipe import PolicySpec, Recipe, TargetSpec, replica_name
 from consensus_cli.fileio import atomic_path, write_text_atomic
 
@@ -172,18 +172,16 @@ def evaluate_target(t: TargetSpec, out: Path, recipe: Recipe | None = None) -> d
 def _success_target(t: TargetSpec, out: Path, recipe: Recipe | None) -> dict:
     """A success target from the result files of every training seed, as `consensus compare` computes it: the
     mean success, or the mean paired difference on the evaluation seeds both ran, with its bootstrap interval."""
-    from consensus_cli.evaluation.compare import compare_results, read_outcomes
-
     def files(ref: str) -> list[str]:  # ref (policy[@condition])'s result file in each training seed
         name, _, cond = ref.partition("@")
         return [result_path(replica_name(name, r), cond or None) for r in range(recipe.replicates if recipe else 1)]
 
     a, b = files(t.value), files(t.over) if t.over else []
-    done = [f for f in a if (out / f).is_file()]
-    if len(done) < len(a) or not all((out / f).is_file() for f in b):
-        first = next(f for f in a + b if not (out / f).is_file())
-        seeds = f"{len(done)} of {len(a)} training seeds run: " if len(a) > 1 and len(done) < len(a) else ""
-        return {"value": None, "met": None, "detail": f"{seeds}{first} not run", "sources": a + b}
+    missing = [f for f in a + b if not (out / f).is_file()]
+    if missing:
+        done = sum(f not in missing for f in a)
+        seeds = f"{done} of {len(a)} training seeds run: " if 1 < len(a) and done < len(a) else ""
+        return {"value": None, "met": None, "detail": f"{seeds}{missing[0]} not run", "sources": a + b}
     try:
         res = compare_results([out / f for f in a], [out / f for f in b])
     except ConsensusError as e:  # e.g. runs on disjoint evaluation seeds: nothing to pair, so no verdict
@@ -200,11 +198,11 @@ def _success_target(t: TargetSpec, out: Path, recipe: Recipe | None) -> dict:
                                      + ", ".join(f"{x:+.2f}" for x in d["per_seed"]) + ")" if len(a) > 1 else ""))
     e = {"value": d["mean"], "ci95": d["ci95"], "sources": a + b, "detail": detail}
     lost = []  # "loses at most X": where the reference never succeeds on the shared seeds, it has nothing to lose
-    for r, (fa, fb) in enumerate(zip(a, b)):
+    for r, (fa, fb) in enumerate(zip(a, b) if t.at_least <= 0 else ()):
         oa, ob = read_outcomes(out / fa)[1], read_outcomes(out / fb)[1]
         if not any(ob[k] for k in set(oa) & set(ob)):
             lost.append(str(r))
-    if t.at_least <= 0 and lost:
+    if lost:
         where = f" in training seed(s) {', '.join(lost)}" if len(a) > 1 else ""
         return {**e, "met": None, "untestable": True,
                 "detail": f"{detail}; {t.over} succeeded on none of the shared seeds{where}, so there is nothing to lose"}
