@@ -40,6 +40,7 @@ def test_difference_is_paired_on_the_shared_seeds_and_per_training_seed(tmp_path
     lo, hi = d["ci95"]
     assert lo < d["mean"] < hi
     assert d["only_a"] == 3 + 2 and d["only_b"] == 0 + 4
+    assert d["b_shared_successes"] == [5, 4]  # B's successes on each pair's shared seeds
     one = compare_results(a, b[:1])  # one reference against every training seed of A
     assert one["difference"]["per_seed"] == pytest.approx([0.3, 0.1])
 
@@ -68,6 +69,7 @@ def test_sides_of_different_sizes_compare_every_pair_on_the_seeds_all_ran(tmp_pa
     # on 1000..1009: A means 0.6; B 0.5, 0.0 and 0.1 (b2 succeeds on 1000 only)
     assert d["mean"] == pytest.approx(0.6 - 0.2)
     assert d["per_seed"] == pytest.approx([0.3, 0.8, 0.7, -0.1, 0.4, 0.3])
+    assert d["b_shared_successes"] == [5, 0, 1] * 2
     lo, hi = d["ci95"]
     assert lo < d["mean"] < hi and d["ci95"] == compare_results(a, b)["difference"]["ci95"]  # seeded
     assert compare_results(a, b[:2])["difference"]["design"] == "in order"

@@ -108,7 +108,8 @@ def test_report_gives_each_method_per_seed_and_its_mean(tmp_path):
     assert "### Over 2 training seeds" in text
     assert "| equal | 2/2, 1/2 | 0.75 [" in text and "| 0.50-1.00 | 5.0 |" in text
     assert "| learned | –, – | 0 of 2 run | – | – |" in text
-    assert "| occluded | equal | 0.50, 0.00 | 0.25 | -0.50 |" in text  # -0.5 on both seeds' shared episodes
+    # consensus compare's numbers: the mean with its interval, and -0.5 on both seeds' shared episodes
+    assert "| occluded | equal | 0.50, 0.00 | 0.25 [0.00, 0.75] | -0.50 [-1.00, +0.00] |" in text
     assert (tmp_path / "plots" / "success.png").read_bytes()[:4] == b"\x89PNG"
 
 

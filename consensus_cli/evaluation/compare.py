@@ -86,7 +86,9 @@ def _method(files: Sequence[str | os.PathLike]) -> tuple[dict, list[dict[int, bo
 
 
 def compare_results(a: Sequence[str | os.PathLike], b: Sequence[str | os.PathLike] = ()) -> dict:
-    """Method A's success over its files (training seeds) and, given B, the paired difference A - B."""
+    """Method A's success over its files (training seeds) and, given B, the paired difference A - B: its mean,
+    interval, each pair's difference (``per_seed``), shared episodes and B's successes on them
+    (``b_shared_successes``), and the episodes only A or only B succeeded on."""
     if not a:
         raise ConsensusError("give at least one rollout result file")
     ma, outs_a = _method(a)
@@ -107,7 +109,7 @@ def _paired(a, b, outs_a, outs_b) -> dict:
     design = "in order" if len(b) == len(a) else "one reference"
     if len(b) == 1:  # one reference file against every file of A
         b, outs_b = list(b) * len(a), outs_b * len(a)
-    diffs, only_a, only_b, common_n = [], 0, 0, []
+    diffs, only_a, only_b, common_n, b_wins = [], 0, 0, [], []
     for fa, fb, oa, ob in zip(a, b, outs_a, outs_b):
         common = sorted(set(oa) & set(ob))
         if not common:
@@ -116,9 +118,10 @@ def _paired(a, b, outs_a, outs_b) -> dict:
         only_a += sum(oa[k] and not ob[k] for k in common)
         only_b += sum(ob[k] and not oa[k] for k in common)
         common_n.append(len(common))
+        b_wins.append(sum(ob[k] for k in common))
     return {"design": design, "mean": float(np.mean([np.mean(d) for d in diffs])), "ci95": bootstrap_ci(diffs),
             "per_seed": [float(np.mean(d)) for d in diffs], "shared_episodes": common_n,
-            "only_a": only_a, "only_b": only_b}
+            "b_shared_successes": b_wins, "only_a": only_a, "only_b": only_b}
 
 
 def _every_pair(a, b, outs_a, outs_b) -> dict:
@@ -132,5 +135,6 @@ def _every_pair(a, b, outs_a, outs_b) -> dict:
     pairs = [float((x - y).mean()) for x in ma for y in mb]
     return {"design": "every pair", "mean": float(ma.mean() - mb.mean()), "ci95": bootstrap_diff_ci(ma, mb),
             "per_seed": pairs, "shared_episodes": [len(common)] * len(pairs),
+            "b_shared_successes": [int(y.sum()) for _ in ma for y in mb],
             "only_a": int(sum(((x > y).sum()) for x in ma for y in mb)),
             "only_b": int(sum(((y > x).sum()) for x in ma for y in mb))}

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from consensus_cli.errors import ConsensusError
-from consensus_cli.evaluation.compare import bootstrap_ci, compare_results, read_outcomes
+from consensus_cli.evaluation.compare import compare_results
 from consensus_cli.experiments.recipe import PolicySpec, Recipe, TargetSpec, replica_name
 from consensus_cli.fileio import atomic_path, write_text_atomic
 
@@ -84,13 +84,14 @@ def _success(r: dict) -> str:
     return f"{r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] ({round(r['success_rate'] * r['episodes'])}/{r['episodes']})"
 
 
-def _per_seed(r: dict) -> dict[int, bool]:
-    return {int(e["seed"]): bool(e["success"]) for e in r.get("per_episode", [])}
-
-
-def _outcomes(r: dict) -> list[float]:
-    """Each episode's success as 0/1 (a result without episodes: its rate, as one value), for the bootstrap."""
-    return [float(x) for x in _per_seed(r).values()] or [float(r["success_rate"])]
+def _mean_ci(out: Path, files: list[str], over: list[str] = ()) -> str:
+    """`consensus compare`'s mean over training seeds (or paired difference from ``over``) with its interval."""
+    try:
+        res = compare_results([out / f for f in files], [out / f for f in over])
+    except ConsensusError:  # a result without episodes, or nothing shared to pair
+        return "–"
+    m, sign = (res["difference"], "+") if over else (res["a"], "")
+    return f"{m['mean']:{sign}.2f} [{m['ci95'][0]:{sign}.2f}, {m['ci95'][1]:{sign}.2f}]"
 
 
 def _bar_plot(path: Path, groups: list[str], series: dict[str, list], title: str, ylabel: str = "success rate",
@@ -197,11 +198,8 @@ def _success_target(t: TargetSpec, out: Path, recipe: Recipe | None) -> dict:
               "episodes both ran" + (f", mean over {len(a)} training seeds ("
                                      + ", ".join(f"{x:+.2f}" for x in d["per_seed"]) + ")" if len(a) > 1 else ""))
     e = {"value": d["mean"], "ci95": d["ci95"], "sources": a + b, "detail": detail}
-    lost = []  # "loses at most X": where the reference never succeeds on the shared seeds, it has nothing to lose
-    for r, (fa, fb) in enumerate(zip(a, b) if t.at_least <= 0 else ()):
-        oa, ob = read_outcomes(out / fa)[1], read_outcomes(out / fb)[1]
-        if not any(ob[k] for k in set(oa) & set(ob)):
-            lost.append(str(r))
+    # "loses at most X": where the reference never succeeds on the shared seeds, it has nothing to lose
+    lost = [str(r) for r, wins in enumerate(d["b_shared_successes"]) if t.at_least <= 0 and not wins]
     if lost:
         where = f" in training seed(s) {', '.join(lost)}" if len(a) > 1 else ""
         return {**e, "met": None, "untestable": True,
@@ -276,8 +274,8 @@ def _results(recipe: Recipe, out: Path, base: dict[str, dict]) -> list[str]:
                 continue
             v = [r["success_rate"] for r in done]
             labels, rates, cis = labels + [name], rates + [sum(v) / len(v)], cis + [(min(v), max(v))]
-            lo, hi = bootstrap_ci([_outcomes(r) for r in done])
-            lines.append(_row(name, each, f"{rates[-1]:.2f} [{lo:.2f}, {hi:.2f}]", f"{min(v):.2f}-{max(v):.2f}",
+            lines.append(_row(name, each, _mean_ci(out, [result_path(x) for x in recipe.replicas(name)]),
+                              f"{min(v):.2f}-{max(v):.2f}",
                               f"{sum(r['mean_completion_time_s'] for r in done) / len(done):.1f}"))
         lines.append("")
         title = f"{recipe.task}: mean success over {n} training seeds ({ev.episodes} episodes each)"
@@ -296,7 +294,6 @@ def _robustness(recipe: Recipe, out: Path, base: dict[str, dict]) -> list[str]:
              + (" (same seeds)." if rob.seed == ev.seed and rob.episodes == ev.episodes else ", on the seeds both ran."),
              "", *_head("condition", "perturbations", "policy", "success (95% CI)", "delta vs unperturbed", "source")]
     rates: dict[tuple[str, str], float] = {}
-    deltas: dict[tuple[str, str], float] = {}  # against the same policy unperturbed, on the seeds both ran
     pols, conds = _grouped(recipe, recipe.robust_policies()), list(rob.conditions)
     for cond, specs in rob.conditions.items():
         for name in pols:
@@ -307,31 +304,25 @@ def _robustness(recipe: Recipe, out: Path, base: dict[str, dict]) -> list[str]:
                 continue
             rates[(name, cond)] = r["success_rate"]
             if b:  # on the seeds both ran, when they share any (a 10-episode condition vs the 50-episode run)
-                sr, sb = _per_seed(r), _per_seed(b)
-                common = sorted(set(sr) & set(sb))
-                if common:
-                    d = (sum(sr[k] for k in common) - sum(sb[k] for k in common)) / len(common)
-                    delta = f"{d:+.2f} ({sum(sb[k] for k in common)}/{len(common)} unperturbed on these seeds)"
-                else:
-                    d = r["success_rate"] - b["success_rate"]
-                    delta = f"{d:+.2f}"
-                deltas[(name, cond)] = d
+                try:
+                    d = compare_results([out / rel], [out / result_path(name)])["difference"]
+                    delta = f"{d['mean']:+.2f} ({d['b_shared_successes'][0]}/{d['shared_episodes'][0]} unperturbed on these seeds)"
+                except ConsensusError:  # no seed in common: the difference of the rates
+                    delta = f"{r['success_rate'] - b['success_rate']:+.2f}"
             lines.append(_row(cond, f"`{' '.join(specs)}`", name, _success(r), delta, f"[{rel}]({rel})"))
     rates.update({(name, "unperturbed"): base[name]["success_rate"] for name in pols if base.get(name)})
     if recipe.replicates > 1:
-        lines += ["", f"Over {recipe.replicates} training seeds (success per seed; mean change against the same "
-                  "replicas unperturbed, on the seeds both ran):", "",
+        lines += ["", f"Over {recipe.replicates} training seeds, as `consensus compare` gives them: success per seed, "
+                  "the mean with its 95% interval, and the mean change against the same replicas unperturbed, paired "
+                  "on the seeds both ran:", "",
                   *_head("condition", "policy", "success per training seed", "mean", "mean change")]
         for c in conds:
             for name in recipe.originals(pols):
-                v = [rates.get((x, c)) for x in recipe.replicas(name)]
-                d = [deltas.get((x, c)) for x in recipe.replicas(name)]
-                each = ", ".join("–" if x is None else f"{x:.2f}" for x in v)
-                if any(x is None for x in v):
-                    lines.append(_row(c, name, each, "–", "–"))
-                    continue
-                ch = "–" if any(x is None for x in d) else f"{sum(d) / len(d):+.2f}"
-                lines.append(_row(c, name, each, f"{sum(v) / len(v):.2f}", ch))
+                each = ", ".join("–" if rates.get((x, c)) is None else f"{rates[(x, c)]:.2f}" for x in recipe.replicas(name))
+                files = [result_path(x, c) for x in recipe.replicas(name)]
+                done = all((x, c) in rates for x in recipe.replicas(name))
+                lines.append(_row(c, name, each, _mean_ci(out, files) if done else "–",
+                                  _mean_ci(out, files, [result_path(x) for x in recipe.replicas(name)]) if done else "–"))
         means = {}  # each original's mean success per condition, over the replicates that ran it
         for name in recipe.originals(pols):
             for c in ["unperturbed"] + conds:
