@@ -325,6 +325,7 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     """Validate a parsed TOML document and return the typed recipe."""
     from consensus_cli.data.augment import Augmentation
     from consensus_cli.diffusion import SamplerConfig
+    from consensus_cli.policy.manifest import normalize_weights
     from consensus_cli.sim import canonical_task
     from consensus_cli.sim.collect import check_collect_perturbations
     from consensus_cli.sim.perturbations import parse_perturbations
@@ -392,11 +393,8 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
                                     ("tactile_noise", "tactile", "adds noise to tactile pads")):
             need(not getattr(p, fld) or modality in reads, fld,
                  f"{what}, but none of the policy's experts reads {'RGB' if modality == 'rgb' else 'them'}")
-        if p.kind == "manual":
-            need(len(p.weights) == len(p.experts), "weights",
-                 f"needs one weight per expert ({len(p.experts)}), got {len(p.weights)}")
-            need(all(x >= 0 for x in p.weights) and sum(p.weights) > 0, "weights",
-                 f"must be non-negative and not all zero, got {p.weights}")
+        if p.kind == "manual":  # the manifest's own check of manual weights
+            _reraise(f"{w}.weights", normalize_weights, p.weights, len(p.experts))
         if p.kind in ("router", "joint"):
             need(p.steps >= 1, "steps", f"must be >= 1 for a {p.kind} policy, got {p.steps}")
         if p.kind == "joint":
