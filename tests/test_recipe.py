@@ -41,6 +41,17 @@ def test_occluded_marker_recipe_follows_the_paper():
     assert {t.fusion for t in r.train} >= {"none", "concat", "moe"}
 
 
+@pytest.mark.parametrize("task", ["occluded_marker", "spoon_reorientation", "puzzle_insertion"])
+def test_every_task_has_a_paper_size_recipe_with_no_extension(task):
+    r = load_recipe(RECIPES / f"{task}_paper.toml")
+    assert r.device == "cuda" and r.workers == 1
+    assert {t.size for t in r.train if t.fusion == "none"} == {"paper"}
+    assert {t.size for t in r.train if t.fusion != "none"} == {"paper-baseline"}
+    assert not any(p.gate_silent or p.prior or p.camera_dropout or p.tactile_noise for p in r.policies)
+    assert not any(t.camera_dropout or t.tactile_noise for t in r.train) and not r.collect.perturb
+    assert r.collect.router_fraction > 0  # the router fits on demonstrations its experts never saw
+
+
 def _err(doc: dict) -> str:
     with pytest.raises(ConsensusError) as e:
         parse_recipe(doc, "mini.toml")
