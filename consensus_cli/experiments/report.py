@@ -84,14 +84,17 @@ def _success(r: dict) -> str:
     return f"{r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] ({round(r['success_rate'] * r['episodes'])}/{r['episodes']})"
 
 
-def _mean_ci(out: Path, files: list[str], over: list[str] = ()) -> str:
-    """`consensus compare`'s mean over training seeds (or paired difference from ``over``) with its interval."""
+def _compared(out: Path, files: list[str], over: list[str] = ()) -> dict | None:
+    """`consensus compare`'s result for run-folder files (None: a result without episodes, or nothing to pair)."""
     try:
-        res = compare_results([out / f for f in files], [out / f for f in over])
-    except ConsensusError:  # a result without episodes, or nothing shared to pair
-        return "–"
-    m, sign = (res["difference"], "+") if over else (res["a"], "")
-    return f"{m['mean']:{sign}.2f} [{m['ci95'][0]:{sign}.2f}, {m['ci95'][1]:{sign}.2f}]"
+        return compare_results([out / f for f in files], [out / f for f in over])
+    except ConsensusError:
+        return None
+
+
+def _mean_ci(m: dict | None, sign: str = "") -> str:
+    """A compare mean (``res["a"]``, or ``res["difference"]`` with sign "+") with its interval; "–" for None."""
+    return "–" if m is None else f"{m['mean']:{sign}.2f} [{m['ci95'][0]:{sign}.2f}, {m['ci95'][1]:{sign}.2f}]"
 
 
 def _bar_plot(path: Path, groups: list[str], series: dict[str, list], title: str, ylabel: str = "success rate",
@@ -199,7 +202,7 @@ def _success_target(t: TargetSpec, out: Path, recipe: Recipe | None) -> dict:
                                      + ", ".join(f"{x:+.2f}" for x in d["per_seed"]) + ")" if len(a) > 1 else ""))
     e = {"value": d["mean"], "ci95": d["ci95"], "sources": a + b, "detail": detail}
     # "loses at most X": where the reference never succeeds on the shared seeds, it has nothing to lose
-    lost = [str(r) for r, wins in enumerate(d["b_shared_successes"]) if t.at_least <= 0 and not wins]
+    lost = [str(r) for r, wins in enumerate(d["b_shared_successes"]) if not wins] if t.at_least <= 0 else []
     if lost:
         where = f" in training seed(s) {', '.join(lost)}" if len(a) > 1 else ""
         return {**e, "met": None, "untestable": True,
@@ -274,7 +277,8 @@ def _results(recipe: Recipe, out: Path, base: dict[str, dict]) -> list[str]:
                 continue
             v = [r["success_rate"] for r in done]
             labels, rates, cis = labels + [name], rates + [sum(v) / len(v)], cis + [(min(v), max(v))]
-            lines.append(_row(name, each, _mean_ci(out, [result_path(x) for x in recipe.replicas(name)]),
+            res = _compared(out, [result_path(x) for x in recipe.replicas(name)])
+            lines.append(_row(name, each, _mean_ci(res and res["a"]),
                               f"{min(v):.2f}-{max(v):.2f}",
                               f"{sum(r['mean_completion_time_s'] for r in done) / len(done):.1f}"))
         lines.append("")
@@ -320,9 +324,11 @@ def _robustness(recipe: Recipe, out: Path, base: dict[str, dict]) -> list[str]:
             for name in recipe.originals(pols):
                 each = ", ".join("–" if rates.get((x, c)) is None else f"{rates[(x, c)]:.2f}" for x in recipe.replicas(name))
                 files = [result_path(x, c) for x in recipe.replicas(name)]
-                done = all((x, c) in rates for x in recipe.replicas(name))
-                lines.append(_row(c, name, each, _mean_ci(out, files) if done else "–",
-                                  _mean_ci(out, files, [result_path(x) for x in recipe.replicas(name)]) if done else "–"))
+                res = None  # one compare for the mean and the change; the mean alone where nothing pairs with it
+                if all((x, c) in rates for x in recipe.replicas(name)):
+                    res = _compared(out, files, [result_path(x) for x in recipe.replicas(name)]) or _compared(out, files)
+                lines.append(_row(c, name, each, _mean_ci(res and res["a"]),
+                                  _mean_ci(res and res.get("difference"), "+")))
         means = {}  # each original's mean success per condition, over the replicates that ran it
         for name in recipe.originals(pols):
             for c in ["unperturbed"] + conds:
