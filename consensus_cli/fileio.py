@@ -180,3 +180,22 @@ def _first_file_in(path: Path) -> Path:
         if os.path.lexists(p) and not p.is_dir():
             return p
     return path
+
+
+@contextlib.contextmanager
+def png_figure(path: str | os.PathLike, *args, save_dpi: float | None = None, **kwargs):
+    """``plt.subplots(*args, **kwargs)`` on the Agg backend, yielding (figure, axes); when the block ends the
+    figure is laid out and written to ``path`` as a PNG atomically; it is closed either way."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(*args, **kwargs)
+    try:
+        yield fig, axes
+        fig.tight_layout()
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format="png", **({} if save_dpi is None else {"dpi": save_dpi}))
+    finally:
+        plt.close(fig)

@@ -55,7 +55,7 @@ def test_the_original_steps_are_unchanged_so_a_run_folder_stays_up_to_date():
     (lambda d: d.update(replicates=0), "replicates must be >= 1"),
     (lambda d: d.update(replicates="3"), "replicates must be an integer"),
     (lambda d: d["policy"].append({"name": "rgb_only-r1", "kind": "expert", "expert": "tactile"}),
-     "policy[4].name 'rgb_only-r1' is the name of replicate 1 of 'rgb_only' (replicates = 2 names it rgb_only-r1): rename it"),
+     "policy[4].name 'rgb_only-r1' is the name of replicate 1 of 'rgb_only' (replicates = 2): rename it"),
     (lambda d: d["train"].append({"name": "rgb-r1", "modality": "rgb", "steps": 5}), "train[3].name 'rgb-r1' is the name of replicate 1 of 'rgb'"),
 ])
 def test_bad_replicates_name_the_field(edit, words):

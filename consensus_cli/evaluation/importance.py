@@ -35,7 +35,7 @@ from torch import Tensor
 
 from consensus_cli.data.keys import ROBOT_STATE_KEY
 from consensus_cli.errors import ConsensusError
-from consensus_cli.fileio import atomic_path, write_json_atomic, write_text_atomic
+from consensus_cli.fileio import png_figure, write_json_atomic, write_text_atomic
 from consensus_cli.policy.composed import ComposedPolicy, load_policy
 from consensus_cli.policy.modalities import modality_of_key
 
@@ -317,39 +317,31 @@ def write_csv(path: Path, rows: list[dict]) -> None:
 
 
 def plot_importance(path: Path, rows: list[dict], mods: list[str], weight_names: list[str], cfg: ImportanceConfig) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     episodes = sorted({r["episode"] for r in rows})
-    fig, axes = plt.subplots(len(episodes), 1, figsize=(8, 2.4 * len(episodes)), squeeze=False, sharex=True)
-    for ax, ep in zip(axes[:, 0], episodes):
-        er = [r for r in rows if r["episode"] == ep]
-        ts = [r["sim_time_s"] for r in er]
-        for m in mods:
-            ax.plot(ts, [r[f"ema_{m}"] for r in er], label=f"importance {m} (EMA {cfg.ema_alpha})", lw=2)
-        onset = next((r["sim_time_s"] for r in er if r["in_contact"]), None)
-        if onset is not None:
-            ax.axvline(onset, color="k", ls="--", lw=1, label="first contact")
-        ax.set_ylabel("importance")
-        ax.set_title(f"episode seed {er[0]['seed']}", fontsize=9)
-        if len(weight_names) > 1:
-            ax2 = ax.twinx()
-            for n in weight_names:
-                ax2.plot(ts, [r[f"weight_{n}"] for r in er], ls=":", lw=1.5, label=f"weight {n}")
-            ax2.set_ylim(0, 1)
-            ax2.set_ylabel("consensus weight")
+    with png_figure(path, len(episodes), 1, figsize=(8, 2.4 * len(episodes)), squeeze=False, sharex=True,
+                    save_dpi=90) as (fig, axes):
+        for ax, ep in zip(axes[:, 0], episodes):
+            er = [r for r in rows if r["episode"] == ep]
+            ts = [r["sim_time_s"] for r in er]
+            for m in mods:
+                ax.plot(ts, [r[f"ema_{m}"] for r in er], label=f"importance {m} (EMA {cfg.ema_alpha})", lw=2)
+            onset = next((r["sim_time_s"] for r in er if r["in_contact"]), None)
+            if onset is not None:
+                ax.axvline(onset, color="k", ls="--", lw=1, label="first contact")
+            ax.set_ylabel("importance")
+            ax.set_title(f"episode seed {er[0]['seed']}", fontsize=9)
+            if len(weight_names) > 1:
+                ax2 = ax.twinx()
+                for n in weight_names:
+                    ax2.plot(ts, [r[f"weight_{n}"] for r in er], ls=":", lw=1.5, label=f"weight {n}")
+                ax2.set_ylim(0, 1)
+                ax2.set_ylabel("consensus weight")
+                if ep == episodes[0]:
+                    ax2.legend(loc="upper right", fontsize=7)
             if ep == episodes[0]:
-                ax2.legend(loc="upper right", fontsize=7)
-        if ep == episodes[0]:
-            ax.legend(loc="upper left", fontsize=7)
-    axes[-1, 0].set_xlabel("simulated time (s)")
-    fig.suptitle(f"perturbation importance, sigma = {cfg.noise_sigma}")
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=90)
-    plt.close(fig)
+                ax.legend(loc="upper left", fontsize=7)
+        axes[-1, 0].set_xlabel("simulated time (s)")
+        fig.suptitle(f"perturbation importance, sigma = {cfg.noise_sigma}")
 
 
 # --- merging shards (`consensus merge` of importance folders) -------------------------------------

@@ -293,15 +293,12 @@ def _check_modality_keys(spec: str, collect: CollectSpec, where: str) -> None:
     from consensus_cli.training.train_expert import split_modality_spec
 
     modality, keys = split_modality_spec(spec)
-    if keys is None:
-        return
-    _check(bool(keys), where, f"names no keys after ':' in {spec!r}: list them separated by ';', e.g. 'rgb:rgb_left'")
-    if "camera" in collect.env:  # other cameras than the default pair: their names are known once collected
-        return
-    owned = [k for k in SimConfig().observation_keys() if key_kind(k) in modality.split("+")]
-    bad = [k for k in keys if k not in owned]
-    _check(not bad, where, f"names {', '.join(map(repr, bad))}, not among the {modality} observations the collection "
-           f"writes ({', '.join(owned) or 'none'})")
+    _check(keys != [], where, f"names no keys after ':' in {spec!r}: list them separated by ';', e.g. 'rgb:rgb_left'")
+    if keys and "camera" not in collect.env:  # other cameras than the default pair: their names are known once collected
+        owned = [k for k in SimConfig().observation_keys() if key_kind(k) in modality.split("+")]
+        bad = [k for k in keys if k not in owned]
+        _check(not bad, where, f"names {', '.join(map(repr, bad))}, not among the {modality} observations the "
+               f"collection writes ({', '.join(owned) or 'none'})")
 
 
 def _no_overlap(seed: int, episodes: int, collect: CollectSpec, where: str) -> None:
@@ -415,11 +412,9 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
     for where, entries in (("train", train), ("policy", policies)):  # a name like another entry's replica's
         owned = {e.name for e in entries}                                # would share its files
         for i, e in enumerate(entries):
-            head, sep, tail = e.name.rpartition("-r")
-            if sep and tail.isdigit() and head in owned and 1 <= int(tail) < replicates:
-                them = f"it {head}-r1" if replicates == 2 else f"them {head}-r1 ... {head}-r{replicates - 1}"
-                raise ConsensusError(f"{where}[{i}].name {e.name!r} is the name of replicate {tail} of {head!r} "
-                                     f"(replicates = {replicates} names {them}): rename it")
+            head, _, tail = e.name.rpartition("-r")
+            _check(not (tail.isdigit() and head in owned and 1 <= int(tail) < replicates), f"{where}[{i}].name",
+                   f"{e.name!r} is the name of replicate {tail} of {head!r} (replicates = {replicates}): rename it")
 
     ev = _build(EvalSpec, doc["evaluate"], "evaluate")
     _reraise("evaluate.sampler", SamplerConfig, ev.sampler, ev.sampler_steps, ev.eta)

@@ -12,7 +12,7 @@ from pathlib import Path
 from consensus_cli.errors import ConsensusError
 from consensus_cli.evaluation.compare import compare_results
 from consensus_cli.experiments.recipe import PolicySpec, Recipe, TargetSpec, replica_name
-from consensus_cli.fileio import atomic_path, write_text_atomic
+from consensus_cli.fileio import png_figure, write_text_atomic
 
 IMPORTANCE = "importance/importance.json"
 
@@ -101,36 +101,27 @@ def _bar_plot(path: Path, groups: list[str], series: dict[str, list], title: str
               ranges: list[tuple[float, float]] | None = None) -> None:
     """Bars of success per group (a method, or a robustness condition), one bar per series in each group;
     ``ranges``: error bars of a single series (a Wilson interval, or the range over training seeds)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
 
     one = len(series) == 1
-    fig, ax = plt.subplots(figsize=(max(4.0, (1.1 + 0.2 * len(series)) * len(groups) + 1.5), 3.4), dpi=110)
     width, x = 0.8 / len(series), np.arange(len(groups))
-    for i, (label, vals) in enumerate(series.items()):
-        vals = [0.0 if v is None else v for v in vals]
-        err = None
-        if ranges is not None:  # clipped at 0: at 0 or n successes a Wilson bound can sit a rounding error past the rate
-            err = [[max(0.0, v - lo) for v, (lo, _) in zip(vals, ranges)], [max(0.0, hi - v) for v, (_, hi) in zip(vals, ranges)]]
-        ax.bar(x + (i - (len(series) - 1) / 2) * width, vals, width, yerr=err, capsize=4 if err else 0,
-               label=label, edgecolor="black", linewidth=0.5, **({"color": "#4c72b0"} if one else {}))
-        for j, v in enumerate(vals if one else []):
-            ax.text(j, v + 0.02, f"{v:.2f}", ha="center", va="bottom", fontsize=8)
-    ax.set_xticks(x)
-    ax.set_xticklabels(groups, rotation=20, ha="right", fontsize=8)
-    ax.set_ylim(0, 1.08)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title, fontsize=9)
-    if not one:
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    with png_figure(path, figsize=(max(4.0, (1.1 + 0.2 * len(series)) * len(groups) + 1.5), 3.4), dpi=110) as (fig, ax):
+        for i, (label, vals) in enumerate(series.items()):
+            vals = [0.0 if v is None else v for v in vals]
+            err = None
+            if ranges is not None:  # clipped at 0: at 0 or n successes a Wilson bound can sit a rounding error past the rate
+                err = [[max(0.0, v - lo) for v, (lo, _) in zip(vals, ranges)], [max(0.0, hi - v) for v, (_, hi) in zip(vals, ranges)]]
+            ax.bar(x + (i - (len(series) - 1) / 2) * width, vals, width, yerr=err, capsize=4 if err else 0,
+                   label=label, edgecolor="black", linewidth=0.5, **({"color": "#4c72b0"} if one else {}))
+            for j, v in enumerate(vals if one else []):
+                ax.text(j, v + 0.02, f"{v:.2f}", ha="center", va="bottom", fontsize=8)
+        ax.set_xticks(x)
+        ax.set_xticklabels(groups, rotation=20, ha="right", fontsize=8)
+        ax.set_ylim(0, 1.08)
+        ax.set_ylabel(ylabel)
+        ax.set_title(title, fontsize=9)
+        if not one:
+            ax.legend(fontsize=7)
 
 
 # --- targets ---------------------------------------------------------------------------------------

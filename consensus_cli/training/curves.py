@@ -17,7 +17,7 @@ import math
 import os
 from pathlib import Path
 
-from consensus_cli.fileio import atomic_path
+from consensus_cli.fileio import png_figure
 
 
 def log_paths(out: str | os.PathLike) -> tuple[Path, Path]:
@@ -68,16 +68,10 @@ class RunLog:
 
 
 def write_loss_curve(path: Path, steps: list[int], losses: list[float], history: list[dict], label: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     ok = lambda v: v is not None and math.isfinite(v)
     ema = [(h["step"], h["train_loss"]) for h in history if ok(h.get("train_loss"))]
     val = [(h["step"], h["val_loss"]) for h in history if ok(h.get("val_loss"))]
-    fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=80)
-    try:
+    with png_figure(path, figsize=(6.4, 3.6), dpi=80) as (fig, ax):
         if steps:
             ax.plot(steps, losses, lw=0.6, alpha=0.45, color="tab:blue", label="training loss (each step)")
         if ema:
@@ -92,8 +86,3 @@ def write_loss_curve(path: Path, steps: list[int], losses: list[float], history:
         ax.set_title(label, fontsize=9)
         if steps or ema or val:
             ax.legend(fontsize=7)
-        fig.tight_layout()
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, format="png")
-    finally:
-        plt.close(fig)
