@@ -26,3 +26,21 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
             tmp.write_text("half")
             raise RuntimeError("killed mid-write")
     assert target.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["demos.h5"]
+
+
+def test_a_figure_is_written_whole_or_the_old_png_stays(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from consensus_cli.fileio import png_figure
+
+    target = tmp_path / "plots" / "success.png"  # the folder does not exist yet
+    with png_figure(target, figsize=(2, 2), dpi=50) as (fig, ax):
+        ax.plot([0, 1], [0, 1])
+    first = target.read_bytes()
+    assert first.startswith(b"\x89PNG") and not plt.get_fignums()
+    with pytest.raises(ValueError):
+        with png_figure(target, figsize=(2, 2), dpi=50) as (fig, ax):
+            ax.plot([0, 1], [1, 0])
+            raise ValueError("a plotting error half way")
+    assert target.read_bytes() == first and not plt.get_fignums()  # closed, and the old plot untouched
+    assert sorted(p.name for p in target.parent.iterdir()) == ["success.png"]
