@@ -166,6 +166,9 @@ def _compose(out: Path, *, spec: PolicySpec, sampler: dict, n_action_steps: int)
                 router=None if router is None else out / router, sampler=SamplerConfig(**sampler),
                 n_action_steps=n_action_steps, prior=out / "experts" / f"{spec.prior}.st" if spec.prior else None,
                 prior_strength=spec.prior_strength, gate=spec.silence_gate())
+    if router is not None and c.router_variant is not None and c.router_variant != spec.variant:
+        raise ConsensusError(f"compose {spec.name}: the router file {router} is a {c.router_variant} router, the "
+                             f"recipe says {spec.variant}")
     return {"experts": [f.modality for f in c.experts]}
 
 
