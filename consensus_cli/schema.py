@@ -33,7 +33,7 @@ from typing import Any, Callable, Mapping
 from consensus_cli.errors import ConsensusError
 
 __all__ = ["Anything", "Bool", "Const", "Float", "Int", "List", "Map", "Nullable", "Obj", "SchemaError", "Spec", "Str",
-           "Tagged", "UnknownFieldWarning", "validate", "spec_of_type", "build_dataclass", "SHA256", "MAX_PATH_LEN"]
+           "Tagged", "UnknownFieldWarning", "validate", "check_number", "spec_of_type", "build_dataclass", "SHA256", "MAX_PATH_LEN"]
 
 MAX_PATH_LEN = 4096  # a file path a file may name
 _SHORT = 40
@@ -306,6 +306,17 @@ def validate(value: Any, spec: Spec, *, source: str = "", fix: str = "", root: s
         where = e.path or "the top level"
         sep = " " if not e.problem.startswith(":") else ""
         raise ConsensusError(f"{prefix}{where}{sep}{e.problem}" + (f"; {fix}" if fix else "")) from None
+
+
+def check_number(value, option: str, *, low: float | None = None, high: float | None = None, low_open: bool = False,
+                 high_open: bool = False, integer: bool = False, hint: str = "") -> None:
+    """An option given in Python (a config's field, a function's argument) checked as a file's field is: one
+    ConsensusError naming ``option`` unless the value is a finite number (an integer where ``integer``) in range.
+    A numpy scalar counts as its number."""
+    if hasattr(value, "item") and hasattr(value, "dtype") and getattr(value, "shape", None) == () \
+            and value.dtype.kind in "iuf":
+        value = value.item()
+    validate(value, Int(low, high) if integer else Float(low, high, low_open, high_open), root=option, fix=hint)
 
 
 # --- typed tables: a dataclass's fields as a schema ---------------------------------------------------

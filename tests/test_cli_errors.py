@@ -111,7 +111,7 @@ def test_impossible_options(tiny_expert, tmp_path):
 def test_failed_training_leaves_the_existing_expert_untouched(tiny_expert, tiny_data):
     before = tiny_expert.read_bytes()
     one_line_error(run("train-expert", "--modality", "features", "--data", tiny_data, "--out", tiny_expert,
-                       "--steps", "0", "--force"), "--steps must be an integer >= 1, got 0")
+                       "--steps", "0", "--force"), "--steps must be >= 1, got 0")
     assert tiny_expert.read_bytes() == before
 
 
@@ -146,7 +146,10 @@ def test_train_expert_checks_its_options_with_their_flags_before_reading_data(tm
                       (("--modality", "rgb", "-K", "0"), "--subpolicies must be >= 1"),
                       (("--modality", "sonar",), "--modality: unknown modality 'sonar'"),
                       (("--modality", "rgb", "--state-fields", "width"), "--state-fields: unknown robot-state fields"),
-                      (("--modality", "rgb", "--steps", "0"), "--steps must be an integer >= 1, got 0")]:
+                      (("--modality", "rgb", "--steps", "0"), "--steps must be >= 1, got 0"),
+                      # the bounds of TrainConfig.check, the same a recipe's [[train]] entry gets (test_schema)
+                      (("--modality", "rgb", "--steps", "100000000000"), "--steps must be <= 10000000"),
+                      (("--modality", "rgb", "--noise-draws", "1000"), "--noise-draws must be <= 64")]:
         one_line_error(run("train-expert", *args, "--data", missing, "--out", tmp_path / "x.st"), msg)
     assert not (tmp_path / "x.st").exists()
 

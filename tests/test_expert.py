@@ -149,9 +149,9 @@ def test_noise_draws_train_and_are_recorded(split_data, tmp_path):
     train_expert(split_data, "features", path, size="tiny", obs_keys=["features_a"], num_subpolicies=1,
                  train_cfg=TrainConfig(steps=5, batch_size=8, seed=0, noise_draws=3), show_progress=False)
     assert load_expert(path).provenance["noise_draws"] == 3
-    with pytest.raises(ConsensusError, match="^noise_draws must be an integer >= 1, got 0"):
+    with pytest.raises(ConsensusError, match="^noise_draws must be >= 1, got 0"):
         TrainConfig(steps=5, noise_draws=0).check()  # the library names its field; the CLI passes its flags
-    with pytest.raises(ConsensusError, match="^--noise-draws must be an integer >= 1, got 0"):
+    with pytest.raises(ConsensusError, match="^--noise-draws must be >= 1, got 0"):
         TrainConfig(steps=5, noise_draws=0).check(name=lambda key: "--" + key.replace("_", "-"))
 
 

@@ -107,6 +107,10 @@ def test_missing_section_is_named():
     (lambda d: d["policy"][3].update(state_fields=["ee_pos"]), "policy[3].state_fields"),  # init files carry them
     (lambda d: d["policy"][2].update(state_fields=["ee_pos"]), "policy[2].state_fields"),  # joint policies only
     (lambda d: d["policy"][1].update(weights=[1.0]), "policy[1].weights"),
+    (lambda d: d["policy"][1].update(steps=100), "policy[1].steps applies to router and joint"),  # nothing trains
+    (lambda d: d["policy"][2].update(lr=2.0), "policy[2].lr must be <= 1"),  # TrainConfig's own bound
+    (lambda d: d["policy"][2].update(steps=0), "policy[2].steps must be >= 1, got 0"),
+    (lambda d: d["importance"].update(draws=1000), "importance.draws must be <= 64"),  # ImportanceConfig's bound
     (lambda d: d["policy"][2].update(experts=["rgb", "lidar"]), "policy[2].experts"),
     (lambda d: d["policy"][0].update(kind="magic"), "policy[0].kind"),
     (lambda d: d["policy"][1].update(prior="rgb"), "policy[1].prior"),  # not a state expert

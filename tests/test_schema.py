@@ -219,6 +219,7 @@ def test_recipe_sizes_are_bounded_at_run(tmp_path):
     for old, new, msg in [("sampler_steps = 8", "sampler_steps = 100000", "evaluate.sampler_steps must be <= 1000"),
                           ("steps = 300", "steps = 100000000000", "train[0].steps must be <= 10000000"),
                           ("steps = 300", "steps = nan", "train[0].steps must be an integer, got nan"),
+                          ("batch_size = 16", "batch_size = 0", "train[0].batch_size must be >= 1, got 0"),
                           ("n_action_steps = 8", "n_action_steps = 0", "evaluate.n_action_steps must be >= 1")]:
         assert old in text
         p = tmp_path / "bad.toml"

@@ -38,6 +38,11 @@ from consensus_cli.errors import ConsensusError
 from consensus_cli.fileio import png_figure, write_json_atomic, write_text_atomic
 from consensus_cli.policy.composed import ComposedPolicy, load_policy
 from consensus_cli.policy.modalities import modality_of_key
+from consensus_cli.schema import check_number
+
+
+MAX_EPISODES = 100_000
+MAX_DRAWS = 64  # noise draws per modality and step: each adds a row to the policy's batch
 
 
 @dataclass
@@ -52,15 +57,13 @@ class ImportanceConfig:
 
     def check(self, name: Callable[[str], str] = str) -> None:
         """Each field in its range; errors spell the field as ``name`` does (the CLI: its flag)."""
-        if not self.noise_sigma > 0:
-            raise ConsensusError(f"{name('noise_sigma')} must be > 0, got {self.noise_sigma}")
-        if not 0 < self.ema_alpha <= 1:
-            raise ConsensusError(f"{name('ema_alpha')} must be in (0, 1], got {self.ema_alpha}")
-        for key in ("episodes", "draws", "stride"):
-            if getattr(self, key) < 1:
-                raise ConsensusError(f"{name(key)} must be >= 1, got {getattr(self, key)}")
-        if self.max_steps < 0:
-            raise ConsensusError(f"{name('max_steps')} must be >= 0 (0: whole episodes), got {self.max_steps}")
+        check_number(self.noise_sigma, name("noise_sigma"), low=0, low_open=True)
+        check_number(self.ema_alpha, name("ema_alpha"), low=0, high=1, low_open=True)
+        check_number(self.episodes, name("episodes"), low=1, high=MAX_EPISODES, integer=True)
+        check_number(self.seed, name("seed"), low=0, high=2 ** 31 - 1, integer=True)
+        check_number(self.draws, name("draws"), low=1, high=MAX_DRAWS, integer=True)
+        check_number(self.stride, name("stride"), low=1, high=1_000_000, integer=True)
+        check_number(self.max_steps, name("max_steps"), low=0, high=10_000_000, integer=True, hint="0: whole episodes")
 
 
 def perturbed_modalities(policy: ComposedPolicy) -> list[str]:

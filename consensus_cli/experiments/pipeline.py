@@ -19,7 +19,8 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from consensus_cli.errors import ConsensusError
-from consensus_cli.experiments.recipe import CollectSpec, ImportanceSpec, PolicySpec, Recipe, TrainSpec, section_hash
+from consensus_cli.experiments.recipe import (CollectSpec, ImportanceSpec, PolicySpec, Recipe, TrainSpec, section_hash,
+                                              train_config)
 from consensus_cli.fileio import sha256_file, write_json_atomic, write_text_atomic
 from consensus_cli.procs import cap_workers, machine_cpus, torch_threads, worker_initializer
 
@@ -64,14 +65,6 @@ def _collect(out: Path, *, task: str, spec: CollectSpec) -> dict:
     if spec.perturb:
         info["recovery_demos"] = res.env_args["recovery_perturbations"]["kept_perturbed"]
     return info
-
-
-def train_config(spec: TrainSpec | PolicySpec, device: str = "auto"):
-    """The library's TrainConfig of a [[train]] entry or a router / joint [[policy]] entry."""
-    from consensus_cli.training.trainer import TrainConfig
-
-    return TrainConfig(steps=spec.steps, batch_size=spec.batch_size, lr=spec.lr, seed=spec.seed, device=device,
-                       noise_draws=spec.noise_draws)
 
 
 def training_state(out: Path, kind: str, name: str) -> Path:

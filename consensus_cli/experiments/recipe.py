@@ -25,7 +25,8 @@ from consensus_cli.schema import Anything, Float, Int, List, Map, Obj, Str, buil
 POLICY_KINDS = ("expert", "manual", "router", "joint")
 APPLIES_TO = {  # [[policy]] options that only some kinds take
     "prior": ("manual", "router"), "gate_silent": ("manual", "router", "joint"), "camera_dropout": ("router", "joint"),
-    "tactile_noise": ("router", "joint"), "init": ("joint",), "noise_draws": ("joint",), "state_fields": ("joint",)}
+    "tactile_noise": ("router", "joint"), "init": ("joint",), "noise_draws": ("joint",), "state_fields": ("joint",),
+    "steps": ("router", "joint"), "batch_size": ("router", "joint"), "lr": ("router", "joint")}
 TARGET_KINDS = ("success", "importance", "weight", "wall-time")
 
 
@@ -195,6 +196,14 @@ class Recipe:
         return [n for n in names if n not in replicas]
 
 
+def train_config(spec: TrainSpec | PolicySpec, device: str = "cpu"):
+    """The library's TrainConfig of a [[train]] entry or a router / joint [[policy]] entry."""
+    from consensus_cli.training.trainer import TrainConfig
+
+    return TrainConfig(steps=spec.steps, batch_size=spec.batch_size, lr=spec.lr, seed=spec.seed, device=device,
+                       noise_draws=spec.noise_draws)
+
+
 def replica_name(name: str, r: int) -> str:
     """The name of replicate ``r`` (0: the entry itself) of a [[train]] or [[policy]] entry."""
     return name if r == 0 else f"{name}-r{r}"
@@ -226,16 +235,14 @@ def section_hash(obj: Any) -> str:
 
 # --- checking: the schema checker (consensus_cli/schema.py) on the dataclasses' fields ----------------------
 MAX_EPISODES = 100_000  # collect, evaluate, robustness, importance episodes
-MAX_STEPS = 10_000_000  # optimizer steps of a training
-MAX_SEED = 2 ** 31 - 1
+MAX_SEED = 2 ** 31 - 1  # collection and evaluation seeds (a training's seed: TrainConfig's bound)
 MAX_WORKERS = 256
 MAX_REPLICATES = 100
-MAX_BATCH = 65_536
-MAX_NOISE_DRAWS = 64
 
 
 def _bounds(cls) -> dict:
-    """The specs of the fields that a type alone does not check: a choice, a range, or a bound on a size that
+    """The specs of the fields that a type alone does not check, and that no library config checks (a training's
+    numbers are TrainConfig's, an expert's options ExpertOptions'): a choice, a range, or a bound on a size that
     drives an allocation or a loop."""
     from consensus_cli.diffusion.samplers import SAMPLERS
     from consensus_cli.policy.checkpoint import MAX_EXPERTS, ROUTER_VARIANTS
@@ -243,22 +250,18 @@ def _bounds(cls) -> dict:
 
     table, names = Map(Anything(), desc="a table"), List(Str(), max_len=MAX_EXPERTS)
     seed, episodes, workers = Int(0, MAX_SEED), Int(1, MAX_EPISODES), Int(1, MAX_WORKERS)
-    trained = {"steps": Int(1, MAX_STEPS), "batch_size": Int(1, MAX_BATCH), "K": Int(1, MAX_SUBPOLICIES),
-               "noise_draws": Int(1, MAX_NOISE_DRAWS), "seed": seed, "lr": Float(0.0, lo_open=True)}
     return {
         CollectSpec: {"episodes": episodes, "seed": seed, "workers": workers, "env": table,
                       "valid_fraction": Float(0.0, 1.0, hi_open=True), "router_fraction": Float(0.0, 1.0, hi_open=True),
                       "perturb": List(Str(), max_len=64)},
-        TrainSpec: trained,
-        PolicySpec: {**trained, "steps": Int(0, MAX_STEPS), "kind": Str(choices=POLICY_KINDS), "experts": names,
+        TrainSpec: {"K": Int(1, MAX_SUBPOLICIES)},
+        PolicySpec: {"K": Int(1, MAX_SUBPOLICIES), "kind": Str(choices=POLICY_KINDS), "experts": names,
                      "weights": List(Float(), max_len=MAX_EXPERTS), "modalities": names, "init": names,
                      "prior_strength": Float(0.0, 1.0), "variant": Str(choices=ROUTER_VARIANTS),
                      "router": Str(choices=("learned", "equal")), "expert_loss_weight": Float(0.0)},
         EvalSpec: {"episodes": episodes, "seed": seed, "workers": workers, "sampler": Str(choices=SAMPLERS),
                    "sampler_steps": Int(1, MAX_DIFFUSION_STEPS), "n_action_steps": Int(1, MAX_HORIZON), "env": table},
         RobustnessSpec: {"episodes": Int(0, MAX_EPISODES), "seed": Int(-1, MAX_SEED), "conditions": table},
-        ImportanceSpec: {"episodes": episodes, "seed": seed, "draws": Int(1, MAX_NOISE_DRAWS),
-                         "stride": Int(1, 1_000_000), "max_steps": Int(0, 10_000_000)},
         TargetSpec: {"kind": Str(choices=TARGET_KINDS)},
     }.get(cls, {})
 
@@ -352,7 +355,8 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
         by_name[t.name] = t
         options = ExpertOptions(t.modality, t.K, t.size, t.views, t.fusion, tuple(t.state_fields), t.camera_dropout,
                                 t.tactile_noise)
-        options.check(name=lambda key, w=w: f"{w}.{key}")  # the library's own check, naming the recipe's fields
+        options.check(name=lambda key, w=w: f"{w}.{key}")  # the library's own checks, naming the recipe's fields
+        train_config(t).check(name=lambda key, w=w: f"{w}.{key}")
         _check_modality_keys(t.modality, collect, f"{w}.modality")
         _check(all(n in names and n != t.name for n in t.match_params), f"{w}.match_params",
                f"names [[train]] entries other than this one, got {t.match_params} (entries: {', '.join(names)})")
@@ -381,7 +385,9 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
             _check_refs([p.prior], by_name, f"{w}.prior")
             need(by_name[p.prior].modality == "state", "prior",
                  f"names {p.prior!r}, which is not a state expert (modality = \"state\")")
-        p.silence_gate(name=named)  # the gate's and the augmentation's own checks, naming the recipe's fields
+        if p.kind in ("router", "joint"):  # the library's own checks, naming the recipe's fields: TrainConfig's,
+            train_config(p).check(name=named)
+        p.silence_gate(name=named)  # the gate's and the augmentation's
         Augmentation.from_options(p.camera_dropout, p.tactile_noise, name=named)
         specs = p.modalities if p.kind == "joint" else [by_name[e].modality for e in p.experts if e in by_name]
         reads = {m for spec in specs for m in split_modality_spec(spec)[0].split("+")}  # the modalities its experts read
@@ -392,8 +398,6 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
                  f"{what}, but none of the policy's experts reads {'RGB' if modality == 'rgb' else 'them'}")
         if p.kind == "manual":  # the manifest's own check of manual weights
             _reraise(f"{w}.weights", normalize_weights, p.weights, len(p.experts))
-        if p.kind in ("router", "joint"):
-            need(p.steps >= 1, "steps", f"must be >= 1 for a {p.kind} policy, got {p.steps}")
         if p.kind == "joint":
             need(len(p.modalities) >= 1, "modalities", "must name at least one modality, e.g. [\"rgb\", \"tactile\"]")
             for m in p.modalities:  # each modality's network, as train_expert checks it

@@ -35,11 +35,12 @@ from consensus_cli.policy.expert import ModalityExpert, to_tensors
 from consensus_cli.policy.expert_file import ExpertFile, load_expert, save_expert
 from consensus_cli.policy.manifest import check_compatible, write_manifest
 from consensus_cli.policy.router import Router, save_router
+from consensus_cli.schema import check_number
 from consensus_cli.training.train_expert import (load_splits, options_set, select_obs_keys, split_modality_spec,
                                                  training_provenance)
 from consensus_cli.training.curves import log_paths
 from consensus_cli.training.distributed import is_main_process
-from consensus_cli.training.trainer import (Shard, TrainConfig, Trainer, TrainResult, check_finite, check_number,
+from consensus_cli.training.trainer import (Shard, TrainConfig, Trainer, TrainResult, check_finite,
                                             seeded_init, training_draws)
 
 

@@ -36,6 +36,7 @@ from torch import Tensor, nn
 from consensus_cli.data.sampler import WindowSampler
 from consensus_cli.devices import resolve_precision
 from consensus_cli.errors import ConsensusError
+from consensus_cli.schema import check_number
 from consensus_cli.policy.checkpoint import TRAIN_STATE_KIND, load_tensors, save_tensors
 from consensus_cli.policy.expert import to_tensors
 from consensus_cli.training import distributed as ddp
@@ -45,26 +46,9 @@ LossFn = Callable[[nn.Module, dict, torch.Generator], tuple[Tensor, dict]]
 
 
 MAX_SEED = 2**62  # seeds (and seed + step, drawn for resumed streams) stay inside torch's 64-bit generators
-
-
-def check_number(value, option: str, *, low: float | None = None, high: float | None = None, low_open: bool = False,
-                 high_open: bool = False, integer: bool = False, hint: str = "") -> None:
-    """One line for an option that is not a finite number (an integer where `integer`) in its range."""
-    lo = "" if low is None else ("(" if low_open else "[") + f"{low:g}"
-    hi = "" if high is None else f"{high:g}" + (")" if high_open else "]")
-    want = ("an integer" if integer else "a finite number") + (
-        f" in {lo}, {hi}" if low is not None and high is not None
-        else f" {'>' if low_open else '>='} {low:g}" if low is not None
-        else f" {'<' if high_open else '<='} {high:g}" if high is not None else "")
-    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
-    if ok and integer:
-        ok = isinstance(value, (int, np.integer)) or (math.isfinite(value) and float(value).is_integer())
-    if ok:
-        v = float(value)
-        ok = (math.isfinite(v) and (low is None or (v > low if low_open else v >= low))
-              and (high is None or (v < high if high_open else v <= high)))
-    if not ok:
-        raise ConsensusError(f"{option} must be {want}, got {value!r}" + (f" ({hint})" if hint else ""))
+MAX_STEPS = 10_000_000  # optimizer steps of one training
+MAX_BATCH = 65_536
+MAX_NOISE_DRAWS = 64  # (noise, k) draws per window: each multiplies a step's U-Net batch
 
 
 @dataclass
@@ -102,13 +86,13 @@ class TrainConfig:
         """Every number a finite value in its range (one line naming the option, as ``name`` spells it: the CLI
         passes its flags), then the device."""
         if self.steps is not None:
-            check_number(self.steps, name("steps"), low=1, integer=True)
+            check_number(self.steps, name("steps"), low=1, high=MAX_STEPS, integer=True)
         if self.epochs is not None:
             check_number(self.epochs, name("epochs"), low=1, integer=True)
-        check_number(self.batch_size, name("batch_size"), low=1, integer=True)
+        check_number(self.batch_size, name("batch_size"), low=1, high=MAX_BATCH, integer=True)
         check_number(self.lr, name("lr"), low=0, high=1, low_open=True, hint="e.g. 3e-4")
         check_number(self.seed, name("seed"), low=0, high=MAX_SEED, integer=True)
-        check_number(self.noise_draws, name("noise_draws"), low=1, integer=True)
+        check_number(self.noise_draws, name("noise_draws"), low=1, high=MAX_NOISE_DRAWS, integer=True)
         check_number(self.weight_decay, name("weight_decay"), low=0)
         if not isinstance(self.betas, (tuple, list)) or len(self.betas) != 2:
             raise ConsensusError(f"{name('betas')} must be two numbers in [0, 1), got {self.betas!r}")
