@@ -36,9 +36,9 @@ from torch import Tensor, nn
 from consensus_cli.data.sampler import WindowSampler
 from consensus_cli.devices import resolve_precision
 from consensus_cli.errors import ConsensusError
-from consensus_cli.schema import check_number
 from consensus_cli.policy.checkpoint import TRAIN_STATE_KIND, load_tensors, save_tensors
 from consensus_cli.policy.expert import to_tensors
+from consensus_cli.schema import check_number
 from consensus_cli.training import distributed as ddp
 from consensus_cli.training.curves import RunLog
 
