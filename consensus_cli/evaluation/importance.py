@@ -41,7 +41,8 @@ from consensus_cli.policy.modalities import modality_of_key
 from consensus_cli.schema import check_number
 
 
-MAX_EPISODES = 100_000
+MAX_EPISODES = 100_000  # episodes of one run: an analysis here, and a recipe's collect / evaluate / robustness
+MAX_SEED = 2 ** 31 - 1  # env seeds: an episode's configuration (a training's seed is TrainConfig's)
 MAX_DRAWS = 64  # noise draws per modality and step: each adds a row to the policy's batch
 
 
@@ -60,7 +61,7 @@ class ImportanceConfig:
         check_number(self.noise_sigma, name("noise_sigma"), low=0, low_open=True)
         check_number(self.ema_alpha, name("ema_alpha"), low=0, high=1, low_open=True)
         check_number(self.episodes, name("episodes"), low=1, high=MAX_EPISODES, integer=True)
-        check_number(self.seed, name("seed"), low=0, high=2 ** 31 - 1, integer=True)
+        check_number(self.seed, name("seed"), low=0, high=MAX_SEED, integer=True)
         check_number(self.draws, name("draws"), low=1, high=MAX_DRAWS, integer=True)
         check_number(self.stride, name("stride"), low=1, high=1_000_000, integer=True)
         check_number(self.max_steps, name("max_steps"), low=0, high=10_000_000, integer=True, hint="0: whole episodes")

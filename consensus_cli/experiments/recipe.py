@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from consensus_cli.errors import ConsensusError
-from consensus_cli.evaluation.importance import ImportanceConfig
+from consensus_cli.evaluation.importance import MAX_EPISODES, MAX_SEED, ImportanceConfig
 from consensus_cli.schema import Anything, Float, Int, List, Map, Obj, Str, build_dataclass, validate
 
 POLICY_KINDS = ("expert", "manual", "router", "joint")
@@ -234,8 +234,7 @@ def section_hash(obj: Any) -> str:
 
 
 # --- checking: the schema checker (consensus_cli/schema.py) on the dataclasses' fields ----------------------
-MAX_EPISODES = 100_000  # collect, evaluate, robustness, importance episodes
-MAX_SEED = 2 ** 31 - 1  # collection and evaluation seeds (a training's seed: TrainConfig's bound)
+# episodes and seeds: the bounds of an importance analysis (MAX_EPISODES, MAX_SEED), for every section
 MAX_WORKERS = 256
 MAX_REPLICATES = 100
 
@@ -385,7 +384,7 @@ def parse_recipe(doc: dict, source: str = "recipe") -> Recipe:
             _check_refs([p.prior], by_name, f"{w}.prior")
             need(by_name[p.prior].modality == "state", "prior",
                  f"names {p.prior!r}, which is not a state expert (modality = \"state\")")
-        if p.kind in ("router", "joint"):  # the library's own checks, naming the recipe's fields: TrainConfig's,
+        if p.kind in ("router", "joint"):  # the library's own checks, naming the recipe's fields: TrainConfig's, then
             train_config(p).check(name=named)
         p.silence_gate(name=named)  # the gate's and the augmentation's
         Augmentation.from_options(p.camera_dropout, p.tactile_noise, name=named)
