@@ -88,3 +88,38 @@ def test_cli_prints_the_difference_and_writes_json(tmp_path):
     assert json.loads((tmp_path / "c.json").read_text())["difference"]["mean"] == pytest.approx(0.6)
     res = CliRunner().invoke(app, ["compare", str(a), "vs"])
     assert res.exit_code == 2 and "one 'vs'" in res.output
+
+
+def test_one_trainings_files_of_other_seed_ranges_join_with_plus(tmp_path):
+    first = _result(tmp_path / "a.json", [True] * 3 + [False] * 7)  # seeds 1000..1009
+    more = _result(tmp_path / "a_more.json", [True] * 5 + [False] * 15, seed=1010)  # 1010..1029
+    ref = _result(tmp_path / "b.json", [False] * 30)
+    joined = compare_results([f"{first}+{more}"], [ref])
+    assert joined["a"]["episodes"] == [30] and joined["a"]["successes"] == [8]
+    assert joined["difference"]["shared_episodes"] == [30]
+    assert joined["difference"]["mean"] == pytest.approx(8 / 30)
+    # a seed in both parts counts once, where they agree
+    again = _result(tmp_path / "again.json", [True] * 3, seed=1000)
+    assert compare_results([f"{first}+{again}"])["a"]["episodes"] == [10]
+    # a file whose own name holds '+' is read as it is
+    plus = _result(tmp_path / "x+y.json", [True, False])
+    assert compare_results([plus])["a"]["episodes"] == [2]
+    res = CliRunner().invoke(app, ["compare", f"{first}+{more}", "vs", str(ref)])
+    assert res.exit_code == 0, res.output
+    assert "A - B: +0.267" in res.output
+
+
+@pytest.mark.parametrize("make, words", [
+    (lambda p: _result(p / "x.json", [False, True], seed=1000), "disagree on seed 1000"),
+    (lambda p: _result(p / "x.json", [True], seed=2000, task="puzzle_insertion"), "another task"),
+    (lambda p: (p / "x.json").write_text(json.dumps({**json.loads(_result(p / "y.json", [True], 2000).read_text()),
+                                                      "perturbations": ["occlude-camera:rgb_left"]})),
+     "another task, condition or time limit"),
+])
+def test_joined_files_of_different_policies_or_settings_are_refused(tmp_path, make, words):
+    a = _result(tmp_path / "a.json", [True, False])
+    make(tmp_path)
+    with pytest.raises(ConsensusError, match=words):
+        compare_results([f"{a}+{tmp_path / 'x.json'}"])
+    res = CliRunner().invoke(app, ["compare", f"{a}+{tmp_path / 'missing.json'}"])
+    assert res.exit_code != 0 and "missing.json" in res.output

@@ -234,7 +234,8 @@ def modality_probe_cmd(
 
 def compare_cmd(
     files: list[str] = typer.Argument(..., help="Rollout results (`consensus rollout --out`), one per training seed: "
-                                                "A1.json A2.json ... [vs B1.json B2.json ...]."),
+                                                "A1.json A2.json ... [vs B1.json B2.json ...]; one training's "
+                                                "files of other seed ranges join with '+': A1.json+A1more.json."),
     out_path: Optional[Path] = typer.Option(None, "--out", "-o", help="Write the numbers as JSON."),
     force: bool = force_option("the --out JSON"),
 ):
@@ -243,7 +244,7 @@ def compare_cmd(
     against every B file). 95% intervals: a bootstrap over the training seeds and the evaluation seeds."""
     from rich.table import Table
 
-    from consensus_cli.evaluation.compare import compare_results
+    from consensus_cli.evaluation.compare import compare_results, joined_files
     from consensus_cli.fileio import write_json_atomic
 
     if files.count("vs") > 1 or files[0] == "vs" or files[-1] == "vs":
@@ -251,7 +252,8 @@ def compare_cmd(
     cut = files.index("vs") if "vs" in files else len(files)
     a, b = files[:cut], files[cut + 1:]
     for f in a + b:
-        check_input(f, "rollout result", "rollout JSON (`consensus rollout --out`)")
+        for part in joined_files(f):
+            check_input(part, "rollout result", "rollout JSON (`consensus rollout --out`)")
     if out_path is not None:
         check_output(out_path, force, "--out", what="JSON")
     r = compare_results(a, b)

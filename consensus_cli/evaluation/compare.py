@@ -9,6 +9,10 @@ a Wilson interval over one training's episodes does not. Sides of different size
 method, two of the other) are compared every file against every file on the evaluation seeds all of them ran:
 the difference of the two methods' means, its interval resampling each side's trainings on its own and the
 evaluation seeds once for both, so the episodes stay paired.
+
+One training's episodes may lie in several files (the first 20 seeds in the run folder, 40 more rolled out
+later): join them with '+', ``results/a.json+more/a.json``, and they count as one file of that training. The
+joined files must be of the same task, condition and time limit, and agree on any seed they share.
 """
 
 from __future__ import annotations
@@ -75,9 +79,41 @@ def read_outcomes(path: str | os.PathLike) -> tuple[str, dict[int, bool]]:
     return str(doc.get("task", "")), {int(e["seed"]): bool(e["success"]) for e in eps}
 
 
+def joined_files(entry: str | os.PathLike) -> list[str]:
+    """The files of one training's entry: the path itself, or the parts of ``a.json+b.json`` (a path that exists
+    as it is written is never split)."""
+    text = os.fspath(entry)
+    return [text] if "+" not in text or Path(text).is_file() else text.split("+")
+
+
+def read_joined(entry: str | os.PathLike) -> tuple[str, dict[int, bool]]:
+    """(task, {evaluation seed: success}) of one training: a result file, or several joined with '+'."""
+    parts = joined_files(entry)
+    if len(parts) == 1:
+        return read_outcomes(parts[0])
+    if any(not x for x in parts):
+        raise ConsensusError(f"'{entry}' has an empty part: join result files as a.json+b.json")
+    task, joined, setting = "", {}, None
+    for part in parts:
+        t, outcomes = read_outcomes(part)
+        doc = json.loads(Path(part).read_text())
+        mine = (t, doc.get("condition", "unperturbed"), doc.get("perturbations", []), doc.get("time_limit_s"))
+        if setting is not None and mine != setting:
+            raise ConsensusError(f"'{part}' was rolled out on another task, condition or time limit than '{parts[0]}' "
+                                 f"({mine[0]}, {mine[2] or 'unperturbed'}, {mine[3]} s against {setting[0]}, "
+                                 f"{setting[2] or 'unperturbed'}, {setting[3]} s): join runs of one setting only")
+        setting, task = mine, t
+        clash = next((k for k, ok in outcomes.items() if k in joined and joined[k] != ok), None)
+        if clash is not None:
+            raise ConsensusError(f"'{part}' and an earlier file of '{entry}' disagree on seed {clash}: join the "
+                                 "results of one policy only")
+        joined.update(outcomes)
+    return task, joined
+
+
 def _method(files: Sequence[str | os.PathLike]) -> tuple[dict, list[dict[int, bool]]]:
     """(a method's summary over its files, each file's outcomes by evaluation seed)."""
-    runs = [read_outcomes(f) for f in files]
+    runs = [read_joined(f) for f in files]
     outcomes = [o for _, o in runs]
     rates = [sum(o.values()) / len(o) for o in outcomes]
     return {"files": [str(f) for f in files], "task": runs[0][0],
