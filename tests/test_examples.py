@@ -35,7 +35,8 @@ def run(args: list, cwd: Path, env: dict | None = None, timeout: int = 300) -> s
 def test_every_example_is_covered():
     scripts = {p.name for p in EXAMPLES.iterdir() if p.suffix in (".py", ".sh")}
     covered = {"approach_heading.py", "python_api.py", "read_importance.py", "spoon_hang_ablation.py",
-               "synthetic_composition.py", "trace_episode.py", "incremental_composition.sh"}
+               "synthetic_composition.py", "trace_episode.py", "incremental_composition.sh",
+               "puzzle_insertion_misses.py"}
     assert scripts == covered, f"examples without a test: {sorted(scripts - covered)}"
 
 
@@ -66,6 +67,12 @@ def test_importance_then_read_importance(work):
 def test_spoon_hang_ablation(work):
     out = run([sys.executable, EXAMPLES / "spoon_hang_ablation.py", "--seeds", "0-0"], work)
     assert "feeling the hang" in out and "head assumed under the TCP" in out
+
+
+def test_puzzle_insertion_misses_blind_scripted_expert(work):
+    # carried as if centred between the pads, seed 0's goat (7 mm off along them) comes down 7 mm off its hole
+    out = run([sys.executable, EXAMPLES / "puzzle_insertion_misses.py", "--scripted", "--blind", "--seeds", "0-0"], work)
+    assert "success 0/1" in out and "goat in hand y" in out and ", out |" in out
 
 
 def test_synthetic_composition(work):
