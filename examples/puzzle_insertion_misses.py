@@ -4,7 +4,8 @@ For every episode and piece it prints the piece's offset in the hand when it was
 TCP frame: y runs along the pads, the direction the demonstrations' grasps vary in and the tactile image
 shows), the piece's offset from its hole (board frame) when it first came down to the board's top face,
 and whether it went in; then, per piece, the mean miss of the pieces that went in and of those that did
-not, and the correlation of the miss with the in-hand offset. The hole leaves 3 mm on each side.
+not, the correlation of the miss with the in-hand offset, and the slope of the miss along the pads on that
+offset: -1 for a carry blind to it, 0 for one that corrects for it. The hole leaves 3 mm on each side.
 
     python examples/puzzle_insertion_misses.py runs/puzzle/policies/rgb_only.json --seeds 1000-1019
 
@@ -142,7 +143,12 @@ def main() -> None:
             if sel.any():
                 parts.append(f"{label} {miss[sel].mean():.1f} (in-hand offset {offset[sel].mean():.1f})")
         corr = np.corrcoef(miss, offset)[0, 1] if miss.std() > 0 and offset.std() > 0 else float("nan")
-        print(", ".join(parts) + f"; correlation of miss with |in-hand offset| {corr:+.2f}")
+        # the pads lie along the board's y once the piece is turned to its hole: a carry blind to the offset
+        # misses by minus the offset there (slope -1), one that corrects for it fully does not miss (slope 0)
+        along = np.array([r["in_hand"][1] for r in tried])
+        slope = np.polyfit(along, [r["miss"][1] for r in tried], 1)[0] if along.std() > 0 else float("nan")
+        print(", ".join(parts) + f"; correlation of miss with |in-hand offset| {corr:+.2f}; "
+              f"miss along the pads per mm of in-hand offset {slope:+.2f} (-1: uncorrected, 0: corrected)")
 
 
 if __name__ == "__main__":
