@@ -114,7 +114,7 @@ def test_one_trainings_files_of_other_seed_ranges_join_with_plus(tmp_path):
     (lambda p: _result(p / "x.json", [True], seed=2000, task="puzzle_insertion"), "another task"),
     (lambda p: (p / "x.json").write_text(json.dumps({**json.loads(_result(p / "y.json", [True], 2000).read_text()),
                                                       "perturbations": ["occlude-camera:rgb_left"]})),
-     "another task, condition or time limit"),
+     "another task, perturbations or time limit"),
 ])
 def test_joined_files_of_different_policies_or_settings_are_refused(tmp_path, make, words):
     a = _result(tmp_path / "a.json", [True, False])

@@ -12,7 +12,7 @@ evaluation seeds once for both, so the episodes stay paired.
 
 One training's episodes may lie in several files (the first 20 seeds in the run folder, 40 more rolled out
 later): join them with '+', ``results/a.json+more/a.json``, and they count as one file of that training. The
-joined files must be of the same task, condition and time limit, and agree on any seed they share.
+joined files must be of the same task, perturbations and time limit, and agree on any seed they share.
 """
 
 from __future__ import annotations
@@ -63,8 +63,9 @@ def bootstrap_diff_ci(a: np.ndarray, b: np.ndarray, draws: int = 2000, seed: int
     return float(lo), float(hi)
 
 
-def read_outcomes(path: str | os.PathLike) -> tuple[str, dict[int, bool]]:
-    """(task, {evaluation seed: success}) of a rollout result file; a clear error for anything else."""
+def read_result(path: str | os.PathLike) -> dict:
+    """A rollout result file's content, checked to hold per-episode seeds and successes; a clear error for
+    anything else."""
     path = Path(path)
     if not path.is_file():
         raise ConsensusError(f"'{path}' does not exist: pass the JSON that `consensus rollout --out` wrote")
@@ -76,7 +77,13 @@ def read_outcomes(path: str | os.PathLike) -> tuple[str, dict[int, bool]]:
     if not isinstance(eps, list) or not eps or not all(isinstance(e, dict) and "seed" in e and "success" in e for e in eps):
         raise ConsensusError(f"'{path}' is not a rollout result (no per_episode list of seeds and successes): "
                              "pass the JSON that `consensus rollout --out` wrote")
-    return str(doc.get("task", "")), {int(e["seed"]): bool(e["success"]) for e in eps}
+    return doc
+
+
+def read_outcomes(path: str | os.PathLike) -> tuple[str, dict[int, bool]]:
+    """(task, {evaluation seed: success}) of a rollout result file."""
+    doc = read_result(path)
+    return str(doc.get("task", "")), {int(e["seed"]): bool(e["success"]) for e in doc["per_episode"]}
 
 
 def joined_files(entry: str | os.PathLike) -> list[str]:
@@ -93,22 +100,23 @@ def read_joined(entry: str | os.PathLike) -> tuple[str, dict[int, bool]]:
         return read_outcomes(parts[0])
     if any(not x for x in parts):
         raise ConsensusError(f"'{entry}' has an empty part: join result files as a.json+b.json")
-    task, joined, setting = "", {}, None
+    joined, setting = {}, None
     for part in parts:
-        t, outcomes = read_outcomes(part)
-        doc = json.loads(Path(part).read_text())
-        mine = (t, doc.get("condition", "unperturbed"), doc.get("perturbations", []), doc.get("time_limit_s"))
+        doc = read_result(part)
+        outcomes = {int(e["seed"]): bool(e["success"]) for e in doc["per_episode"]}
+        mine = (str(doc.get("task", "")), doc.get("perturbations", []), doc.get("time_limit_s"))
         if setting is not None and mine != setting:
-            raise ConsensusError(f"'{part}' was rolled out on another task, condition or time limit than '{parts[0]}' "
-                                 f"({mine[0]}, {mine[2] or 'unperturbed'}, {mine[3]} s against {setting[0]}, "
-                                 f"{setting[2] or 'unperturbed'}, {setting[3]} s): join runs of one setting only")
-        setting, task = mine, t
+            raise ConsensusError(f"'{part}' was rolled out on another task, perturbations or time limit than "
+                                 f"'{parts[0]}' ({mine[0]}, {mine[1] or 'unperturbed'}, {mine[2]} s against "
+                                 f"{setting[0]}, {setting[1] or 'unperturbed'}, {setting[2]} s): join runs of one "
+                                 "setting only")
+        setting = mine
         clash = next((k for k, ok in outcomes.items() if k in joined and joined[k] != ok), None)
         if clash is not None:
             raise ConsensusError(f"'{part}' and an earlier file of '{entry}' disagree on seed {clash}: join the "
                                  "results of one policy only")
         joined.update(outcomes)
-    return task, joined
+    return setting[0], joined
 
 
 def _method(files: Sequence[str | os.PathLike]) -> tuple[dict, list[dict[int, bool]]]:
