@@ -41,10 +41,10 @@ class PieceWatcher:
         u, task = self.env, self.env.task
         for pc in PIECES:
             st = task.piece_status(u.client, pc)
-            pos, _ = task.piece_pose(u.client, pc)
             held = u.held_by_both(task.piece_uids[pc])
             row = self.rows[pc]
             if held and st["bottom_z"] > 0.03 and row["in_hand"] is None:
+                pos, _ = task.piece_pose(u.client, pc)
                 tcp, R = u.robot.tcp_pose()
                 row["in_hand"] = 1000 * (R.T @ (pos - tcp))
             if held and st["bottom_z"] > task.board_top_z + 0.03:
@@ -52,8 +52,7 @@ class PieceWatcher:
             if held and st["bottom_z"] < task.board_top_z + NEAR_TOP and self.lifted_clear[pc]:
                 self.lifted_clear[pc] = False
                 if row["miss"] is None:  # the first attempt
-                    local = task.to_board(u.layout, pos) - np.array([task.hole_local_x(pc), 0.0])
-                    row["miss"] = 1000 * local
+                    row["miss"] = 1000 * st["hole_offset"]
             row["inserted"] = row["inserted"] or st["inserted"]
 
 

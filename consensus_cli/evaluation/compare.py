@@ -80,12 +80,6 @@ def read_result(path: str | os.PathLike) -> dict:
     return doc
 
 
-def read_outcomes(path: str | os.PathLike) -> tuple[str, dict[int, bool]]:
-    """(task, {evaluation seed: success}) of a rollout result file."""
-    doc = read_result(path)
-    return str(doc.get("task", "")), {int(e["seed"]): bool(e["success"]) for e in doc["per_episode"]}
-
-
 def joined_files(entry: str | os.PathLike) -> list[str]:
     """The files of one training's entry: the path itself, or the parts of ``a.json+b.json`` (a path that exists
     as it is written is never split)."""
@@ -93,17 +87,14 @@ def joined_files(entry: str | os.PathLike) -> list[str]:
     return [text] if "+" not in text or Path(text).is_file() else text.split("+")
 
 
-def read_joined(entry: str | os.PathLike) -> tuple[str, dict[int, bool]]:
-    """(task, {evaluation seed: success}) of one training: a result file, or several joined with '+'."""
+def read_outcomes(entry: str | os.PathLike) -> tuple[str, dict[int, bool]]:
+    """(task, {evaluation seed: success}) of one training: a rollout result file, or several joined with '+'."""
     parts = joined_files(entry)
-    if len(parts) == 1:
-        return read_outcomes(parts[0])
     if any(not x for x in parts):
         raise ConsensusError(f"'{entry}' has an empty part: join result files as a.json+b.json")
     joined, setting = {}, None
     for part in parts:
         doc = read_result(part)
-        outcomes = {int(e["seed"]): bool(e["success"]) for e in doc["per_episode"]}
         mine = (str(doc.get("task", "")), doc.get("perturbations", []), doc.get("time_limit_s"))
         if setting is not None and mine != setting:
             raise ConsensusError(f"'{part}' was rolled out on another task, perturbations or time limit than "
@@ -111,6 +102,7 @@ def read_joined(entry: str | os.PathLike) -> tuple[str, dict[int, bool]]:
                                  f"{setting[0]}, {setting[1] or 'unperturbed'}, {setting[2]} s): join runs of one "
                                  "setting only")
         setting = mine
+        outcomes = {int(e["seed"]): bool(e["success"]) for e in doc["per_episode"]}
         clash = next((k for k, ok in outcomes.items() if k in joined and joined[k] != ok), None)
         if clash is not None:
             raise ConsensusError(f"'{part}' and an earlier file of '{entry}' disagree on seed {clash}: join the "
@@ -121,7 +113,7 @@ def read_joined(entry: str | os.PathLike) -> tuple[str, dict[int, bool]]:
 
 def _method(files: Sequence[str | os.PathLike]) -> tuple[dict, list[dict[int, bool]]]:
     """(a method's summary over its files, each file's outcomes by evaluation seed)."""
-    runs = [read_joined(f) for f in files]
+    runs = [read_outcomes(f) for f in files]
     outcomes = [o for _, o in runs]
     rates = [sum(o.values()) / len(o) for o in outcomes]
     return {"files": [str(f) for f in files], "task": runs[0][0],

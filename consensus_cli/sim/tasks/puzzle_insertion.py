@@ -218,7 +218,8 @@ class PuzzleInsertionTask:
         return np.asarray(pos), rb.matrix_from_quat(q)
 
     def piece_status(self, client: int, piece: str) -> dict[str, bool]:
-        """Geometric state of one piece: inside its hole's footprint, below the board top, inserted."""
+        """Geometric state of one piece: inside its hole's footprint, below the board top, inserted; its bottom's
+        height and its centre's offset from its hole (board frame, metres)."""
         c = self.config
         pos, R = self.piece_pose(client, piece)
         tilt = math.acos(float(np.clip(R[2, 2], -1.0, 1.0)))
@@ -231,6 +232,7 @@ class PuzzleInsertionTask:
             "placed": bool(placed),
             "inserted": bool(placed and bottom < c.inserted_height and tilt < c.upright_tilt),
             "bottom_z": float(bottom),
+            "hole_offset": local,
         }
 
     def current_piece(self, client: int) -> str | None:
